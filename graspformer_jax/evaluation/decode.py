@@ -1,0 +1,203 @@
+"""From the detector's head outputs to ranked grasps per image.
+
+Two parts:
+
+* :func:`candidate_grasps` (jnp, fixed shapes, jit-able; the exported inference function may
+  include it): per cell the score ``sigmoid(confidence)`` (times the best class probability
+  when ``n_classes > 1``), the box from ``models.head.decode_box``, the angle from the best
+  bin optionally refined by a soft-argmax over that bin and its two neighbours (the bins are
+  circular: bin 0's left neighbour is bin ``n - 1``). The top-K cells over all levels are
+  returned as ``grasps`` (B, K, 5), ``classes`` (B, K), ``scores`` (B, K). The refined angle lies
+  in ``[-pi/2, pi/2]`` (the best bin has the largest weight, so the shift is at most half a bin);
+  the host part wraps ``+pi/2`` to ``-pi/2``.
+* :func:`select_grasps` (host NumPy): score threshold, wrap the angle, rotated-rectangle NMS with
+  exact polygon IoU (``geometry.iou_matrix``), giving (K', 7) rows
+  ``[x, y, w, h, theta, class, score]`` ranked by score, in input-image pixels.
+
+:func:`decode_grasps` runs both. ``to_original`` (from ``transforms``) maps rows back to the
+source image's pixels; :func:`grasp_records` turns rows into JSON-able dicts.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from graspformer_jax.geometry import bin_to_angle, iou_matrix, wrap_angle
+from graspformer_jax.models.head import decode_box
+from graspformer_jax.transforms import to_original  # noqa: F401  (re-exported, see docstring)
+
+LEVEL_STRIDES = (("s8", 8), ("s16", 16), ("s32", 32))
+GRASP_COLUMNS = ("x", "y", "w", "h", "theta", "class", "score")
+
+
+def _field(level_output, name: str):
+    """A field of a GraspHeadOutput, or of a mapping with the same keys (exported outputs)."""
+    if isinstance(level_output, Mapping):
+        return level_output[name]
+    return getattr(level_output, name)
+
+
+def refine_angle_soft_argmax(angle_logits: jax.Array) -> jax.Array:
+    """(..., n_bins) logits -> (...) angles in radians: the best bin's centre moved by
+    ``sum_j p_j * j`` bin widths, ``p`` the softmax over the logits of bins ``k - 1, k, k + 1``
+    (indices modulo ``n_bins``, so the ±90 deg wrap is handled). Result in ``[-pi/2, pi/2]``
+    (the shift is at most half a bin), not wrapped."""
+    n = angle_logits.shape[-1]
+    centres = jnp.asarray(bin_to_angle(np.arange(n), n), jnp.float32)
+    best = jnp.argmax(angle_logits, axis=-1)
+    if n < 3:
+        return centres[best]
+    neighbours = (best[..., None] + jnp.arange(-1, 2)) % n
+    local = jnp.take_along_axis(angle_logits, neighbours, axis=-1).astype(jnp.float32)
+    p = jax.nn.softmax(local, axis=-1)
+    offset = p[..., 2] - p[..., 0]  # sum_j p_j * j for j in (-1, 0, 1)
+    return centres[best] + offset * (np.pi / n)
+
+
+def best_bin_angle(angle_logits: jax.Array) -> jax.Array:
+    """(..., n_bins) logits -> (...) the best bin's centre angle (radians)."""
+    n = angle_logits.shape[-1]
+    centres = jnp.asarray(bin_to_angle(np.arange(n), n), jnp.float32)
+    return centres[jnp.argmax(angle_logits, axis=-1)]
+
+
+def _level_cells(out, stride: int, anchor_scale: float, refine: bool):
+    """One level -> flat per-cell (B, h*w, 5) grasps, (B, h*w) classes and scores."""
+    conf = _field(out, "confidence").astype(jnp.float32)
+    b = conf.shape[0]
+    box = decode_box(_field(out, "box").astype(jnp.float32), stride, anchor_scale * stride)
+    logits = _field(out, "angle")
+    theta = refine_angle_soft_argmax(logits) if refine else best_bin_angle(logits)
+    score = jax.nn.sigmoid(conf)
+    category = _field(out, "category")
+    if category.shape[-1] > 1:
+        probs = jax.nn.softmax(category.astype(jnp.float32), axis=-1)
+        classes = jnp.argmax(probs, axis=-1)
+        score = score * jnp.max(probs, axis=-1)
+    else:
+        classes = jnp.zeros(conf.shape, jnp.int32)
+    grasps = jnp.concatenate([box, theta[..., None]], axis=-1)
+    return grasps.reshape(b, -1, 5), classes.reshape(b, -1).astype(jnp.int32), score.reshape(b, -1)
+
+
+@functools.partial(jax.jit, static_argnames=("anchor_scale", "top_k", "refine"))
+def candidate_grasps(outputs, anchor_scale: float, top_k: int = 100,
+                     refine: bool = True) -> dict[str, jax.Array]:
+    """Head outputs -> the top-K cells over all levels per image (fixed shapes).
+
+    Args:
+      outputs: ``{"s8", "s16", "s32"}`` of GraspHeadOutput (or mappings with its fields).
+      anchor_scale: ``DetectorConfig.anchor_scale``.
+      top_k: K (clipped to the number of cells).
+      refine: soft-argmax angle refinement (else the best bin's centre).
+
+    Returns ``{"grasps": (B, K, 5) float32, "classes": (B, K) int32, "scores": (B, K) float32}``
+    sorted by score, descending; pixels of the model input.
+    """
+    missing = [name for name, _ in LEVEL_STRIDES if name not in outputs]
+    if missing:
+        raise ValueError(f"head outputs lack levels {missing}; got {sorted(outputs)}")
+    parts = [_level_cells(outputs[name], stride, anchor_scale, refine)
+             for name, stride in LEVEL_STRIDES]
+    grasps = jnp.concatenate([p[0] for p in parts], axis=1)
+    classes = jnp.concatenate([p[1] for p in parts], axis=1)
+    scores = jnp.concatenate([p[2] for p in parts], axis=1)
+    k = min(int(top_k), scores.shape[1])
+    top_scores, idx = jax.lax.top_k(scores, k)
+    return {"grasps": jnp.take_along_axis(grasps, idx[..., None], axis=1),
+            "classes": jnp.take_along_axis(classes, idx, axis=1),
+            "scores": top_scores}
+
+
+def rotated_nms(grasps, scores, iou_threshold: float, classes=None) -> np.ndarray:
+    """Greedy NMS on rotated rectangles with exact polygon IoU.
+
+    Args:
+      grasps: (K, 5); scores: (K,); classes: optional (K,): only same-class grasps suppress
+      each other. A grasp is dropped when its IoU with a kept, higher-scored one is
+      ``> iou_threshold``; ``iou_threshold >= 1`` disables NMS.
+
+    Returns the kept indices, by descending score (ties keep input order).
+    """
+    grasps = np.asarray(grasps, np.float64).reshape(-1, 5)
+    order = np.argsort(-np.asarray(scores, np.float64), kind="stable")
+    if len(order) == 0 or iou_threshold >= 1:
+        return order
+    ious = iou_matrix(grasps[order], grasps[order])
+    if classes is not None:
+        cls = np.asarray(classes)[order]
+        ious = np.where(cls[:, None] == cls[None, :], ious, 0.0)
+    suppressed = np.zeros(len(order), bool)
+    keep = []
+    for i in range(len(order)):
+        if suppressed[i]:
+            continue
+        keep.append(i)
+        suppressed |= ious[i] > iou_threshold
+    return order[np.asarray(keep, np.int64)]
+
+
+def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
+                  nms_iou: float = 0.5, max_grasps: int | None = None,
+                  image_size=None, class_aware: bool = True) -> np.ndarray:
+    """Host part for one image: (K, 5), (K,), (K,) candidates -> (K', 7) ranked rows.
+
+    Drops scores ``< score_threshold`` and, with ``image_size = (H, W)``, centres outside
+    ``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (e.g. padding); wraps theta; runs NMS (per class
+    when ``class_aware``); keeps at most ``max_grasps``.
+    """
+    g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
+    c = np.asarray(classes).reshape(-1).astype(np.float64)
+    s = np.asarray(scores, np.float64).reshape(-1)
+    keep = s >= score_threshold
+    if image_size is not None:
+        h, w = image_size
+        keep &= (g[:, 0] >= -0.5) & (g[:, 0] < w - 0.5) & (g[:, 1] >= -0.5) & (g[:, 1] < h - 0.5)
+    g, c, s = g[keep], c[keep], s[keep]
+    g[:, 4] = wrap_angle(g[:, 4])
+    order = rotated_nms(g, s, nms_iou, c if class_aware else None)
+    if max_grasps is not None:
+        order = order[:max_grasps]
+    return np.concatenate([g[order], c[order, None], s[order, None]], axis=1)
+
+
+def decode_grasps(outputs, model_cfg, *, score_threshold: float = 0.0, top_k: int = 100,
+                  nms_iou: float = 0.5, max_grasps: int | None = None, image_size=None,
+                  refine_angle: bool = True, class_aware: bool = True) -> list[np.ndarray]:
+    """Head outputs of a batch -> per image a (K', 7) float64 array
+    ``[x, y, w, h, theta (rad), class, score]`` ranked by score, in input-image pixels.
+
+    ``top_k`` candidates per image are taken on device before the threshold and NMS;
+    ``model_cfg`` is the DetectorConfig (its ``anchor_scale`` is used).
+    """
+    cands = jax.device_get(candidate_grasps(outputs, float(model_cfg.anchor_scale), int(top_k),
+                                            bool(refine_angle)))
+    return select_candidates(cands, score_threshold=score_threshold, nms_iou=nms_iou,
+                             max_grasps=max_grasps, image_size=image_size,
+                             class_aware=class_aware)
+
+
+def select_candidates(cands: Mapping, **kwargs) -> list[np.ndarray]:
+    """:func:`select_grasps` over a batch of :func:`candidate_grasps` outputs (NumPy or jnp)."""
+    g, c, s = (np.asarray(cands[k]) for k in ("grasps", "classes", "scores"))
+    return [select_grasps(g[i], c[i], s[i], **kwargs) for i in range(g.shape[0])]
+
+
+def grasp_records(rows, class_names=None) -> list[dict]:
+    """(K, 7) rows -> JSON-able dicts ``x, y, w, h`` (pixels), ``theta_deg``, ``class``,
+    ``score`` (and ``class_name`` when ``class_names`` is given)."""
+    out = []
+    for r in np.asarray(rows, np.float64).reshape(-1, 7):
+        rec = {"x": round(float(r[0]), 2), "y": round(float(r[1]), 2),
+               "w": round(float(r[2]), 2), "h": round(float(r[3]), 2),
+               "theta_deg": round(float(np.degrees(r[4])), 2), "class": int(r[5]),
+               "score": round(float(r[6]), 4)}
+        if class_names is not None:
+            rec["class_name"] = str(class_names[int(r[5])])
+        out.append(rec)
+    return out
