@@ -1,0 +1,69 @@
+"""Shared command-line plumbing for the ``data_prep`` CLIs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def crop_arg(text: str):
+    """``x0,y0,side`` or ``centre`` / ``pad`` / ``full``."""
+    if text in ("centre", "center", "pad", "full"):
+        return text
+    try:
+        x0, y0, side = (int(v) for v in text.split(","))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(
+            f"crop must be 'x0,y0,side' (integers) or centre/pad/full, got {text!r}") from err
+    return (x0, y0, side)
+
+
+def base_parser(description: str, *, default_crop: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--src", required=True, type=Path, help="dataset folder")
+    p.add_argument("--out", required=True, type=Path, help="output folder (train/ and val/)")
+    p.add_argument("--size", type=int, default=224, help="model input size S (default 224)")
+    p.add_argument("--rotations", type=int, default=18,
+                   help="training rotations k*360/R degrees (default 18: 20 deg steps)")
+    p.add_argument("--val-rotations", type=int, default=1, help="validation rotations (1)")
+    p.add_argument("--val-fraction", type=float, default=0.2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fold", type=int, default=None, help="k-fold: validation fold number")
+    p.add_argument("--folds", type=int, default=5, help="k-fold: number of folds (5)")
+    p.add_argument("--crop", type=crop_arg, default=None,
+                   help=f"label-free crop 'x0,y0,side' or centre/pad/full (default {default_crop})")
+    p.add_argument("--shard-size", type=int, default=256, help="samples per shard (256)")
+    p.add_argument("--strict", action="store_true", help="turn every skip into an error")
+    p.add_argument("--rebuild", action="store_true", help="rewrite even if complete")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--report-json", type=Path, default=None, help="also write the report here")
+    return p
+
+
+def common_kwargs(args) -> dict:
+    kwargs = dict(size=args.size, rotations=args.rotations, val_rotations=args.val_rotations,
+                  val_fraction=args.val_fraction, seed=args.seed, fold=args.fold,
+                  folds=args.folds, shard_size=args.shard_size, strict=args.strict,
+                  rebuild=args.rebuild, progress=not args.quiet)
+    if args.crop is not None:
+        kwargs["crop"] = args.crop
+    return kwargs
+
+
+def run(prepare, args, **kwargs) -> int:
+    """Call ``prepare(src, out, **kwargs)``, print the closing report; exit code 0/1."""
+    from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.preparation import format_report
+    from graspformer_jax.shards import atomic_write_json
+
+    try:
+        report = prepare(args.src, args.out, **kwargs)
+    except (DataError, ValueError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(format_report(report))
+    if args.report_json is not None:
+        atomic_write_json(args.report_json, json.loads(json.dumps(report, default=str)))
+    return 0

@@ -1,0 +1,326 @@
+"""A NumPy iterator over a shard set: seeded shuffling, fixed-shape batches, exact resume,
+background prefetch, process sharding and optional online augmentation.
+
+Batches are dicts of NumPy arrays (``docs/interfaces.md``): ``image`` (B, S, S, 3) uint8,
+``grasps`` (B, G, 5) float32 zero padded to the manifest's G, ``count`` (B,) int32,
+``classes`` / ``instances`` (B, G) int32, ``valid`` (B,) bool (False for padding rows of a
+padded last batch), ``index`` (B,) int64 global sample index (-1 for padding rows).
+
+Epoch ``e`` visits the samples in the order ``permutation(SeedSequence([seed, e]))``; process
+``p`` of ``P`` takes every ``P``-th sample of that order starting at ``p``, so processes are
+disjoint and step in lock step. Augmentation draws from ``SeedSequence([seed, e, index])``, so
+the stream depends only on ``(seed, epoch, position)`` and ``set_state`` reproduces it exactly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import queue
+import threading
+
+import cv2
+import numpy as np
+
+from . import geometry, transforms
+from .shards import ShardSet
+
+STATE_VERSION = 1
+_LUMA = np.array([0.299, 0.587, 0.114])  # RGB weights of the grey level
+
+
+@dataclasses.dataclass(frozen=True)
+class Augment:
+    """Online augmentation (applied per sample, deterministic given seed, epoch and index).
+
+    ``flip``: horizontal flip with probability 0.5 (``vflip`` vertical); ``shift``: uniform
+    shift up to this fraction of the image side in x and y; ``scale``: uniform zoom range about
+    the centre; ``rotate``: uniform extra rotation in degrees (+-); ``brightness``,
+    ``contrast``, ``saturation``: factors drawn from ``[1 - a, 1 + a]``. Grasps move with the
+    image (``geometry.transform_grasps``) and those whose centre leaves it are dropped; if none
+    would be left the geometric part is skipped for that sample.
+    """
+
+    flip: bool = True
+    vflip: bool = False
+    shift: float = 0.1
+    scale: tuple = (0.9, 1.1)
+    rotate: float = 0.0
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+
+    @classmethod
+    def from_any(cls, value) -> Augment | None:
+        """``None``/``False`` -> None, ``True`` -> defaults, a dict -> fields, an Augment."""
+        if value is None or value is False:
+            return None
+        if value is True:
+            return cls()
+        if isinstance(value, dict):
+            return cls(**value)
+        if isinstance(value, cls):
+            return value
+        raise TypeError(f"augment must be None, bool, dict or Augment, got {type(value)}")
+
+
+def augment_matrix(rng: np.random.Generator, aug: Augment, size: int) -> np.ndarray:
+    """A random 2x3 geometric augmentation about the image centre."""
+    c = (size - 1) / 2.0
+    sx = sy = rng.uniform(aug.scale[0], aug.scale[1]) if aug.scale else 1.0
+    if aug.flip and rng.random() < 0.5:
+        sx = -sx
+    if aug.vflip and rng.random() < 0.5:
+        sy = -sy
+    angle = math.radians(rng.uniform(-aug.rotate, aug.rotate)) if aug.rotate else 0.0
+    dx, dy = (rng.uniform(-aug.shift, aug.shift, 2) * size) if aug.shift else (0.0, 0.0)
+    cos, sin = math.cos(angle), math.sin(angle)
+    # rows grow downwards: a CCW-on-screen rotation is [[cos, sin], [-sin, cos]]
+    linear = np.array([[cos, sin], [-sin, cos]]) @ np.diag([sx, sy])
+    offset = np.array([c + dx, c + dy]) - linear @ np.array([c, c])
+    return np.concatenate([linear, offset[:, None]], axis=1)
+
+
+def colour_matrix(rng: np.random.Generator, aug: Augment, image: np.ndarray) -> np.ndarray | None:
+    """A random 3x4 colour transform (brightness, contrast about the mean grey, saturation)
+    for ``cv2.transform`` on an RGB uint8 image; None when colour jitter is off."""
+    if not (aug.brightness or aug.contrast or aug.saturation):
+        return None
+    b = rng.uniform(1 - aug.brightness, 1 + aug.brightness)
+    c = rng.uniform(1 - aug.contrast, 1 + aug.contrast)
+    s = rng.uniform(1 - aug.saturation, 1 + aug.saturation)
+    mean_grey = float(np.dot(cv2.mean(image)[:3], _LUMA))
+    mix = s * np.eye(3) + (1 - s) * np.outer(np.ones(3), _LUMA)
+    linear = mix * (c * b)
+    offset = np.full(3, (1 - c) * b * mean_grey)
+    return np.concatenate([linear, offset[:, None]], axis=1)
+
+
+def augment_sample(image: np.ndarray, grasps: np.ndarray, classes: np.ndarray,
+                   instances: np.ndarray, aug: Augment, rng: np.random.Generator):
+    """Augment one sample (image (S, S, 3) uint8; grasps (N, 5)); returns the new image and
+    the kept grasps, classes and instances."""
+    size = image.shape[0]
+    m = augment_matrix(rng, aug, size)
+    colour = colour_matrix(rng, aug, image)
+    moved = geometry.transform_grasps(grasps, m)
+    keep = transforms.centres_inside(moved, size)
+    if keep.any():
+        image = cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        grasps, classes, instances = moved[keep], classes[keep], instances[keep]
+    if colour is not None:
+        image = cv2.transform(image, colour)
+    return image, grasps, classes, instances
+
+
+class ShardIterator:
+    """Iterate batches of a shard set directory ``path`` (see the module docstring).
+
+    ``batch_size`` is per process. ``drop_remainder=True`` drops the incomplete last batch;
+    otherwise it is padded (``valid`` False). ``epochs=None`` iterates forever. ``prefetch``
+    batches are prepared by a background thread (0: none). ``augment``: None, True, a dict
+    or an ``Augment``. ``max_grasps`` overrides the padding G (default: the manifest's).
+    ``include_boxes`` adds ``boxes``/``box_count``/``box_classes``/``box_instances`` when the
+    shards have them (VMRD). ``verify`` checks the shard checksums on opening.
+    """
+
+    def __init__(self, path, batch_size: int, *, shuffle: bool = True, seed: int = 0,
+                 drop_remainder: bool = True, process_index: int = 0, process_count: int = 1,
+                 prefetch: int = 2, augment=None, epochs: int | None = None,
+                 max_grasps: int | None = None, include_boxes: bool = False,
+                 verify: bool = True):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not 0 <= process_index < process_count:
+            raise ValueError(f"need 0 <= process_index < process_count, got {process_index}, "
+                             f"{process_count}")
+        self.shards = path if isinstance(path, ShardSet) else ShardSet(path, verify=verify)
+        self.batch_size = batch_size
+        self.shuffle = shuffle
+        self.seed = int(seed)
+        self.drop_remainder = drop_remainder
+        self.process_index = process_index
+        self.process_count = process_count
+        self.prefetch = int(prefetch)
+        self.augment = Augment.from_any(augment)
+        self.epochs = epochs
+        self.max_grasps = self.shards.max_grasps if max_grasps is None else int(max_grasps)
+        self.include_boxes = include_boxes and self.shards.has_boxes
+        n = self.shards.num_samples
+        if drop_remainder:
+            self.per_process = n // process_count
+            self.steps_per_epoch = self.per_process // batch_size
+        else:
+            self.per_process = math.ceil(n / process_count)
+            self.steps_per_epoch = math.ceil(self.per_process / batch_size)
+        if self.steps_per_epoch == 0:
+            raise ValueError(f"{self.shards.dir}: {n} samples give no batch of {batch_size} on "
+                             f"each of {process_count} processes with drop_remainder="
+                             f"{drop_remainder}")
+        self.epoch = 0
+        self.position = 0
+        self._order_cache: tuple[int, np.ndarray] | None = None
+        self._thread: threading.Thread | None = None
+        self._queue: queue.Queue | None = None
+        self._stop: threading.Event | None = None
+
+    # -- order and batches (pure functions of seed, epoch, position) ---------------------------
+    def epoch_order(self, epoch: int) -> np.ndarray:
+        """This process's sample indices for ``epoch`` (padded with -1 when not dropping)."""
+        if self._order_cache is not None and self._order_cache[0] == epoch:
+            return self._order_cache[1]
+        n = self.shards.num_samples
+        if self.shuffle:
+            order = np.random.default_rng(np.random.SeedSequence([self.seed, epoch])).permutation(n)
+        else:
+            order = np.arange(n)
+        own = order[self.process_index:: self.process_count][: self.per_process]
+        total = self.steps_per_epoch * self.batch_size
+        if len(own) < total:
+            own = np.concatenate([own, np.full(total - len(own), -1, own.dtype)])
+        own = own[:total].astype(np.int64)
+        self._order_cache = (epoch, own)
+        return own
+
+    def batch_at(self, epoch: int, position: int) -> dict:
+        """The batch number ``position`` of ``epoch`` (no state change)."""
+        idx = self.epoch_order(epoch)[position * self.batch_size: (position + 1) * self.batch_size]
+        valid = idx >= 0
+        batch = self.shards.gather(np.where(valid, idx, 0), max_grasps=self.max_grasps,
+                                   with_boxes=self.include_boxes)
+        if self.augment is not None:
+            self._augment_batch(batch, idx, valid, epoch)
+        if not valid.all():
+            for value in batch.values():
+                value[~valid] = 0
+        out = {k: batch[k] for k in ("image", "grasps", "count", "classes", "instances")}
+        if self.include_boxes:
+            out.update({k: batch[k] for k in ("boxes", "box_count", "box_classes",
+                                              "box_instances")})
+        out["valid"] = valid
+        out["index"] = idx
+        return out
+
+    def _augment_batch(self, batch: dict, idx: np.ndarray, valid: np.ndarray, epoch: int) -> None:
+        g = self.max_grasps
+        for row in np.nonzero(valid)[0]:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch, int(idx[row]),
+                                                                0xA06]))
+            n = int(batch["count"][row])
+            image, grasps, classes, instances = augment_sample(
+                batch["image"][row], batch["grasps"][row, :n].astype(np.float64),
+                batch["classes"][row, :n], batch["instances"][row, :n], self.augment, rng)
+            batch["image"][row] = image
+            k = len(grasps)
+            batch["count"][row] = k
+            batch["grasps"][row] = 0
+            batch["grasps"][row, :k] = grasps
+            for name, values in (("classes", classes), ("instances", instances)):
+                row_values = np.zeros(g, np.int32)
+                row_values[:k] = values
+                batch[name][row] = row_values
+
+    # -- iteration ------------------------------------------------------------------------------
+    def _positions(self, epoch: int, position: int):
+        while self.epochs is None or epoch < self.epochs:
+            yield epoch, position
+            position += 1
+            if position == self.steps_per_epoch:
+                epoch, position = epoch + 1, 0
+
+    def _producer(self, start: tuple, q: queue.Queue, stop: threading.Event) -> None:
+        try:
+            for e, p in self._positions(*start):
+                item = (e, p, self.batch_at(e, p))
+                while not stop.is_set():
+                    try:
+                        q.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put(StopIteration)
+        except BaseException as err:  # forwarded to the consumer
+            q.put(err)
+
+    def _start(self) -> None:
+        self._stop = threading.Event()
+        self._queue = queue.Queue(maxsize=max(1, self.prefetch))
+        self._thread = threading.Thread(target=self._producer, daemon=True,
+                                        args=((self.epoch, self.position), self._queue,
+                                              self._stop), name="ShardIterator-prefetch")
+        self._thread.start()
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict:
+        if self.epochs is not None and self.epoch >= self.epochs:
+            raise StopIteration
+        if self.prefetch <= 0:
+            batch = self.batch_at(self.epoch, self.position)
+            self._advance()
+            return batch
+        if self._thread is None:
+            self._start()
+        item = self._queue.get()
+        if item is StopIteration:
+            self.close()
+            raise StopIteration
+        if isinstance(item, BaseException):
+            self.close()
+            raise item
+        e, p, batch = item
+        assert (e, p) == (self.epoch, self.position), "prefetch out of step"
+        self._advance()
+        return batch
+
+    def _advance(self) -> None:
+        self.position += 1
+        if self.position == self.steps_per_epoch:
+            self.epoch, self.position = self.epoch + 1, 0
+
+    def close(self) -> None:
+        """Stop the prefetch thread (a later ``next`` restarts it)."""
+        if self._thread is not None:
+            self._stop.set()
+            while self._thread.is_alive():
+                try:
+                    self._queue.get_nowait()
+                except queue.Empty:
+                    self._thread.join(timeout=0.05)
+            self._thread = None
+            self._queue = None
+
+    def __del__(self):
+        with contextlib.suppress(Exception):
+            self.close()
+
+    # -- state ---------------------------------------------------------------------------------
+    def get_state(self) -> dict:
+        """JSON-able state: the next batch to be returned is ``(epoch, position)``."""
+        return {"version": STATE_VERSION, "epoch": self.epoch, "position": self.position,
+                "seed": self.seed, "shuffle": self.shuffle, "batch_size": self.batch_size,
+                "num_samples": self.shards.num_samples, "process_index": self.process_index,
+                "process_count": self.process_count, "drop_remainder": self.drop_remainder,
+                "augment": None if self.augment is None else dataclasses.asdict(self.augment)}
+
+    def set_state(self, state: dict) -> None:
+        """Continue from a ``get_state()`` dict; it must come from the same data and settings
+        (checked: seed, batch size, sample count, process layout), else ValueError."""
+        mismatched = [k for k in ("seed", "batch_size", "num_samples", "process_index",
+                                  "process_count", "drop_remainder", "shuffle")
+                      if k in state and state[k] != self.get_state()[k]]
+        if mismatched:
+            raise ValueError("iterator state does not match this iterator: " + ", ".join(
+                f"{k} {state[k]!r} != {self.get_state()[k]!r}" for k in mismatched))
+        position = int(state["position"])
+        if not 0 <= position < self.steps_per_epoch:
+            raise ValueError(f"iterator state position {position} outside [0, "
+                             f"{self.steps_per_epoch})")
+        self.close()
+        self.epoch = int(state["epoch"])
+        self.position = position

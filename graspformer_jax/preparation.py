@@ -1,0 +1,329 @@
+"""Library entry points that turn a dataset folder into train/val shard sets.
+
+``prepare_cornell``, ``prepare_vmrd`` and ``prepare_jacquard`` read the sources, split them,
+crop (label-free), resize and (for training) rotate, and write ``out/train/`` and ``out/val/``
+shard sets (``shards.py``; the validation/test set is unrotated). Each returns a JSON-able
+report. Re-running with the same arguments finds the complete sets and returns at once;
+an interrupted run resumes after its last complete shard; other arguments rebuild.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from . import shards, transforms
+from .datasets import cornell, jacquard, splits, vmrd
+from .datasets.sample import DataError, ReadReport, Sample
+from .progress import Progress
+
+CropSpec = "tuple[int, int, int] | str"
+
+
+def resolve_crop(spec, width: int, height: int) -> tuple[int, int, int]:
+    """Crop box for one image from a label-free spec: ``(x0, y0, side)``; ``"centre"`` (the
+    centred square of the shorter side); ``"pad"`` (the centred square of the longer side, the
+    whole image letterboxed with zeros); ``"full"`` (square images only)."""
+    if isinstance(spec, str):
+        if spec in ("centre", "center"):
+            return transforms.centre_crop_box(width, height)
+        if spec == "pad":
+            return transforms.centre_crop_box(width, height, max(width, height))
+        if spec == "full":
+            if width != height:
+                raise ValueError(f"crop 'full' needs a square image, got {width}x{height}")
+            return (0, 0, width)
+        raise ValueError(f"unknown crop spec {spec!r} (use x0,y0,side, centre, pad or full)")
+    return transforms.as_crop_box(spec)
+
+
+def _fingerprint(paths: Sequence[Path]) -> str:
+    """Cheap content fingerprint of the sources: label bytes (sha256) and file sizes."""
+    h = hashlib.sha256()
+    for p in paths:
+        p = Path(p)
+        h.update(p.name.encode())
+        if p.is_file():
+            h.update(hashlib.sha256(p.read_bytes()).digest() if p.suffix in (".txt", ".xml")
+                     else str(p.stat().st_size).encode())
+        else:
+            h.update(b"missing")
+    return h.hexdigest()
+
+
+def _new_stats() -> dict:
+    return {"reader": ReadReport().as_dict(), "grasps_dropped_outside": 0,
+            "samples_dropped_no_grasp": 0, "samples_written": 0, "grasps_written": 0}
+
+
+def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str],
+                read: Callable[[object, ReadReport], Sample], crop, size: int, rotations: int,
+                config: dict, strict: bool = False, shard_size: int = 256,
+                with_boxes: bool = False, progress: bool = True, rebuild: bool = False) -> dict:
+    """Write one shard set from ``items`` (source handles, in order) read by ``read``.
+
+    Every source gives ``rotations`` samples (angles ``k * 360 / rotations``); a sample with no
+    grasp left after the transform is dropped and counted. Returns the split's report.
+    """
+    start = time.perf_counter()
+    config = {**config, "size": size, "rotations": rotations, "split_name": name,
+              "crop": list(crop) if not isinstance(crop, str) else crop}
+    writer = shards.ShardWriter(out_dir, config=config, source_ids=list(source_ids), split=name,
+                                shard_size=shard_size, with_boxes=with_boxes, rebuild=rebuild)
+    if writer.complete:
+        m = writer.manifest
+        return {**m["report"], "dir": str(out_dir), "up_to_date": True,
+                "num_samples": m["num_samples"], "shards": len(m["shards"]),
+                "seconds": round(time.perf_counter() - start, 3)}
+    stats = writer.state if writer.state is not None else _new_stats()
+    first, skip = writer.cursor
+    angles = transforms.rotation_angles(rotations)
+    bar = Progress(len(items), f"{config.get('dataset', 'data')} {name}", unit="img",
+                   enabled=progress)
+    bar.update(first)
+    for position in range(first, len(items)):
+        writer.begin_source(stats)
+        report = ReadReport.from_dict(stats["reader"])
+        report.images_read += 1
+        sample = None
+        try:
+            sample = read(items[position], report)
+        except DataError as err:
+            if strict:
+                raise
+            report.skip_image(err.reason, str(err))
+        if sample is not None:
+            report.images_kept += 1
+            report.grasps_kept += len(sample.grasps)
+            report.negatives_kept += 0 if sample.negatives is None else len(sample.negatives)
+            h, w = sample.image.shape[:2]
+            box = resolve_crop(crop, w, h)
+            resized = transforms.crop_and_resize(sample.image, box, size)
+            outputs = []
+            for degrees in angles:
+                t = transforms.transform_sample(sample, box, size, degrees, resized=resized)
+                stats["grasps_dropped_outside"] += t.dropped_grasps
+                if len(t.grasps) == 0:
+                    stats["samples_dropped_no_grasp"] += 1
+                    if strict:
+                        raise DataError(f"{sample.source_id}: no grasp centre inside the "
+                                        f"crop {box} at rotation {degrees} deg", "no_grasp_left")
+                    continue
+                outputs.append(t)
+            for j, t in enumerate(outputs):
+                stats["samples_written"] += 1
+                stats["grasps_written"] += len(t.grasps)
+                if position == first and j < skip:
+                    continue  # already in a shard written before the interruption
+                writer.add(t, position, j)
+        stats["reader"] = report.as_dict()
+        bar.update(1)
+    bar.close()
+    manifest = writer.finish(stats)
+    return {**stats, "dir": str(out_dir), "up_to_date": False,
+            "resumed_shards": writer.resumed_shards, "num_samples": manifest["num_samples"],
+            "shards": len(manifest["shards"]), "max_grasps": manifest["max_grasps"],
+            "seconds": round(time.perf_counter() - start, 3)}
+
+
+def choose_split(n: int, *, method: str, val_fraction: float, seed: int, fold: int | None,
+                 folds: int, groups: Sequence | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Train/val indices for ``n`` items: ``method`` ``"image"`` or ``"object"`` (needs
+    ``groups``); ``fold`` selects a ``folds``-fold split instead of ``val_fraction``."""
+    if method == "image":
+        if fold is not None:
+            return splits.kfold_split(n, folds, fold, seed)
+        return splits.image_split(n, val_fraction, seed)
+    if method == "object":
+        if groups is None:
+            raise ValueError("an object-wise split needs object ids")
+        if fold is not None:
+            return splits.kfold_split(list(groups), folds, fold, seed)
+        return splits.object_split(list(groups), val_fraction, seed)
+    raise ValueError(f"unknown split method {method!r} (use 'image' or 'object')")
+
+
+def _write_train_val(out, *, dataset: str, items, source_ids, read, train_idx, val_idx, crop,
+                     size, rotations, val_rotations, config, strict, shard_size, with_boxes,
+                     progress, rebuild) -> dict:
+    out = Path(out)
+    start = time.perf_counter()
+    result = {"dataset": dataset, "out": str(out), "config": config,
+              "train_images": len(train_idx), "val_images": len(val_idx), "splits": {}}
+    parts = [("train", train_idx, rotations), ("val", val_idx, val_rotations)]
+    for name, idx, rots in parts:
+        if name == "val" and len(idx) == 0:
+            result["splits"]["val"] = None
+            continue
+        result["splits"][name] = write_split(
+            out / name, name=name, items=[items[i] for i in idx],
+            source_ids=[source_ids[i] for i in idx], read=read, crop=crop, size=size,
+            rotations=rots, config={**config, "dataset": dataset}, strict=strict,
+            shard_size=shard_size, with_boxes=with_boxes, progress=progress, rebuild=rebuild)
+    result["seconds"] = round(time.perf_counter() - start, 3)
+    return result
+
+
+def _cornell_object_ids(stems, object_map) -> tuple[list, str]:
+    numbers = [s.name[3:] for s in stems]
+    for candidate in ([object_map] if object_map is not None else
+                      [cornell.EMBEDDED_CORNELL_OBJECTS]):
+        mapping = cornell.load_object_map(candidate)
+        missing = [n for n in numbers if n not in mapping]
+        if not missing:
+            return [mapping[n] for n in numbers], str(candidate)
+        if object_map is not None:
+            raise DataError(f"{candidate}: no object id for images {missing[:5]}"
+                            f"{' ...' if len(missing) > 5 else ''}", "bad_map")
+    return splits.consecutive_groups([int(n) for n in numbers]), "consecutive-id approximation"
+
+
+def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
+                    val_fraction: float = 0.2, seed: int = 0, split: str = "image",
+                    fold: int | None = None, folds: int = 5, crop=cornell.CORNELL_CROP,
+                    object_map=None, strict: bool = False, shard_size: int = 256,
+                    val_rotations: int = 1, with_depth: bool = False, progress: bool = True,
+                    rebuild: bool = False) -> dict:
+    """Cornell folder(s) -> ``out/train`` (rotated ``rotations`` times) and ``out/val``
+    (unrotated) shard sets; returns the report.
+
+    ``split`` ``"image"`` or ``"object"``; object ids come from ``object_map`` (a file of
+    ``<image id> <object id>`` lines), else the embedded hand-made map when it covers every
+    image, else runs of consecutive image ids (an approximation, named in the report).
+    ``fold`` (0..folds-1) picks a seeded k-fold split instead of ``val_fraction``.
+    ``crop`` is the label-free crop box ``(x0, y0, side)`` or ``"centre"``/``"pad"``.
+    """
+    del with_depth  # shards hold RGB only (the paper's model); readers can return depth
+    stems = cornell.find_cornell_stems(src)
+    if not stems:
+        raise DataError(f"{src}: no Cornell samples (pcdNNNNcpos.txt / pcdNNNNr.png) found",
+                        "missing_source")
+    source_ids = [cornell.cornell_source_id(s) for s in stems]
+    groups, group_source = (None, None)
+    if split == "object":
+        groups, group_source = _cornell_object_ids(stems, object_map)
+    train_idx, val_idx = choose_split(len(stems), method=split, val_fraction=val_fraction,
+                                      seed=seed, fold=fold, folds=folds, groups=groups)
+    files = [s.with_name(s.name + suffix) for s in stems for suffix in ("cpos.txt", "r.png")]
+    config = {"split": split, "val_fraction": val_fraction, "seed": seed, "fold": fold,
+              "folds": folds, "strict": strict, "object_ids": group_source,
+              "sources": _fingerprint(files)}
+
+    def read(stem, report):
+        return cornell.read_cornell_sample(stem, report=report, strict=strict)
+
+    result = _write_train_val(out, dataset="cornell", items=stems, source_ids=source_ids,
+                              read=read, train_idx=train_idx, val_idx=val_idx, crop=crop,
+                              size=size, rotations=rotations, val_rotations=val_rotations,
+                              config=config, strict=strict, shard_size=shard_size,
+                              with_boxes=False, progress=progress, rebuild=rebuild)
+    result["src"] = str(src)
+    return result
+
+
+def prepare_vmrd(src, out, *, size: int = 224, rotations: int = 18, split: str = "official",
+                 val_fraction: float = 0.2, seed: int = 0, fold: int | None = None,
+                 folds: int = 5, crop="pad", include_difficult: bool = True,
+                 strict: bool = False, shard_size: int = 256, val_rotations: int = 1,
+                 progress: bool = True, rebuild: bool = False) -> dict:
+    """VMRD -> ``out/train`` and ``out/val`` shard sets with object boxes.
+
+    ``split="official"``: train = ``ImageSets/Main/trainval.txt``, val = ``test.txt``;
+    ``"image"``: a seeded image-wise split (or ``fold``) of all annotated images.
+    The default crop ``"pad"`` letterboxes the whole image into a square (multi-object scenes
+    fill the frame).
+    """
+    root = Path(src)
+    if split == "official":
+        train_ids = vmrd.read_image_set(root, "trainval")
+        val_ids = vmrd.read_image_set(root, "test")
+        ids = train_ids + val_ids
+        train_idx = np.arange(len(train_ids))
+        val_idx = np.arange(len(train_ids), len(ids))
+    else:
+        ids = vmrd.find_vmrd_ids(root)
+        train_idx, val_idx = choose_split(len(ids), method=split, val_fraction=val_fraction,
+                                          seed=seed, fold=fold, folds=folds)
+    files = [root / sub / f"{i}{ext}" for i in ids
+             for sub, ext in (("Annotations", ".xml"), ("Grasps", ".txt"), ("JPEGImages", ".jpg"))]
+    config = {"split": split, "val_fraction": val_fraction, "seed": seed, "fold": fold,
+              "folds": folds, "strict": strict, "include_difficult": include_difficult,
+              "sources": _fingerprint(files)}
+
+    def read(image_id, report):
+        return vmrd.read_vmrd_sample(root, image_id, report=report, strict=strict,
+                                     include_difficult=include_difficult)
+
+    result = _write_train_val(out, dataset="vmrd", items=ids,
+                              source_ids=[f"vmrd/{i}" for i in ids], read=read,
+                              train_idx=train_idx, val_idx=val_idx, crop=crop, size=size,
+                              rotations=rotations, val_rotations=val_rotations, config=config,
+                              strict=strict, shard_size=shard_size, with_boxes=True,
+                              progress=progress, rebuild=rebuild)
+    result["src"] = str(src)
+    return result
+
+
+def prepare_jacquard(src, out, *, size: int = 224, rotations: int = 18,
+                     val_fraction: float = 0.2, seed: int = 0, split: str = "image",
+                     fold: int | None = None, folds: int = 5, crop="full",
+                     strict: bool = False, shard_size: int = 256, val_rotations: int = 1,
+                     progress: bool = True, rebuild: bool = False) -> dict:
+    """Jacquard -> ``out/train`` and ``out/val`` shard sets. ``split="object"`` keeps all
+    views of one object (its folder) on one side. Default crop: the whole 1024x1024 image."""
+    views = jacquard.find_jacquard_views(src)
+    if not views:
+        raise DataError(f"{src}: no Jacquard views (*_grasps.txt / *_RGB.png) found",
+                        "missing_source")
+    groups = [jacquard.object_of(v) for v in views] if split == "object" else None
+    train_idx, val_idx = choose_split(len(views), method=split, val_fraction=val_fraction,
+                                      seed=seed, fold=fold, folds=folds, groups=groups)
+    files = [jacquard.view_file(v, s) for v in views for s in ("grasps.txt", "RGB.png")]
+    config = {"split": split, "val_fraction": val_fraction, "seed": seed, "fold": fold,
+              "folds": folds, "strict": strict, "sources": _fingerprint(files)}
+
+    def read(view, report):
+        return jacquard.read_jacquard_sample(view, report=report, strict=strict)
+
+    result = _write_train_val(out, dataset="jacquard", items=views,
+                              source_ids=[jacquard.jacquard_source_id(v) for v in views],
+                              read=read, train_idx=train_idx, val_idx=val_idx, crop=crop,
+                              size=size, rotations=rotations, val_rotations=val_rotations,
+                              config=config, strict=strict, shard_size=shard_size,
+                              with_boxes=False, progress=progress, rebuild=rebuild)
+    result["src"] = str(src)
+    return result
+
+
+def format_report(report: dict) -> str:
+    """A short human-readable closing report for the CLIs."""
+    lines = [f"{report['dataset']}: {report.get('src', '')} -> {report['out']} "
+             f"({report['train_images']} train / {report['val_images']} val images, "
+             f"{report['seconds']:.1f} s)"]
+    for name, s in report["splits"].items():
+        if s is None:
+            lines.append(f"  {name}: none")
+            continue
+        r = s["reader"]
+        state = "up to date, nothing written" if s.get("up_to_date") else (
+            f"written in {s['seconds']:.1f} s"
+            + (f", resumed after {s['resumed_shards']} shards" if s.get("resumed_shards") else ""))
+        lines.append(f"  {name}: {s['num_samples']} samples in {s['shards']} shards ({state})")
+        lines.append(f"    images read {r['images_read']}, kept {r['images_kept']}; grasps kept "
+                     f"{r['grasps_kept']} (negatives read {r['negatives_kept']})")
+        if r["skipped_images"]:
+            lines.append(f"    images skipped: {r['skipped_images']}")
+        if r["skipped_rectangles"]:
+            lines.append(f"    rectangles skipped: {r['skipped_rectangles']}")
+        lines.append(f"    grasps dropped (centre left the image) "
+                     f"{s['grasps_dropped_outside']}; samples dropped (no grasp left) "
+                     f"{s['samples_dropped_no_grasp']}")
+        for m in r["messages"][:20]:
+            lines.append(f"    - {m}")
+        if len(r["messages"]) > 20:
+            lines.append(f"    ... {len(r['messages']) - 20} more messages in the manifest")
+    return "\n".join(lines)

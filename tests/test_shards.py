@@ -1,0 +1,170 @@
+"""Shard writer/reader: round trip, atomicity under SIGKILL, resume, checksum and shape errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from graspformer_jax import shards, transforms
+from graspformer_jax.datasets import cornell
+from graspformer_jax.preparation import prepare_cornell
+
+REPO = Path(__file__).resolve().parent.parent
+SMALL = dict(size=64, rotations=3, val_fraction=0.25, seed=0, shard_size=7, progress=False)
+
+
+def _arrays(directory: Path) -> dict:
+    s = shards.ShardSet(directory)
+    return {f"{k}/{name}": np.array(a) for k, arrays in enumerate(s.arrays)
+            for name, a in arrays.items()}
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    out = tmp_path_factory.mktemp("clean")
+    report = prepare_cornell(cornell.EMBEDDED_CORNELL, out, **SMALL)
+    return out, report
+
+
+def test_round_trip_matches_transform(clean):
+    out, report = clean
+    assert report["train_images"] == 15 and report["val_images"] == 5
+    train = shards.ShardSet(out / "train")
+    assert train.num_samples == 15 * 3 == report["splits"]["train"]["num_samples"]
+    assert len(train.shards) == 7  # ceil(45 / 7)
+    assert [s["count"] for s in train.shards] == [7] * 6 + [3]
+    val = shards.ShardSet(out / "val")
+    assert val.num_samples == 5
+    assert set(val.arrays[0]["rotation"].tolist()) == {0.0}
+    # sample 4 = second rotation (120 deg) of the second training image
+    src = train.source_id(4)
+    stem = cornell.EMBEDDED_CORNELL / "01" / src.split("/")[-1]
+    sample = cornell.read_cornell_sample(stem)
+    expected = transforms.transform_sample(sample, cornell.CORNELL_CROP, 64, 120.0)
+    np.testing.assert_array_equal(train.field(4, "image"), expected.image)
+    np.testing.assert_allclose(train.field(4, "grasps"), expected.grasps, atol=1e-4)
+    assert train.field(4, "rotation") == 120.0
+    assert train.field(4, "crop").tolist() == list(cornell.CORNELL_CROP)
+    batch = train.gather([4, 0, 44])
+    assert batch["grasps"].shape == (3, train.max_grasps, 5)
+    assert batch["count"][0] == len(expected.grasps)
+    assert not batch["grasps"][0, batch["count"][0]:].any()
+
+
+def test_rerun_is_up_to_date(clean, tmp_path):
+    out, _ = clean
+    before = (out / "train" / "manifest.json").read_text()
+    again = prepare_cornell(cornell.EMBEDDED_CORNELL, out, **SMALL)
+    assert again["splits"]["train"]["up_to_date"] and again["splits"]["val"]["up_to_date"]
+    assert (out / "train" / "manifest.json").read_text() == before
+
+
+def test_changed_config_rebuilds(clean, tmp_path):
+    out = tmp_path / "s"
+    prepare_cornell(cornell.EMBEDDED_CORNELL, out, **SMALL)
+    report = prepare_cornell(cornell.EMBEDDED_CORNELL, out, **{**SMALL, "rotations": 2})
+    assert not report["splits"]["train"]["up_to_date"]
+    assert shards.ShardSet(out / "train").num_samples == 30
+    assert not list((out / "train").glob("shard-00007*"))  # the old 7th shard is gone
+
+
+KILLER = textwrap.dedent("""
+    import os, signal, sys
+    from graspformer_jax import shards
+    from graspformer_jax.datasets import cornell
+    from graspformer_jax.preparation import prepare_cornell
+    target, where = int(sys.argv[2]), sys.argv[3]
+    calls = [0]
+    def killing(real):
+        def wrapper(*args, **kwargs):
+            calls[0] += 1
+            if calls[0] == target:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return real(*args, **kwargs)
+        return wrapper
+    if where == "save":
+        shards.atomic_save_npy = killing(shards.atomic_save_npy)
+    else:
+        os.replace = killing(os.replace)
+    prepare_cornell(cornell.EMBEDDED_CORNELL, sys.argv[1], size=64, rotations=3,
+                    val_fraction=0.25, seed=0, shard_size=7, progress=False)
+""")
+
+
+@pytest.mark.parametrize("target,where", [(20, "save"), (13, "replace")])
+def test_sigkill_mid_write_then_resume(clean, tmp_path, target, where):
+    """Killed in the middle of shard 2 (8 files a shard), the set must not look complete, and
+    a re-run must resume after the complete shards and give the clean run's content."""
+    out = tmp_path / "killed"
+    proc = subprocess.run([sys.executable, "-c", KILLER, str(out), str(target), where],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    assert not (out / "train" / "manifest.json").exists()
+    with pytest.raises(shards.ShardError, match="no manifest.json"):
+        shards.ShardSet(out / "train")
+    if where == "replace":
+        assert list((out / "train").glob(".*.tmp-*")), "the kill should leave a temporary file"
+    report = prepare_cornell(cornell.EMBEDDED_CORNELL, out, **SMALL)
+    assert report["splits"]["train"]["resumed_shards"] == (2 if where == "save" else 1)
+    assert not list((out / "train").glob(".*.tmp-*"))
+    clean_out, clean_report = clean
+    a, b = _arrays(out / "train"), _arrays(clean_out / "train")
+    assert a.keys() == b.keys()
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    for split in ("train", "val"):
+        for key in ("samples_written", "grasps_written", "reader"):
+            assert report["splits"][split][key] == clean_report["splits"][split][key], key
+    m1 = json.loads((out / "train" / "manifest.json").read_text())
+    m2 = json.loads((clean_out / "train" / "manifest.json").read_text())
+    assert m1["shards"] == m2["shards"] and m1["source_ids"] == m2["source_ids"]
+
+
+def test_checksum_and_shape_errors(clean, tmp_path):
+    out = tmp_path / "c"
+    prepare_cornell(cornell.EMBEDDED_CORNELL, out, **SMALL)
+    for case in ("sha", "shape", "missing"):
+        shutil.copytree(out, tmp_path / case)
+    train = tmp_path / "sha" / "train"
+    victim = train / "shard-00001.image.npy"
+    data = bytearray(victim.read_bytes())
+    data[-10] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    with pytest.raises(shards.ShardError, match=r"shard-00001\.image\.npy: sha256"):
+        shards.ShardSet(train)
+    shards.ShardSet(train, verify=False)  # opening without verification still works
+    train = tmp_path / "shape" / "train"
+    np.save(train / "shard-00002.count.npy", np.zeros(5, np.int32))
+    with pytest.raises(shards.ShardError, match=r"shard-00002\.count\.npy: shape \[5\]"):
+        shards.ShardSet(train, verify=False)
+    train = tmp_path / "missing" / "train"
+    os.remove(train / "shard-00003.grasps.npy")
+    with pytest.raises(shards.ShardError, match=r"shard-00003\.grasps\.npy: listed .* missing"):
+        shards.ShardSet(train, verify=False)
+    # a re-run repairs a broken set: the bad shard fails its check and is rewritten
+    for case in ("sha", "shape", "missing"):
+        report = prepare_cornell(cornell.EMBEDDED_CORNELL, tmp_path / case, **SMALL)
+        assert not report["splits"]["train"]["up_to_date"]
+        a, b = _arrays(tmp_path / case / "train"), _arrays(out / "train")
+        assert all(np.array_equal(a[k], b[k]) for k in b)
+
+
+def test_manifest_records_format_and_checksums(clean):
+    out, _ = clean
+    m = json.loads((out / "train" / "manifest.json").read_text())
+    assert m["format"] == shards.FORMAT and m["format_version"] == shards.FORMAT_VERSION
+    assert m["split"] == "train" and m["config"]["size"] == 64
+    assert m["config"]["crop"] == list(cornell.CORNELL_CROP)
+    assert len(m["source_ids"]) == 15 and m["source_ids"][0].startswith("cornell/01/pcd")
+    info = m["shards"][0]["files"]["image"]
+    assert info["shape"] == [7, 64, 64, 3]
+    assert info["sha256"] == shards._sha256(out / "train" / info["file"])
