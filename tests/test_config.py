@@ -1,0 +1,120 @@
+"""Typed configs: recipes, ``--set`` overrides (coercion, errors), JSON round trip."""
+
+import json
+
+import pytest
+
+from graspformer_jax import config as C
+from graspformer_jax.models.detector import DetectorConfig, detector_config
+
+
+def test_recipes_resolve_model_names():
+    for name in C.RECIPES:
+        cfg = C.get_recipe(name)
+        assert isinstance(cfg.model, DetectorConfig)
+        assert cfg.recipe == name
+    paper = C.get_recipe("paper")
+    assert paper.model == detector_config("swin_t")
+    assert paper.data.batch_size == 64
+    assert (paper.optim.name, paper.optim.lr, paper.optim.momentum) == ("sgd", 1e-3, 0.99)
+    assert (paper.optim.schedule, paper.optim.decay_every_epochs, paper.optim.decay_factor) == (
+        "step", 10.0, 0.1)
+    assert (paper.objective.box_weight, paper.objective.angle_weight,
+            paper.objective.class_weight) == (0.05, 0.25, 0.5)
+
+
+def test_overrides_are_typed():
+    cfg = C.build_config("default", [
+        "optim.lr=3e-4",                    # float
+        "loop.steps=1_000",                 # int with separator
+        "loop.epochs=None",                 # optional -> None
+        "data.augment=off",                 # bool
+        "model.encoder.depths=(1, 1, 2, 1)",  # tuple inside a nested dataclass
+        "optim.no_decay_patterns=norm,bias",  # variadic tuple of str
+        "optim.clip_norm=1",                # int text into float | None
+        "init_from=/x/y",
+    ])
+    assert cfg.optim.lr == 3e-4 and isinstance(cfg.optim.lr, float)
+    assert cfg.loop.steps == 1000 and cfg.loop.epochs is None
+    assert cfg.data.augment is False
+    assert cfg.model.encoder.depths == (1, 1, 2, 1)
+    assert cfg.optim.no_decay_patterns == ("norm", "bias")
+    assert cfg.optim.clip_norm == 1.0 and isinstance(cfg.optim.clip_norm, float)
+    assert cfg.init_from == "/x/y"
+
+
+def test_model_set_by_name_then_field():
+    cfg = C.build_config("default", ["model=swin_cpu", "model.decoder_width=24"])
+    assert cfg.model.encoder == detector_config("swin_cpu").encoder
+    assert cfg.model.decoder_width == 24
+
+
+@pytest.mark.parametrize("assignment, needle", [
+    ("optim.lrr=1", "did you mean optim.lr"),
+    ("nope=1", "valid keys under the top level: recipe, model, data"),
+    ("loop.steps=abc", "loop.steps: expected int or None, got 'abc'"),
+    ("data.augment=maybe", "expected a bool"),
+    ("model.encoder.depths=1,2", "model.encoder.depths=1,2: SwinConfig: depths (1, 2)"),
+    ("model=not_a_model", "unknown model config 'not_a_model'"),
+    ("optim.name=bogus", "OptimConfig.name"),
+    ("data=3", "set the fields of this section"),
+    ("loop.steps", "must look like key=value"),
+    ("loop.seed.x=1", "has no field 'x'"),
+    ("loop.seed=None", "expected an int"),
+])
+def test_override_errors_are_clear(assignment, needle):
+    with pytest.raises(C.ConfigError) as err:
+        C.apply_override(C.get_recipe("default"), assignment)
+    assert needle in str(err.value)
+
+
+def test_unknown_key_lists_valid_keys_of_its_section():
+    with pytest.raises(C.ConfigError) as err:
+        C.apply_override(C.get_recipe("default"), "loop.keep=3")
+    message = str(err.value)
+    for key in ("loop.keep_last", "loop.keep_best", "loop.eval_every"):
+        assert key in message
+
+
+def test_json_round_trip_and_atomic_save(tmp_path):
+    cfg = C.build_config("paper", ["model.encoder.depths=1,1,1,1", "loop.steps=7",
+                                   "optim.clip_norm=None"])
+    path = tmp_path / "run" / "config.json"
+    C.save_config(cfg, path)
+    assert [p.name for p in path.parent.iterdir()] == ["config.json"]  # no temp file left
+    data = json.loads(path.read_text())
+    assert data["model"]["encoder"]["depths"] == [1, 1, 1, 1]
+    back = C.load_config(path)
+    assert back == cfg
+    assert isinstance(back.model.encoder.depths, tuple)
+
+
+def test_load_config_rejects_unknown_keys(tmp_path):
+    data = C.to_dict(C.get_recipe("default"))
+    data["loop"]["bogus"] = 1
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(C.ConfigError, match=r"config.json: .*loop\.bogus"):
+        C.load_config(path)
+    path.write_text("{not json")
+    with pytest.raises(C.ConfigError, match="not valid JSON"):
+        C.load_config(path)
+
+
+def test_config_diff_names_changed_keys():
+    a = C.get_recipe("default")
+    b = C.apply_overrides(a, ["optim.lr=0.5", "model.encoder.depths=1,1,1,1"])
+    assert sorted(C.config_diff(a, b)) == ["model.encoder.depths", "optim.lr"]
+    assert C.config_diff(a, a) == []
+
+
+def test_valid_keys_cover_nested_fields():
+    keys = C.valid_keys(C.TrainConfig)
+    for key in ("model", "model.encoder.embed_dim", "objective.box_weight", "optim.lr",
+                "data.batch_size", "loop.keep_last"):
+        assert key in keys
+
+
+def test_unknown_recipe():
+    with pytest.raises(C.ConfigError, match="known: default, cornell_sample_cpu, paper"):
+        C.get_recipe("nope")
