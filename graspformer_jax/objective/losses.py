@@ -1,0 +1,122 @@
+"""Losses of the grasp detector: CIoU on the box, cross-entropies, confidence, weighted total.
+
+All functions are pure jnp and run inside the jitted train step (see docs/objective.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from graspformer_jax.objective.config import ObjectiveConfig
+
+EPS = 1e-7
+
+
+def ciou_loss(pred_xywh, gt_xywh, eps: float = EPS):
+    """Complete-IoU loss of axis-aligned boxes ``(x, y, w, h)`` (centre, size), (..., 4) -> (...).
+
+    ``1 - IoU + rho^2 / c^2 + alpha * v`` with ``rho`` the centre distance, ``c`` the diagonal
+    of the smallest enclosing box, ``v = 4 / pi^2 (atan(w_gt / h_gt) - atan(w / h))^2`` and
+    ``alpha = v / ((1 - IoU) + v)`` treated as a constant (stop-gradient), as in the CIoU
+    paper's reference code. ``eps`` keeps every term and its gradient finite as w or h -> 0.
+    """
+    pred_xywh = jnp.asarray(pred_xywh)
+    gt_xywh = jnp.asarray(gt_xywh)
+    px, py, pw, ph = (pred_xywh[..., i] for i in range(4))
+    gx, gy, gw, gh = (gt_xywh[..., i] for i in range(4))
+    p_x1, p_x2, p_y1, p_y2 = px - pw / 2, px + pw / 2, py - ph / 2, py + ph / 2
+    g_x1, g_x2, g_y1, g_y2 = gx - gw / 2, gx + gw / 2, gy - gh / 2, gy + gh / 2
+    inter_w = jnp.maximum(jnp.minimum(p_x2, g_x2) - jnp.maximum(p_x1, g_x1), 0.0)
+    inter_h = jnp.maximum(jnp.minimum(p_y2, g_y2) - jnp.maximum(p_y1, g_y1), 0.0)
+    inter = inter_w * inter_h
+    union = pw * ph + gw * gh - inter + eps
+    iou = inter / union
+    enclose_w = jnp.maximum(p_x2, g_x2) - jnp.minimum(p_x1, g_x1)
+    enclose_h = jnp.maximum(p_y2, g_y2) - jnp.minimum(p_y1, g_y1)
+    c2 = enclose_w**2 + enclose_h**2 + eps
+    rho2 = (px - gx) ** 2 + (py - gy) ** 2
+    v = (4.0 / math.pi**2) * (jnp.arctan(gw / (gh + eps)) - jnp.arctan(pw / (ph + eps))) ** 2
+    alpha = jax.lax.stop_gradient(v / (1.0 - iou + v + eps))
+    return 1.0 - iou + rho2 / c2 + alpha * v
+
+
+def softmax_ce(logits, labels, label_smoothing: float = 0.0):
+    """Softmax cross-entropy, (..., K) logits and (...) int labels -> (...) nats."""
+    if label_smoothing <= 0.0:
+        return optax.softmax_cross_entropy_with_integer_labels(logits, labels)
+    k = logits.shape[-1]
+    onehot = jax.nn.one_hot(labels, k, dtype=logits.dtype)
+    soft = onehot * (1.0 - label_smoothing) + label_smoothing / k
+    return optax.softmax_cross_entropy(logits, soft)
+
+
+def confidence_loss(logits, positive, cfg: ObjectiveConfig):
+    """Per-cell confidence loss, (...) logits and (...) {0, 1} targets -> (...)."""
+    if cfg.conf_loss == "focal":
+        per_cell = optax.sigmoid_focal_loss(
+            logits, positive, alpha=cfg.focal_alpha, gamma=cfg.focal_gamma
+        )
+    else:
+        per_cell = optax.sigmoid_binary_cross_entropy(logits, positive)
+    return per_cell * jnp.where(positive > 0, cfg.pos_conf_weight, 1.0)
+
+
+def _default_decode_box(raw, stride, anchor):
+    from graspformer_jax.models.head import decode_box
+
+    return decode_box(raw, stride, anchor)
+
+
+def total_loss(outputs, targets, cfg: ObjectiveConfig, *, anchor_scale: float, decode_fn=None):
+    """Weighted training loss over all levels.
+
+    outputs: {"s8": GraspHeadOutput, ...} (confidence (B, h, w), box (B, h, w, 4) raw,
+    angle (B, h, w, n_bins), category (B, h, w, n_classes) logits).
+    targets: {"s8": LevelTargets, ...} from ``assign_targets`` with the same keys.
+    decode_fn(raw, stride, anchor) -> (B, h, w, 4) pixel xywh; default ``models.head.decode_box``.
+    Returns (loss, terms) where terms has "box", "angle", "class", "conf" (each normalised:
+    box/angle/class by the number of positive cells, conf by ``cfg.conf_normalizer``),
+    "total" (= loss) and "n_pos".
+    """
+    decode_fn = decode_fn or _default_decode_box
+    if set(outputs) != set(targets):
+        raise ValueError(
+            f"total_loss: output levels {sorted(outputs)} != target levels {sorted(targets)}"
+        )
+    box_sum = angle_sum = class_sum = conf_sum = 0.0
+    n_pos = conf_cells = 0.0
+    for name in sorted(outputs):
+        out, tgt = outputs[name], targets[name]
+        stride = int(name.lstrip("s"))
+        pos = tgt.positive
+        pred_xywh = decode_fn(out.box, stride, anchor_scale * stride)
+        # Negative cells get a harmless dummy target so no NaN leaks through the mask.
+        gt_xywh = jnp.where(pos[..., None] > 0, tgt.box, jnp.asarray([0.0, 0.0, 1.0, 1.0]))
+        box_sum = box_sum + jnp.sum(ciou_loss(pred_xywh, gt_xywh) * pos)
+        angle_ce = softmax_ce(out.angle, tgt.angle_bin, cfg.angle_label_smoothing)
+        angle_sum = angle_sum + jnp.sum(angle_ce * pos)
+        class_sum = class_sum + jnp.sum(softmax_ce(out.category, tgt.category) * pos)
+        conf_sum = conf_sum + jnp.sum(confidence_loss(out.confidence, pos, cfg) * tgt.cell_weight)
+        n_pos = n_pos + jnp.sum(pos)
+        conf_cells = conf_cells + jnp.sum(tgt.cell_weight)
+    pos_norm = jnp.maximum(n_pos, 1.0)
+    conf_norm = pos_norm if cfg.conf_normalizer == "positives" else jnp.maximum(conf_cells, 1.0)
+    terms = {
+        "box": box_sum / pos_norm,
+        "angle": angle_sum / pos_norm,
+        "class": class_sum / pos_norm,
+        "conf": conf_sum / conf_norm,
+    }
+    loss = (
+        cfg.box_weight * terms["box"]
+        + cfg.angle_weight * terms["angle"]
+        + cfg.class_weight * terms["class"]
+        + cfg.conf_weight * terms["conf"]
+    )
+    terms["total"] = loss
+    terms["n_pos"] = n_pos
+    return loss, terms

@@ -1,0 +1,154 @@
+"""Ground-truth grasps -> per-cell targets of the three head levels (pure jnp, fixed shapes).
+
+Runs inside the jitted train step. The rules are documented in docs/objective.md:
+
+* Level: with ``level_assignment="size"`` a grasp belongs to the level whose anchor
+  ``anchor_scale * stride`` is nearest to ``sqrt(w * h)`` in log scale; with ``"all"`` to every
+  level.
+* Cells: a cell is positive when it holds the centre of a grasp of its level
+  (``floor(x / stride)``, ``floor(y / stride)``) or when the Chebyshev distance (in cells) from its
+  centre to such a grasp centre is below ``cfg.pos_radius``.
+* Collisions: a positive cell takes, among the grasps within the radius, the one whose centre is
+  nearest (Euclidean) to the cell centre; exact ties go to the lowest grasp index.
+* Angle: ``angle_to_bin`` of ``geometry`` (bins over ``[-pi/2, pi/2)``), the same formula in jnp.
+"""
+
+from __future__ import annotations
+
+import math
+
+import flax.struct
+import jax.numpy as jnp
+
+from graspformer_jax.objective.config import ObjectiveConfig
+
+
+@flax.struct.dataclass
+class LevelTargets:
+    """Targets of one level of h x w cells (B images).
+
+    positive: (B, h, w) float32, 1 where the cell predicts a grasp.
+    cell_weight: (B, h, w) float32, weight of the cell in the confidence loss (0 for ignored
+        cells and for invalid images, else 1).
+    box: (B, h, w, 4) float32 target ``(x, y, w, h)`` in input-image pixels (0 where negative).
+    angle_bin: (B, h, w) int32 angle bin of the assigned grasp (0 where negative).
+    category: (B, h, w) int32 class of the assigned grasp (0 where negative).
+    grasp_index: (B, h, w) int32 index of the assigned grasp in the batch row, -1 where negative.
+    """
+
+    positive: jnp.ndarray
+    cell_weight: jnp.ndarray
+    box: jnp.ndarray
+    angle_bin: jnp.ndarray
+    category: jnp.ndarray
+    grasp_index: jnp.ndarray
+
+
+def level_name(stride: int) -> str:
+    """Head level key of a stride: 8 -> "s8"."""
+    return f"s{int(stride)}"
+
+
+def angle_to_bin_jnp(theta, n_bins: int):
+    """jnp twin of ``geometry.angle_to_bin``: radians -> int32 bins over ``[-pi/2, pi/2)``."""
+    theta = jnp.asarray(theta, jnp.float32)
+    wrapped = jnp.mod(theta + math.pi / 2, math.pi) - math.pi / 2
+    wrapped = jnp.where(wrapped >= math.pi / 2, wrapped - math.pi, wrapped)
+    k = jnp.floor((wrapped + math.pi / 2) / (math.pi / n_bins))
+    return jnp.clip(k, 0, n_bins - 1).astype(jnp.int32)
+
+
+def assign_levels(grasps, strides, anchor_scale: float, mode: str):
+    """(B, G, 5) grasps -> (B, G, L) bool: which levels each grasp is assigned to."""
+    n_levels = len(strides)
+    if mode == "all":
+        return jnp.ones(grasps.shape[:2] + (n_levels,), bool)
+    anchors = jnp.asarray([anchor_scale * s for s in strides], jnp.float32)
+    size = jnp.sqrt(jnp.maximum(grasps[..., 2] * grasps[..., 3], 1e-6))
+    gap = jnp.abs(jnp.log(size[..., None]) - jnp.log(anchors))  # (B, G, L)
+    best = jnp.argmin(gap, axis=-1)
+    return best[..., None] == jnp.arange(n_levels)
+
+
+def _level_targets(grasps, classes, usable, valid, image_hw, stride, n_angle_bins, cfg):
+    """Targets of one level. usable: (B, G) bool, grasps that may claim a cell of this level."""
+    rows, cols = image_hw[0] // stride, image_hw[1] // stride
+    cy = (jnp.arange(rows, dtype=jnp.float32) + 0.5) * stride
+    cx = (jnp.arange(cols, dtype=jnp.float32) + 0.5) * stride
+    gx = grasps[:, None, None, :, 0]  # (B, 1, 1, G)
+    gy = grasps[:, None, None, :, 1]
+    dx = (gx - cx[None, None, :, None]) / stride  # (B, 1, w, G)
+    dy = (gy - cy[None, :, None, None]) / stride  # (B, h, 1, G)
+    cheb = jnp.maximum(jnp.abs(dx), jnp.abs(dy))  # (B, h, w, G)
+    own_col = jnp.floor(gx / stride) == jnp.arange(cols)[None, None, :, None]
+    own_row = jnp.floor(gy / stride) == jnp.arange(rows)[None, :, None, None]
+    usable = usable[:, None, None, :]
+    inside = usable & ((cheb < cfg.pos_radius) | (own_col & own_row))
+    dist2 = jnp.where(inside, dx * dx + dy * dy, jnp.inf)
+    nearest = jnp.argmin(dist2, axis=-1).astype(jnp.int32)  # first index on ties
+    positive = inside.any(axis=-1)
+    cheb_usable = jnp.where(usable, cheb, jnp.inf).min(axis=-1)
+    ignored = (~positive) & (cheb_usable < cfg.ignore_radius)
+
+    b_idx = jnp.arange(grasps.shape[0])[:, None, None]
+    chosen = grasps[b_idx, nearest]  # (B, h, w, 5)
+    pos_f = positive.astype(jnp.float32)
+    box = chosen[..., :4] * pos_f[..., None]
+    angle_bin = jnp.where(positive, angle_to_bin_jnp(chosen[..., 4], n_angle_bins), 0)
+    category = jnp.where(positive, classes[b_idx, nearest], 0).astype(jnp.int32)
+    grasp_index = jnp.where(positive, nearest, -1)
+    valid_f = valid.astype(jnp.float32)[:, None, None]
+    return LevelTargets(
+        positive=pos_f * valid_f,
+        cell_weight=(1.0 - ignored.astype(jnp.float32)) * valid_f,
+        box=box,
+        angle_bin=angle_bin.astype(jnp.int32),
+        category=category,
+        grasp_index=grasp_index.astype(jnp.int32),
+    )
+
+
+def assign_targets(
+    grasps,
+    count,
+    classes,
+    *,
+    image_size,
+    strides=(8, 16, 32),
+    anchor_scale: float,
+    n_angle_bins: int,
+    cfg: ObjectiveConfig,
+    valid=None,
+) -> dict[str, LevelTargets]:
+    """Assign padded ground-truth grasps to head cells.
+
+    grasps: (B, G, 5) ``[x, y, w, h, theta]`` in input-image pixels, rows >= count are padding.
+    count: (B,) number of valid grasps per image. classes: (B, G) int category per grasp.
+    image_size: S or (H, W) of the model input (multiples of the largest stride).
+    valid: optional (B,) bool; invalid images get no positives and zero confidence weight.
+    Returns {"s8": LevelTargets, ...} keyed by ``level_name(stride)``.
+    """
+    grasps = jnp.asarray(grasps, jnp.float32)
+    classes = jnp.asarray(classes, jnp.int32)
+    count = jnp.asarray(count, jnp.int32)
+    if grasps.ndim != 3 or grasps.shape[-1] != 5:
+        raise ValueError(f"assign_targets: grasps must be (B, G, 5), got {grasps.shape}")
+    if classes.shape != grasps.shape[:2]:
+        raise ValueError(
+            f"assign_targets: classes {classes.shape} does not match grasps {grasps.shape[:2]}"
+        )
+    image_hw = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+    for s in strides:
+        if image_hw[0] % s or image_hw[1] % s:
+            raise ValueError(f"assign_targets: image size {image_hw} is not a multiple of {s}")
+    batch, n_grasps = grasps.shape[:2]
+    valid = jnp.ones((batch,), bool) if valid is None else jnp.asarray(valid, bool)
+    real = (jnp.arange(n_grasps)[None, :] < count[:, None]) & valid[:, None]
+    real = real & (grasps[..., 2] > 0) & (grasps[..., 3] > 0)
+    levels = assign_levels(grasps, strides, anchor_scale, cfg.level_assignment)
+    return {
+        level_name(s): _level_targets(
+            grasps, classes, real & levels[..., i], valid, image_hw, s, n_angle_bins, cfg
+        )
+        for i, s in enumerate(strides)
+    }

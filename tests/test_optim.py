@@ -1,0 +1,131 @@
+"""Optimiser presets, schedules, the weight-decay mask and clipping."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from graspformer_jax.training.optim import (
+    ADAMW_COSINE,
+    PAPER,
+    OptimConfig,
+    make_optimizer,
+    make_schedule,
+    weight_decay_mask,
+)
+
+
+def _tree():
+    return {
+        "encoder": {
+            "layers_0": {
+                "attn": {
+                    "relative_position_bias_table": jnp.ones((49, 3)),
+                    "qkv": {"kernel": jnp.ones((8, 24)), "bias": jnp.ones((24,))},
+                },
+                "norm1": {"scale": jnp.ones((8,)), "bias": jnp.ones((8,))},
+            },
+            "patch_embed": {"norm": {"scale": jnp.ones((8,))},
+                            "proj": {"kernel": jnp.ones((4, 4, 3, 8))}},
+        },
+        "head_s8": {"tower_0": {"conv": {"kernel": jnp.ones((3, 3, 8, 4))},
+                                "norm": {"scale": jnp.ones((4,)), "bias": jnp.ones((4,))}}},
+    }
+
+
+DECAYED = {
+    "encoder/layers_0/attn/qkv/kernel",
+    "encoder/patch_embed/proj/kernel",
+    "head_s8/tower_0/conv/kernel",
+}
+
+
+def _flat(tree):
+    return {"/".join(k.key for k in path): v
+            for path, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def test_mask_on_hand_made_tree():
+    mask = _flat(weight_decay_mask(_tree()))
+    assert {k for k, v in mask.items() if v} == DECAYED
+
+
+def test_paper_preset_values_and_step_schedule():
+    assert (PAPER.name, PAPER.lr, PAPER.momentum, PAPER.schedule) == ("sgd", 1e-3, 0.99, "step")
+    spe = 7
+    lr = make_schedule(PAPER, steps_per_epoch=spe, total_steps=300)
+    assert float(lr(0)) == pytest.approx(1e-3)
+    assert float(lr(10 * spe - 1)) == pytest.approx(1e-3)
+    assert float(lr(10 * spe)) == pytest.approx(1e-4)
+    assert float(lr(20 * spe + 3)) == pytest.approx(1e-5)
+
+
+def test_cosine_with_warmup():
+    cfg = dataclasses.replace(ADAMW_COSINE, lr=2e-3, warmup_steps=10, final_lr_ratio=0.1)
+    lr = make_schedule(cfg, steps_per_epoch=5, total_steps=110)
+    assert float(lr(0)) == pytest.approx(0.0)
+    assert float(lr(5)) == pytest.approx(1e-3)
+    assert float(lr(10)) == pytest.approx(2e-3)
+    assert float(lr(60)) == pytest.approx(2e-4 + 0.5 * (2e-3 - 2e-4), rel=1e-5)  # cosine midpoint
+    assert float(lr(110)) == pytest.approx(2e-4, rel=1e-5)
+
+
+def test_step_schedule_with_warmup_keeps_epoch_boundaries():
+    cfg = OptimConfig(lr=1.0, schedule="step", warmup_steps=4, decay_every_epochs=2)
+    lr = make_schedule(cfg, steps_per_epoch=5, total_steps=100)
+    assert [float(lr(s)) for s in (0, 2, 4, 9, 10, 20)] == pytest.approx(
+        [0.0, 0.5, 1.0, 1.0, 0.1, 0.01])
+
+
+def test_sgd_momentum_matches_manual_trace():
+    cfg = OptimConfig(name="sgd", lr=0.1, momentum=0.99, schedule="constant")
+    params = {"w": jnp.asarray([1.0, -2.0])}
+    tx = make_optimizer(cfg, params, steps_per_epoch=1, total_steps=10)
+    state = tx.init(params)
+    g = {"w": jnp.asarray([0.5, 1.0])}
+    u1, state = tx.update(g, state, params)
+    u2, state = tx.update(g, state, params)
+    np.testing.assert_allclose(u1["w"], -0.1 * np.array([0.5, 1.0]), rtol=1e-6)
+    np.testing.assert_allclose(u2["w"], -0.1 * 1.99 * np.array([0.5, 1.0]), rtol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["sgd", "adamw"])
+def test_weight_decay_only_touches_masked_leaves(name):
+    cfg = OptimConfig(name=name, lr=0.1, momentum=0.9, weight_decay=0.5, schedule="constant")
+    params = _tree()
+    tx = make_optimizer(cfg, params, steps_per_epoch=1, total_steps=10)
+    zero = jax.tree_util.tree_map(jnp.zeros_like, params)
+    updates, _ = tx.update(zero, tx.init(params), params)
+    for key, u in _flat(updates).items():
+        if key in DECAYED:  # both: -lr * wd * param = -0.05 (Adam's moment terms are 0)
+            np.testing.assert_allclose(u, -0.05, rtol=1e-5, err_msg=key)
+        else:
+            np.testing.assert_array_equal(u, 0.0, err_msg=key)
+
+
+def test_clip_norm_bounds_the_update():
+    cfg = OptimConfig(name="sgd", lr=1.0, momentum=0.0, schedule="constant", clip_norm=1.0)
+    params = {"a": jnp.zeros(3), "b": jnp.zeros((2, 2))}
+    tx = make_optimizer(cfg, params, steps_per_epoch=1, total_steps=1)
+    grads = {"a": jnp.full(3, 100.0), "b": jnp.full((2, 2), -50.0)}
+    updates, _ = tx.update(grads, tx.init(params), params)
+    assert float(optax.tree.norm(updates)) == pytest.approx(1.0, rel=1e-5)
+    no_clip = make_optimizer(dataclasses.replace(cfg, clip_norm=None), params, steps_per_epoch=1,
+                             total_steps=1)
+    updates, _ = no_clip.update(grads, no_clip.init(params), params)
+    assert float(optax.tree.norm(updates)) == pytest.approx(float(optax.tree.norm(grads)))
+
+
+def test_bad_configs_raise():
+    with pytest.raises(ValueError, match="name"):
+        OptimConfig(name="lion")
+    with pytest.raises(ValueError, match="schedule"):
+        OptimConfig(schedule="poly")
+    with pytest.raises(ValueError, match="clip_norm"):
+        OptimConfig(clip_norm=0.0)
+    with pytest.raises(ValueError, match="warmup_steps"):
+        make_schedule(OptimConfig(schedule="cosine", warmup_steps=10), steps_per_epoch=1,
+                      total_steps=10)

@@ -1,0 +1,123 @@
+"""The jitted train step on the swin_test model: loss goes down, runs are deterministic, padding
+rows do not count, and the eval step returns the head contract's shapes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from graspformer_jax.objective.config import ObjectiveConfig
+from graspformer_jax.training.optim import OptimConfig, make_optimizer, weight_decay_mask
+from graspformer_jax.training.state import TrainState, create_train_state
+from graspformer_jax.training.step import make_eval_loss_step, make_eval_step, make_train_step
+
+models = pytest.importorskip("graspformer_jax.models.detector")
+
+S = 64
+
+
+def _batch(seed=0, b=2, g=4):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(12, S - 12, (b, g, 2))
+    wh = rng.uniform(10, 30, (b, g, 2))
+    th = rng.uniform(-1.5, 1.5, (b, g, 1))
+    return {
+        "image": rng.integers(0, 256, (b, S, S, 3), dtype=np.uint8),
+        "grasps": np.concatenate([xy, wh, th], -1).astype(np.float32),
+        "count": np.full((b,), g, np.int32),
+        "classes": np.zeros((b, g), np.int32),
+        "instances": np.zeros((b, g), np.int32),
+        "valid": np.ones((b,), bool),
+        "index": np.arange(b, dtype=np.int64),
+    }
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = models.GraspDetector(models.detector_config("swin_test"))
+    cfg = OptimConfig(name="adamw", lr=3e-3, weight_decay=0.01, schedule="constant",
+                      clip_norm=5.0)
+    tx = make_optimizer(cfg, None, steps_per_epoch=1, total_steps=100)
+    objective = ObjectiveConfig(level_assignment="all")
+    step = make_train_step(model, tx, objective)
+    state0 = create_train_state(model, tx, jax.random.PRNGKey(0), S)
+    return model, tx, objective, step, state0
+
+
+def _copy(state):
+    return jax.tree_util.tree_map(jnp.array, state)
+
+
+def _run(step, state, batch, n):
+    losses = []
+    for i in range(n):
+        state, metrics = step(state, batch, jax.random.fold_in(jax.random.PRNGKey(1), i))
+        losses.append(float(metrics["loss"]))
+    return state, losses, metrics
+
+
+def test_loss_decreases_on_a_tiny_batch(setup):
+    _, _, _, step, state0 = setup
+    state, losses, metrics = _run(step, _copy(state0), _batch(), 25)
+    assert int(state.step) == 25
+    assert np.all(np.isfinite(losses))
+    assert np.mean(losses[-3:]) < 0.85 * np.mean(losses[:3]), losses
+    assert np.all(np.diff(losses[:10]) < 0), losses  # steady descent at the start
+    assert set(metrics) == {"loss", "box", "angle", "class", "conf", "grad_norm", "n_pos"}
+    assert float(metrics["n_pos"]) > 0 and float(metrics["grad_norm"]) > 0
+
+
+def test_step_is_deterministic(setup):
+    _, _, _, step, state0 = setup
+    batch = _batch(1)
+    a, la, _ = _run(step, _copy(state0), batch, 3)
+    b, lb, _ = _run(step, _copy(state0), batch, 3)
+    assert la == lb
+    for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_invalid_rows_do_not_count(setup):
+    model, _, objective, _, state0 = setup
+    eval_loss = make_eval_loss_step(model, objective)
+    batch = _batch(2)
+    one = {k: v[:1] for k, v in batch.items()}
+    padded = dict(batch)
+    padded["valid"] = np.array([True, False])
+    t_one = eval_loss(state0.params, {**one, "valid": np.array([True])})
+    t_pad = eval_loss(state0.params, padded)
+    for key in ("box", "angle", "conf", "n_pos"):
+        assert float(t_pad[key]) == pytest.approx(float(t_one[key]), rel=1e-5), key
+
+
+def test_eval_step_shapes(setup):
+    model, _, _, _, state0 = setup
+    out = make_eval_step(model)(state0.params, _batch()["image"])
+    for name, stride in (("s8", 8), ("s16", 16), ("s32", 32)):
+        n = S // stride
+        assert out[name].confidence.shape == (2, n, n)
+        assert out[name].box.shape == (2, n, n, 4)
+        assert out[name].angle.shape == (2, n, n, 18)
+        assert out[name].category.shape == (2, n, n, 1)
+
+
+def test_state_is_a_pytree_with_int32_step(setup):
+    _, _, _, _, state0 = setup
+    assert isinstance(state0, TrainState) and state0.step.dtype == jnp.int32
+    leaves = jax.tree_util.tree_leaves(state0)
+    assert len(leaves) > 3
+
+
+def test_mask_on_the_real_model_tree(setup):
+    _, _, _, _, state0 = setup
+    flat = {"/".join(str(k.key) for k in path): (leaf.ndim, decay) for (path, leaf), decay in zip(
+        jax.tree_util.tree_flatten_with_path(state0.params)[0],
+        jax.tree_util.tree_leaves(weight_decay_mask(state0.params)), strict=True)}
+    tables = [k for k in flat if "relative_position_bias_table" in k]
+    norms = [k for k in flat if "norm" in k.lower()]
+    assert tables and norms
+    assert not any(flat[k][1] for k in tables + norms)
+    assert not any(decay for nd, decay in flat.values() if nd < 2)  # biases, scales
+    kernels = [k for k in flat if k.endswith("kernel") and "norm" not in k.lower()]
+    assert kernels and all(flat[k][1] for k in kernels)
