@@ -181,3 +181,19 @@ def test_missing_level_is_a_clear_error():
     del out["s16"]
     with pytest.raises(ValueError, match="lack levels"):
         d.decode_grasps(out, Cfg)
+
+
+def test_score_heatmap_takes_the_max_over_levels():
+    out = empty_outputs()
+    put(out, "s32", 0, 1, 0, x=10.0, y=40.0, w=90.0, h=20.0, bin_=0, conf=0.9)
+    put(out, "s8", 0, 2, 3, x=28.0, y=20.0, w=30.0, h=12.0, bin_=0, conf=0.6)
+    put(out, "s8", 0, 5, 1, x=12.0, y=44.0, w=30.0, h=12.0, bin_=0, conf=0.95)
+    hm = np.asarray(d.score_heatmap(as_head_outputs(out)))[0]
+    expected = np.full((8, 8), 1 / (1 + math.exp(20.0)))
+    expected[4:8, 0:4] = 0.9  # the s32 cell (1, 0) covers s8 rows 4..7, columns 0..3
+    expected[2, 3] = 0.6
+    expected[5, 1] = 0.95
+    np.testing.assert_allclose(hm, expected, rtol=1e-5)
+    both = d.device_outputs(as_head_outputs(out), ANCHOR_SCALE, top_k=3)
+    assert set(both) == {"grasps", "classes", "scores", "heatmap"}
+    np.testing.assert_allclose(np.asarray(both["scores"][0]), [0.95, 0.9, 0.6], rtol=1e-5)

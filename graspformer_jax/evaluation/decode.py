@@ -73,12 +73,10 @@ def _level_cells(out, stride: int, anchor_scale: float, refine: bool):
     box = decode_box(_field(out, "box").astype(jnp.float32), stride, anchor_scale * stride)
     logits = _field(out, "angle")
     theta = refine_angle_soft_argmax(logits) if refine else best_bin_angle(logits)
-    score = jax.nn.sigmoid(conf)
+    score = _cell_scores(out)
     category = _field(out, "category")
     if category.shape[-1] > 1:
-        probs = jax.nn.softmax(category.astype(jnp.float32), axis=-1)
-        classes = jnp.argmax(probs, axis=-1)
-        score = score * jnp.max(probs, axis=-1)
+        classes = jnp.argmax(category, axis=-1)
     else:
         classes = jnp.zeros(conf.shape, jnp.int32)
     grasps = jnp.concatenate([box, theta[..., None]], axis=-1)
@@ -112,6 +110,34 @@ def candidate_grasps(outputs, anchor_scale: float, top_k: int = 100,
     return {"grasps": jnp.take_along_axis(grasps, idx[..., None], axis=1),
             "classes": jnp.take_along_axis(classes, idx, axis=1),
             "scores": top_scores}
+
+
+def _cell_scores(out) -> jax.Array:
+    """(B, h, w) graspable score of one level: sigmoid(confidence) x best class probability."""
+    score = jax.nn.sigmoid(_field(out, "confidence").astype(jnp.float32))
+    category = _field(out, "category")
+    if category.shape[-1] > 1:
+        score = score * jnp.max(jax.nn.softmax(category.astype(jnp.float32), axis=-1), axis=-1)
+    return score
+
+
+def score_heatmap(outputs) -> jax.Array:
+    """(B, H/8, W/8) graspable-score map: per stride-8 cell, the maximum over the three levels
+    of the score of the cell covering it (coarser levels repeated 2x / 4x). Values in [0, 1]."""
+    maps = []
+    for name, stride in LEVEL_STRIDES:
+        m = _cell_scores(outputs[name])
+        rep = stride // 8
+        maps.append(jnp.repeat(jnp.repeat(m, rep, axis=1), rep, axis=2))
+    return jnp.max(jnp.stack(maps, axis=0), axis=0)
+
+
+def device_outputs(outputs, anchor_scale: float, top_k: int = 100,
+                   refine: bool = True) -> dict[str, jax.Array]:
+    """What the exported inference function returns: :func:`candidate_grasps` plus
+    ``heatmap`` (:func:`score_heatmap`). Pure jnp, fixed shapes."""
+    cands = candidate_grasps(outputs, anchor_scale, top_k, refine)
+    return {**cands, "heatmap": score_heatmap(outputs)}
 
 
 def rotated_nms(grasps, scores, iou_threshold: float, classes=None) -> np.ndarray:

@@ -1,0 +1,73 @@
+"""The exported inference function reproduces the live model; the bundle's files are complete."""
+
+import json
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+from flax import serialization
+
+from graspformer_jax import config as config_lib
+from graspformer_jax import inference
+from graspformer_jax.training.checkpoints import abstract_params
+
+SIZE = 64
+
+
+def random_params(model_cfg, seed=0):
+    """Parameters of the right shapes without running model.init (LayerNorm scales near 1)."""
+    rng = np.random.default_rng(seed)
+
+    def leaf(path, a):
+        base = 1.0 if "scale" in jax.tree_util.keystr(path) else 0.0
+        return (base + 0.05 * rng.standard_normal(a.shape)).astype(a.dtype)
+
+    return jax.tree_util.tree_map_with_path(leaf, abstract_params(model_cfg, SIZE))
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    cfg = config_lib.TrainConfig(model="swin_test", data=config_lib.DataConfig(image_size=SIZE))
+    params = random_params(cfg.model)
+    out = tmp_path_factory.mktemp("export") / "bundle"
+    meta = inference.export_bundle(cfg, params, out, top_k=30, crop=(10, 0, 100), step=7)
+    return cfg, params, out, meta
+
+
+def test_export_reproduces_the_live_model(run):
+    cfg, params, out, meta = run
+    assert meta["verification"]["max_abs_diff"] == {"grasps": 0.0, "classes": 0.0,
+                                                    "scores": 0.0, "heatmap": 0.0}
+    bundle = inference.load(out)
+    # A batch size the verification did not use: the batch dimension is symbolic.
+    assert meta["symbolic_batch"] and bundle.batch is None
+    images = np.random.default_rng(1).integers(0, 256, (3, SIZE, SIZE, 3), dtype=np.uint8)
+    got = bundle.run_batch(images)
+    want = jax.jit(inference.device_function(cfg.model, top_k=30))(params, images)
+    assert got["grasps"].shape == (3, 30, 5) and got["heatmap"].shape == (3, 8, 8)
+    for key in ("grasps", "classes", "scores", "heatmap"):
+        np.testing.assert_allclose(got[key], np.asarray(want[key]), rtol=1e-6, atol=1e-6)
+    # Different images give different outputs (the comparison above is not vacuous).
+    assert not np.allclose(got["scores"][0], got["scores"][1])
+
+
+def test_bundle_files(run):
+    cfg, params, out, meta = run
+    on_disk = json.loads((out / inference.BUNDLE_JSON).read_text())
+    assert on_disk == json.loads(json.dumps(meta))
+    assert on_disk["image_size"] == SIZE and on_disk["crop"] == [10, 0, 100]
+    assert on_disk["step"] == 7 and "cpu" in on_disk["platforms"]
+    assert config_lib.load_config(out / inference.CONFIG_FILE) == cfg
+    portable = serialization.msgpack_restore((out / inference.PARAMS_FILE).read_bytes())
+    restored = ocp.StandardCheckpointer().restore(
+        out / inference.ORBAX_DIR, jax.tree.map(ocp.utils.to_shape_dtype_struct, params))
+    for tree in (portable, restored):
+        jax.tree.map(np.testing.assert_array_equal, tree, params)
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_existing_output_is_not_replaced_silently(run):
+    cfg, params, out, _ = run
+    with pytest.raises(inference.InferenceError, match="exists"):
+        inference.export_bundle(cfg, params, out)

@@ -1,0 +1,124 @@
+"""Inference bundles: predicting on a source image, and clear errors for bad bundles/inputs."""
+
+import json
+import math
+import shutil
+
+import jax
+import numpy as np
+import pytest
+from flax import serialization
+
+from graspformer_jax import config as config_lib
+from graspformer_jax import inference, transforms
+from graspformer_jax.training.checkpoints import abstract_params
+
+SIZE = 64
+
+
+def random_params(model_cfg, seed=0):
+    rng = np.random.default_rng(seed)
+
+    def leaf(path, a):
+        base = 1.0 if "scale" in jax.tree_util.keystr(path) else 0.0
+        return (base + 0.05 * rng.standard_normal(a.shape)).astype(a.dtype)
+
+    return jax.tree_util.tree_map_with_path(leaf, abstract_params(model_cfg, SIZE))
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(tmp_path_factory):
+    cfg = config_lib.TrainConfig(model="swin_test", data=config_lib.DataConfig(image_size=SIZE))
+    out = tmp_path_factory.mktemp("inference") / "bundle"
+    settings = inference.DecodeSettings(score_threshold=0.0, nms_iou=0.5, max_grasps=4)
+    inference.export_bundle(cfg, random_params(cfg.model), out, top_k=20, settings=settings,
+                            verify=False)
+    return out
+
+
+def test_predict_maps_back_to_the_source_image(bundle_dir):
+    bundle = inference.load(bundle_dir)
+    image = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    pred = bundle.predict_arrays([image])[0]
+    assert pred.crop_box == (20, 0, 120)  # centred square of the shorter side
+    assert pred.input_image.shape == (SIZE, SIZE, 3) and pred.heatmap.shape == (8, 8)
+    assert 1 <= len(pred.grasps) <= 4
+    np.testing.assert_allclose(pred.grasps, transforms.to_original(pred.input_grasps,
+                                                                   (20, 0, 120), SIZE))
+    # Scale 120/64 and shift 20 in x, by hand for the best grasp.
+    x, y, w = pred.input_grasps[0, :3]
+    np.testing.assert_allclose(pred.grasps[0, :3], [(x + 0.5) * 120 / 64 - 0.5 + 20,
+                                                    (y + 0.5) * 120 / 64 - 0.5, w * 120 / 64])
+    assert np.all(np.diff(pred.grasps[:, 6]) <= 0)
+    records = bundle.predict(image)
+    assert [r["score"] for r in records] == [round(float(s), 4) for s in pred.grasps[:, 6]]
+    assert records[0]["theta_deg"] == pytest.approx(math.degrees(pred.grasps[0, 4]), abs=0.01)
+    # A crop given at call time wins over the bundle's.
+    assert bundle.predict_arrays([image], crop="0,0,120")[0].crop_box == (0, 0, 120)
+
+
+def test_bad_inputs_are_clear_errors(bundle_dir):
+    bundle = inference.load(bundle_dir)
+    with pytest.raises(inference.InferenceError, match="uint8 RGB image"):
+        bundle.predict(np.zeros((50, 50, 3), np.float32))
+    with pytest.raises(inference.InferenceError, match=r"\(B, 64, 64, 3\)"):
+        bundle.run_batch(np.zeros((1, 32, 32, 3), np.uint8))
+
+
+def broken_copy(bundle_dir, tmp_path, name):
+    dst = tmp_path / name
+    shutil.copytree(bundle_dir, dst)
+    return dst
+
+
+def test_bad_bundles_are_clear_errors(bundle_dir, tmp_path):
+    with pytest.raises(inference.InferenceError, match="no such bundle"):
+        inference.load(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(inference.InferenceError, match="not an inference bundle"):
+        inference.load(tmp_path / "empty")
+    d = broken_copy(bundle_dir, tmp_path, "version")
+    meta = json.loads((d / "bundle.json").read_text())
+    (d / "bundle.json").write_text(json.dumps({**meta, "format_version": 99}))
+    with pytest.raises(inference.InferenceError, match="version 99"):
+        inference.load(d)
+    d = broken_copy(bundle_dir, tmp_path, "corrupt")
+    (d / inference.EXPORTED_FILE).write_bytes(b"not a flatbuffer")
+    with pytest.raises(inference.InferenceError, match="cannot deserialize"):
+        inference.load(d)
+    d = broken_copy(bundle_dir, tmp_path, "mismatch")
+    params = serialization.msgpack_restore((d / inference.PARAMS_FILE).read_bytes())
+    params["head_s8"]["angle"]["bias"] = np.zeros(5, np.float32)  # 18 bins expected
+    (d / inference.PARAMS_FILE).write_bytes(serialization.msgpack_serialize(params))
+    with pytest.raises(inference.InferenceError, match=r"shape \(5,\).*expects \(18,\)"):
+        inference.load(d)
+    d = broken_copy(bundle_dir, tmp_path, "size")
+    (d / "bundle.json").write_text(json.dumps({**meta, "image_size": 96}))
+    with pytest.raises(inference.InferenceError, match="image size 96"):
+        inference.load(d)
+
+
+def test_open_predictor_rejects_what_is_neither_bundle_nor_checkpoint(tmp_path):
+    with pytest.raises(inference.InferenceError, match="no such checkpoint or bundle"):
+        inference.open_predictor(tmp_path / "nothing")
+    with pytest.raises(inference.InferenceError, match="not a checkpoint directory"):
+        inference.open_predictor(tmp_path)
+
+
+def test_fixed_batch_is_padded_and_trimmed():
+    calls = []
+
+    def run(params, images):  # a stand-in for a function exported with batch 2
+        assert images.shape[0] == 2
+        calls.append(images.shape[0])
+        b = images.shape[0]
+        mean = images.reshape(b, -1).mean(axis=1).astype(np.float32)
+        grasps = np.tile(np.array([10, 10, 8, 4, 0], np.float32), (b, 1, 1))
+        return {"grasps": grasps, "classes": np.zeros((b, 1), np.int32),
+                "scores": mean[:, None] / 255, "heatmap": np.zeros((b, 1, 1), np.float32)}
+
+    pred = inference.Predictor(run, None, image_size=32, batch=2)
+    images = np.stack([np.full((32, 32, 3), v, np.uint8) for v in (51, 102, 153)])
+    rows, heatmaps = pred.detect_batch(images)
+    assert calls == [2, 2] and len(rows) == 3 and heatmaps.shape == (3, 1, 1)
+    np.testing.assert_allclose([r[0, 6] for r in rows], [0.2, 0.4, 0.6], rtol=1e-6)
