@@ -152,3 +152,11 @@ def test_cli_writes_and_reports(tmp_path, capsys):
     assert (tmp_path / "r.json").exists()
     assert cli.main(["--src", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")]) == 1
     assert "Cornell source folder does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="shared Cornell sample not present")
+def test_optional_depth():
+    s = cornell.read_cornell_sample(SHARED / "01" / "pcd0100", with_depth=True)
+    assert s.depth.shape == (480, 640) and s.depth.dtype == np.float32
+    assert 0.02 < s.depth.min() < 0.05 and 2.0 < s.depth.max() < 2.1  # SOURCES.md: 0.03-2.04
+    assert cornell.read_cornell_sample(SHARED / "01" / "pcd0100").depth is None

@@ -113,3 +113,11 @@ def test_prepare_object_split(tmp_path):
     assert train.num_samples == 6 and val.num_samples == 1
     assert not {s.split("/")[1] for s in train.source_ids} & {s.split("/")[1]
                                                             for s in val.source_ids}
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="shared Jacquard sample not present")
+def test_optional_depth():
+    stem = jacquard.find_jacquard_views(SHARED)[0]
+    s = jacquard.read_jacquard_sample(stem, with_depth=True)
+    assert s.depth.shape == (1024, 1024) and s.depth.dtype == np.float32
+    assert 1.2 < s.depth.min() < s.depth.max() < 1.6
