@@ -123,14 +123,15 @@ class ShardIterator:
     batches are prepared by a background thread (0: none). ``augment``: None, True, a dict
     or an ``Augment``. ``max_grasps`` overrides the padding G (default: the manifest's).
     ``include_boxes`` adds ``boxes``/``box_count``/``box_classes``/``box_instances`` when the
-    shards have them (VMRD). ``verify`` checks the shard checksums on opening.
+    shards have them (VMRD). ``verify`` checks the shard checksums on opening (``"lazy"``: each
+    shard when first read; ``False``: never).
     """
 
     def __init__(self, path, batch_size: int, *, shuffle: bool = True, seed: int = 0,
                  drop_remainder: bool = True, process_index: int = 0, process_count: int = 1,
                  prefetch: int = 2, augment=None, epochs: int | None = None,
                  max_grasps: int | None = None, include_boxes: bool = False,
-                 verify: bool = True):
+                 verify: bool | str = True):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if not 0 <= process_index < process_count:

@@ -28,6 +28,7 @@ import datetime
 import hashlib
 import json
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -273,11 +274,15 @@ class ShardWriter:
 class ShardSet:
     """A complete shard set opened for reading, its arrays memory-mapped.
 
-    ``verify=True`` (default) checks every file's sha256 against the manifest; shapes and dtypes
-    are always checked. Raises ``ShardError`` naming the file and the problem.
+    ``verify=True`` (default) checks every file's sha256 against the manifest on opening;
+    ``verify="lazy"`` checks each shard the first time ``gather`` reads it (fast opening of
+    large sets); ``False`` skips it. Shapes, dtypes and counts are always checked. Raises
+    ``ShardError`` naming the file and the problem.
     """
 
-    def __init__(self, directory, *, verify: bool = True):
+    def __init__(self, directory, *, verify: bool | str = True):
+        if verify not in (True, False, "lazy"):
+            raise ValueError(f"verify must be True, False or 'lazy', got {verify!r}")
         self.dir = Path(directory)
         manifest_path = self.dir / MANIFEST
         if not manifest_path.exists():
@@ -300,9 +305,8 @@ class ShardSet:
                 path = self.dir / info["file"]
                 if not path.exists():
                     raise ShardError(f"{path}: listed in the manifest but missing")
-                if verify and _sha256(path) != info["sha256"]:
-                    raise ShardError(f"{path}: sha256 differs from the manifest (corrupt or "
-                                     "modified file); rebuild the shard set")
+                if verify is True:
+                    self._check_sha(path, info)
                 try:
                     a = np.load(path, mmap_mode="r", allow_pickle=False)
                 except (ValueError, OSError) as err:
@@ -315,7 +319,22 @@ class ShardSet:
                                      f"{shard['count']}")
                 arrays[field] = a
             self.arrays.append(arrays)
+        self._unverified = set(range(len(self.shards))) if verify == "lazy" else set()
+        self._lock = threading.Lock()
         self.offsets = np.array([s["offset"] for s in self.shards] + [self.num_samples], np.int64)
+
+    @staticmethod
+    def _check_sha(path: Path, info: dict) -> None:
+        if _sha256(path) != info["sha256"]:
+            raise ShardError(f"{path}: sha256 differs from the manifest (corrupt or modified "
+                             "file); rebuild the shard set")
+
+    def _verify_shard(self, k: int) -> None:
+        with self._lock:
+            if k in self._unverified:
+                for info in self.shards[k]["files"].values():
+                    self._check_sha(self.dir / info["file"], info)
+                self._unverified.discard(k)
 
     @property
     def num_samples(self) -> int:
@@ -352,6 +371,11 @@ class ShardSet:
             raise IndexError(f"{self.dir}: sample index out of range [0, {self.num_samples})")
         shard = np.searchsorted(self.offsets, index, side="right") - 1
         return shard, index - self.offsets[shard]
+
+    def all_source_ids(self) -> list[str]:
+        """The source id of every sample, in global index order."""
+        ids = self.source_ids
+        return [ids[int(i)] for a in self.arrays for i in a["source"]]
 
     def source_id(self, index: int) -> str:
         """The source id (e.g. ``cornell/01/pcd0100``) of global sample ``index``."""
@@ -392,6 +416,8 @@ class ShardSet:
                        box_instances=np.zeros((b, m), np.int32))
         shard, pos = self.locate(index)
         for k in np.unique(shard):
+            if self._unverified:
+                self._verify_shard(int(k))
             rows = np.nonzero(shard == k)[0]
             order = np.argsort(pos[rows], kind="stable")
             rows, local = rows[order], pos[rows][order]

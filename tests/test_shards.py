@@ -168,3 +168,20 @@ def test_manifest_records_format_and_checksums(clean):
     info = m["shards"][0]["files"]["image"]
     assert info["shape"] == [7, 64, 64, 3]
     assert info["sha256"] == shards._sha256(out / "train" / info["file"])
+
+
+def test_lazy_verification_and_source_ids(clean, tmp_path):
+    out, _ = clean
+    shutil.copytree(out, tmp_path / "lazy")
+    train = tmp_path / "lazy" / "train"
+    victim = train / "shard-00004.grasps.npy"
+    data = bytearray(victim.read_bytes())
+    data[-1] ^= 0x01
+    victim.write_bytes(bytes(data))
+    s = shards.ShardSet(train, verify="lazy")  # opens without hashing
+    s.gather([0, 1, 10])  # shards 0 and 1 are intact
+    with pytest.raises(shards.ShardError, match=r"shard-00004\.grasps\.npy: sha256"):
+        s.gather([29])  # shard 4 holds samples 28..34
+    ids = shards.ShardSet(out / "train").all_source_ids()
+    assert len(ids) == 45 and ids[4] == shards.ShardSet(out / "train").source_id(4)
+    assert ids[:3] == [ids[0]] * 3  # the 3 rotations of one image are consecutive
