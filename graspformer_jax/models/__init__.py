@@ -1,0 +1,1 @@
+"""The network: Swin encoder, fusion decoder, grasp heads (see ``detector.py``)."""

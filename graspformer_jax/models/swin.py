@@ -1,0 +1,358 @@
+"""Swin Transformer encoder (Liu et al. 2021) as pure Flax Linen modules, NHWC throughout.
+
+The block follows the official Swin *detection* backbone: LayerNorm, pad the map right/bottom to
+a window multiple, cyclic shift by ``-shift`` (odd blocks), window attention with the learned
+relative position bias and the shifted-window mask, reverse shift, crop, residual; then
+LayerNorm + MLP (exact erf GELU) + residual. Stochastic depth uses the ``"drop_path"`` rng.
+
+Per axis, when a stage's map is no larger than the window, the window shrinks to the map and the
+shift on that axis is 0 (the classification models' rule, applied per axis as timm does). The
+relative position bias table always has the full ``((2w - 1)**2, heads)`` shape so that weights
+trained at any size import; a shrunk window reads the centre part of it (the offsets it can see).
+
+Parameter names mirror the official state dict (``patch_embed``, ``layers_{i}/blocks_{j}/...``,
+``layers_{i}/downsample`` at the END of stage ``i``, output norms ``norm{i}``), which keeps the
+importer (``import_weights.py``) a plain renaming.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from functools import lru_cache
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from graspformer_jax.models import initializers
+
+LN_EPS = 1e-5  # PyTorch's LayerNorm default (Flax's is 1e-6)
+STAGE_STRIDES = (4, 8, 16, 32)
+# The official init is timm's trunc_normal_(std=0.02), whose bounds are +-2 in absolute units
+# (+-100 std): in effect a plain normal, drawn here with the fast-compiling initialiser.
+TRUNC_NORMAL_002 = initializers.normal(0.02)
+
+
+@dataclass(frozen=True)
+class SwinConfig:
+    """Swin encoder hyper-parameters.
+
+    ``out_indices`` selects the returned stages (0..3 = strides 4, 8, 16, 32); each returned map
+    gets its own LayerNorm ``norm{i}`` as in the detection backbone.
+    """
+
+    embed_dim: int = 96
+    depths: tuple[int, ...] = (2, 2, 6, 2)
+    num_heads: tuple[int, ...] = (3, 6, 12, 24)
+    window_size: int = 7
+    mlp_ratio: float = 4.0
+    patch_size: int = 4
+    qkv_bias: bool = True
+    drop_path_rate: float = 0.2
+    out_indices: tuple[int, ...] = (1, 2, 3)
+
+    def __post_init__(self):
+        if len(self.depths) != len(self.num_heads):
+            raise ValueError(
+                f"SwinConfig: depths {self.depths} and num_heads {self.num_heads} differ in length")
+        for i, h in enumerate(self.num_heads):
+            if (self.embed_dim * 2**i) % h:
+                raise ValueError(f"SwinConfig: stage {i} width {self.embed_dim * 2**i} is not "
+                                 f"divisible by {h} heads")
+        if not self.out_indices or any(not 0 <= i < len(self.depths) for i in self.out_indices):
+            raise ValueError(f"SwinConfig: out_indices {self.out_indices} outside "
+                             f"0..{len(self.depths) - 1}")
+
+    def stage_dim(self, i: int) -> int:
+        """Channels of stage ``i`` (C * 2**i)."""
+        return self.embed_dim * 2**i
+
+
+_SWIN_CONFIGS = {
+    "swin_t": SwinConfig(96, (2, 2, 6, 2), (3, 6, 12, 24), drop_path_rate=0.2),
+    "swin_s": SwinConfig(96, (2, 2, 18, 2), (3, 6, 12, 24), drop_path_rate=0.3),
+    "swin_b": SwinConfig(128, (2, 2, 18, 2), (4, 8, 16, 32), drop_path_rate=0.5),
+    "swin_cpu": SwinConfig(32, (2, 2, 2, 2), (1, 2, 4, 8), drop_path_rate=0.1),
+    "swin_test": SwinConfig(16, (2, 2, 2, 2), (1, 2, 4, 8), drop_path_rate=0.1),
+}
+
+
+def swin_config(name: str, **overrides) -> SwinConfig:
+    """Named encoder config (``swin_t``, ``swin_s``, ``swin_b``, ``swin_cpu``, ``swin_test``)."""
+    if name not in _SWIN_CONFIGS:
+        raise ValueError(f"unknown Swin config {name!r}; known: {sorted(_SWIN_CONFIGS)}")
+    return dataclasses.replace(_SWIN_CONFIGS[name], **overrides)
+
+
+# ---------------------------------------------------------------------------------------------
+# Trace-time NumPy constants
+# ---------------------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=64)
+def relative_position_index(window: tuple[int, int], table_window: int) -> np.ndarray:
+    """(wh*ww, wh*ww) int32 index into the ((2*table_window - 1)**2, heads) bias table.
+
+    For window coordinates (r, c) of tokens i and j:
+    ``index = (r_i - r_j + t - 1) * (2t - 1) + (c_i - c_j + t - 1)``, ``t = table_window``
+    (the official Swin index when the window is ``t x t``).
+    """
+    wh, ww = window
+    rows, cols = np.meshgrid(np.arange(wh), np.arange(ww), indexing="ij")
+    r, c = rows.reshape(-1), cols.reshape(-1)
+    t = table_window
+    idx = (r[:, None] - r[None, :] + t - 1) * (2 * t - 1) + (c[:, None] - c[None, :] + t - 1)
+    return idx.astype(np.int32)
+
+
+def _region_labels(length: int, window: int, shift: int) -> np.ndarray:
+    """Labels of the 3 shifted regions along one axis of a padded map: [0, L-w), [L-w, L-s),
+    [L-s, L)."""
+    lab = np.zeros(length, np.int32)
+    lab[length - window:] = 1
+    if shift > 0:
+        lab[length - shift:] = 2
+    return lab
+
+
+@lru_cache(maxsize=64)
+def shifted_window_mask(padded: tuple[int, int], window: tuple[int, int],
+                        shift: tuple[int, int]) -> np.ndarray | None:
+    """(nW, N, N) float32 additive mask (0 or -100) for shifted windows, or None without shift.
+
+    ``padded`` is the padded map (Hp, Wp); windows are numbered row-major, ``N = wh*ww``.
+    Tokens from different regions of the 3x3 labelling of the (shifted) map get -100.
+    """
+    if shift == (0, 0):
+        return None
+    hp, wp = padded
+    lab = (_region_labels(hp, window[0], shift[0])[:, None] * 3
+           + _region_labels(wp, window[1], shift[1])[None, :])
+    win = window_partition_np(lab, window)  # (nW, N)
+    return np.where(win[:, :, None] != win[:, None, :], -100.0, 0.0).astype(np.float32)
+
+
+def window_partition_np(x: np.ndarray, window: tuple[int, int]) -> np.ndarray:
+    """(H, W) -> (nW, wh*ww), row-major windows."""
+    h, w = x.shape
+    wh, ww = window
+    return x.reshape(h // wh, wh, w // ww, ww).transpose(0, 2, 1, 3).reshape(-1, wh * ww)
+
+
+def window_geometry(h: int, w: int, window: int, shift: int):
+    """Effective (window, shift) per axis for an (h, w) map, and the padded size (Hp, Wp)."""
+    win = (min(window, h), min(window, w))
+    sh = (0 if h <= window else shift, 0 if w <= window else shift)
+    padded = (-(-h // win[0]) * win[0], -(-w // win[1]) * win[1])
+    return win, sh, padded
+
+
+# ---------------------------------------------------------------------------------------------
+# Modules
+# ---------------------------------------------------------------------------------------------
+
+
+def _layer_norm(name: str) -> nn.LayerNorm:
+    return nn.LayerNorm(epsilon=LN_EPS, name=name)
+
+
+def _dense(features: int, name: str, use_bias: bool = True) -> nn.Dense:
+    return nn.Dense(features, use_bias=use_bias, name=name,
+                    kernel_init=TRUNC_NORMAL_002,
+                    bias_init=nn.initializers.zeros)
+
+
+def window_partition(x: jax.Array, window: tuple[int, int]) -> jax.Array:
+    """(B, H, W, C) -> (B*nW, wh*ww, C), windows row-major per image."""
+    b, h, w, c = x.shape
+    wh, ww = window
+    x = x.reshape(b, h // wh, wh, w // ww, ww, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(-1, wh * ww, c)
+
+
+def window_reverse(windows: jax.Array, window: tuple[int, int], h: int, w: int) -> jax.Array:
+    """(B*nW, wh*ww, C) -> (B, H, W, C), inverse of :func:`window_partition`."""
+    wh, ww = window
+    c = windows.shape[-1]
+    x = windows.reshape(-1, h // wh, w // ww, wh, ww, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(-1, h, w, c)
+
+
+class DropPath(nn.Module):
+    """Stochastic depth: zero a residual branch per sample with probability ``rate``."""
+
+    rate: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        if not train or self.rate == 0.0:
+            return x
+        keep = 1.0 - self.rate
+        shape = (x.shape[0],) + (1,) * (x.ndim - 1)
+        mask = jax.random.bernoulli(self.make_rng("drop_path"), keep, shape)
+        return x * mask.astype(x.dtype) / keep
+
+
+class WindowAttention(nn.Module):
+    """Multi-head self-attention inside windows with a relative position bias.
+
+    Input (B*nW, N, C) with N = wh*ww; ``mask`` (nW, N, N) or None. Output (B*nW, N, C).
+    """
+
+    dim: int
+    num_heads: int
+    window_size: int  # table window (the configured w)
+    qkv_bias: bool = True
+
+    @nn.compact
+    def __call__(self, x: jax.Array, window: tuple[int, int], mask: np.ndarray | None) -> jax.Array:
+        bw, n, c = x.shape
+        hd = c // self.num_heads
+        t = self.window_size
+        table = self.param("relative_position_bias_table", TRUNC_NORMAL_002,
+                           ((2 * t - 1) ** 2, self.num_heads))
+        qkv = _dense(3 * c, "qkv", self.qkv_bias)(x)
+        qkv = qkv.reshape(bw, n, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
+        q, k, v = qkv[0], qkv[1], qkv[2]  # (BW, heads, N, hd)
+        attn = jnp.einsum("bhnd,bhmd->bhnm", q * (hd**-0.5), k)
+        index = relative_position_index(tuple(window), t)
+        bias = table[index.reshape(-1)].reshape(n, n, self.num_heads).transpose(2, 0, 1)
+        attn = attn + bias[None]
+        if mask is not None:
+            nw = mask.shape[0]
+            attn = attn.reshape(bw // nw, nw, self.num_heads, n, n)
+            attn = attn + jnp.asarray(mask)[None, :, None]
+            attn = attn.reshape(bw, self.num_heads, n, n)
+        attn = jax.nn.softmax(attn, axis=-1)
+        out = jnp.einsum("bhnm,bhmd->bhnd", attn, v).transpose(0, 2, 1, 3).reshape(bw, n, c)
+        return _dense(c, "proj")(out)
+
+
+class SwinBlock(nn.Module):
+    """One Swin block on a (B, H, W, C) map; ``shift`` is the configured shift (0 or w//2)."""
+
+    dim: int
+    num_heads: int
+    window_size: int
+    shift: int
+    mlp_ratio: float = 4.0
+    qkv_bias: bool = True
+    drop_path: float = 0.0
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        b, h, w, c = x.shape
+        win, sh, (hp, wp) = window_geometry(h, w, self.window_size, self.shift)
+        y = _layer_norm("norm1")(x)
+        y = jnp.pad(y, ((0, 0), (0, hp - h), (0, wp - w), (0, 0)))
+        if sh != (0, 0):
+            y = jnp.roll(y, (-sh[0], -sh[1]), axis=(1, 2))
+        mask = shifted_window_mask((hp, wp), win, sh)
+        attn = WindowAttention(self.dim, self.num_heads, self.window_size, self.qkv_bias,
+                               name="attn")
+        y = window_reverse(attn(window_partition(y, win), win, mask), win, hp, wp)
+        if sh != (0, 0):
+            y = jnp.roll(y, sh, axis=(1, 2))
+        y = y[:, :h, :w, :]
+        drop = DropPath(self.drop_path)
+        x = x + drop(y, train)
+        y = _layer_norm("norm2")(x)
+        y = Mlp(int(c * self.mlp_ratio), name="mlp")(y)
+        return x + drop(y, train)
+
+
+class Mlp(nn.Module):
+    """fc1 -> exact GELU -> fc2 (channels-last)."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        x = jax.nn.gelu(_dense(self.hidden, "fc1")(x), approximate=False)
+        return _dense(c, "fc2")(x)
+
+
+class PatchMerging(nn.Module):
+    """(B, H, W, C) -> (B, ceil(H/2), ceil(W/2), 2C): 2x2 neighbours concatenated in the
+    official order x0=(0::2, 0::2), x1=(1::2, 0::2), x2=(0::2, 1::2), x3=(1::2, 1::2)
+    (rows, cols), LayerNorm(4C), Linear 4C -> 2C without bias. Odd sides are zero-padded."""
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        b, h, w, c = x.shape
+        x = jnp.pad(x, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)))
+        x = jnp.concatenate([x[:, 0::2, 0::2], x[:, 1::2, 0::2], x[:, 0::2, 1::2],
+                             x[:, 1::2, 1::2]], axis=-1)
+        x = _layer_norm("norm")(x)
+        return _dense(2 * c, "reduction", use_bias=False)(x)
+
+
+class PatchEmbed(nn.Module):
+    """(B, H, W, 3) -> (B, H/p, W/p, C): p x p stride-p conv, then LayerNorm."""
+
+    embed_dim: int
+    patch_size: int = 4
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        p = self.patch_size
+        x = nn.Conv(self.embed_dim, (p, p), strides=(p, p), padding="VALID", name="proj",
+                    kernel_init=initializers.lecun_normal())(x)
+        return _layer_norm("norm")(x)
+
+
+class SwinStage(nn.Module):
+    """Blocks of one stage (W-MSA on even, SW-MSA on odd blocks) and, if ``downsample``, the
+    patch merging that ends it. Returns (stage output before merging, merged map or None)."""
+
+    dim: int
+    depth: int
+    num_heads: int
+    window_size: int
+    mlp_ratio: float
+    qkv_bias: bool
+    drop_paths: tuple[float, ...]
+    downsample: bool
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False):
+        for j in range(self.depth):
+            shift = 0 if j % 2 == 0 else self.window_size // 2
+            x = SwinBlock(self.dim, self.num_heads, self.window_size, shift, self.mlp_ratio,
+                          self.qkv_bias, self.drop_paths[j], name=f"blocks_{j}")(x, train)
+        merged = PatchMerging(name="downsample")(x) if self.downsample else None
+        return x, merged
+
+
+class SwinEncoder(nn.Module):
+    """Swin Transformer backbone.
+
+    Input (B, H, W, 3) float, already normalised, H and W multiples of ``patch_size * 2**3``
+    for exact strides. Returns ``{f"s{stride}": (B, H/stride, W/stride, C*2**i)}`` for the stages
+    in ``config.out_indices``, each through its own LayerNorm ``norm{i}``.
+    """
+
+    config: SwinConfig
+
+    @nn.compact
+    def __call__(self, images: jax.Array, train: bool = False) -> dict[str, jax.Array]:
+        cfg = self.config
+        x = PatchEmbed(cfg.embed_dim, cfg.patch_size, name="patch_embed")(images)
+        rates = np.linspace(0.0, cfg.drop_path_rate, sum(cfg.depths)).tolist()
+        last = max(cfg.out_indices)
+        outputs = {}
+        start = 0
+        for i in range(last + 1):
+            d = cfg.depths[i]
+            stage = SwinStage(cfg.stage_dim(i), d, cfg.num_heads[i], cfg.window_size,
+                              cfg.mlp_ratio, cfg.qkv_bias, tuple(rates[start:start + d]),
+                              downsample=i < last, name=f"layers_{i}")
+            start += d
+            out, x = stage(x, train)
+            if i in cfg.out_indices:
+                stride = cfg.patch_size * 2**i
+                outputs[f"s{stride}"] = _layer_norm(f"norm{i}")(out)
+        return outputs
