@@ -79,11 +79,27 @@ def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str
         return {**m["report"], "dir": str(out_dir), "up_to_date": True,
                 "num_samples": m["num_samples"], "shards": len(m["shards"]),
                 "seconds": round(time.perf_counter() - start, 3)}
+    try:
+        stats = _write_sources(writer, items=items, read=read, crop=crop, size=size,
+                               rotations=rotations, strict=strict, progress=progress,
+                               desc=f"{config.get('dataset', 'data')} {name}")
+        manifest = writer.finish(stats)
+    finally:
+        writer.release()  # no-op after finish; frees the directory lock on errors
+    return {**stats, "dir": str(out_dir), "up_to_date": False,
+            "resumed_shards": writer.resumed_shards, "num_samples": manifest["num_samples"],
+            "shards": len(manifest["shards"]), "max_grasps": manifest["max_grasps"],
+            "seconds": round(time.perf_counter() - start, 3)}
+
+
+def _write_sources(writer: shards.ShardWriter, *, items, read, crop, size: int,
+                   rotations: int, strict: bool, progress: bool, desc: str) -> dict:
+    """Read, transform and add every source from the writer's resume cursor on; returns the
+    statistics (reader report and transform counts)."""
     stats = writer.state if writer.state is not None else _new_stats()
     first, skip = writer.cursor
     angles = transforms.rotation_angles(rotations)
-    bar = Progress(len(items), f"{config.get('dataset', 'data')} {name}", unit="img",
-                   enabled=progress)
+    bar = Progress(len(items), desc, unit="img", enabled=progress)
     bar.update(first)
     for position in range(first, len(items)):
         writer.begin_source(stats)
@@ -123,11 +139,7 @@ def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str
         stats["reader"] = report.as_dict()
         bar.update(1)
     bar.close()
-    manifest = writer.finish(stats)
-    return {**stats, "dir": str(out_dir), "up_to_date": False,
-            "resumed_shards": writer.resumed_shards, "num_samples": manifest["num_samples"],
-            "shards": len(manifest["shards"]), "max_grasps": manifest["max_grasps"],
-            "seconds": round(time.perf_counter() - start, 3)}
+    return stats
 
 
 def choose_split(n: int, *, method: str, val_fraction: float, seed: int, fold: int | None,

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import datetime
+import fcntl
 import hashlib
 import json
 import os
@@ -36,6 +37,7 @@ import numpy as np
 FORMAT = "graspformer-shards"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+LOCK = ".writer.lock"
 BOX_FIELDS = ("boxes", "box_count", "box_classes", "box_instances")
 
 
@@ -119,7 +121,27 @@ class ShardWriter:
         self.resumed_shards = 0
         self._pending_state = None
         self.dir.mkdir(parents=True, exist_ok=True)
-        self._open(rebuild)
+        # one writer per directory: a second process waits here, then finds the set complete
+        self._lock_file = open(self.dir / LOCK, "a+")  # noqa: SIM115 (held until finish)
+        fcntl.flock(self._lock_file, fcntl.LOCK_EX)
+        try:
+            self._open(rebuild)
+        except BaseException:
+            self.release()
+            raise
+        if self.complete:
+            self.release()
+
+    def release(self) -> None:
+        """Release the directory lock (done by ``finish``; the OS does it if the process dies)."""
+        if self._lock_file is not None:
+            fcntl.flock(self._lock_file, fcntl.LOCK_UN)
+            self._lock_file.close()
+            self._lock_file = None
+
+    def __del__(self):
+        if getattr(self, "_lock_file", None) is not None:
+            self.release()
 
     # -- opening: up to date, resume or rebuild -------------------------------------------------
     def _open(self, rebuild: bool) -> None:
@@ -268,6 +290,7 @@ class ShardWriter:
         atomic_write_json(self.dir / MANIFEST, manifest)
         self.complete = True
         self.manifest = manifest
+        self.release()
         return manifest
 
 

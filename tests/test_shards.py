@@ -185,3 +185,24 @@ def test_lazy_verification_and_source_ids(clean, tmp_path):
     ids = shards.ShardSet(out / "train").all_source_ids()
     assert len(ids) == 45 and ids[4] == shards.ShardSet(out / "train").source_id(4)
     assert ids[:3] == [ids[0]] * 3  # the 3 rotations of one image are consecutive
+
+
+def test_second_writer_waits_for_the_first(clean, tmp_path):
+    import threading
+
+    from graspformer_jax.datasets.cornell import read_cornell_sample
+
+    stem = cornell.EMBEDDED_CORNELL / "01" / "pcd0103"
+    t = transforms.transform_sample(read_cornell_sample(stem), cornell.CORNELL_CROP, 32)
+    kwargs = dict(config={"size": 32}, source_ids=["cornell/01/pcd0103"], split="train")
+    first = shards.ShardWriter(tmp_path, **kwargs)
+    first.add(t, 0, 0)
+    seen = {}
+    waiter = threading.Thread(
+        target=lambda: seen.setdefault("complete", shards.ShardWriter(tmp_path, **kwargs).complete))
+    waiter.start()
+    waiter.join(timeout=0.5)
+    assert waiter.is_alive()  # blocked on the directory lock while the first one writes
+    first.finish()
+    waiter.join(timeout=10)
+    assert seen == {"complete": True}
