@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -81,7 +83,7 @@ def test_resume_is_exact(data, augment):
     reference = _take(ShardIterator(data, 8, seed=5, augment=augment), 13)  # crosses 2 epochs
     first = ShardIterator(data, 8, seed=5, augment=augment)
     _take(first, 4)
-    state = first.get_state()
+    state = json.loads(json.dumps(first.get_state()))  # JSON-able, as a checkpoint stores it
     first.close()
     assert state["epoch"] == 0 and state["position"] == 4
     resumed = ShardIterator(data, 8, seed=5, augment=augment)
