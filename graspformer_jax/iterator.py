@@ -170,8 +170,9 @@ class ShardIterator:
     # -- order and batches (pure functions of seed, epoch, position) ---------------------------
     def epoch_order(self, epoch: int) -> np.ndarray:
         """This process's sample indices for ``epoch`` (padded with -1 when not dropping)."""
-        if self._order_cache is not None and self._order_cache[0] == epoch:
-            return self._order_cache[1]
+        cache = self._order_cache  # read once: the prefetch thread may replace it
+        if cache is not None and cache[0] == epoch:
+            return cache[1]
         n = self.shards.num_samples
         if self.shuffle:
             order = np.random.default_rng(np.random.SeedSequence([self.seed, epoch])).permutation(n)
