@@ -144,10 +144,13 @@ def test_cli_writes_and_reports(tmp_path, capsys):
     from data_prep import cornell as cli
 
     code = cli.main(["--src", str(cornell.EMBEDDED_CORNELL), "--out", str(tmp_path / "o"),
-                     "--size", "32", "--rotations", "2", "--quiet", "--crop", "140,60,360",
+                     "--size", "32", "--rotations", "2", "--crop", "140,60,360",
                      "--report-json", str(tmp_path / "r.json")])
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert code == 0
+    assert "cornell train: 16/16 (100%)" in captured.err and "img/s" in captured.err
+    assert "ETA" in captured.err
     assert "train: 32 samples" in out and "val: 4 samples" in out and "images read 16" in out
     assert (tmp_path / "r.json").exists()
     assert cli.main(["--src", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")]) == 1
