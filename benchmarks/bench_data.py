@@ -20,7 +20,32 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE), str(HERE.parent)]
 
-from common import load_average, machine_info, markdown_table, write_results  # noqa: E402
+try:  # the shared benchmark helpers (benchmarks/common.py)
+    from common import load_average, machine_info, markdown_table, write_results  # noqa: E402
+except ImportError:  # a minimal stand-in so this script also runs on its own
+    import json
+    import os
+    import platform
+
+    def load_average() -> list[float]:
+        return [round(x, 2) for x in os.getloadavg()]
+
+    def machine_info() -> dict:
+        return {"cpus": os.cpu_count(), "python": platform.python_version()}
+
+    def markdown_table(rows, columns) -> str:
+        lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+        lines += ["| " + " | ".join("" if r.get(c) is None else str(r.get(c))
+                                    for c in columns) + " |" for r in rows]
+        return "\n".join(lines) + "\n"
+
+    def write_results(name: str, payload: dict, table: str, results_dir: Path) -> Path:
+        results_dir.mkdir(parents=True, exist_ok=True)
+        for suffix, text in ((".json", json.dumps(payload, indent=2) + "\n"), (".md", table)):
+            tmp = results_dir / f".{name}{suffix}.tmp"
+            tmp.write_text(text)
+            os.replace(tmp, results_dir / f"{name}{suffix}")
+        return results_dir / f"{name}.json"
 
 from graspformer_jax.datasets import cornell  # noqa: E402
 from graspformer_jax.iterator import Augment, ShardIterator  # noqa: E402
