@@ -21,8 +21,6 @@ from .datasets import cornell, jacquard, splits, vmrd
 from .datasets.sample import DataError, ReadReport, Sample
 from .progress import Progress
 
-CropSpec = "tuple[int, int, int] | str"
-
 
 def resolve_crop(spec, width: int, height: int) -> tuple[int, int, int]:
     """Crop box for one image from a label-free spec: ``(x0, y0, side)``; ``"centre"`` (the

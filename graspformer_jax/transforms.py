@@ -20,8 +20,6 @@ import numpy as np
 from . import geometry
 from .datasets.sample import Sample
 
-CropBox = tuple  # (x0, y0, side) ints, source pixels
-
 
 def centre_crop_box(width: int, height: int, side: int | None = None) -> tuple[int, int, int]:
     """The square ``(x0, y0, side)`` centred on a ``width x height`` image (``side`` defaults
