@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # the real classes are imported lazily (see _lazy_namespace)
+    from graspformer_jax.iterator import Augment
     from graspformer_jax.models.detector import DetectorConfig
     from graspformer_jax.objective.config import ObjectiveConfig
     from graspformer_jax.training.optim import OptimConfig
@@ -48,11 +49,13 @@ class ConfigError(ValueError):
 
 def _lazy_namespace() -> dict[str, type]:
     """The config classes that live in other modules (imported on first use)."""
+    from graspformer_jax.iterator import Augment
     from graspformer_jax.models.detector import DetectorConfig
     from graspformer_jax.objective.config import ObjectiveConfig
     from graspformer_jax.training.optim import OptimConfig
 
     return {
+        "Augment": Augment,
         "DetectorConfig": DetectorConfig,
         "ObjectiveConfig": ObjectiveConfig,
         "OptimConfig": OptimConfig,
@@ -76,21 +79,36 @@ class DataConfig:
     """Where the data comes from and how it is batched.
 
     ``shards`` is a directory holding ``train/`` and ``val/`` shard sets (``data_prep`` output).
-    When it is None the raw Cornell folder ``source`` (None: the sample embedded in the package)
-    is prepared on first use into ``<workdir>/data`` with ``image_size``, ``val_fraction``,
-    ``split`` and ``split_seed``.
+    When it is None the raw Cornell folder ``source`` (None: the sample embedded in the package;
+    a relative path is looked up from the working directory, then from the repository root) is
+    prepared on first use into ``<workdir>/data`` with ``preparation.prepare_cornell``:
+    ``image_size`` pixels, ``rotations`` rotated copies of each training image,
+    ``val_rotations`` of each validation image, an image-wise (``split="image"``) or
+    object-wise split holding out ``val_fraction`` (or k-fold ``fold`` of ``folds``) drawn
+    with ``split_seed``. ``augment`` is the iterator's online augmentation (None: off).
     """
 
     shards: str | None = None
     source: str | None = None
     image_size: int = 224
+    rotations: int = 18
+    val_rotations: int = 1
     val_fraction: float = 0.2
     split: str = "image"
     split_seed: int = 0
+    fold: int | None = None
+    folds: int = 5
     batch_size: int = 8
     eval_batch_size: int = 8
-    augment: bool = True
+    augment: Augment | None = field(default_factory=lambda: _lazy_namespace()["Augment"]())
     prefetch: int = 2
+
+    def __post_init__(self):
+        if self.image_size % 32:
+            raise ValueError(f"DataConfig.image_size must be a multiple of 32, got "
+                             f"{self.image_size}")
+        if self.batch_size < 1 or self.eval_batch_size < 1:
+            raise ValueError("DataConfig: batch sizes must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -98,7 +116,9 @@ class LoopConfig:
     """Length, intervals (in optimiser steps; 0 = once per epoch) and checkpoint retention.
 
     ``steps`` (when set) wins over ``epochs``. ``eval_every`` / ``checkpoint_every`` 0 means
-    at the end of every epoch; a final evaluation and checkpoint always happen.
+    at the end of every epoch; a final evaluation and checkpoint always happen. Validation
+    decodes ``eval_candidates`` cells per image (score threshold, rotated NMS) and reports
+    top-1 and top-``eval_top_k`` rectangle accuracy; top-1 is *the* accuracy.
     """
 
     epochs: int | None = 10
@@ -113,6 +133,7 @@ class LoopConfig:
     async_checkpoints: bool = True
     eval_score_threshold: float = 0.0
     eval_nms_iou: float = 0.5
+    eval_candidates: int = 100
     eval_top_k: int = 5
 
 
@@ -172,6 +193,9 @@ def coerce_string(text: str, tp: Any, key: str = "value") -> Any:
     raw = text.strip()
     if _allows_none(tp) and raw.lower() in ("none", "null"):
         return None
+    if _is_union(tp) and _allows_none(tp) and raw.lower() in _FALSE and all(
+            dataclasses.is_dataclass(a) for a in typing.get_args(tp) if a is not type(None)):
+        return None  # an optional section switched off: data.augment=off
     if tp is Any:
         try:
             return json.loads(raw)
@@ -186,6 +210,8 @@ def coerce_string(text: str, tp: Any, key: str = "value") -> Any:
             except ConfigError:
                 continue
         raise ConfigError(f"{key}: expected {_type_name(tp)}, got {text!r}")
+    if tp in (tuple, list):
+        tp = tuple[Any, ...] if tp is tuple else list[Any]
     origin = typing.get_origin(tp)
     if origin is typing.Literal:
         for choice in typing.get_args(tp):
@@ -232,7 +258,10 @@ def coerce_string(text: str, tp: Any, key: str = "value") -> Any:
     if dataclasses.is_dataclass(tp):
         if _type_name(tp) == "DetectorConfig":
             return resolve_model(raw)
-        raise ConfigError(f"{key}: set the fields of this section (e.g. {key}.<field>=...)")
+        if raw.lower() in ("default", "true", "on", "yes"):
+            return tp()
+        raise ConfigError(f"{key}: set the fields of this section (e.g. {key}.<field>=...), "
+                          f"or {key}=default" + (f" or {key}=None" if _allows_none(tp) else ""))
     raise ConfigError(f"{key}: unsupported field type {_type_name(tp)}")
 
 
@@ -259,6 +288,8 @@ def _from_jsonable(value: Any, tp: Any, key: str) -> Any:
         if not isinstance(value, Mapping):
             raise ConfigError(f"{key}: expected an object for {_type_name(tp)}, got {value!r}")
         return from_dict(tp, value, prefix=f"{key}.")
+    if tp in (tuple, list):
+        tp = tuple[Any, ...] if tp is tuple else list[Any]
     origin = typing.get_origin(tp)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
@@ -367,6 +398,11 @@ def valid_keys(cls: type, prefix: str = "") -> list[str]:
     for f in dataclasses.fields(cls):
         tp = hints[f.name]
         key = prefix + f.name
+        if _is_union(tp):
+            arms = [a for a in typing.get_args(tp) if dataclasses.is_dataclass(a)]
+            tp = arms[0] if arms else tp
+            if arms:
+                keys.append(key)  # settable whole: None / default
         if dataclasses.is_dataclass(tp):
             if _type_name(tp) == "DetectorConfig":
                 keys.append(key)  # also settable whole, by name
@@ -390,6 +426,8 @@ def _set_path(obj: Any, path: list[str], text: str, done: str) -> Any:
     tp = _field_types(type(obj))[name]
     current = getattr(obj, name)
     if rest:
+        if current is None and any(dataclasses.is_dataclass(a) for a in typing.get_args(tp)):
+            raise ConfigError(f"{done + name!r} is None; set {done + name}=default first")
         if not (dataclasses.is_dataclass(current) and not isinstance(current, type)):
             raise ConfigError(f"{done + name!r} is a {_type_name(tp)}, it has no field {rest[0]!r}")
         new_value = _set_path(current, rest, text, done + name + ".")

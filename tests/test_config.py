@@ -28,7 +28,8 @@ def test_overrides_are_typed():
         "optim.lr=3e-4",                    # float
         "loop.steps=1_000",                 # int with separator
         "loop.epochs=None",                 # optional -> None
-        "data.augment=off",                 # bool
+        "data.augment=off",                 # optional section switched off
+        "loop.tensorboard=no",              # bool
         "model.encoder.depths=(1, 1, 2, 1)",  # tuple inside a nested dataclass
         "optim.no_decay_patterns=norm,bias",  # variadic tuple of str
         "optim.clip_norm=1",                # int text into float | None
@@ -36,7 +37,8 @@ def test_overrides_are_typed():
     ])
     assert cfg.optim.lr == 3e-4 and isinstance(cfg.optim.lr, float)
     assert cfg.loop.steps == 1000 and cfg.loop.epochs is None
-    assert cfg.data.augment is False
+    assert cfg.data.augment is None
+    assert cfg.loop.tensorboard is False
     assert cfg.model.encoder.depths == (1, 1, 2, 1)
     assert cfg.optim.no_decay_patterns == ("norm", "bias")
     assert cfg.optim.clip_norm == 1.0 and isinstance(cfg.optim.clip_norm, float)
@@ -53,7 +55,8 @@ def test_model_set_by_name_then_field():
     ("optim.lrr=1", "did you mean optim.lr"),
     ("nope=1", "valid keys under the top level: recipe, model, data"),
     ("loop.steps=abc", "loop.steps: expected int or None, got 'abc'"),
-    ("data.augment=maybe", "expected a bool"),
+    ("loop.tensorboard=maybe", "expected a bool"),
+    ("data.augment=maybe", "expected Augment or None"),
     ("model.encoder.depths=1,2", "model.encoder.depths=1,2: SwinConfig: depths (1, 2)"),
     ("model=not_a_model", "unknown model config 'not_a_model'"),
     ("optim.name=bogus", "OptimConfig.name"),
@@ -66,6 +69,18 @@ def test_override_errors_are_clear(assignment, needle):
     with pytest.raises(C.ConfigError) as err:
         C.apply_override(C.get_recipe("default"), assignment)
     assert needle in str(err.value)
+
+
+def test_optional_section_on_off_and_fields():
+    cfg = C.build_config("default", ["data.augment=None"])
+    assert cfg.data.augment is None
+    with pytest.raises(C.ConfigError, match="set data.augment=default first"):
+        C.apply_override(cfg, "data.augment.rotate=10")
+    cfg = C.apply_overrides(cfg, ["data.augment=default", "data.augment.rotate=10",
+                                  "data.augment.scale=0.8,1.25"])
+    assert cfg.data.augment.rotate == 10.0 and cfg.data.augment.scale == (0.8, 1.25)
+    assert cfg.data.augment.flip is True  # the other fields keep their defaults
+    assert C.config_from_json(C.config_to_json(cfg)) == cfg
 
 
 def test_unknown_key_lists_valid_keys_of_its_section():

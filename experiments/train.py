@@ -1,0 +1,99 @@
+"""Train the grasp detector.
+
+    python -m experiments.train                       # the embedded default, a few CPU minutes
+    python -m experiments.train --recipe cornell_sample_cpu --workdir runs/cornell
+    python -m experiments.train --recipe paper --data shards/cornell --init-from weights/swin_t
+    python -m experiments.train --set optim.lr=3e-4 --set loop.epochs=20 --workdir runs/x
+    python -m experiments.train --workdir runs/x --resume   # continue an interrupted run
+
+Prints the resolved config, writes it to ``<workdir>/config.json``, then trains with periodic
+progress lines, validation, checkpoints (``<workdir>/checkpoints``), ``metrics.jsonl``,
+TensorBoard events and ``curves.png``. Exit status: 0 done, 2 bad arguments or config,
+3 non-finite loss (the last good checkpoint is kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from graspformer_jax import config as config_lib
+
+DEFAULT_WORKDIR = "runs/default"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.train", description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="recipes: " + ", ".join(config_lib.RECIPES)
+        + ". Keys for --set: python -m experiments.train --list-keys")
+    parser.add_argument("--recipe", default=None,
+                        help="named recipe (default: 'default', or the saved config on --resume)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="override a config field (dotted path); "
+                        "repeatable, applied in order")
+    parser.add_argument("--workdir", default=None,
+                        help=f"run directory (default: {DEFAULT_WORKDIR}, or runs/<recipe>)")
+    parser.add_argument("--data", default=None, metavar="DIR",
+                        help="shards from data_prep (DIR/train, DIR/val): sets data.shards")
+    parser.add_argument("--init-from", default=None, metavar="DIR",
+                        help="imported Swin encoder weights (experiments.import_swin output)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from the workdir's latest checkpoint")
+    parser.add_argument("--list-keys", action="store_true", help="print the --set keys and exit")
+    parser.add_argument("--print-config", action="store_true",
+                        help="print the resolved config and exit")
+    return parser
+
+
+def resolve_config(args) -> tuple[config_lib.TrainConfig, Path]:
+    """The run's config and workdir from the CLI arguments."""
+    recipe = args.recipe or "default"
+    workdir = Path(args.workdir or (DEFAULT_WORKDIR if recipe == "default" else f"runs/{recipe}"))
+    overrides = list(args.overrides)
+    if args.data is not None:
+        overrides.append(f"data.shards={args.data}")
+    if args.init_from is not None:
+        overrides.append(f"init_from={args.init_from}")
+    saved = workdir / "config.json"
+    if args.resume and args.recipe is None and not overrides and saved.exists():
+        return config_lib.load_config(saved), workdir
+    return config_lib.build_config(recipe, overrides), workdir
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.list_keys:
+        print("\n".join(config_lib.valid_keys(config_lib.TrainConfig)))
+        return 0
+    try:
+        cfg, workdir = resolve_config(args)
+    except (config_lib.ConfigError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"config ({cfg.recipe}, workdir {workdir}):")
+    print(config_lib.config_to_json(cfg))
+    if args.print_config:
+        return 0
+
+    from graspformer_jax.training import loop
+
+    logging.getLogger("absl").setLevel(logging.ERROR)  # orbax's info/warning chatter
+    cache = loop.enable_compilation_cache()
+    print(f"compilation cache: {cache}", flush=True)
+    try:
+        loop.train(cfg, workdir, resume=args.resume)
+    except loop.TrainingDiverged as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 3
+    except (config_lib.ConfigError, FileExistsError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,380 @@
+"""The training loop: data, state, jitted steps, validation, checkpoints, logs, resume.
+
+``train(cfg, workdir, resume=...)`` runs a whole :class:`~graspformer_jax.config.TrainConfig`
+and returns a :class:`TrainResult`. Everything that shapes the batch stream and the updates comes
+from the config and, on resume, from the checkpoint: the parameters and optimiser state, the
+iterator's ``(epoch, position)`` (its shuffling and augmentation are pure functions of
+``(seed, epoch, sample)``), and the per-step key ``fold_in(step_key, step)``. Hence a run killed
+with SIGKILL and resumed logs the same losses, bit for bit, as one that never stopped.
+
+Validation: top-1 rectangle metric (angle < 30 deg, Jaccard > 0.25) on the held-out split, via
+``evaluation.decode.decode_grasps`` and ``evaluation.metrics.rectangle_accuracy``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from graspformer_jax import config as config_lib
+from graspformer_jax.config import TrainConfig
+from graspformer_jax.training import checkpoints as ckpt_lib
+from graspformer_jax.training.logging import MetricLogger, ProgressLine, format_seconds
+
+RESULT_FILENAME = "result.json"
+CACHE_ENV = "GRASPFORMER_JAX_CACHE"
+# Test hook: after this step is logged, the process sleeps (a test then kills it with SIGKILL).
+HANG_ENV = "GRASPFORMER_TEST_HANG_AFTER_STEP"
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+class TrainingDiverged(RuntimeError):
+    """A non-finite loss term; the run stopped and kept its last good checkpoint."""
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What a finished run reports (also written to ``<workdir>/result.json``)."""
+
+    workdir: str
+    steps: int
+    epochs: float
+    val_accuracy: float | None
+    best_val_accuracy: float | None
+    best_step: int | None
+    checkpoint: str
+    best_checkpoint: str | None
+    final_losses: dict
+    seconds: float
+    curves: str | None
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+    """Turn on JAX's persistent compilation cache (``$GRASPFORMER_JAX_CACHE``, else
+    ``$XDG_CACHE_HOME/graspformer_jax/jax``, else ``~/.cache/graspformer_jax/jax``)."""
+    if path is None:
+        path = os.environ.get(CACHE_ENV)
+    if path is None:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        path = os.path.join(base, "graspformer_jax", "jax")
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def resolve_source(source: str | None) -> Path:
+    """The raw Cornell folder: the embedded sample when None; a relative path is tried from the
+    working directory, then from the repository root."""
+    from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
+
+    if source is None:
+        return EMBEDDED_CORNELL
+    path = Path(source).expanduser()
+    if path.exists() or path.is_absolute():
+        return path
+    candidate = REPO_ROOT / path
+    return candidate if candidate.exists() else path
+
+
+def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> Path:
+    """The directory holding ``train/`` and ``val/`` shard sets (prepared on first use)."""
+    data = cfg.data
+    if data.shards is not None:
+        root = Path(data.shards).expanduser()
+        for split in ("train", "val"):
+            if not (root / split).is_dir():
+                raise FileNotFoundError(
+                    f"{root}: expected shard sets {root / 'train'} and {root / 'val'} "
+                    f"(from data_prep), {root / split} is missing")
+        return root
+    from graspformer_jax.preparation import format_report, prepare_cornell
+
+    src = resolve_source(data.source)
+    out = workdir / "data"
+    t0 = time.perf_counter()
+    report = prepare_cornell(
+        src, out, size=data.image_size, rotations=data.rotations,
+        val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
+        fold=data.fold, folds=data.folds, val_rotations=data.val_rotations,
+        progress=False,
+    )
+    fresh = not all((s or {}).get("up_to_date") for s in report["splits"].values())
+    if fresh:
+        log(format_report(report))
+    else:
+        log(f"data: {out} up to date ({report['train_images']} train / "
+            f"{report['val_images']} val images, {time.perf_counter() - t0:.1f} s)")
+    if report["splits"].get("val") is None:
+        raise ValueError(f"{src}: the split left no validation images (val_fraction "
+                         f"{data.val_fraction})")
+    return out
+
+
+def make_iterators(cfg: TrainConfig, data_dir: Path):
+    from graspformer_jax.iterator import ShardIterator
+
+    train_it = ShardIterator(
+        data_dir / "train", cfg.data.batch_size, shuffle=True, seed=cfg.loop.seed,
+        drop_remainder=True, prefetch=cfg.data.prefetch,
+        augment=None if cfg.data.augment is None else cfg.data.augment,
+    )
+    val_it = ShardIterator(
+        data_dir / "val", cfg.data.eval_batch_size, shuffle=False, drop_remainder=False,
+        prefetch=0, augment=None,
+    )
+    return train_it, val_it
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def make_evaluator(model, cfg: TrainConfig, val_it) -> Callable[[Any], dict]:
+    """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"} over the whole val split."""
+    from graspformer_jax.evaluation.decode import decode_grasps
+    from graspformer_jax.evaluation.metrics import rectangle_accuracy
+    from graspformer_jax.training.step import make_eval_step
+
+    eval_step = make_eval_step(model)
+    loop = cfg.loop
+
+    def evaluate(params) -> dict:
+        preds, gts = [], []
+        for position in range(val_it.steps_per_epoch):
+            batch = val_it.batch_at(0, position)
+            outputs = eval_step(params, batch["image"])
+            rows = decode_grasps(outputs, cfg.model, score_threshold=loop.eval_score_threshold,
+                                 top_k=loop.eval_candidates, nms_iou=loop.eval_nms_iou)
+            for i in np.nonzero(batch["valid"])[0]:
+                preds.append(rows[i])
+                gts.append(batch["grasps"][i, : int(batch["count"][i])].astype(np.float64))
+        result = rectangle_accuracy(preds, gts, k=loop.eval_top_k)
+        return {"accuracy": result["accuracy"], "top_k_accuracy": result["top_k_accuracy"],
+                "n_images": result["n_images"]}
+
+    return evaluate
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def total_steps_of(cfg: TrainConfig, steps_per_epoch: int) -> int:
+    if cfg.loop.steps is not None:
+        return int(cfg.loop.steps)
+    if cfg.loop.epochs is None:
+        raise config_lib.ConfigError("set loop.epochs or loop.steps")
+    return int(cfg.loop.epochs) * steps_per_epoch
+
+
+def _due(step: int, every: int, steps_per_epoch: int, total: int) -> bool:
+    interval = every if every > 0 else steps_per_epoch
+    return step % interval == 0 or step == total
+
+
+def check_resume_config(saved: TrainConfig, cfg: TrainConfig, where: Path) -> None:
+    diff = config_lib.config_diff(saved, cfg)
+    if diff:
+        raise config_lib.ConfigError(
+            f"{where}: --resume with a config that differs from the run's saved config at "
+            f"{', '.join(diff)}; resume with the same recipe and --set values (or none: the "
+            "saved config is used), or start a new --workdir")
+
+
+def _non_finite(metrics: dict) -> list[str]:
+    return [k for k, v in metrics.items() if not math.isfinite(float(v))]
+
+
+def _init_params_from(init_from: str, params: Any, log: Callable[[str], None]) -> Any:
+    from graspformer_jax.models import import_weights
+
+    encoder = import_weights.load_encoder_params(init_from)
+    log(f"init: encoder weights from {init_from}")
+    return import_weights.merge_encoder_params(params, encoder)
+
+
+def _hang_if_asked(step: int) -> None:
+    target = os.environ.get(HANG_ENV)
+    if target is not None and step == int(target):
+        sys.stdout.flush()
+        while True:  # pragma: no cover - killed by the test
+            time.sleep(1.0)
+
+
+# ----------------------------------------------------------------------------- train
+
+
+def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
+          log: Callable[[str], None] | None = None) -> TrainResult:
+    """Train ``cfg`` in ``workdir`` (created); ``resume`` continues from its latest checkpoint.
+
+    Raises TrainingDiverged on a non-finite loss (the last good checkpoint stays).
+    """
+    from graspformer_jax.models.detector import GraspDetector, count_params
+    from graspformer_jax.training.optim import make_optimizer
+    from graspformer_jax.training.state import create_train_state
+    from graspformer_jax.training.step import make_train_step
+
+    def say(text: str) -> None:
+        (log or (lambda t: print(t, flush=True)))(text)
+
+    t_start = time.perf_counter()
+    workdir = Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    config_path = workdir / ckpt_lib.CONFIG_FILENAME
+    if resume and config_path.exists():
+        check_resume_config(config_lib.load_config(config_path), cfg, config_path)
+    config_lib.save_config(cfg, config_path)
+    result_path = workdir / RESULT_FILENAME
+    if result_path.exists():
+        result_path.unlink()
+
+    data_dir = prepare_data(cfg, workdir, say)
+    train_it, val_it = make_iterators(cfg, data_dir)
+    steps_per_epoch = train_it.steps_per_epoch
+    total = total_steps_of(cfg, steps_per_epoch)
+    batch_size = cfg.data.batch_size
+
+    model = GraspDetector(cfg.model)
+    tx = make_optimizer(cfg.optim, None, steps_per_epoch=steps_per_epoch, total_steps=total)
+    seed_key = jax.random.key(cfg.loop.seed)
+    init_key, step_key = jax.random.split(seed_key)
+
+    def init_state(key):
+        return create_train_state(model, tx, key, cfg.data.image_size)
+
+    checkpointer = ckpt_lib.Checkpointer(
+        workdir / ckpt_lib.CHECKPOINTS_SUBDIR, keep_last=cfg.loop.keep_last,
+        keep_best=cfg.loop.keep_best, async_save=cfg.loop.async_checkpoints)
+    start_step = 0
+    best_acc, best_step, last_acc = None, None, None
+    restored_from = checkpointer.latest_step() if resume else None
+    if restored_from is not None:
+        abstract = jax.eval_shape(init_state, init_key)
+        state, it_state, meta = checkpointer.restore(restored_from, abstract)
+        train_it.set_state(it_state)
+        start_step = int(meta["step"])
+        best_acc, best_step = meta.get("best_val_accuracy"), meta.get("best_step")
+        last_acc = meta.get("val_accuracy")
+        say(f"resume: step {start_step} from {checkpointer.step_dir(restored_from)} "
+            f"(epoch {it_state['epoch']}, batch {it_state['position']})")
+    else:
+        if resume:
+            say(f"resume: no checkpoint in {checkpointer.directory}, starting from scratch")
+        if checkpointer.all_steps():
+            raise FileExistsError(
+                f"{workdir}: holds checkpoints (steps {checkpointer.all_steps()}) of an earlier "
+                "run; pass --resume to continue it or choose a new --workdir")
+        state = jax.jit(init_state)(init_key)
+        if cfg.init_from:
+            state = state.replace(params=_init_params_from(cfg.init_from, state.params, say))
+    say(f"model: {count_params(state.params):,} parameters; data: {train_it.shards.num_samples} "
+        f"train / {val_it.shards.num_samples} val samples, {steps_per_epoch} steps/epoch, "
+        f"{total} steps")
+
+    train_step = make_train_step(model, tx, cfg.objective)
+    evaluate = make_evaluator(model, cfg, val_it)
+    logger = MetricLogger(workdir, tensorboard=cfg.loop.tensorboard,
+                          resume_step=start_step if restored_from is not None else None)
+    progress = ProgressLine(total, start_step=start_step)
+
+    def meta_for(step: int, acc: float | None) -> dict:
+        return {"config": config_lib.to_dict(cfg), "epoch": step / steps_per_epoch,
+                "val_accuracy": acc, "best_val_accuracy": best_acc, "best_step": best_step,
+                "total_steps": total}
+
+    step = start_step
+    sums: dict[str, float] = {}
+    count = 0
+    last_means: dict[str, float] = {}
+    saved_step = restored_from
+    try:
+        while step < total:
+            batch = next(train_it)
+            state, metrics = train_step(state, batch, jax.random.fold_in(step_key, step))
+            step += 1
+            values = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            bad = _non_finite(values)
+            if bad:
+                where = (f"the last good checkpoint is {checkpointer.step_dir(saved_step)}"
+                         if saved_step is not None else "no checkpoint was written")
+                terms = ", ".join(f"{k}={values[k]}" for k in bad)
+                raise TrainingDiverged(
+                    f"non-finite loss at step {step} (epoch {(step - 1) // steps_per_epoch}): "
+                    f"{terms}; stopping, {where}. Lower optim.lr or set optim.clip_norm.")
+            for k, v in values.items():
+                sums[k] = sums.get(k, 0.0) + v
+            count += 1
+            if step % cfg.loop.log_every == 0 or step == total:
+                last_means = {k: v / count for k, v in sums.items()}
+                progress.print(step, (step - 1) // steps_per_epoch, last_means,
+                               count * batch_size)
+                logger.write("train", step, values, tensorboard=last_means)
+                sums, count = {}, 0
+            else:
+                logger.write("train", step, values)
+            acc = None
+            if _due(step, cfg.loop.eval_every, steps_per_epoch, total):
+                t0 = time.perf_counter()
+                val = evaluate(state.params)
+                acc = last_acc = val["accuracy"]
+                if best_acc is None or acc > best_acc:
+                    best_acc, best_step = acc, step
+                record = {**val, "best_accuracy": best_acc}
+                logger.write("val", step, record, tensorboard=record)
+                say(f"val step {step}: accuracy {acc:.3f} (top-{cfg.loop.eval_top_k} "
+                    f"{val['top_k_accuracy']:.3f}, {val['n_images']} images, "
+                    f"{time.perf_counter() - t0:.1f} s); best {best_acc:.3f} at step {best_step}")
+            if _due(step, cfg.loop.checkpoint_every, steps_per_epoch, total):
+                checkpointer.save(step, state, iterator_state=train_it.get_state(),
+                                  meta=meta_for(step, acc), val_accuracy=acc)
+                saved_step = step
+            _hang_if_asked(step)
+        checkpointer.wait()
+    finally:
+        train_it.close()
+        logger.close()
+        try:
+            checkpointer.wait()
+        finally:
+            checkpointer.close()
+
+    final_ckpt = checkpointer.step_dir(step)
+    best_ckpt = checkpointer.step_dir(best_step) if best_step is not None else None
+    if best_ckpt is not None and not best_ckpt.exists():
+        best_ckpt = None
+    curves_path = None
+    try:
+        from graspformer_jax.training.curves import CURVES_FILENAME, plot_run
+
+        curves_path = str(plot_run(logger.path, workdir / CURVES_FILENAME,
+                                   title=f"{cfg.recipe}: {workdir.name}"))
+    except ValueError as err:  # no points to plot
+        say(f"curves: not written ({err})")
+    result = TrainResult(
+        workdir=str(workdir), steps=step, epochs=step / steps_per_epoch,
+        val_accuracy=last_acc, best_val_accuracy=best_acc, best_step=best_step,
+        checkpoint=str(final_ckpt), best_checkpoint=None if best_ckpt is None else str(best_ckpt),
+        final_losses=last_means, seconds=round(time.perf_counter() - t_start, 2),
+        curves=curves_path,
+    )
+    config_lib.atomic_write_text(result_path, json.dumps(dataclasses.asdict(result), indent=2))
+    acc_text = "n/a" if last_acc is None else f"{last_acc:.3f}"
+    best_text = "n/a" if best_acc is None else f"{best_acc:.3f} at step {best_step}"
+    say(f"done: {step} steps ({step / steps_per_epoch:.1f} epochs) in "
+        f"{format_seconds(result.seconds)}; val accuracy {acc_text} (top-1, "
+        f"{val_it.shards.num_samples} images; best {best_text}); checkpoint {final_ckpt}")
+    return result
