@@ -185,7 +185,8 @@ def _cornell_object_ids(stems, object_map) -> tuple[list, str]:
         mapping = cornell.load_object_map(candidate)
         missing = [n for n in numbers if n not in mapping]
         if not missing:
-            return [mapping[n] for n in numbers], str(candidate)
+            digest = hashlib.sha256(Path(candidate).read_bytes()).hexdigest()[:16]
+            return [mapping[n] for n in numbers], f"{Path(candidate).name} sha256:{digest}"
         if object_map is not None:
             raise DataError(f"{candidate}: no object id for images {missing[:5]}"
                             f"{' ...' if len(missing) > 5 else ''}", "bad_map")
@@ -311,9 +312,15 @@ def prepare_jacquard(src, out, *, size: int = 224, rotations: int = 18,
 
 def format_report(report: dict) -> str:
     """A short human-readable closing report for the CLIs."""
+    cfg = report.get("config", {})
+    how = "official trainval/test split" if cfg.get("split") == "official" else (
+        f"{cfg.get('split', '?')}-wise split, seed {cfg.get('seed')}" + (
+        f", fold {cfg['fold']} of {cfg.get('folds')}" if cfg.get("fold") is not None else
+        f", val fraction {cfg.get('val_fraction')}") + (
+        f", object ids from {cfg['object_ids']}" if cfg.get("object_ids") else ""))
     lines = [f"{report['dataset']}: {report.get('src', '')} -> {report['out']} "
              f"({report['train_images']} train / {report['val_images']} val images, "
-             f"{report['seconds']:.1f} s)"]
+             f"{report['seconds']:.1f} s)", f"  {how}"]
     for name, s in report["splits"].items():
         if s is None:
             lines.append(f"  {name}: none")

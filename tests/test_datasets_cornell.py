@@ -131,7 +131,7 @@ def test_object_map_formats(tmp_path):
 def test_object_split_keeps_objects_apart(tmp_path):
     report = prepare_cornell(cornell.EMBEDDED_CORNELL, tmp_path, size=32, rotations=1,
                              split="object", val_fraction=0.2, progress=False)
-    assert report["config"]["object_ids"].endswith("objects.txt")
+    assert report["config"]["object_ids"].startswith("objects.txt sha256:")
     objects = cornell.load_object_map(cornell.EMBEDDED_CORNELL_OBJECTS)
     from graspformer_jax.shards import ShardSet
     ids = {name: {objects[s.split("pcd")[1]] for s in ShardSet(tmp_path / name).source_ids}
