@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graspformer_jax import shards, transforms
+from graspformer_jax import geometry, shards, transforms
 from graspformer_jax.datasets import cornell
 from graspformer_jax.preparation import prepare_cornell
 
@@ -206,3 +206,16 @@ def test_second_writer_waits_for_the_first(clean, tmp_path):
     first.finish()
     waiter.join(timeout=10)
     assert seen == {"complete": True}
+
+
+def test_stored_parameters_map_back_to_source_pixels(clean):
+    out, _ = clean
+    train = shards.ShardSet(out / "train")
+    for i in (0, 4, 44):
+        stem = cornell.EMBEDDED_CORNELL / "01" / train.source_id(i).split("/")[-1]
+        original = cornell.read_cornell_sample(stem).grasps
+        back = transforms.to_original(train.field(i, "grasps"), train.field(i, "crop"), 64,
+                                      float(train.field(i, "rotation")))
+        assert back.shape == original.shape  # no grasp was dropped on these samples
+        np.testing.assert_allclose(back[:, :4], original[:, :4], atol=2e-3)
+        assert np.all(geometry.angle_difference(back[:, 4], original[:, 4]) < 1e-4)
