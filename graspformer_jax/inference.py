@@ -97,8 +97,9 @@ class Predictor:
 
     def __init__(self, run: Callable, params: Any, *, image_size: int, crop="centre",
                  settings: DecodeSettings = DecodeSettings(), batch: int | None = None,
-                 class_names=None, description: str = ""):
+                 n_classes: int = 1, class_names=None, description: str = ""):
         self._run = run
+        self.n_classes = int(n_classes)
         self.params = params
         self.image_size = int(image_size)
         self.crop = crop
@@ -235,7 +236,7 @@ def load(directory, *, crop=None, settings: DecodeSettings | None = None) -> Pre
     return Predictor(exported.call, params, image_size=s,
                      crop=meta.get("crop", "centre") if crop is None else crop,
                      settings=settings or default, batch=fixed,
-                     class_names=meta.get("class_names"),
+                     n_classes=int(meta.get("n_classes", 1)), class_names=meta.get("class_names"),
                      description=f"bundle {directory}")
 
 
@@ -268,19 +269,55 @@ def from_params(model_cfg, params, image_size: int, *, top_k: int = 100, refine:
 
     return Predictor(jax.jit(device_function(model_cfg, top_k, refine)), params,
                      image_size=image_size, crop=crop, settings=settings,
+                     n_classes=model_cfg.n_classes, class_names=class_names_for(model_cfg),
                      description=description or "live model")
 
 
-def from_checkpoint(checkpoint_dir, *, which: str = "best", top_k: int = 100, crop="centre",
+def class_names_for(model_cfg) -> list[str] | None:
+    """VMRD's category names for a 31-class model, else None."""
+    if int(model_cfg.n_classes) <= 1:
+        return None
+    from graspformer_jax.datasets.vmrd import VMRD_CLASSES
+
+    return list(VMRD_CLASSES) if int(model_cfg.n_classes) == len(VMRD_CLASSES) else None
+
+
+def training_crop(train_cfg, checkpoint_dir=None):
+    """The label-free crop spec the training data was prepared with (read from the shard
+    manifest of ``data.shards`` or of ``<workdir>/data``), or None when it cannot be found."""
+    roots = []
+    if train_cfg.data.shards:
+        roots.append(Path(train_cfg.data.shards).expanduser())
+    if checkpoint_dir is not None:
+        p = Path(checkpoint_dir).absolute()
+        for parent in (p, *p.parents[:3]):
+            roots.append(parent / "data")
+    for root in roots:
+        for split in ("val", "train"):
+            path = root / split / "manifest.json"
+            if path.is_file():
+                try:
+                    crop = json.loads(path.read_text()).get("config", {}).get("crop")
+                except json.JSONDecodeError:
+                    continue
+                if crop is not None:
+                    return crop if isinstance(crop, str) else tuple(int(v) for v in crop)
+    return None
+
+
+def from_checkpoint(checkpoint_dir, *, which: str = "best", top_k: int = 100, crop=None,
                     settings: DecodeSettings = DecodeSettings()) -> tuple[Predictor, Any]:
     """``(Predictor, TrainConfig)`` from a training workdir, its ``checkpoints/`` or a step
-    folder (``training.checkpoints.load_for_inference``)."""
+    folder (``training.checkpoints.load_for_inference``). ``crop`` None: the training data's
+    crop (:func:`training_crop`), else ``"centre"``."""
     from graspformer_jax.training.checkpoints import CheckpointError, load_for_inference
 
     try:
         cfg, params = load_for_inference(checkpoint_dir, which=which)
     except CheckpointError as err:
         raise InferenceError(str(err)) from err
+    if crop is None:
+        crop = training_crop(cfg, checkpoint_dir) or "centre"
     pred = from_params(cfg.model, params, cfg.data.image_size, top_k=top_k, crop=crop,
                        settings=settings, description=f"checkpoint {checkpoint_dir}")
     return pred, cfg
@@ -293,7 +330,7 @@ def open_predictor(path, *, crop=None, settings: DecodeSettings | None = None,
         return load(path, crop=crop, settings=settings)
     if not Path(path).exists():
         raise InferenceError(f"{path}: no such checkpoint or bundle directory")
-    pred, _ = from_checkpoint(path, which=which, top_k=top_k, crop=crop or "centre",
+    pred, _ = from_checkpoint(path, which=which, top_k=top_k, crop=crop,
                               settings=settings or DecodeSettings())
     return pred
 
@@ -389,6 +426,7 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
             "anchor_scale": float(model_cfg.anchor_scale), "top_k": int(top_k),
             "refine_angle": bool(refine), "decode": dataclasses.asdict(settings),
             "exported": EXPORTED_FILE, "params": PARAMS_FILE, "params_orbax": ORBAX_DIR,
+            "class_names": class_names_for(model_cfg),
             "config": CONFIG_FILE, "inputs": "params (pytree), images (B, S, S, 3) uint8 RGB",
             "outputs": {"grasps": "(B, K, 5) x, y, w, h (input px), theta (rad, may be +pi/2)",
                         "classes": "(B, K) int32", "scores": "(B, K) float32, descending",

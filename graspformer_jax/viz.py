@@ -120,7 +120,12 @@ def detection_panel(image: np.ndarray, grasps, *, heatmap=None, ground_truth=Non
     left = _title(draw_grasps(left, grasps), title or (f"{n} grasps" if n else "no grasp"))
     if heatmap is None:
         return left
-    right = _title(heatmap_overlay(image, heatmap), "graspable score")
+    hm = np.asarray(heatmap, np.float32)
+    top = float(np.max(hm)) if hm.size else 0.0
+    scaled = hm / top if 0 < top < 0.5 else hm  # a faint map is stretched, and the title says so
+    label = f"graspable score x{1 / top:.0f} (max {top:.3f})" if scaled is not hm else (
+        f"graspable score (max {top:.2f})")
+    right = _title(heatmap_overlay(image, scaled), label)
     return np.concatenate([left, right], axis=1)
 
 

@@ -1,0 +1,86 @@
+"""Detect grasps in images with a checkpoint or an exported bundle.
+
+    python -m experiments.predict --checkpoint runs/default pcd0100r.png
+    python -m experiments.predict --checkpoint bundle/ a.png b.jpg --viz out/ --max-grasps 5
+
+Prints JSON: per image its path, the label-free crop box ``[x0, y0, side]`` and the grasps
+ranked by score, in the image's own pixels: ``x, y`` centre, ``w`` opening, ``h`` jaw size,
+``theta_deg`` counter-clockwise on screen in [-90, 90), ``class`` and ``score``. With
+``--viz OUT_DIR`` it writes ``<image stem>_grasps.png``: the grasps drawn on the model input
+(jaw plates thick red, opening edges blue, angle and score labels) beside the graspable-score
+heatmap. Exit status: 0 done, 2 bad arguments, checkpoint or image.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.predict",
+                                description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, metavar="DIR",
+                   help="training workdir, its checkpoints/ or a step folder, or an export bundle")
+    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.add_argument("--viz", default=None, metavar="OUT_DIR", help="write detection PNGs here")
+    p.add_argument("--crop", default=None,
+                   help="centre, pad, full or x0,y0,side (default: the bundle's, or the crop "
+                        "the training data was prepared with, else centre)")
+    p.add_argument("--max-grasps", type=int, default=5)
+    p.add_argument("--score-threshold", type=float, default=0.0)
+    p.add_argument("--nms-iou", type=float, default=0.5)
+    p.add_argument("--which", default="best", choices=("best", "latest"))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from experiments.eval import parse_crop, quiet_libraries
+
+    quiet_libraries()
+    from graspformer_jax import inference, viz
+    from graspformer_jax.datasets.sample import DataError, read_rgb
+
+    try:
+        crop = parse_crop(args.crop)
+        images = [read_rgb(p) for p in args.images]
+        settings = inference.DecodeSettings(score_threshold=args.score_threshold,
+                                            nms_iou=args.nms_iou, max_grasps=args.max_grasps)
+        predictor = inference.open_predictor(args.checkpoint, crop=crop, settings=settings,
+                                             which=args.which)
+        predictor.settings = settings
+        results = predictor.predict_arrays(images)
+    except (inference.InferenceError, DataError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = []
+    for path, res in zip(args.images, results, strict=True):
+        entry = {"image": str(path), "crop_box": list(res.crop_box),
+                 "grasps": res.records(predictor.class_names)}
+        if args.viz:
+            png = Path(args.viz) / f"{Path(path).stem}_grasps.png"
+            panel = viz.detection_panel(res.input_image, res.input_grasps, heatmap=res.heatmap,
+                                        title=f"{Path(path).name}: {len(res.grasps)} grasps")
+            entry["viz"] = str(viz.save_png(png, panel))
+        out.append(entry)
+    print(format_predictions(out))
+    return 0
+
+
+def format_predictions(entries: list[dict]) -> str:
+    """JSON with one grasp per line (valid JSON, easy to read)."""
+    blocks = []
+    for e in entries:
+        head = json.dumps({k: v for k, v in e.items() if k != "grasps"})[:-1]
+        grasps = ",\n".join(f"    {json.dumps(g)}" for g in e["grasps"])
+        blocks.append(f'  {head}, "grasps": [\n{grasps}\n  ]}}' if grasps else
+                      f'  {head}, "grasps": []}}')
+    return "[\n" + ",\n".join(blocks) + "\n]"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

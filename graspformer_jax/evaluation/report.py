@@ -1,0 +1,312 @@
+"""Evaluate a Predictor on a data set: sources (shards or raw folders), the loop, the report.
+
+Sources (``open_source``):
+
+* a **shard set** (``manifest.json``; or a folder holding ``<split>/manifest.json``): images are
+  already cropped and resized; predictions and ground truth are compared in model-input pixels.
+* a raw **Cornell** / **VMRD** / **Jacquard** folder: each image is cropped label-free (Cornell
+  ``CORNELL_CROP``, VMRD ``"pad"``, Jacquard ``"full"``, or ``crop=``) and resized; predictions
+  are mapped back to the source image and compared there with *all* of its ground truth.
+  VMRD reads ``ImageSets/Main/test.txt`` when present, else every annotated image.
+
+No test-time augmentation. A raw folder is evaluated whole: point it at held-out images only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from graspformer_jax import geometry, transforms
+from graspformer_jax.evaluation import metrics
+from graspformer_jax.progress import Progress
+
+
+class SourceError(ValueError):
+    """A data folder that is not a shard set nor a known raw layout, or does not fit the model."""
+
+
+@dataclasses.dataclass
+class EvalItem:
+    """One image ready for the model: ``image`` (S, S, 3) input, ``crop_box`` in source pixels,
+    ground truth ``grasps`` (N, 5) / ``classes`` / ``instances`` in the evaluation space
+    (``"input"`` or ``"source"`` pixels)."""
+
+    source_id: str
+    image: np.ndarray
+    crop_box: tuple
+    rotation: float
+    grasps: np.ndarray
+    classes: np.ndarray
+    instances: np.ndarray
+
+
+class ShardSource:
+    layout = "shards"
+    space = "input"
+    has_categories = False
+
+    def __init__(self, directory):
+        from graspformer_jax.shards import ShardError, ShardSet
+
+        try:
+            self.set = ShardSet(directory)
+        except ShardError as err:
+            raise SourceError(str(err)) from err
+        self.directory = Path(directory)
+        self.image_size = self.set.image_size
+        self.ids = [self.set.source_id(i) for i in range(len(self.set))]
+        self.has_categories = self.set.manifest.get("config", {}).get("dataset") == "vmrd"
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def item(self, i: int, size: int) -> EvalItem:
+        f = self.set.field
+        return EvalItem(self.ids[i], f(i, "image"), tuple(int(v) for v in f(i, "crop")),
+                        float(f(i, "rotation")), f(i, "grasps").astype(np.float64),
+                        f(i, "classes"), f(i, "instances"))
+
+
+class RawSource:
+    """A raw dataset folder read with the data engineer's readers."""
+
+    space = "source"
+
+    def __init__(self, layout: str, root, items: list, read, ids: list, crop,
+                 has_categories: bool):
+        self.layout, self.root, self.items, self._read = layout, Path(root), items, read
+        self.ids, self.crop, self.has_categories = ids, crop, has_categories
+        self.image_size = None
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def item(self, i: int, size: int) -> EvalItem:
+        from graspformer_jax.preparation import resolve_crop
+
+        sample = self._read(self.items[i])
+        h, w = sample.image.shape[:2]
+        box = resolve_crop(self.crop, w, h)
+        return EvalItem(sample.source_id, transforms.crop_and_resize(sample.image, box, size),
+                        box, 0.0, sample.grasps, sample.classes, sample.instances)
+
+
+def _raw_source(path: Path, crop) -> RawSource | None:
+    from graspformer_jax.datasets import cornell, jacquard, vmrd
+    from graspformer_jax.datasets.sample import DataError
+
+    if (path / "Annotations").is_dir() and (path / "Grasps").is_dir():
+        try:
+            ids = vmrd.read_image_set(path, "test")
+        except DataError:
+            ids = vmrd.find_vmrd_ids(path)
+        return RawSource("vmrd", path, ids, lambda i: vmrd.read_vmrd_sample(path, i),
+                         [f"vmrd/{i}" for i in ids], crop or "pad", True)
+    stems = cornell.find_cornell_stems(path)
+    if stems:
+        return RawSource("cornell", path, stems, cornell.read_cornell_sample,
+                         [cornell.cornell_source_id(s) for s in stems],
+                         crop or cornell.CORNELL_CROP, False)
+    views = jacquard.find_jacquard_views(path)
+    if views:
+        return RawSource("jacquard", path, views, jacquard.read_jacquard_sample,
+                         [jacquard.jacquard_source_id(v) for v in views], crop or "full", False)
+    return None
+
+
+def open_source(path, *, split: str = "val", crop=None):
+    """A ShardSource or RawSource for ``path`` (see the module docstring); SourceError if it is
+    neither. ``split`` picks ``path/<split>`` when ``path`` holds shard sets."""
+    path = Path(path)
+    if not path.is_dir():
+        raise SourceError(f"{path}: no such data directory")
+    if (path / "manifest.json").is_file():
+        return ShardSource(path)
+    if (path / split / "manifest.json").is_file():
+        return ShardSource(path / split)
+    if (path / split).is_dir():
+        raise SourceError(f"{path / split}: no manifest.json (an interrupted data_prep run?)")
+    source = _raw_source(path, crop)
+    if source is None:
+        raise SourceError(f"{path}: not a shard set (manifest.json, or {split}/manifest.json) "
+                          "nor a Cornell (pcdNNNNcpos.txt), VMRD (Annotations/, Grasps/) or "
+                          "Jacquard (*_grasps.txt) folder")
+    return source
+
+
+def _to_eval_space(rows: np.ndarray, item: EvalItem, space: str, size: int) -> np.ndarray:
+    if space == "input":
+        return rows
+    return transforms.to_original(rows, item.crop_box, size, item.rotation)
+
+
+def _gt_in_input(item: EvalItem, space: str, size: int) -> np.ndarray:
+    if space == "input" or len(item.grasps) == 0:
+        return item.grasps
+    m = transforms.sample_matrix(item.crop_box, size, item.rotation)
+    return geometry.transform_grasps(item.grasps, m)
+
+
+def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=None,
+             limit: int | None = None, progress: bool = True, n_pictures: int = 3,
+             pictures_dir=None, class_names=None) -> dict:
+    """Run ``predictor`` over ``source`` and compute the metrics.
+
+    Returns the JSON-able report: ``accuracy`` (top-1 rectangle metric), ``top_k_accuracy``,
+    ``grid``, ``mapg`` (when the data has categories and the model predicts them), ``failures``,
+    ``per_image``, throughput (``images_per_s`` = model + host decoding per image, after the
+    first batch that compiles), skipped images, and the written ``pictures``.
+    """
+    from graspformer_jax.datasets.sample import DataError
+
+    size = predictor.image_size
+    if source.image_size is not None and source.image_size != size:
+        raise SourceError(f"{getattr(source, 'directory', source.root)}: images of "
+                          f"{source.image_size} px, the model takes {size} px (config mismatch)")
+    n = len(source) if limit is None else min(limit, len(source))
+    items, preds, gts, classes, instances, heatmaps, skipped = [], [], [], [], [], [], []
+    bar = Progress(n, f"eval {source.layout}", unit="img", enabled=progress)
+    timings, read_s = [], 0.0
+    for start in range(0, n, batch_size):
+        t0 = time.perf_counter()
+        batch = []
+        for i in range(start, min(n, start + batch_size)):
+            try:
+                batch.append(source.item(i, size))
+            except DataError as err:
+                skipped.append({"id": source.ids[i], "reason": str(err)})
+        read_s += time.perf_counter() - t0
+        if not batch:
+            bar.update(batch_size)
+            continue
+        inputs = np.stack([it.image for it in batch])
+        t1 = time.perf_counter()
+        rows, hms = predictor.detect_batch(inputs, settings)
+        timings.append((len(batch), time.perf_counter() - t1))
+        for it, r, hm in zip(batch, rows, hms, strict=True):
+            preds.append(_to_eval_space(r, it, source.space, size))
+            gts.append(it.grasps)
+            classes.append(it.classes)
+            instances.append(it.instances)
+            heatmaps.append(hm)
+            items.append((it.source_id, r))
+        bar.update(len(batch))
+    bar.close()
+    model_total = sum(t for _, t in timings)
+    if len(timings) == 1:  # one batch: time it again, warm, so that compilation is excluded
+        t1 = time.perf_counter()
+        predictor.detect_batch(inputs, settings)
+        timings.append((len(inputs), time.perf_counter() - t1))
+    ids = [sid for sid, _ in items]
+    acc = metrics.rectangle_accuracy(preds, gts, k=k, ids=ids)
+    grid = metrics.accuracy_grid(preds, gts)
+    n_classes = getattr(predictor, "n_classes", 1)
+    mapg = None
+    if source.has_categories and n_classes > 1:
+        mapg = metrics.mapg(preds, gts, classes, instances)
+    steady = timings[1:]
+    model_s = sum(t for _, t in steady)
+    report = {
+        "data": str(getattr(source, "directory", getattr(source, "root", ""))),
+        "layout": source.layout, "space": source.space, "image_size": size,
+        "n_images": len(preds), "skipped": skipped,
+        "accuracy": acc["accuracy"], "top_k_accuracy": acc["top_k_accuracy"], "k": k,
+        "grid": grid, "mapg": mapg,
+        "mapg_note": None if mapg is not None else (
+            "no categories in this data" if not source.has_categories else
+            "the model predicts one class: mAPg needs a model with n_classes > 1"),
+        "failures": acc["failures"],
+        "per_image": [{"id": sid, "correct": c, "correct_top_k": ck,
+                       "n_predictions": int(len(p)), "n_ground_truth": int(len(g)),
+                       "top1": _record(p[0]) if len(p) else None}
+                      for sid, c, ck, p, g in zip(ids, acc["correct"], acc["correct_top_k"],
+                                                  preds, gts, strict=True)],
+        "images_per_s": (sum(b for b, _ in steady) / model_s) if model_s > 0 else None,
+        "seconds": {"first_batch": round(timings[0][1], 3) if timings else None,
+                    "model_and_decode": round(model_total, 3),
+                    "reading": round(read_s, 3)},
+    }
+    if pictures_dir is not None and preds:
+        report["pictures"] = write_pictures(source, pictures_dir, acc, items, heatmaps, size,
+                                            n_pictures, class_names)
+    return report
+
+
+def _record(row) -> dict:
+    from graspformer_jax.evaluation.decode import grasp_records
+
+    return grasp_records(np.asarray(row)[None])[0]
+
+
+def pick_best_and_worst(correct, top_scores, n: int) -> tuple[list[int], list[int]]:
+    """Indices of the ``n`` most confident correct images and the ``n`` most confident failures
+    (images without a prediction count as score -1)."""
+    order = np.argsort(-np.asarray(top_scores, np.float64), kind="stable")
+    best = [int(i) for i in order if correct[i]][:n]
+    worst = [int(i) for i in order if not correct[i]][:n]
+    return best, worst
+
+
+def write_pictures(source, out_dir, acc: dict, items, heatmaps, size: int, n: int,
+                   class_names=None) -> dict:
+    """PNG panels (detections over the ground truth, heatmap) of the best and worst images, in
+    model-input pixels, enlarged to >= 320 px. Returns ``{"best": [...], "worst": [...]}``."""
+    from graspformer_jax import viz
+
+    out_dir = Path(out_dir)
+    scores = [r[0, 6] if len(r) else -1.0 for _, r in items]
+    best, worst = pick_best_and_worst(acc["correct"], scores, n)
+    index = {sid: i for i, sid in enumerate(source.ids)}
+    written = {"best": [], "worst": []}
+    factor = max(1, -(-320 // size))
+    scale = np.array([[factor, 0, (factor - 1) / 2], [0, factor, (factor - 1) / 2]], float)
+    for kind, picks in (("best", best), ("worst", worst)):
+        for rank, i in enumerate(picks):
+            sid, rows = items[i]
+            item = source.item(index[sid], size)
+            gt = _gt_in_input(item, source.space, size)
+            image = np.repeat(np.repeat(item.image, factor, axis=0), factor, axis=1)
+            show = rows[:5].copy()
+            if len(show):
+                show[:, :5] = geometry.transform_grasps(show[:, :5], scale)
+            gt_big = geometry.transform_grasps(gt, scale) if len(gt) else gt
+            status = "correct" if acc["correct"][i] else "failed"
+            panel = viz.detection_panel(image, show, heatmap=heatmaps[i], ground_truth=gt_big,
+                                        title=f"{sid} top-1 {status}")
+            name = f"{kind}_{rank}_{sid.replace('/', '_')}.png"
+            viz.save_png(out_dir / name, panel)
+            written[kind].append(str(out_dir / name))
+    return written
+
+
+def format_summary(report: dict) -> str:
+    """A few human-readable lines for the console."""
+    g = report["grid"]
+    lines = [
+        f"images: {report['n_images']} ({report['layout']}, compared in {report['space']} "
+        f"pixels){'; skipped ' + str(len(report['skipped'])) if report['skipped'] else ''}",
+        f"rectangle metric (angle < 30 deg, Jaccard > 0.25): top-1 accuracy "
+        f"{100 * report['accuracy']:.1f} %, "
+        f"top-{report['k']} {100 * report['top_k_accuracy']:.1f} %",
+        "grid (top-1, %): Jaccard " + " ".join(f"{j:>5.2f}" for j in g["jaccards"]),
+    ]
+    for a, row in zip(g["angles_deg"], g["accuracy"], strict=True):
+        lines.append(f"  angle < {a:>4.0f} deg      " + " ".join(f"{100 * v:5.1f}" for v in row))
+    if report["mapg"] is not None:
+        lines.append(f"mAPg (grasp-level, {len(report['mapg']['categories'])} categories): "
+                     f"{100 * report['mapg']['mapg']:.1f} %")
+    elif report.get("mapg_note"):
+        lines.append(f"mAPg: not computed ({report['mapg_note']})")
+    reasons = {}
+    for f in report["failures"]:
+        reasons[f["reason"]] = reasons.get(f["reason"], 0) + 1
+    if reasons:
+        lines.append("failures: " + ", ".join(f"{v} {k}" for k, v in sorted(reasons.items())))
+    ips = report["images_per_s"]
+    lines.append(f"speed: {ips:.1f} images/s (model + decoding, after the first batch; first "
+                 f"batch {report['seconds']['first_batch']} s)" if ips else "speed: n/a")
+    return "\n".join(lines)
