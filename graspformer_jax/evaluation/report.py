@@ -7,7 +7,8 @@ Sources (``open_source``):
 * a raw **Cornell** / **VMRD** / **Jacquard** folder: each image is cropped label-free (Cornell
   ``CORNELL_CROP``, VMRD ``"pad"``, Jacquard ``"full"``, or ``crop=``) and resized; predictions
   are mapped back to the source image and compared there with *all* of its ground truth.
-  VMRD reads ``ImageSets/Main/test.txt`` when present, else every annotated image.
+  VMRD reads ``ImageSets/Main/test.txt`` when present (``vmrd_set``), else every annotated
+  image.
 
 No test-time augmentation. A raw folder is evaluated whole: point it at held-out images only.
 """
@@ -56,7 +57,7 @@ class ShardSource:
             self.set = ShardSet(directory)
         except ShardError as err:
             raise SourceError(str(err)) from err
-        self.directory = Path(directory)
+        self.directory = self.path = Path(directory)
         self.image_size = self.set.image_size
         self.ids = [self.set.source_id(i) for i in range(len(self.set))]
         self.has_categories = self.set.manifest.get("config", {}).get("dataset") == "vmrd"
@@ -79,6 +80,7 @@ class RawSource:
     def __init__(self, layout: str, root, items: list, read, ids: list, crop,
                  has_categories: bool):
         self.layout, self.root, self.items, self._read = layout, Path(root), items, read
+        self.path = self.root
         self.ids, self.crop, self.has_categories = ids, crop, has_categories
         self.image_size = None
 
@@ -95,15 +97,18 @@ class RawSource:
                         box, 0.0, sample.grasps, sample.classes, sample.instances)
 
 
-def _raw_source(path: Path, crop) -> RawSource | None:
+def _raw_source(path: Path, crop, vmrd_set: str = "test") -> RawSource | None:
     from graspformer_jax.datasets import cornell, jacquard, vmrd
     from graspformer_jax.datasets.sample import DataError
 
     if (path / "Annotations").is_dir() and (path / "Grasps").is_dir():
-        try:
-            ids = vmrd.read_image_set(path, "test")
-        except DataError:
-            ids = vmrd.find_vmrd_ids(path)
+        ids = None
+        if vmrd_set != "all":
+            try:
+                ids = vmrd.read_image_set(path, vmrd_set)
+            except DataError:
+                ids = None  # no image set file: every annotated image
+        ids = vmrd.find_vmrd_ids(path) if ids is None else ids
         return RawSource("vmrd", path, ids, lambda i: vmrd.read_vmrd_sample(path, i),
                          [f"vmrd/{i}" for i in ids], crop or "pad", True)
     stems = cornell.find_cornell_stems(path)
@@ -118,9 +123,10 @@ def _raw_source(path: Path, crop) -> RawSource | None:
     return None
 
 
-def open_source(path, *, split: str = "val", crop=None):
+def open_source(path, *, split: str = "val", crop=None, vmrd_set: str = "test"):
     """A ShardSource or RawSource for ``path`` (see the module docstring); SourceError if it is
-    neither. ``split`` picks ``path/<split>`` when ``path`` holds shard sets."""
+    neither. ``split`` picks ``path/<split>`` when ``path`` holds shard sets; ``vmrd_set`` the
+    VMRD image set (``test``, ``trainval`` or ``all``)."""
     path = Path(path)
     if not path.is_dir():
         raise SourceError(f"{path}: no such data directory")
@@ -130,7 +136,7 @@ def open_source(path, *, split: str = "val", crop=None):
         return ShardSource(path / split)
     if (path / split).is_dir():
         raise SourceError(f"{path / split}: no manifest.json (an interrupted data_prep run?)")
-    source = _raw_source(path, crop)
+    source = _raw_source(path, crop, vmrd_set)
     if source is None:
         raise SourceError(f"{path}: not a shard set (manifest.json, or {split}/manifest.json) "
                           "nor a Cornell (pcdNNNNcpos.txt), VMRD (Annotations/, Grasps/) or "
@@ -165,7 +171,7 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
 
     size = predictor.image_size
     if source.image_size is not None and source.image_size != size:
-        raise SourceError(f"{getattr(source, 'directory', source.root)}: images of "
+        raise SourceError(f"{source.path}: images of "
                           f"{source.image_size} px, the model takes {size} px (config mismatch)")
     n = len(source) if limit is None else min(limit, len(source))
     items, preds, gts, classes, instances, heatmaps, skipped = [], [], [], [], [], [], []
@@ -211,7 +217,7 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
     steady = timings[1:]
     model_s = sum(t for _, t in steady)
     report = {
-        "data": str(getattr(source, "directory", getattr(source, "root", ""))),
+        "data": str(source.path),
         "layout": source.layout, "space": source.space, "image_size": size,
         "n_images": len(preds), "skipped": skipped,
         "accuracy": acc["accuracy"], "top_k_accuracy": acc["top_k_accuracy"], "k": k,

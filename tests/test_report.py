@@ -1,0 +1,119 @@
+"""The evaluation loop on real folders, with oracle predictors whose answers are known."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from graspformer_jax import geometry, transforms
+from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
+from graspformer_jax.evaluation import report as rep
+from graspformer_jax.preparation import prepare_cornell
+
+VMRD_FIXTURE = Path(__file__).parent / "fixtures" / "vmrd"
+SIZE = 64
+
+
+class Oracle:
+    """Returns, for each known input image, rows prepared in model-input pixels."""
+
+    description = "oracle"
+    class_names = None
+
+    def __init__(self, answers: dict, image_size=SIZE, n_classes=1):
+        self.answers, self.image_size, self.n_classes = answers, image_size, n_classes
+        self.settings = None
+
+    def detect_batch(self, images, settings=None):
+        rows = [self.answers.get(im.tobytes(), np.zeros((0, 7))) for im in images]
+        return rows, np.zeros((len(images), SIZE // 8, SIZE // 8))
+
+
+def input_space_gt(source, i, *, one_per_object=False, turn=0.0):
+    """Ground truth of item i in model-input pixels as ranked rows (class, descending score)."""
+    item = source.item(i, SIZE)
+    g = item.grasps
+    if source.space == "source":
+        g = geometry.transform_grasps(g, transforms.sample_matrix(item.crop_box, SIZE))
+    keep = np.ones(len(g), bool)
+    if one_per_object:
+        keep[:] = False
+        keep[np.unique(item.instances, return_index=True)[1]] = True
+    g, cls = g[keep].copy(), item.classes[keep]
+    g[:, 4] = geometry.wrap_angle(g[:, 4] + turn)
+    scores = np.linspace(0.9, 0.5, len(g))
+    return item.image.tobytes(), np.concatenate([g, cls[:, None], scores[:, None]], axis=1)
+
+
+def oracle_for(source, n_classes=1, **kwargs):
+    return Oracle(dict(input_space_gt(source, i, **kwargs) for i in range(len(source))),
+                  n_classes=n_classes)
+
+
+@pytest.fixture(scope="module")
+def shard_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("shards")
+    prepare_cornell(EMBEDDED_CORNELL, out, size=SIZE, rotations=1, progress=False)
+    return out
+
+
+def test_open_source_layouts(shard_dir, tmp_path):
+    assert rep.open_source(shard_dir).layout == "shards"             # folder of shard sets
+    assert rep.open_source(shard_dir / "train").directory == shard_dir / "train"
+    cornell = rep.open_source(EMBEDDED_CORNELL)
+    assert cornell.layout == "cornell" and len(cornell) == 20 and cornell.crop == (140, 60, 360)
+    vmrd = rep.open_source(VMRD_FIXTURE)
+    assert vmrd.layout == "vmrd" and vmrd.ids == ["vmrd/02382"] and vmrd.crop == "pad"
+    assert len(rep.open_source(VMRD_FIXTURE, vmrd_set="all")) == 3
+    with pytest.raises(rep.SourceError, match="no such data directory"):
+        rep.open_source(tmp_path / "missing")
+    with pytest.raises(rep.SourceError, match="not a shard set"):
+        rep.open_source(tmp_path)
+
+
+def test_oracle_on_raw_cornell_maps_back_exactly(tmp_path):
+    source = rep.open_source(EMBEDDED_CORNELL)
+    res = rep.evaluate(oracle_for(source), source, batch_size=8, limit=10, progress=False,
+                       pictures_dir=tmp_path, n_pictures=2)
+    assert res["n_images"] == 10 and res["space"] == "source"
+    assert res["accuracy"] == 1.0 and res["top_k_accuracy"] == 1.0 and res["failures"] == []
+    assert np.all(np.asarray(res["grid"]["accuracy"]) == 1.0)
+    assert len(res["pictures"]["best"]) == 2 and res["pictures"]["worst"] == []
+    assert all(Path(p).is_file() for p in res["pictures"]["best"])
+    assert res["images_per_s"] > 0 and res["mapg"] is None
+    assert "top-1 accuracy 100.0 %" in rep.format_summary(res)
+
+
+def test_turned_oracle_fails_on_angle(shard_dir):
+    source = rep.open_source(shard_dir)
+    res = rep.evaluate(oracle_for(source, turn=math.radians(40)), source, progress=False)
+    assert res["accuracy"] == 0.0 and res["space"] == "input"
+    assert {f["reason"] for f in res["failures"]} <= {"angle", "angle and jaccard on different "
+                                                      "rectangles"}
+    # 40 deg off: still wrong at 30 deg, and the grid has no cell above 30 deg.
+    assert np.all(np.asarray(res["grid"]["accuracy"]) == 0.0)
+
+
+def test_config_mismatch_is_a_clear_error(shard_dir):
+    source = rep.open_source(shard_dir)
+    with pytest.raises(rep.SourceError, match="64 px, the model takes 96 px"):
+        rep.evaluate(Oracle({}, image_size=96), source, progress=False)
+
+
+def test_vmrd_mapg_with_a_perfect_multiclass_oracle():
+    source = rep.open_source(VMRD_FIXTURE, vmrd_set="all")
+    res = rep.evaluate(oracle_for(source, n_classes=31, one_per_object=True), source,
+                       progress=False)
+    assert res["n_images"] == 3 and res["accuracy"] == 1.0
+    assert res["mapg"]["mapg"] == pytest.approx(1.0)
+    n_objects = sum(len(np.unique(source.item(i, SIZE).instances)) for i in range(3))
+    assert sum(c["n_positives"] for c in res["mapg"]["per_category"].values()) == n_objects
+    single = rep.evaluate(oracle_for(source, n_classes=1, one_per_object=True), source,
+                          progress=False)
+    assert single["mapg"] is None and "n_classes > 1" in single["mapg_note"]
+
+
+def test_pick_best_and_worst():
+    best, worst = rep.pick_best_and_worst([True, False, True, False], [0.2, 0.9, 0.8, -1.0], 1)
+    assert best == [2] and worst == [1]
