@@ -32,8 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="val", help="shard split under --data (default: val)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="report folder (default: <checkpoint>/eval-<data folder name>)")
-    p.add_argument("--which", default="best", choices=("best", "latest"),
-                   help="checkpoint step of a workdir (default: best validation accuracy)")
+    p.add_argument("--which", default="latest", choices=("best", "latest"),
+                   help="checkpoint step of a workdir (default: latest; 'best' was chosen on "
+                        "the validation split, so report it only on other, held-out data)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--k", type=int, default=5, help="top-k accuracy (default: 5)")
     p.add_argument("--score-threshold", type=float, default=0.0)
@@ -92,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
             config_lib.ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    result = {"checkpoint": str(args.checkpoint), "model": predictor.description,
+    result = {"checkpoint": str(args.checkpoint), "which": args.which,
+              "model": predictor.description,
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
                            "candidates": args.top_k, "crop": source.crop
                            if hasattr(source, "crop") else "from the shards"}, **result}
