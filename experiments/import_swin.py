@@ -1,0 +1,50 @@
+"""Import an official Swin checkpoint for training with ``--init-from DIR``.
+
+    python -m experiments.import_swin --src swin_tiny_patch4_window7_224.pth --config swin_t \\
+        --out runs/pretrained/swin_t
+
+Reads the microsoft/Swin-Transformer layout or timm's (auto-detected; ``--layout`` forces one)
+from ``.pth`` (needs torch), ``.safetensors`` or ``.npz``; writes ``DIR/encoder_params.npz`` and
+``DIR/encoder_meta.json``. The detection backbone's per-stage output norms are not in
+classification checkpoints and start fresh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from graspformer_jax.models.import_weights import WeightImportError, import_checkpoint
+from graspformer_jax.models.swin import swin_config
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--src", required=True, help="checkpoint: .pth/.pt/.bin, .safetensors or .npz")
+    ap.add_argument("--config", required=True, help="encoder config: swin_t, swin_s, swin_b, ...")
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--layout", default="auto", choices=("auto", "official", "timm"))
+    args = ap.parse_args(argv)
+    try:
+        config = swin_config(args.config)
+        _, report = import_checkpoint(args.src, config, args.out, args.layout, args.config)
+    except (WeightImportError, ValueError) as err:
+        print(f"import_swin: error: {err}", file=sys.stderr)
+        return 2
+    print(f"import_swin: {args.src} ({report['layout']} layout) -> {args.out}")
+    print(f"  loaded  {len(report['loaded'])} tensors")
+    print(f"  skipped {len(report['skipped'])}: " + _summary(report["skipped"]))
+    print(f"  fresh   {len(report['fresh'])} (not in the checkpoint, initialised by the model): "
+          + _summary(report["fresh"]))
+    return 0
+
+
+def _summary(keys: list[str], n: int = 6) -> str:
+    if not keys:
+        return "-"
+    more = f" ... (+{len(keys) - n})" if len(keys) > n else ""
+    return ", ".join(keys[:n]) + more
+
+
+if __name__ == "__main__":
+    sys.exit(main())
