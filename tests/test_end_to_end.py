@@ -1,0 +1,81 @@
+"""End to end on the embedded data: default run -> eval -> predict -> export -> load -> predict.
+
+Slow (a couple of CPU minutes): a 3-step default training run, then every CLI in process.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import eval as eval_cli
+from experiments import export as export_cli
+from experiments import predict as predict_cli
+from experiments import train as train_cli
+from graspformer_jax import inference
+from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
+from graspformer_jax.datasets.sample import read_rgb
+from graspformer_jax.preparation import prepare_cornell
+
+pytestmark = pytest.mark.slow
+
+IMAGE = EMBEDDED_CORNELL / "01" / "pcd0105r.png"
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    work = tmp_path_factory.mktemp("e2e") / "run"
+    rc = train_cli.main(["--workdir", str(work), "--set", "loop.steps=3",
+                         "--set", "data.rotations=1", "--set", "loop.tensorboard=false"])
+    assert rc == 0
+    return work
+
+
+def test_eval_predict_export_reload(workdir, tmp_path, capsys):
+    capsys.readouterr()
+    # eval on the run's own validation shards
+    out = tmp_path / "eval"
+    assert eval_cli.main(["--checkpoint", str(workdir), "--data", str(workdir / "data"),
+                          "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "top-1 accuracy" in printed and "images/s" in printed
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_images"] == 4 and 0.0 <= report["accuracy"] <= report["top_k_accuracy"]
+    assert np.asarray(report["grid"]["accuracy"]).shape == (5, 4)
+    assert report["images_per_s"] > 0 and report["which"] == "latest"
+    pictures = report["pictures"]["best"] + report["pictures"]["worst"]
+    assert pictures and all(Path(p).is_file() for p in pictures)
+
+    # predict with the checkpoint
+    viz_dir = tmp_path / "viz"
+    assert predict_cli.main(["--checkpoint", str(workdir), str(IMAGE), "--viz", str(viz_dir),
+                             "--max-grasps", "3"]) == 0
+    live = json.loads(capsys.readouterr().out)
+    assert live[0]["crop_box"] == [140, 60, 360]  # the training data's label-free crop
+    assert 1 <= len(live[0]["grasps"]) <= 3 and Path(live[0]["viz"]).is_file()
+    assert set(live[0]["grasps"][0]) == {"x", "y", "w", "h", "theta_deg", "class", "score"}
+
+    # export, reload without the training code, predict again: the same grasps
+    bundle_dir = tmp_path / "bundle"
+    assert export_cli.main(["--checkpoint", str(workdir), "--out", str(bundle_dir)]) == 0
+    exported = json.loads(capsys.readouterr().out)
+    assert max(exported["max_abs_diff_vs_live"].values()) == 0.0
+    bundle = inference.load(bundle_dir)
+    bundle.settings = inference.DecodeSettings(max_grasps=3)
+    assert bundle.predict(read_rgb(IMAGE)) == live[0]["grasps"]
+
+
+def test_clear_errors(workdir, tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert eval_cli.main(["--checkpoint", str(empty), "--data", str(workdir / "data")]) == 2
+    assert "not a checkpoint directory" in capsys.readouterr().err
+    bad = tmp_path / "bad.png"
+    bad.write_text("not an image")
+    assert predict_cli.main(["--checkpoint", str(workdir), str(bad)]) == 2
+    assert "cannot be decoded" in capsys.readouterr().err
+    small = tmp_path / "shards64"
+    prepare_cornell(EMBEDDED_CORNELL, small, size=64, rotations=1, progress=False)
+    assert eval_cli.main(["--checkpoint", str(workdir), "--data", str(small)]) == 2
+    assert "config mismatch" in capsys.readouterr().err
