@@ -6,9 +6,10 @@
 Prints JSON: per image its path, the label-free crop box ``[x0, y0, side]`` and the grasps
 ranked by score, in the image's own pixels: ``x, y`` centre, ``w`` opening, ``h`` jaw size,
 ``theta_deg`` counter-clockwise on screen in [-90, 90), ``class`` and ``score``. With
-``--viz OUT_DIR`` it writes ``<image stem>_grasps.png``: the grasps drawn on the model input
-(jaw plates thick red, opening edges blue, angle and score labels) beside the graspable-score
-heatmap. Exit status: 0 done, 2 bad arguments, checkpoint or image.
+``--viz OUT_DIR`` it writes ``<image stem>_grasps.png``: the grasps drawn on the image (jaw
+plates thick red, opening edges blue, angle and score labels; the crop outlined in white)
+beside the graspable-score heatmap over the crop.
+Exit status: 0 done, 2 bad arguments, checkpoint or image.
 """
 
 from __future__ import annotations
@@ -58,12 +59,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     out = []
-    for path, res in zip(args.images, results, strict=True):
+    for path, image, res in zip(args.images, images, results, strict=True):
         entry = {"image": str(path), "crop_box": list(res.crop_box),
                  "grasps": res.records(predictor.class_names)}
         if args.viz:
             png = Path(args.viz) / f"{Path(path).stem}_grasps.png"
-            panel = viz.detection_panel(res.input_image, res.input_grasps, heatmap=res.heatmap,
+            panel = viz.detection_panel(image, res.grasps, heatmap=res.heatmap,
+                                        crop_box=res.crop_box,
                                         title=f"{Path(path).name}: {len(res.grasps)} grasps")
             entry["viz"] = str(viz.save_png(png, panel))
         out.append(entry)

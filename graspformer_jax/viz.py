@@ -109,23 +109,50 @@ def _title(image: np.ndarray, text: str) -> np.ndarray:
     return np.concatenate([bar, image], axis=0)
 
 
+def heatmap_in_source(heatmap, crop_box, height: int, width: int) -> np.ndarray:
+    """A (h, w) heatmap of the ``(x0, y0, side)`` crop placed into an (height, width) map of
+    the source image (zeros outside the crop)."""
+    x0, y0, side = (int(v) for v in crop_box)
+    hm = cv2.resize(np.asarray(heatmap, np.float32), (side, side), interpolation=cv2.INTER_LINEAR)
+    full = np.zeros((height, width), np.float32)
+    xs, ys = max(0, x0), max(0, y0)
+    xe, ye = min(width, x0 + side), min(height, y0 + side)
+    if xe > xs and ye > ys:
+        full[ys:ye, xs:xe] = hm[ys - y0: ye - y0, xs - x0: xe - x0]
+    return full
+
+
+def _display_heatmap(heatmap) -> tuple[np.ndarray, str]:
+    """A faint map (max < 0.5) is stretched to its maximum; the label says so."""
+    hm = np.asarray(heatmap, np.float32)
+    top = float(np.max(hm)) if hm.size else 0.0
+    if 0 < top < 0.5:
+        return hm / top, f"graspable score x{1 / top:.0f} (max {top:.3f})"
+    return hm, f"graspable score (max {top:.2f})"
+
+
 def detection_panel(image: np.ndarray, grasps, *, heatmap=None, ground_truth=None,
-                    title: str = "") -> np.ndarray:
+                    title: str = "", crop_box=None) -> np.ndarray:
     """Side by side: the detections (over the ground truth, when given) and, with ``heatmap``,
-    the graspable-score heatmap over the image. Returns (H + 22, W or 2W, 3) uint8 RGB."""
-    left = np.asarray(image, np.uint8)
+    the graspable-score heatmap over the image. With ``crop_box`` the image is the source
+    image, the heatmap covers that crop, and the crop is outlined. Returns
+    (H + 22, W or 2W, 3) uint8 RGB."""
+    base = np.ascontiguousarray(np.asarray(image, np.uint8))
+    if crop_box is not None:
+        x0, y0, side = (int(v) for v in crop_box)
+        base = cv2.rectangle(base.copy(), (x0, y0), (x0 + side - 1, y0 + side - 1),
+                             (255, 255, 255), 1)
+    left = base
     if ground_truth is not None and np.size(ground_truth):
         left = draw_ground_truth(left, ground_truth)
     n = len(np.asarray(grasps).reshape(-1, np.shape(grasps)[-1])) if np.size(grasps) else 0
     left = _title(draw_grasps(left, grasps), title or (f"{n} grasps" if n else "no grasp"))
     if heatmap is None:
         return left
-    hm = np.asarray(heatmap, np.float32)
-    top = float(np.max(hm)) if hm.size else 0.0
-    scaled = hm / top if 0 < top < 0.5 else hm  # a faint map is stretched, and the title says so
-    label = f"graspable score x{1 / top:.0f} (max {top:.3f})" if scaled is not hm else (
-        f"graspable score (max {top:.2f})")
-    right = _title(heatmap_overlay(image, scaled), label)
+    hm = heatmap if crop_box is None else heatmap_in_source(heatmap, crop_box,
+                                                            *base.shape[:2])
+    shown, label = _display_heatmap(hm)
+    right = _title(heatmap_overlay(base, shown), label)
     return np.concatenate([left, right], axis=1)
 
 

@@ -71,3 +71,14 @@ def test_plot_curves(tmp_path):
     assert img is not None and img.shape[1] == 2 * 4 * 80  # two panels of 4 in at 80 dpi
     with pytest.raises(ValueError, match="no points"):
         viz.plot_curves({"loss": []}, tmp_path / "x.png")
+
+
+def test_heatmap_placed_in_the_source_crop():
+    # Crop (10, -5, 20) of a 30 x 40 image: rows -5..14 (5 rows above the image), cols 10..29.
+    full = viz.heatmap_in_source(np.ones((4, 4)), (10, -5, 20), 30, 40)
+    assert full.shape == (30, 40)
+    assert full[:15, 10:30].min() == 1.0
+    assert full[15:].max() == 0.0 and full[:, :10].max() == 0.0 and full[:, 30:].max() == 0.0
+    panel = viz.detection_panel(black(30, 40), np.zeros((0, 7)), heatmap=np.ones((4, 4)),
+                                crop_box=(10, -5, 20))
+    assert panel.shape == (52, 80, 3)
