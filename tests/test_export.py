@@ -31,16 +31,17 @@ def run(tmp_path_factory):
     cfg = config_lib.TrainConfig(model="swin_test", data=config_lib.DataConfig(image_size=SIZE))
     params = random_params(cfg.model)
     out = tmp_path_factory.mktemp("export") / "bundle"
-    meta = inference.export_bundle(cfg, params, out, top_k=30, crop=(10, 0, 100), step=7)
+    # The built-in check against the live model (verify=True) is asserted in the end-to-end
+    # test; here the comparison is done once, below, at a batch size the export never saw.
+    meta = inference.export_bundle(cfg, params, out, top_k=30, crop=(10, 0, 100), step=7,
+                                   verify=False)
     return cfg, params, out, meta
 
 
 def test_export_reproduces_the_live_model(run):
     cfg, params, out, meta = run
-    assert meta["verification"]["max_abs_diff"] == {"grasps": 0.0, "classes": 0.0,
-                                                    "scores": 0.0, "heatmap": 0.0}
     bundle = inference.load(out)
-    # A batch size the verification did not use: the batch dimension is symbolic.
+    # Batch 3, never traced at export time: the batch dimension is symbolic.
     assert meta["symbolic_batch"] and bundle.batch is None
     images = np.random.default_rng(1).integers(0, 256, (3, SIZE, SIZE, 3), dtype=np.uint8)
     got = bundle.run_batch(images)
@@ -58,6 +59,7 @@ def test_bundle_files(run):
     assert on_disk == json.loads(json.dumps(meta))
     assert on_disk["image_size"] == SIZE and on_disk["crop"] == [10, 0, 100]
     assert on_disk["step"] == 7 and "cpu" in on_disk["platforms"]
+    assert on_disk["verification"] is None
     assert config_lib.load_config(out / inference.CONFIG_FILE) == cfg
     portable = serialization.msgpack_restore((out / inference.PARAMS_FILE).read_bytes())
     restored = ocp.StandardCheckpointer().restore(
