@@ -2,7 +2,10 @@
 
 import json
 import math
+import os
 import shutil
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -122,3 +125,22 @@ def test_fixed_batch_is_padded_and_trimmed():
     rows, heatmaps = pred.detect_batch(images)
     assert calls == [2, 2] and len(rows) == 3 and heatmaps.shape == (3, 1, 1)
     np.testing.assert_allclose([r[0, 6] for r in rows], [0.2, 0.4, 0.6], rtol=1e-6)
+
+
+def test_bundle_runs_without_model_or_training_code(bundle_dir, tmp_path):
+    import cv2
+
+    image = tmp_path / "img.png"
+    cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 256, (50, 70, 3), np.uint8))
+    script = (
+        "import sys, cv2\n"
+        "from graspformer_jax import inference\n"
+        f"b = inference.load({str(bundle_dir)!r})\n"
+        f"rec = b.predict(cv2.imread({str(image)!r})[:, :, ::-1].copy())\n"
+        "assert rec and 'theta_deg' in rec[0]\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('graspformer_jax.models', "
+        "'graspformer_jax.training', 'graspformer_jax.objective'))))\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "[]"

@@ -28,7 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from graspformer_jax.geometry import bin_to_angle, iou_matrix, wrap_angle
-from graspformer_jax.models.head import decode_box
 from graspformer_jax.transforms import to_original  # noqa: F401  (re-exported, see docstring)
 
 LEVEL_STRIDES = (("s8", 8), ("s16", 16), ("s32", 32))
@@ -68,6 +67,8 @@ def best_bin_angle(angle_logits: jax.Array) -> jax.Array:
 
 def _level_cells(out, stride: int, anchor_scale: float, refine: bool):
     """One level -> flat per-cell (B, h*w, 5) grasps, (B, h*w) classes and scores."""
+    from graspformer_jax.models.head import decode_box  # lazily: bundles run without models/
+
     conf = _field(out, "confidence").astype(jnp.float32)
     b = conf.shape[0]
     box = decode_box(_field(out, "box").astype(jnp.float32), stride, anchor_scale * stride)
