@@ -27,7 +27,8 @@ IMAGE = EMBEDDED_CORNELL / "01" / "pcd0105r.png"
 def workdir(tmp_path_factory):
     work = tmp_path_factory.mktemp("e2e") / "run"
     rc = train_cli.main(["--workdir", str(work), "--set", "loop.steps=3",
-                         "--set", "data.rotations=1", "--set", "loop.tensorboard=false"])
+                         "--set", "data.rotations=1", "--set", "loop.tensorboard=false",
+                         "--set", "optim.warmup_steps=1"])
     assert rc == 0
     return work
 
