@@ -149,11 +149,15 @@ def test_cli_roundtrip_and_merge(fixture, tmp_path, capsys):
     assert "skipped" in printed and "norm0.weight" in printed  # stage 0 output is not used
     encoder = load_encoder_params(out_dir)
     model = GraspDetector(cfg)
-    variables = jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 64, 64, 3), jnp.uint8))
+    shapes = jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, 64, 64, 3), jnp.uint8))
+    variables = jax.tree_util.tree_map(lambda s: np.full(s.shape, 0.5, s.dtype), shapes)
     merged = merge_encoder_params(variables["params"], encoder)
     np.testing.assert_array_equal(merged["encoder"]["layers_1"]["blocks_0"]["attn"]["qkv"]["bias"],
                                   state["layers.1.blocks.0.attn.qkv.bias"])
     np.testing.assert_array_equal(merged["encoder"]["norm2"]["scale"], state["norm2.weight"])
     assert merged["decoder"] is variables["params"]["decoder"]
+    assert merged["encoder"]["norm3"]["bias"].shape == (96,)
+    assert jax.tree_util.tree_structure(merged) == jax.tree_util.tree_structure(
+        variables["params"])
     with pytest.raises(WeightImportError, match="not in the model"):
         merge_encoder_params(variables["params"], {"layers_9": {"x": np.zeros(1)}})

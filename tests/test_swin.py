@@ -68,10 +68,12 @@ def test_mask_blocks_information_between_regions():
     mask = shifted_window_mask(padded, window, shift)
     attn = WindowAttention(dim=8, num_heads=2, window_size=7)
     x = jax.random.normal(jax.random.key(0), (1, 14, 14, 8))
-    params = attn.init(jax.random.key(1), window_partition(x, window), window, mask)
+    params = jax.jit(lambda k, w: attn.init(k, w, window, mask))(jax.random.key(1),
+                                                                 window_partition(x, window))
     # make the bias table matter
     params = jax.tree_util.tree_map(lambda p: p * 50.0 if p.shape == (169, 2) else p, params)
 
+    @jax.jit
     def run(x):
         return attn.apply(params, window_partition(x, window), window, mask)
 

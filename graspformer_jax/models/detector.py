@@ -76,9 +76,13 @@ def detector_config(name: str, **overrides) -> DetectorConfig:
 
 
 def normalize_images(images: jax.Array) -> jax.Array:
-    """(B, H, W, 3) RGB in 0..255 (uint8 or float) -> float32 ImageNet-normalised."""
-    x = images.astype(jnp.float32)
-    return (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
+    """(B, H, W, 3) RGB in 0..255 -> ImageNet-normalised floats: float32 for integer input,
+    the input's dtype for floating input (so a bfloat16 compute policy stays bfloat16)."""
+    floating = jnp.issubdtype(images.dtype, jnp.floating)
+    x = images if floating else images.astype(jnp.float32)
+    mean = jnp.asarray(IMAGENET_MEAN, x.dtype)
+    inv_std = jnp.asarray([1.0 / s for s in IMAGENET_STD], x.dtype)
+    return (x - mean) * inv_std
 
 
 class GraspDetector(nn.Module):

@@ -219,11 +219,11 @@ class WindowAttention(nn.Module):
         attn = jnp.einsum("bhnd,bhmd->bhnm", q * (hd**-0.5), k)
         index = relative_position_index(tuple(window), t)
         bias = table[index.reshape(-1)].reshape(n, n, self.num_heads).transpose(2, 0, 1)
-        attn = attn + bias[None]
+        attn = attn + bias[None].astype(attn.dtype)
         if mask is not None:
             nw = mask.shape[0]
             attn = attn.reshape(bw // nw, nw, self.num_heads, n, n)
-            attn = attn + jnp.asarray(mask)[None, :, None]
+            attn = attn + jnp.asarray(mask, attn.dtype)[None, :, None]
             attn = attn.reshape(bw, self.num_heads, n, n)
         attn = jax.nn.softmax(attn, axis=-1)
         out = jnp.einsum("bhnm,bhmd->bhnd", attn, v).transpose(0, 2, 1, 3).reshape(bw, n, c)
