@@ -486,12 +486,17 @@ def _optim(**kwargs: Any) -> OptimConfig:
 
 
 def recipe_default() -> TrainConfig:
-    """The no-argument run: the embedded Cornell sample, a small CPU model, a few minutes."""
+    """The no-argument run: the embedded 20-image Cornell sample (16 train / 4 val images, each
+    training image rotated 18 times), the small ``swin_cpu`` model at 96x96, AdamW with warm-up
+    and cosine decay; a few minutes on a 2-core CPU, compile included."""
     return TrainConfig(
         recipe="default",
-        model="swin_test",
-        data=DataConfig(image_size=96, batch_size=8, eval_batch_size=8, val_fraction=0.2),
-        loop=LoopConfig(epochs=10, log_every=10, keep_last=2),
+        model="swin_cpu",
+        data=DataConfig(image_size=96, rotations=18, batch_size=8, eval_batch_size=4,
+                        val_fraction=0.2),
+        optim=_optim(name="adamw", lr=2e-3, weight_decay=0.05, schedule="cosine",
+                     warmup_steps=30, clip_norm=1.0),
+        loop=LoopConfig(epochs=8, log_every=12, keep_last=2),
     )
 
 

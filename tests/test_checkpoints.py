@@ -92,15 +92,15 @@ def test_load_for_inference_from_workdir_checkpoints_and_step_dir(tmp_path, cfg,
                   val_accuracy=acc)
     ckpt.close()
 
-    got_cfg, params = ck.load_for_inference(work)  # best by validation accuracy
+    got_cfg, params = ck.load_for_inference(work)  # the latest by default
     assert got_cfg == cfg
-    _assert_trees_equal(params, states[2].params)
-    _, params = ck.load_for_inference(work, which="latest")
     _assert_trees_equal(params, states[3].params)
+    _, params = ck.load_for_inference(work, which="best")  # by validation accuracy
+    _assert_trees_equal(params, states[2].params)
     _, params = ck.load_for_inference(work / "checkpoints" / "1")
     _assert_trees_equal(params, states[1].params)
     _, params = ck.load_for_inference(work / "checkpoints", expected_model="swin_test")
-    _assert_trees_equal(params, states[2].params)
+    _assert_trees_equal(params, states[3].params)
 
 
 def test_load_for_inference_errors(tmp_path, cfg, fresh_state):

@@ -215,11 +215,12 @@ def _has_steps(path: Path) -> bool:
     return path.is_dir() and any(_is_step_dir(p) for p in path.iterdir())
 
 
-def resolve_checkpoint(path: str | Path, which: str = "best") -> tuple[Path, int]:
+def resolve_checkpoint(path: str | Path, which: str = "latest") -> tuple[Path, int]:
     """``(checkpoints_dir, step)`` for a workdir, a ``checkpoints/`` dir or one step's dir.
 
-    ``which`` picks the step of a workdir or checkpoints dir: ``"best"`` (highest validation
-    accuracy, falling back to the latest) or ``"latest"``.
+    ``which`` picks the step of a workdir or checkpoints dir: ``"latest"`` or ``"best"``
+    (highest validation accuracy, falling back to the latest). Report a score on the split
+    that chose "best" and you report a leak: use "best" only with a separate test set.
     """
     path = Path(path)
     if not path.exists():
@@ -284,7 +285,7 @@ def abstract_params(model_cfg: Any, image_size: int) -> Any:
 
 
 def load_for_inference(
-    checkpoint_dir: str | Path, *, which: str = "best", expected_model: Any = None
+    checkpoint_dir: str | Path, *, which: str = "latest", expected_model: Any = None
 ) -> tuple[Any, Any]:
     """``(TrainConfig, params)`` from a training workdir, its ``checkpoints/`` or a step dir.
 

@@ -167,6 +167,10 @@ class ProgressLine:
         self._steady_steps = 0
         self._first = True
 
+    def pause(self, seconds: float) -> None:
+        """Leave ``seconds`` (validation, checkpointing) out of the next interval's rate."""
+        self._last_time += seconds
+
     def line(self, step: int, epoch: int, means: Mapping[str, float], images: int) -> str:
         now = time.perf_counter()
         dt = max(now - self._last_time, 1e-9)
@@ -177,7 +181,7 @@ class ProgressLine:
             self._steady_steps += steps
         per_step = (self._steady_time / self._steady_steps if self._steady_steps
                     else dt / max(steps, 1))
-        eta = per_step * (self.total_steps - step)
+        eta = per_step * (self.total_steps - step) if not self._first else float("nan")
         note = " (incl. compile)" if self._first else ""
         self._first = False
         self._last_time, self._last_step = now, step

@@ -29,12 +29,19 @@ import numpy as np
 from graspformer_jax import config as config_lib
 from graspformer_jax.config import TrainConfig
 from graspformer_jax.training import checkpoints as ckpt_lib
-from graspformer_jax.training.logging import MetricLogger, ProgressLine, format_seconds
+from graspformer_jax.training.logging import (
+    MetricLogger,
+    ProgressLine,
+    format_seconds,
+    read_jsonl,
+)
 
 RESULT_FILENAME = "result.json"
 CACHE_ENV = "GRASPFORMER_JAX_CACHE"
-# Test hook: after this step is logged, the process sleeps (a test then kills it with SIGKILL).
+# Test hooks: after step N is logged the process sleeps (a test then kills it with SIGKILL);
+# the batch of step N gets infinite grasp sizes (to exercise the NaN guard without a new compile).
 HANG_ENV = "GRASPFORMER_TEST_HANG_AFTER_STEP"
+NAN_ENV = "GRASPFORMER_TEST_NAN_AT_STEP"
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -194,6 +201,17 @@ def check_resume_config(saved: TrainConfig, cfg: TrainConfig, where: Path) -> No
             "saved config is used), or start a new --workdir")
 
 
+def final_losses(records: list[dict], window: int) -> dict:
+    """Mean of each train metric over the last ``window`` logged steps."""
+    train = [r for r in records if r.get("kind") == "train"]
+    if not train:
+        return {}
+    last = train[-1]["step"]
+    tail = [r for r in train if r["step"] > last - max(window, 1)]
+    keys = [k for k in tail[-1] if k not in ("kind", "step", "time")]
+    return {k: sum(float(r[k]) for r in tail) / len(tail) for k in keys}
+
+
 def _non_finite(metrics: dict) -> list[str]:
     return [k for k, v in metrics.items() if not math.isfinite(float(v))]
 
@@ -202,8 +220,25 @@ def _init_params_from(init_from: str, params: Any, log: Callable[[str], None]) -
     from graspformer_jax.models import import_weights
 
     encoder = import_weights.load_encoder_params(init_from)
-    log(f"init: encoder weights from {init_from}")
-    return import_weights.merge_encoder_params(params, encoder)
+    merged = import_weights.merge_encoder_params(params, encoder)
+    log(f"init: {len(jax.tree.leaves(encoder))} encoder arrays from {init_from}")
+    return jax.device_put(merged)
+
+
+def _poison_if_asked(batch: dict, step: int) -> dict:
+    target = os.environ.get(NAN_ENV)
+    if target is not None and step == int(target):
+        grasps = batch["grasps"].copy()
+        grasps[..., 2:4] = np.inf  # infinite widths and heights: the centres still pick cells
+        return {**batch, "grasps": grasps}
+    return batch
+
+
+@jax.jit
+def _all_finite(tree) -> jax.Array:
+    leaves = [jax.numpy.isfinite(x).all() for x in jax.tree.leaves(tree)
+              if jax.numpy.issubdtype(x.dtype, jax.numpy.inexact)]
+    return jax.numpy.stack(leaves).all() if leaves else jax.numpy.asarray(True)
 
 
 def _hang_if_asked(step: int) -> None:
@@ -296,37 +331,40 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
                 "val_accuracy": acc, "best_val_accuracy": best_acc, "best_step": best_step,
                 "total_steps": total}
 
+    def last_good(saved: int | None) -> str:
+        if saved is None:
+            return "no checkpoint was written"
+        return f"the last good checkpoint is {checkpointer.step_dir(saved)}"
+
     step = start_step
     sums: dict[str, float] = {}
     count = 0
-    last_means: dict[str, float] = {}
     saved_step = restored_from
     try:
         while step < total:
-            batch = next(train_it)
+            batch = _poison_if_asked(next(train_it), step + 1)
             state, metrics = train_step(state, batch, jax.random.fold_in(step_key, step))
             step += 1
             values = {k: float(v) for k, v in jax.device_get(metrics).items()}
             bad = _non_finite(values)
             if bad:
-                where = (f"the last good checkpoint is {checkpointer.step_dir(saved_step)}"
-                         if saved_step is not None else "no checkpoint was written")
                 terms = ", ".join(f"{k}={values[k]}" for k in bad)
                 raise TrainingDiverged(
                     f"non-finite loss at step {step} (epoch {(step - 1) // steps_per_epoch}): "
-                    f"{terms}; stopping, {where}. Lower optim.lr or set optim.clip_norm.")
+                    f"{terms}; stopping, {last_good(saved_step)}. Lower optim.lr or set "
+                    "optim.clip_norm.")
             for k, v in values.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
             if step % cfg.loop.log_every == 0 or step == total:
-                last_means = {k: v / count for k, v in sums.items()}
-                progress.print(step, (step - 1) // steps_per_epoch, last_means,
-                               count * batch_size)
-                logger.write("train", step, values, tensorboard=last_means)
+                means = {k: v / count for k, v in sums.items()}
+                progress.print(step, (step - 1) // steps_per_epoch, means, count * batch_size)
+                logger.write("train", step, values, tensorboard=means)
                 sums, count = {}, 0
             else:
                 logger.write("train", step, values)
             acc = None
+            t_side = time.perf_counter()
             if _due(step, cfg.loop.eval_every, steps_per_epoch, total):
                 t0 = time.perf_counter()
                 val = evaluate(state.params)
@@ -339,9 +377,15 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
                     f"{val['top_k_accuracy']:.3f}, {val['n_images']} images, "
                     f"{time.perf_counter() - t0:.1f} s); best {best_acc:.3f} at step {best_step}")
             if _due(step, cfg.loop.checkpoint_every, steps_per_epoch, total):
+                if not bool(_all_finite(state.params)):
+                    raise TrainingDiverged(
+                        f"non-finite parameters after step {step} (the loss was finite); "
+                        f"not saving, {last_good(saved_step)}. Lower optim.lr or set "
+                        "optim.clip_norm.")
                 checkpointer.save(step, state, iterator_state=train_it.get_state(),
                                   meta=meta_for(step, acc), val_accuracy=acc)
                 saved_step = step
+            progress.pause(time.perf_counter() - t_side)
             _hang_if_asked(step)
         checkpointer.wait()
     finally:
@@ -368,7 +412,8 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
         workdir=str(workdir), steps=step, epochs=step / steps_per_epoch,
         val_accuracy=last_acc, best_val_accuracy=best_acc, best_step=best_step,
         checkpoint=str(final_ckpt), best_checkpoint=None if best_ckpt is None else str(best_ckpt),
-        final_losses=last_means, seconds=round(time.perf_counter() - t_start, 2),
+        final_losses=final_losses(read_jsonl(logger.path), cfg.loop.log_every),
+        seconds=round(time.perf_counter() - t_start, 2),
         curves=curves_path,
     )
     config_lib.atomic_write_text(result_path, json.dumps(dataclasses.asdict(result), indent=2))

@@ -1,0 +1,142 @@
+"""The training loop: SIGKILL + --resume reproduces an uninterrupted run bit for bit, the NaN
+guard stops with a clear message and keeps the last good checkpoint, and misuse of a workdir
+gives clear errors. Tiny model (swin_test) on 64x64 shards of the embedded Cornell sample."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from graspformer_jax import config as C
+from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
+from graspformer_jax.preparation import prepare_cornell
+from graspformer_jax.training import checkpoints as ck
+from graspformer_jax.training import loop
+from graspformer_jax.training.logging import read_jsonl
+from graspformer_jax.training.state import TrainState
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = [
+    "model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
+    "loop.steps=10", "loop.log_every=2", "loop.eval_every=4", "loop.checkpoint_every=4",
+    "loop.keep_last=3", "loop.eval_candidates=20", "optim.warmup_steps=2",
+]
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    out = tmp_path_factory.mktemp("shards")
+    prepare_cornell(EMBEDDED_CORNELL, out, size=64, rotations=1, val_fraction=0.2, seed=0,
+                    progress=False)
+    return out
+
+
+def _train_cli(workdir, shards, *extra, env_extra=None, wait=True):
+    cmd = [sys.executable, "-m", "experiments.train", "--workdir", str(workdir),
+           "--data", str(shards)]
+    for item in TINY:
+        cmd += ["--set", item]
+    cmd += list(extra)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO),
+           **(env_extra or {})}
+    if not wait:
+        return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    return subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+
+
+def _records(workdir, kind):
+    return [r for r in read_jsonl(Path(workdir) / "metrics.jsonl") if r["kind"] == kind]
+
+
+def _wait_for(predicate, proc, timeout=400.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if predicate():
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"training exited early ({proc.returncode}):\n"
+                                 f"{proc.stdout.read()}")
+        time.sleep(0.2)
+    proc.kill()
+    raise AssertionError("timed out waiting for the training subprocess")
+
+
+def test_sigkill_then_resume_reproduces_uninterrupted_losses(tmp_path, shards):
+    full = _train_cli(tmp_path / "full", shards)
+    assert full.returncode == 0, full.stdout + full.stderr
+
+    # Killed after step 6: the checkpoint of step 4 has landed, step 8's has not.
+    work = tmp_path / "killed"
+    proc = _train_cli(work, shards, env_extra={loop.HANG_ENV: "6"}, wait=False)
+    try:
+        _wait_for(lambda: (work / "checkpoints" / "4").is_dir()
+                  and any(r["step"] == 6 for r in _records(work, "train")), proc)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    assert not (work / "checkpoints" / "8").exists()
+    assert not (work / "result.json").exists()
+
+    resumed = _train_cli(work, shards, "--resume")
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert "resume: step 4 from" in resumed.stdout
+
+    a, b = _records(tmp_path / "full", "train"), _records(work, "train")
+    assert [r["step"] for r in b] == list(range(1, 11))  # steps 5, 6 rewritten, no duplicates
+    terms = ("loss", "box", "angle", "class", "conf", "grad_norm")
+    for ra, rb in zip(a, b, strict=True):
+        assert {k: ra[k] for k in terms} == {k: rb[k] for k in terms}, ra["step"]
+    va, vb = _records(tmp_path / "full", "val"), _records(work, "val")
+    assert [(r["step"], r["accuracy"]) for r in va] == [(r["step"], r["accuracy"]) for r in vb]
+
+    _, pa = ck.load_for_inference(tmp_path / "full", which="latest")
+    _, pb = ck.load_for_inference(work, which="latest")
+    for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    result = json.loads((work / "result.json").read_text())
+    assert result["steps"] == 10 and result["checkpoint"].endswith("checkpoints/10")
+
+
+def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path, shards):
+    """NaN grasps injected into the batch of step 6 (test hook: same shapes, no new compile)."""
+    work = tmp_path / "nan"
+    run = _train_cli(work, shards, env_extra={loop.NAN_ENV: "6"})
+    assert run.returncode == 3, run.stdout + run.stderr
+    message = run.stderr
+    assert "non-finite loss at step 6 (epoch 1): " in message
+    assert "loss=nan" in message and "box=nan" in message
+    assert f"the last good checkpoint is {work / 'checkpoints' / '4'}" in message
+    ckpt = ck.Checkpointer(work / "checkpoints", read_only=True)
+    assert ckpt.all_steps() == [4]
+    ckpt.close()
+    assert not (work / "result.json").exists()
+    assert [r["step"] for r in _records(work, "train")] == [1, 2, 3, 4, 5]
+
+
+def test_workdir_misuse_is_refused(tmp_path, shards):
+    cfg = C.build_config("default", TINY + [f"data.shards={shards}"])
+    work = tmp_path / "w"
+    C.save_config(cfg, work / "config.json")
+    other = C.apply_override(cfg, "optim.lr=0.5")
+    with pytest.raises(C.ConfigError, match=r"differs from the run's saved config at optim\.lr"):
+        loop.train(other, work, resume=True)
+    # Checkpoints of an earlier run and no --resume: refuse instead of mixing two runs.
+    earlier = ck.Checkpointer(work / "checkpoints", async_save=False)
+    earlier.save(3, TrainState(step=np.int32(3), params={"w": np.zeros(2, np.float32)},
+                               opt_state={"m": np.zeros(2, np.float32)}),
+                 iterator_state={}, meta={})
+    earlier.close()
+    with pytest.raises(FileExistsError, match=r"steps \[3\].*pass --resume"):
+        loop.train(cfg, work, resume=False)
+    with pytest.raises(FileNotFoundError, match="expected shard sets"):
+        loop.train(C.apply_override(cfg, f"data.shards={tmp_path}"), tmp_path / "x")

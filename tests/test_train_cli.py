@@ -1,0 +1,79 @@
+"""``python -m experiments.train``: argument handling, and the no-argument default run end to end
+in a fresh directory (slow: a few minutes on a 2-core CPU; CI runs it)."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from experiments import train as T
+from graspformer_jax import config as C
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cli(args, cwd, timeout=900):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "experiments.train", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_print_config_applies_recipe_sets_and_flags(capsys):
+    assert T.main(["--recipe", "paper", "--set", "optim.lr=0.01", "--data", "/d",
+                   "--init-from", "/w", "--print-config"]) == 0
+    text = capsys.readouterr().out
+    body = json.loads(text[text.index("{"):])
+    assert body["recipe"] == "paper" and body["optim"]["lr"] == 0.01
+    assert body["data"]["shards"] == "/d" and body["init_from"] == "/w"
+    assert body["model"]["encoder"]["embed_dim"] == 96  # swin_t
+
+
+def test_bad_set_is_a_clear_error(capsys):
+    assert T.main(["--set", "optim.lrr=1"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown config key 'optim.lrr' (did you mean optim.lr?)" in err
+    assert T.main(["--recipe", "nope"]) == 2
+    assert "unknown recipe 'nope'" in capsys.readouterr().err
+
+
+def test_list_keys(capsys):
+    assert T.main(["--list-keys"]) == 0
+    keys = capsys.readouterr().out.split()
+    assert keys == C.valid_keys(C.TrainConfig)
+
+
+def test_resume_without_arguments_uses_the_saved_config(tmp_path):
+    cfg = C.build_config("default", ["loop.steps=5", "optim.lr=0.01"])
+    C.save_config(cfg, tmp_path / "config.json")
+    args = T.build_parser().parse_args(["--workdir", str(tmp_path), "--resume"])
+    got, workdir = T.resolve_config(args)
+    assert got == cfg and workdir == tmp_path
+    args = T.build_parser().parse_args(["--workdir", str(tmp_path), "--resume", "--set",
+                                        "loop.steps=6"])
+    assert T.resolve_config(args)[0].loop.steps == 6  # then loop.train refuses the mismatch
+
+
+@pytest.mark.slow
+def test_no_argument_default_run_in_a_fresh_directory(tmp_path):
+    run = _cli([], cwd=tmp_path)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    out = run.stdout
+    assert re.search(r"^step \d+/\d+ \(\d+%\) ep \d+ \| loss [0-9.]+ box .* img/s", out, re.M)
+    assert re.search(r"^val step \d+: accuracy [0-9.]+ ", out, re.M)
+    done = re.search(r"^done: (\d+) steps .* val accuracy ([0-9.]+) \(top-1, 4 images; "
+                     r"best .*\); checkpoint (\S+)$", out, re.M)
+    assert done, out[-2000:]
+    work = tmp_path / "runs" / "default"
+    checkpoint = Path(done.group(3))
+    assert checkpoint == work / "checkpoints" / done.group(1)
+    assert (checkpoint / "params").is_dir() and (checkpoint / "meta").is_dir()
+    assert (work / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert C.load_config(work / "config.json") == C.get_recipe("default")
+    result = json.loads((work / "result.json").read_text())
+    assert result["val_accuracy"] == pytest.approx(float(done.group(2)), abs=5e-4)
+    assert any((work / "tensorboard").iterdir())
+    assert (work / "data" / "train").is_dir()  # prepared on first use inside the workdir
