@@ -10,7 +10,6 @@ Example::
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import flax.linen as nn
@@ -111,8 +110,3 @@ class GraspDetector(nn.Module):
 def count_params(tree) -> int:
     """Number of scalars in a parameter pytree."""
     return sum(int(x.size) for x in jax.tree_util.tree_leaves(tree))
-
-
-def replace_config(config: DetectorConfig, **changes) -> DetectorConfig:
-    """``dataclasses.replace`` for DetectorConfig (convenience for experiments)."""
-    return dataclasses.replace(config, **changes)
