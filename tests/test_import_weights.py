@@ -47,7 +47,7 @@ def _to_official(state):
     return {rename(k): v for k, v in state.items()}
 
 
-@pytest.mark.parametrize("tag", ["224x224", "256x320"])
+@pytest.mark.parametrize("tag", ["224x224", "256x320", "224x320"])
 def test_parity_with_reference(fixture, tag):
     state, config, data = fixture
     params, report = convert_state_dict(state, config)
