@@ -79,7 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.print_config:
         return 0
 
+    from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.models.import_weights import WeightImportError
     from graspformer_jax.training import loop
+    from graspformer_jax.training.checkpoints import CheckpointError
 
     logging.getLogger("absl").setLevel(logging.ERROR)  # orbax's info/warning chatter
     cache = loop.enable_compilation_cache()
@@ -89,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     except loop.TrainingDiverged as err:
         print(f"error: {err}", file=sys.stderr)
         return 3
-    except (config_lib.ConfigError, FileExistsError, FileNotFoundError) as err:
+    except (config_lib.ConfigError, FileExistsError, FileNotFoundError, DataError,
+            WeightImportError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

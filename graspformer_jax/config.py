@@ -501,17 +501,18 @@ def recipe_default() -> TrainConfig:
 
 
 def recipe_cornell_sample_cpu() -> TrainConfig:
-    """The learning recipe on the 70-image Cornell sample (<= 60 CPU minutes).
+    """The learning recipe on the 70-image Cornell sample (<= 60 minutes on 2 CPU cores).
 
-    PLACEHOLDER until docs/objective.md gives the exact values ("cornell_sample_cpu recipe").
+    PLACEHOLDER values until docs/objective.md fixes them ("cornell_sample_cpu recipe").
     """
     return TrainConfig(
         recipe="cornell_sample_cpu",
         model="swin_cpu",
-        data=DataConfig(
-            source="../shared/data/cornell_sample", image_size=224, batch_size=8, val_fraction=0.2
-        ),
-        loop=LoopConfig(epochs=100, log_every=20, keep_last=2),
+        data=DataConfig(source="../shared/data/cornell_sample", image_size=128, rotations=18,
+                        batch_size=8, eval_batch_size=8, val_fraction=0.2),
+        optim=_optim(name="adamw", lr=2e-3, weight_decay=0.05, schedule="cosine",
+                     warmup_steps=100, clip_norm=1.0),
+        loop=LoopConfig(epochs=30, log_every=50, keep_last=2),
     )
 
 

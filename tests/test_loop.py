@@ -140,3 +140,22 @@ def test_workdir_misuse_is_refused(tmp_path, shards):
         loop.train(cfg, work, resume=False)
     with pytest.raises(FileNotFoundError, match="expected shard sets"):
         loop.train(C.apply_override(cfg, f"data.shards={tmp_path}"), tmp_path / "x")
+
+
+def test_init_from_merges_the_imported_encoder(tmp_path):
+    """--init-from: the encoder subtree comes from the imported file, the rest is untouched."""
+    from graspformer_jax.models import import_weights
+
+    shapes = ck.abstract_params(C.resolve_model("swin_test"), 64)
+    params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    encoder = jax.tree.map(lambda s: np.full(s.shape, 0.5, s.dtype), shapes["encoder"])
+    (tmp_path / "w").mkdir()
+    np.savez(tmp_path / "w" / import_weights.ENCODER_FILE, **import_weights.flatten(encoder))
+    messages = []
+    merged = loop._init_params_from(str(tmp_path / "w"), params, messages.append)
+    assert all(np.all(np.asarray(x) == 0.5) for x in jax.tree.leaves(merged["encoder"]))
+    others = {k: v for k, v in merged.items() if k != "encoder"}
+    assert others and all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(others))
+    assert messages and f"from {tmp_path / 'w'}" in messages[0]
+    with pytest.raises(import_weights.WeightImportError, match="no imported encoder here"):
+        loop._init_params_from(str(tmp_path), params, messages.append)
