@@ -132,6 +132,7 @@ def test_unfinished_save_is_ignored(tmp_path, cfg, fresh_state):
     ckpt = ck.Checkpointer(tmp_path / "c")
     assert ckpt.all_steps() == [1]
     ckpt.close()
+    assert not (tmp_path / "c" / "2.orbax-checkpoint-tmp-123").exists()  # cleaned up
 
 
 def test_jsonable_converts_numpy():

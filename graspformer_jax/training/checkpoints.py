@@ -102,6 +102,7 @@ class Checkpointer:
             best_mode="max",
             create=not read_only,
             read_only=read_only,
+            cleanup_tmp_directories=not read_only,  # leftovers of a save cut by a kill
             enable_async_checkpointing=async_save,
         )
         handlers = {
