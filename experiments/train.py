@@ -74,10 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     except (config_lib.ConfigError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(f"config ({cfg.recipe}, workdir {workdir}):")
-    print(config_lib.config_to_json(cfg))
     if args.print_config:
+        print(config_lib.config_to_json(cfg))
         return 0
+    print(f"config (recipe {cfg.recipe}, workdir {workdir}; saved as {workdir / 'config.json'}):")
+    print(config_lib.format_config(cfg), flush=True)
 
     from graspformer_jax.datasets.sample import DataError
     from graspformer_jax.models.import_weights import WeightImportError

@@ -352,6 +352,12 @@ def config_to_json(cfg: TrainConfig) -> str:
     return json.dumps(to_dict(cfg), indent=2, sort_keys=False)
 
 
+def format_config(cfg: TrainConfig) -> str:
+    """The config for a terminal: one compact JSON line per section."""
+    data = to_dict(cfg)
+    return "\n".join(f"  {k}: {json.dumps(v, separators=(', ', ': '))}" for k, v in data.items())
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file in the same folder + os.replace."""
     path = Path(path)
