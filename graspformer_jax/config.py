@@ -507,19 +507,24 @@ def recipe_default() -> TrainConfig:
 
 
 def recipe_cornell_sample_cpu() -> TrainConfig:
-    """The learning recipe on the 70-image Cornell sample (<= 60 minutes on 2 CPU cores).
-
-    PLACEHOLDER values until docs/objective.md fixes them ("cornell_sample_cpu recipe").
-    """
-    return TrainConfig(
+    """The learning recipe on the 70-image Cornell sample (56 train / 14 val images, image-wise
+    split), <= 60 minutes on 2 CPU cores. Values and their reasons: docs/objective.md,
+    "cornell_sample_cpu recipe" (swin_cpu with window 5 at 160 px, box weight 0.5, AdamW with
+    warm-up and cosine decay, 1800 steps of batch 8, online +-10 deg rotation)."""
+    cfg = TrainConfig(
         recipe="cornell_sample_cpu",
         model="swin_cpu",
-        data=DataConfig(source="../shared/data/cornell_sample", image_size=128, rotations=18,
-                        batch_size=8, eval_batch_size=8, val_fraction=0.2),
-        optim=_optim(name="adamw", lr=2e-3, weight_decay=0.05, schedule="cosine",
-                     warmup_steps=100, clip_norm=1.0),
-        loop=LoopConfig(epochs=30, log_every=50, keep_last=2),
+        data=DataConfig(source="../shared/data/cornell_sample", image_size=160, rotations=18,
+                        batch_size=8, eval_batch_size=7, val_fraction=0.2, split="image",
+                        split_seed=0,
+                        augment=dataclasses.replace(_lazy_namespace()["Augment"](), rotate=10.0)),
+        objective=_objective(box_weight=0.5),
+        optim=_optim(name="adamw", lr=1e-3, weight_decay=0.05, schedule="cosine",
+                     warmup_steps=100, clip_norm=1.0, final_lr_ratio=0.0),
+        loop=LoopConfig(epochs=None, steps=1800, log_every=50, eval_every=300,
+                        checkpoint_every=300, keep_last=2, seed=0, eval_candidates=20),
     )
+    return apply_override(cfg, "model.encoder.window_size=5")
 
 
 def recipe_paper() -> TrainConfig:

@@ -133,3 +133,15 @@ def test_valid_keys_cover_nested_fields():
 def test_unknown_recipe():
     with pytest.raises(C.ConfigError, match="known: default, cornell_sample_cpu, paper"):
         C.get_recipe("nope")
+
+
+def test_cornell_sample_cpu_recipe_follows_docs_objective():
+    cfg = C.get_recipe("cornell_sample_cpu")
+    assert cfg.model.encoder.window_size == 5 and cfg.model.encoder.embed_dim == 32
+    assert (cfg.data.image_size, cfg.data.rotations, cfg.data.batch_size) == (160, 18, 8)
+    assert (cfg.data.val_fraction, cfg.data.split, cfg.data.split_seed) == (0.2, "image", 0)
+    assert cfg.data.augment.rotate == 10.0 and cfg.data.augment.flip
+    assert cfg.objective.box_weight == 0.5 and cfg.objective.angle_weight == 0.25
+    assert (cfg.optim.name, cfg.optim.lr, cfg.optim.schedule, cfg.optim.warmup_steps) == (
+        "adamw", 1e-3, "cosine", 100)
+    assert cfg.loop.steps == 1800 and cfg.loop.eval_candidates == 20
