@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 3
     except (config_lib.ConfigError, FileExistsError, FileNotFoundError, DataError,
-            WeightImportError, CheckpointError) as err:
+            WeightImportError, CheckpointError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -94,7 +94,7 @@ def resolve_source(source: str | None) -> Path:
     path = Path(source).expanduser()
     if path.exists() or path.is_absolute():
         return path
-    candidate = REPO_ROOT / path
+    candidate = (REPO_ROOT / path).resolve()
     return candidate if candidate.exists() else path
 
 
