@@ -249,6 +249,41 @@ def _hang_if_asked(step: int) -> None:
             time.sleep(1.0)
 
 
+@dataclasses.dataclass
+class _Start:
+    state: Any
+    step: int
+    restored_from: int | None
+    best_accuracy: float | None
+    best_step: int | None
+    last_accuracy: float | None
+
+
+def _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, say) -> _Start:
+    """The latest checkpoint (``resume``; the iterator is moved to its position) or a fresh
+    state (with ``cfg.init_from``'s encoder). Refuses to start afresh over old checkpoints."""
+    restored_from = checkpointer.latest_step() if resume else None
+    if restored_from is not None:
+        abstract = jax.eval_shape(init_state, init_key)  # no init compile on resume
+        state, it_state, meta = checkpointer.restore(restored_from, abstract)
+        train_it.set_state(it_state)
+        say(f"resume: step {meta['step']} from {checkpointer.step_dir(restored_from)} "
+            f"(epoch {it_state['epoch']}, batch {it_state['position']})")
+        return _Start(state, int(meta["step"]), restored_from, meta.get("best_val_accuracy"),
+                      meta.get("best_step"), meta.get("val_accuracy"))
+    if resume:
+        say(f"resume: no checkpoint in {checkpointer.directory}, starting from scratch")
+    if checkpointer.all_steps():
+        raise FileExistsError(
+            f"{checkpointer.directory.parent}: holds checkpoints (steps "
+            f"{checkpointer.all_steps()}) of an earlier run; pass --resume to continue it or "
+            "choose a new --workdir")
+    state = jax.jit(init_state)(init_key)
+    if cfg.init_from:
+        state = state.replace(params=_init_params_from(cfg.init_from, state.params, say))
+    return _Start(state, 0, None, None, None, None)
+
+
 # ----------------------------------------------------------------------------- train
 
 
@@ -294,28 +329,9 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     checkpointer = ckpt_lib.Checkpointer(
         workdir / ckpt_lib.CHECKPOINTS_SUBDIR, keep_last=cfg.loop.keep_last,
         keep_best=cfg.loop.keep_best, async_save=cfg.loop.async_checkpoints)
-    start_step = 0
-    best_acc, best_step, last_acc = None, None, None
-    restored_from = checkpointer.latest_step() if resume else None
-    if restored_from is not None:
-        abstract = jax.eval_shape(init_state, init_key)
-        state, it_state, meta = checkpointer.restore(restored_from, abstract)
-        train_it.set_state(it_state)
-        start_step = int(meta["step"])
-        best_acc, best_step = meta.get("best_val_accuracy"), meta.get("best_step")
-        last_acc = meta.get("val_accuracy")
-        say(f"resume: step {start_step} from {checkpointer.step_dir(restored_from)} "
-            f"(epoch {it_state['epoch']}, batch {it_state['position']})")
-    else:
-        if resume:
-            say(f"resume: no checkpoint in {checkpointer.directory}, starting from scratch")
-        if checkpointer.all_steps():
-            raise FileExistsError(
-                f"{workdir}: holds checkpoints (steps {checkpointer.all_steps()}) of an earlier "
-                "run; pass --resume to continue it or choose a new --workdir")
-        state = jax.jit(init_state)(init_key)
-        if cfg.init_from:
-            state = state.replace(params=_init_params_from(cfg.init_from, state.params, say))
+    start = _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, say)
+    state, start_step, restored_from = start.state, start.step, start.restored_from
+    best_acc, best_step, last_acc = start.best_accuracy, start.best_step, start.last_accuracy
     say(f"model: {count_params(state.params):,} parameters; data: {train_it.shards.num_samples} "
         f"train / {val_it.shards.num_samples} val samples, {steps_per_epoch} steps/epoch, "
         f"{total} steps")
@@ -417,9 +433,16 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
         curves=curves_path,
     )
     config_lib.atomic_write_text(result_path, json.dumps(dataclasses.asdict(result), indent=2))
-    acc_text = "n/a" if last_acc is None else f"{last_acc:.3f}"
-    best_text = "n/a" if best_acc is None else f"{best_acc:.3f} at step {best_step}"
-    say(f"done: {step} steps ({step / steps_per_epoch:.1f} epochs) in "
-        f"{format_seconds(result.seconds)}; val accuracy {acc_text} (top-1, "
-        f"{val_it.shards.num_samples} images; best {best_text}); checkpoint {final_ckpt}")
+    say(summary_line(result, val_it.shards.num_samples))
     return result
+
+
+def summary_line(result: TrainResult, n_val_images: int) -> str:
+    """``done: 288 steps (8.0 epochs) in 2:06; val accuracy 0.750 (top-1, 4 images; best 0.750
+    at step 72); checkpoint <path>``: the final accuracy leads (the best is optimistic)."""
+    acc = "n/a" if result.val_accuracy is None else f"{result.val_accuracy:.3f}"
+    best = ("n/a" if result.best_val_accuracy is None
+            else f"{result.best_val_accuracy:.3f} at step {result.best_step}")
+    return (f"done: {result.steps} steps ({result.epochs:.1f} epochs) in "
+            f"{format_seconds(result.seconds)}; val accuracy {acc} (top-1, {n_val_images} "
+            f"images; best {best}); checkpoint {result.checkpoint}")
