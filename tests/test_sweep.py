@@ -3,6 +3,7 @@ tiny config: re-running skips finished runs and resumes an interrupted one."""
 
 import csv
 import json
+import shutil
 
 import pytest
 
@@ -104,6 +105,17 @@ def test_sweep_skips_finished_and_resumes_interrupted(tmp_path):
     assert again[1]["final_val_accuracy"] == rows[1]["final_val_accuracy"]
     with open(out / "results.csv") as f:
         assert len(list(csv.DictReader(f))) == 2
+
+    # Run 0 killed before its first checkpoint: it is redone from scratch, same numbers.
+    run0 = out / "runs" / runs[0].dirname()
+    shutil.rmtree(run0 / "checkpoints")
+    (run0 / "result.json").unlink()
+    messages.clear()
+    redone = S.sweep("default", base, runs, out, seed=3, log=messages.append)
+    assert any("resume: no checkpoint in" in m and "starting from scratch" in m
+               for m in messages)
+    assert redone[0]["final_val_accuracy"] == rows[0]["final_val_accuracy"]
+    assert redone[0]["loss"] == rows[0]["loss"]
 
     # The same directory with other values is refused, not silently mixed.
     with pytest.raises(C.ConfigError, match="another --out"):
