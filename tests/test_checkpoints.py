@@ -138,3 +138,11 @@ def test_unfinished_save_is_ignored(tmp_path, cfg, fresh_state):
 def test_jsonable_converts_numpy():
     assert ck.jsonable({"a": np.int64(3), "b": np.arange(2), "c": (1, 2.5)}) == {
         "a": 3, "b": [0, 1], "c": [1, 2.5]}
+
+
+def test_best_on_ties_is_the_later_step(tmp_path, fresh_state):
+    ckpt = ck.Checkpointer(tmp_path / "c", keep_last=1, keep_best=1, async_save=False)
+    for step, acc in [(1, 0.5), (2, 0.5), (3, None)]:
+        ckpt.save(step, fresh_state, iterator_state={}, meta={}, val_accuracy=acc)
+    assert ckpt.all_steps() == [2, 3] and ckpt.best_step() == 2
+    ckpt.close()

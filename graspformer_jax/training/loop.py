@@ -385,7 +385,7 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
                 t0 = time.perf_counter()
                 val = evaluate(state.params)
                 acc = last_acc = val["accuracy"]
-                if best_acc is None or acc > best_acc:
+                if best_acc is None or acc >= best_acc:  # ties: the later step (as orbax BestN)
                     best_acc, best_step = acc, step
                 record = {**val, "best_accuracy": best_acc}
                 logger.write("val", step, record, tensorboard=record)
