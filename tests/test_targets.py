@@ -148,3 +148,13 @@ def test_angle_to_bin_jnp_equals_geometry(n_bins):
     ref = geometry.angle_to_bin(theta.astype(np.float64), n_bins)
     np.testing.assert_array_equal(ours, ref)
     assert ours.dtype == np.int32
+
+
+def test_clip_box_centre_moves_neighbour_targets_into_their_cell():
+    t = _assign([[21.0, 19.0, 30.0, 10.0, 0.0]], pos_radius=1.5, clip_box_centre=True,
+                box_centre_margin=0.125)
+    box = np.asarray(t["s8"].box[0])
+    np.testing.assert_allclose(box[2, 2], [21, 19, 30, 10])  # own cell (16..24): unchanged
+    np.testing.assert_allclose(box[2, 1], [15, 19, 30, 10])  # cell 8..24 -> 8 + 8 - 1 = 15
+    np.testing.assert_allclose(box[1, 3], [25, 15, 30, 10])  # x -> 24 + 1, y -> 16 - 1
+    np.testing.assert_allclose(box[3, 3], [25, 25, 30, 10])

@@ -32,6 +32,10 @@ class ObjectiveConfig:
       pos_conf_weight: weight of a positive cell's confidence term relative to a negative one.
       focal_alpha, focal_gamma: focal-loss parameters (used with conf_loss="focal").
       angle_label_smoothing: label smoothing of the angle cross-entropy (0 = off).
+      clip_box_centre: move the box target's centre to the nearest point of the cell, inset by
+        ``box_centre_margin`` cells, so a neighbouring positive cell regresses a centre its
+        ``sigmoid`` offsets can reach; its w and h stay the grasp's. Off: the raw grasp centre,
+        whose unreachable offset makes CIoU favour too-large boxes on neighbouring cells.
     """
 
     box_weight: float = 0.05
@@ -47,6 +51,8 @@ class ObjectiveConfig:
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     angle_label_smoothing: float = 0.0
+    clip_box_centre: bool = False
+    box_centre_margin: float = 0.05
 
     def __post_init__(self):
         if self.level_assignment not in LEVEL_ASSIGNMENTS:
@@ -68,6 +74,11 @@ class ObjectiveConfig:
         for name in ("box_weight", "angle_weight", "class_weight", "conf_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ObjectiveConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.box_centre_margin < 0.5:
+            raise ValueError(
+                "ObjectiveConfig.box_centre_margin must be in [0, 0.5), got "
+                f"{self.box_centre_margin}"
+            )
         if not 0.0 <= self.angle_label_smoothing < 1.0:
             raise ValueError(
                 "ObjectiveConfig.angle_label_smoothing must be in [0, 1), got "

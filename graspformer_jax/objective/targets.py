@@ -10,6 +10,8 @@ Runs inside the jitted train step. The rules are documented in docs/objective.md
   centre to such a grasp centre is below ``cfg.pos_radius``.
 * Collisions: a positive cell takes, among the grasps within the radius, the one whose centre is
   nearest (Euclidean) to the cell centre; exact ties go to the lowest grasp index.
+* Box: the assigned grasp's ``(x, y, w, h)``; with ``cfg.clip_box_centre`` the centre is moved
+  to the nearest point of the cell (inset by ``cfg.box_centre_margin`` cells).
 * Angle: ``angle_to_bin`` of ``geometry`` (bins over ``[-pi/2, pi/2)``), the same formula in jnp.
 """
 
@@ -93,7 +95,15 @@ def _level_targets(grasps, classes, usable, valid, image_hw, stride, n_angle_bin
     b_idx = jnp.arange(grasps.shape[0])[:, None, None]
     chosen = grasps[b_idx, nearest]  # (B, h, w, 5)
     pos_f = positive.astype(jnp.float32)
-    box = chosen[..., :4] * pos_f[..., None]
+    box = chosen[..., :4]
+    if cfg.clip_box_centre:
+        m = cfg.box_centre_margin
+        col = jnp.arange(cols, dtype=jnp.float32)[None, None, :]
+        row = jnp.arange(rows, dtype=jnp.float32)[None, :, None]
+        bx = jnp.clip(box[..., 0], (col + m) * stride, (col + 1 - m) * stride)
+        by = jnp.clip(box[..., 1], (row + m) * stride, (row + 1 - m) * stride)
+        box = jnp.concatenate([bx[..., None], by[..., None], box[..., 2:]], axis=-1)
+    box = box * pos_f[..., None]
     angle_bin = jnp.where(positive, angle_to_bin_jnp(chosen[..., 4], n_angle_bins), 0)
     category = jnp.where(positive, classes[b_idx, nearest], 0).astype(jnp.int32)
     grasp_index = jnp.where(positive, nearest, -1)
