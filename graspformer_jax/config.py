@@ -509,8 +509,9 @@ def recipe_default() -> TrainConfig:
 def recipe_cornell_sample_cpu() -> TrainConfig:
     """The learning recipe on the 70-image Cornell sample (56 train / 14 val images, image-wise
     split), <= 60 minutes on 2 CPU cores. Values and their reasons: docs/objective.md,
-    "cornell_sample_cpu recipe" (swin_cpu with window 5 at 160 px, box weight 0.5, AdamW with
-    warm-up and cosine decay, 1800 steps of batch 8, online +-10 deg rotation)."""
+    "cornell_sample_cpu recipe" (swin_cpu with window 5 at 160 px, box weight 0.5 with the
+    box-centre clip, AdamW with warm-up and cosine decay, 1800 steps of batch 8, online +-10 deg
+    rotation). Measured there (run r4, the same config): 0.929 top-1 on the 14 val images."""
     cfg = TrainConfig(
         recipe="cornell_sample_cpu",
         model="swin_cpu",
@@ -518,11 +519,11 @@ def recipe_cornell_sample_cpu() -> TrainConfig:
                         batch_size=8, eval_batch_size=7, val_fraction=0.2, split="image",
                         split_seed=0,
                         augment=dataclasses.replace(_lazy_namespace()["Augment"](), rotate=10.0)),
-        objective=_objective(box_weight=0.5),
+        objective=_objective(box_weight=0.5, clip_box_centre=True),
         optim=_optim(name="adamw", lr=1e-3, weight_decay=0.05, schedule="cosine",
                      warmup_steps=100, clip_norm=1.0, final_lr_ratio=0.0),
         loop=LoopConfig(epochs=None, steps=1800, log_every=50, eval_every=300,
-                        checkpoint_every=300, keep_last=2, seed=0, eval_candidates=20),
+                        checkpoint_every=600, keep_last=2, seed=0, eval_candidates=20),
     )
     return apply_override(cfg, "model.encoder.window_size=5")
 
