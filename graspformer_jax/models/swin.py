@@ -52,6 +52,7 @@ class SwinConfig:
     qkv_bias: bool = True
     drop_path_rate: float = 0.2
     out_indices: tuple[int, ...] = (1, 2, 3)
+    remat: bool = False  # recompute each block's activations in the backward pass (saves memory)
 
     def __post_init__(self):
         if len(self.depths) != len(self.num_heads):
@@ -316,12 +317,15 @@ class SwinStage(nn.Module):
     qkv_bias: bool
     drop_paths: tuple[float, ...]
     downsample: bool
+    remat: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False):
+        # nn.remat keeps the parameter names; ``train`` (argument 2, counting self) is static.
+        block = nn.remat(SwinBlock, static_argnums=(2,)) if self.remat else SwinBlock
         for j in range(self.depth):
             shift = 0 if j % 2 == 0 else self.window_size // 2
-            x = SwinBlock(self.dim, self.num_heads, self.window_size, shift, self.mlp_ratio,
+            x = block(self.dim, self.num_heads, self.window_size, shift, self.mlp_ratio,
                           self.qkv_bias, self.drop_paths[j], name=f"blocks_{j}")(x, train)
         merged = PatchMerging(name="downsample")(x) if self.downsample else None
         return x, merged
@@ -349,7 +353,7 @@ class SwinEncoder(nn.Module):
             d = cfg.depths[i]
             stage = SwinStage(cfg.stage_dim(i), d, cfg.num_heads[i], cfg.window_size,
                               cfg.mlp_ratio, cfg.qkv_bias, tuple(rates[start:start + d]),
-                              downsample=i < last, name=f"layers_{i}")
+                              downsample=i < last, remat=cfg.remat, name=f"layers_{i}")
             start += d
             out, x = stage(x, train)
             if i in cfg.out_indices:
