@@ -31,21 +31,37 @@ def test_round_trip_random():
     rng = np.random.default_rng(0)
     n = 200
     g = np.stack(
-        [rng.uniform(0, 200, n), rng.uniform(0, 200, n), rng.uniform(1, 80, n),
-         rng.uniform(1, 40, n), rng.uniform(-np.pi / 2, np.pi / 2, n)], axis=1)
-    np.testing.assert_allclose(geo.rectangles_to_grasps(geo.grasps_to_rectangles(g)), g,
-                               atol=1e-9)
+        [
+            rng.uniform(0, 200, n),
+            rng.uniform(0, 200, n),
+            rng.uniform(1, 80, n),
+            rng.uniform(1, 40, n),
+            rng.uniform(-np.pi / 2, np.pi / 2, n),
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(geo.rectangles_to_grasps(geo.grasps_to_rectangles(g)), g, atol=1e-9)
 
 
-@pytest.mark.parametrize("theta, expected", [(math.pi / 2, -math.pi / 2), (-math.pi / 2, -math.pi / 2),
-                                             (math.pi, 0.0), (3.0, 3.0 - math.pi), (-2.0, math.pi - 2.0)])
+@pytest.mark.parametrize(
+    "theta, expected",
+    [
+        (math.pi / 2, -math.pi / 2),
+        (-math.pi / 2, -math.pi / 2),
+        (math.pi, 0.0),
+        (3.0, 3.0 - math.pi),
+        (-2.0, math.pi - 2.0),
+    ],
+)
 def test_wrap_angle(theta, expected):
     assert geo.wrap_angle(theta) == pytest.approx(expected)
     assert -math.pi / 2 <= geo.wrap_angle(theta) < math.pi / 2
 
 
 def test_angle_difference_folds_mod_pi():
-    assert geo.angle_difference(math.radians(85), math.radians(-85)) == pytest.approx(math.radians(10))
+    assert geo.angle_difference(math.radians(85), math.radians(-85)) == pytest.approx(
+        math.radians(10)
+    )
     assert geo.angle_difference(0.0, math.pi) == pytest.approx(0.0, abs=1e-12)
     assert geo.angle_difference(0.0, math.pi / 2) == pytest.approx(math.pi / 2)
 
@@ -56,8 +72,9 @@ def test_angle_bins():
     np.testing.assert_array_equal(geo.angle_to_bin(edges + 1e-9, n), np.arange(n))
     np.testing.assert_array_equal(geo.angle_to_bin(edges + np.radians(9.99), n), np.arange(n))
     assert geo.angle_to_bin(math.radians(90), n) == 0  # +90 is -90
-    np.testing.assert_allclose(np.degrees(geo.bin_to_angle(np.arange(n), n)),
-                               np.arange(-85, 90, 10))
+    np.testing.assert_allclose(
+        np.degrees(geo.bin_to_angle(np.arange(n), n)), np.arange(-85, 90, 10)
+    )
 
 
 def test_iou_against_shapely_and_by_hand():
@@ -74,8 +91,8 @@ def test_iou_against_shapely_and_by_hand():
     m = geo.iou_matrix(ga, gb)
     for i in range(2):
         for j in range(2):
-            pa = Polygon(geo.grasps_to_rectangles(ga[i:i + 1])[0])
-            pb = Polygon(geo.grasps_to_rectangles(gb[j:j + 1])[0])
+            pa = Polygon(geo.grasps_to_rectangles(ga[i : i + 1])[0])
+            pb = Polygon(geo.grasps_to_rectangles(gb[j : j + 1])[0])
             expect = pa.intersection(pb).area / pa.union(pb).area
             assert m[i, j] == pytest.approx(expect, abs=1e-12)
     assert m[1, 1] == 0.0
