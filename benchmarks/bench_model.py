@@ -38,7 +38,7 @@ from common import (  # noqa: E402
     markdown_table,
     measure_matmul_limit,
     peak_rss_of,
-    time_calls,
+    time_interleaved,
     write_results,
 )
 
@@ -111,7 +111,6 @@ def measure(what: str, batch: int, jitted, args: tuple, limit: float, repeats: i
             warmup: int, carry_state: bool = False) -> dict:
     """Compile ``jitted(*args)``, read its FLOPs, time it; ``carry_state`` feeds the returned
     state back in (train steps donate their input state)."""
-    import jax
 
     start = time.perf_counter()
     compiled = jitted.lower(*args).compile()
@@ -127,17 +126,20 @@ def measure(what: str, batch: int, jitted, args: tuple, limit: float, repeats: i
         return out
 
     load = load_average()
-    timing = time_calls(call, warmup=warmup, repeats=repeats, block=jax.block_until_ready)
+    timing = time_interleaved(call, warmup=warmup, repeats=repeats)
     rate = flops / timing["median_s"] / 1e9
     row = {
         "what": what, "batch": batch, "median_s": timing["median_s"], "min_s": timing["min_s"],
         "images_per_s": batch / timing["median_s"], "gflop_per_call": flops / 1e9,
-        "gflops": rate, "fraction_of_matmul": rate / limit, "compile_s": compile_s,
+        "gflops": rate, "matmul_gflops": timing["matmul_gflops"],
+        "fraction_of_matmul": rate / timing["matmul_gflops"],
+        "fraction_of_best_matmul": rate / limit, "compile_s": compile_s,
         "xla_temp_mib": getattr(memory, "temp_size_in_bytes", 0) / 2**20,
         "load_average": load, "times_s": timing["times_s"],
     }
     print(f"{what:34s} b={batch:2d}  {row['images_per_s']:6.2f} img/s  {rate:6.1f} GFLOP/s "
-          f"({100 * row['fraction_of_matmul']:.0f} % of matmul)  load {load[0]}", flush=True)
+          f"({100 * row['fraction_of_matmul']:.0f} % of the interleaved matmul's "
+          f"{timing['matmul_gflops']:.0f})  load {load[0]}", flush=True)
     return row
 
 
@@ -222,7 +224,7 @@ def compile_probe(args) -> None:
 
 
 def memory_probe(args) -> None:
-    """(In a fresh process) run two train steps; print XLA's buffer estimate."""
+    """(In a fresh process) run one train step; print XLA's buffer estimate."""
     import jax
 
     step, state, batch, rng = detector_train(args.model, args.size, args.batch, args.micro,
@@ -230,8 +232,7 @@ def memory_probe(args) -> None:
     compiled = step.lower(state, batch, rng).compile()
     memory = compiled.memory_analysis()
     if not args.compile_only:
-        for i in range(2):
-            state, metrics = compiled(state, batch, jax.random.fold_in(rng, i))
+        state, metrics = compiled(state, batch, rng)
         jax.block_until_ready(metrics)
     print(json.dumps({
         "xla_temp_mib": memory.temp_size_in_bytes / 2**20,
@@ -274,10 +275,11 @@ def memory_rows(args) -> list[dict]:
     from graspformer_jax.models.swin import SwinConfig
 
     has_remat = "remat" in {f.name for f in dataclasses.fields(SwinConfig)}
+    # (batch, micro-batches, remat, compile only): batch 64 in one piece is only compiled (XLA's
+    # buffer estimate) so that the probe never takes the shared machine's memory.
     cases = [(8, 1, False, False), (64, 8, False, False), (64, 1, False, True)]
     if has_remat:
-        cases += [(8, 1, True, False), (64, 8, True, False), (64, 2, True, False),
-                  (64, 1, True, True)]
+        cases += [(8, 1, True, False), (64, 8, True, False), (64, 1, True, True)]
     rows = []
     for batch, micro, remat, compile_only in cases:
         extra = ["--probe", "memory", "--batch", str(batch), "--micro", str(micro),
@@ -360,26 +362,35 @@ def main(argv=None) -> None:
     print(f"matmul limit {limit_before['gflops']:.1f} GFLOP/s (float32 2048^2)", flush=True)
     rows: list[dict] = []
     if "throughput" in args.parts:
-        rows += throughput_rows(args, limit_before["gflops"])
+        rows += throughput_rows(args, limit_before["best_gflops"])
     limit_after = measure_matmul_limit()
     print(f"matmul limit after: {limit_after['gflops']:.1f} GFLOP/s", flush=True)
     payload["matmul_before"], payload["matmul_after"] = limit_before, limit_after
     payload["throughput"] = rows
+    save(args, payload)  # after each part, so that an interrupted run keeps what it measured
     if "torch" in args.parts:
         payload["torch"] = torch_rows(args, rows)
+        save(args, payload)
     if "compile" in args.parts:
         payload["compile"] = compile_rows(args)
+        save(args, payload)
     if "memory" in args.parts:
         payload["memory"] = memory_rows(args)
     payload["load_average_end"] = load_average()
+    print(save(args, payload))
 
-    table = (f"Machine: {payload['machine'].get('cpu_model', '?')}, "
-             f"{payload['machine']['cpu_count']} cores; float32 matmul limit "
-             f"{limit_before['gflops']:.0f} GFLOP/s before, {limit_after['gflops']:.0f} after; "
-             f"load average {payload['load_average_start']} at start.\n\n")
-    table += markdown_table(rows + payload.get("torch", []),
+
+def save(args, payload: dict) -> str:
+    """Write the results so far (JSON + Markdown table); returns the table."""
+    machine, before, after = payload["machine"], payload["matmul_before"], payload["matmul_after"]
+    table = (f"Machine: {machine.get('cpu_model', '?')}, {machine['cpu_count']} cores; "
+             f"float32 matmul limit {before['gflops']:.0f} GFLOP/s before, "
+             f"{after['gflops']:.0f} after; load average {payload['load_average_start']} at "
+             "start. fraction_of_matmul is against the 2048^2 matmul timed alternately with "
+             "the model (same load).\n\n")
+    table += markdown_table(payload["throughput"] + payload.get("torch", []),
                             ["what", "batch", "images_per_s", "median_s", "gflop_per_call",
-                             "gflops", "fraction_of_matmul", "jax_speedup"])
+                             "gflops", "matmul_gflops", "fraction_of_matmul", "jax_speedup"])
     if payload.get("compile"):
         table += "\n" + markdown_table(payload["compile"],
                                        ["what", "lower_s", "compile_s", "process_wall_s"])
@@ -388,7 +399,7 @@ def main(argv=None) -> None:
                                        ["batch", "micro_batches", "remat", "ran", "max_rss_mib",
                                         "xla_temp_mib"])
     write_results(args.name, payload, table)
-    print(table)
+    return table
 
 
 if __name__ == "__main__":

@@ -102,6 +102,52 @@ def measure_matmul_limit(n: int = 2048, repeats: int = 9, dtype: str = "float32"
     }
 
 
+def make_matmul(n: int = 2048, dtype: str = "float32"):
+    """A jitted ``n x n`` matmul and its operands: ``(call, flops_per_call)``."""
+    import jax
+    import jax.numpy as jnp
+
+    keys = jax.random.split(jax.random.key(0))
+    a = jax.random.normal(keys[0], (n, n), dtype)
+    b = jax.random.normal(keys[1], (n, n), dtype)
+    matmul = jax.jit(jnp.matmul)
+    return (lambda: matmul(a, b)), 2.0 * n**3
+
+
+def time_interleaved(fn: Callable[[], Any], warmup: int = 2, repeats: int = 7,
+                     n: int = 2048) -> dict:
+    """Time ``fn`` and a jitted ``n x n`` float32 matmul alternately, call for call.
+
+    On a machine shared with other jobs the available CPU changes from second to second; a
+    fraction of the matmul limit is only meaningful when both rates see the same load. Returns
+    ``median_s``/``min_s``/``times_s`` of ``fn`` and ``matmul_gflops`` (median over the
+    interleaved matmul calls) plus ``matmul_best_gflops``.
+    """
+    import jax
+
+    matmul, flops = make_matmul(n)
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
+        jax.block_until_ready(matmul())
+    times, mm = [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+        for _ in range(3):  # a matmul call is short: take the best of three per slot
+            start = time.perf_counter()
+            jax.block_until_ready(matmul())
+            mm.append(time.perf_counter() - start)
+    slots = [min(mm[i:i + 3]) for i in range(0, len(mm), 3)]
+    return {
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "times_s": [round(t, 5) for t in times],
+        "matmul_gflops": flops / statistics.median(slots) / 1e9,
+        "matmul_best_gflops": flops / min(slots) / 1e9,
+    }
+
+
 def compiled_flops(compiled) -> float:
     """FLOPs of one call of a compiled XLA executable, from its cost analysis (0 if unknown)."""
     analysis = compiled.cost_analysis()
