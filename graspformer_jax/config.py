@@ -28,13 +28,14 @@ import dataclasses
 import difflib
 import json
 import os
-import tempfile
 import types
 import typing
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from graspformer_jax.fileio import atomic_write_text  # noqa: F401  (re-exported for the CLIs)
 
 if TYPE_CHECKING:  # the real classes are imported lazily (see _lazy_namespace)
     from graspformer_jax.iterator import Augment
@@ -356,23 +357,6 @@ def format_config(cfg: TrainConfig) -> str:
     """The config for a terminal: one compact JSON line per section."""
     data = to_dict(cfg)
     return "\n".join(f"  {k}: {json.dumps(v, separators=(', ', ': '))}" for k, v in data.items())
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder + os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save_config(cfg: TrainConfig, path: str | os.PathLike) -> None:

@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from graspformer_jax.fileio import atomic_write_json
+
 FORMAT = "graspformer-shards"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -57,14 +59,6 @@ def _fsync_replace(tmp: Path, final: Path) -> None:
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
     os.replace(tmp, final)
-
-
-def atomic_write_json(path, obj) -> None:
-    """Write JSON to ``path`` through a temporary file and ``os.replace``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=False))
-    _fsync_replace(tmp, path)
 
 
 def atomic_save_npy(path, array: np.ndarray) -> dict:
@@ -198,7 +192,7 @@ class ShardWriter:
         """Remove shard files numbered ``first`` and up, and stray temporary files."""
         for f in self.dir.iterdir():
             name = f.name
-            stray = name.startswith(".") and ".tmp-" in name
+            stray = name.startswith(".") and (".tmp-" in name or name.endswith(".tmp"))
             later = name.startswith("shard-") and name[6:11].isdigit() and int(name[6:11]) >= first
             if stray or later:
                 f.unlink(missing_ok=True)

@@ -8,33 +8,17 @@ rectangle's own colour, plus a label ``theta`` (degrees) and the score.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from graspformer_jax.fileio import atomic_write_bytes
 from graspformer_jax.geometry import grasps_to_rectangles
 
 PRED_COLOUR = (40, 120, 255)   # RGB: opening edges of predictions
 JAW_COLOUR = (255, 40, 40)     # RGB: jaw plates of predictions
 GT_COLOUR = (40, 200, 40)      # RGB: ground truth (all edges)
-
-
-def _atomic_write_bytes(path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save_png(path, image_rgb: np.ndarray) -> Path:
@@ -43,7 +27,7 @@ def save_png(path, image_rgb: np.ndarray) -> Path:
                                                 cv2.COLOR_RGB2BGR))
     if not ok:
         raise ValueError(f"{path}: PNG encoding failed for an image of shape {image_rgb.shape}")
-    _atomic_write_bytes(path, buf.tobytes())
+    atomic_write_bytes(path, buf.tobytes())
     return Path(path)
 
 
@@ -187,5 +171,5 @@ def plot_curves(history: dict, path, *, title: str = "") -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=80)
     plt.close(fig)
-    _atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
     return Path(path)

@@ -26,16 +26,16 @@ Files: ``.safetensors`` and ``.npz`` are read without torch; ``.pth`` / ``.pt`` 
 
 from __future__ import annotations
 
-import json
+import io
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from graspformer_jax.fileio import atomic_write_bytes, atomic_write_json
 from graspformer_jax.models.swin import SwinConfig, SwinEncoder
 
 ENCODER_FILE = "encoder_params.npz"
@@ -266,18 +266,10 @@ def save_encoder_params(params_flat: dict[str, np.ndarray], out_dir: str | os.Pa
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     target = out / ENCODER_FILE
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=".encoder_params.", suffix=".npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **params_flat)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=".encoder_meta.", suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(meta, f, indent=1)
-    os.replace(tmp, out / META_FILE)
+    buf = io.BytesIO()
+    np.savez(buf, **params_flat)
+    atomic_write_bytes(target, buf.getvalue())
+    atomic_write_json(out / META_FILE, meta)
     return target
 
 

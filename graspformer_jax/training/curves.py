@@ -4,10 +4,10 @@ Agg, atomic writes)."""
 from __future__ import annotations
 
 import io
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from graspformer_jax.fileio import atomic_write_bytes
 from graspformer_jax.training.logging import history, read_jsonl
 
 CURVES_FILENAME = "curves.png"
@@ -29,13 +29,6 @@ def plot_run(metrics_path: str | Path, png_path: str | Path, *, title: str = "")
     from graspformer_jax.viz import plot_curves
 
     return plot_curves(run_history(metrics_path), png_path, title=title)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def plot_sweep(labels: Sequence[str], final: Sequence[float | None], best: Sequence[float | None],
@@ -70,5 +63,5 @@ def plot_sweep(labels: Sequence[str], final: Sequence[float | None], best: Seque
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=80)
     plt.close(fig)
-    _atomic_write(Path(png_path), buf.getvalue())
+    atomic_write_bytes(png_path, buf.getvalue())
     return Path(png_path)
