@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import geometry
-from .sample import DataError, ReadReport, Sample, read_depth, read_rgb
+from .sample import DataError, ReadReport, Sample, read_depth, read_each, read_rgb, reject_rectangle
 
 #: The embedded default data: 20 samples of Cornell folder 01 (see its README.md).
 EMBEDDED_CORNELL = Path(__file__).resolve().parent.parent / "data" / "cornell_mini"
@@ -65,17 +65,14 @@ def read_rectangles(path, *, report: ReadReport | None = None,
         where = f"{path}:{lines[4 * i]}-{lines[4 * i + 3]}"
         reason = None
         if not np.isfinite(rect).all():
-            reason, message = "nan_corner", f"{where}: rectangle {i} has a NaN corner, skipped"
+            reason, message = "nan_corner", f"{where}: rectangle {i} has a NaN corner"
         else:
             g = geometry.rectangles_to_grasps(rect[None])[0]
             if g[2] <= 0 or g[3] <= 0:
-                reason, message = "degenerate", f"{where}: rectangle {i} has zero size, skipped"
+                reason, message = "degenerate", f"{where}: rectangle {i} has zero size"
         if reason is not None:
-            if strict:
-                raise DataError(message.replace(", skipped", ""), reason)
+            reject_rectangle(report, reason, message, strict=strict)
             keep[i] = False
-            if report is not None:
-                report.skip_rectangle(reason, message)
     return rects[keep]
 
 
@@ -149,18 +146,11 @@ def iter_cornell(root, *, report: ReadReport | None = None, strict: bool = False
     """Yield the Samples under ``root``; images with a problem are skipped with a message in
     ``report`` (``strict=True`` raises instead)."""
     report = report if report is not None else ReadReport()
-    for stem in (stems if stems is not None else find_cornell_stems(root)):
-        report.images_read += 1
+
+    def read_one(stem):
         object_id = None if object_map is None else object_map.get(Path(stem).name[3:])
-        try:
-            sample = read_cornell_sample(stem, report=report, strict=strict,
-                                         with_depth=with_depth, object_id=object_id)
-        except DataError as err:
-            if strict:
-                raise
-            report.skip_image(err.reason, str(err))
-            continue
-        report.images_kept += 1
-        report.grasps_kept += len(sample.grasps)
-        report.negatives_kept += 0 if sample.negatives is None else len(sample.negatives)
-        yield sample
+        return read_cornell_sample(stem, report=report, strict=strict, with_depth=with_depth,
+                                   object_id=object_id)
+
+    stems = stems if stems is not None else find_cornell_stems(root)
+    yield from read_each(stems, read_one, report, strict=strict)

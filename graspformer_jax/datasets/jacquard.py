@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import geometry
-from .sample import DataError, ReadReport, Sample, read_depth, read_rgb
+from .sample import DataError, ReadReport, Sample, read_depth, read_rgb, reject_rectangle
 
 _VIEW = re.compile(r"^(\d+)_(.+)_grasps\.txt$")
 
@@ -88,11 +88,8 @@ def read_jacquard_grasps(path, *, report: ReadReport | None = None,
         elif values[3] <= 0 or values[4] <= 0:
             reason = "degenerate"
         if reason is not None:
-            message = f"{path}:{lineno}: grasp with {reason.replace('_', ' ')}"
-            if strict:
-                raise DataError(message, reason)
-            if report is not None:
-                report.skip_rectangle(reason, message + ", skipped")
+            reject_rectangle(report, reason, f"{path}:{lineno}: grasp with "
+                             f"{reason.replace('_', ' ')}", strict=strict)
             continue
         rows.append(values)
     return jacquard_to_grasps(np.asarray(rows, np.float64).reshape(-1, 5))

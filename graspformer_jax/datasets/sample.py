@@ -126,3 +126,31 @@ class ReadReport:
             "skipped_images": dict(self.skipped_images),
             "messages": list(self.messages),
         }
+
+
+def reject_rectangle(report: ReadReport | None, reason: str, message: str, *,
+                     strict: bool) -> None:
+    """One bad rectangle: a DataError(``message``, ``reason``) when ``strict``, else counted in
+    ``report`` as skipped."""
+    if strict:
+        raise DataError(message, reason)
+    if report is not None:
+        report.skip_rectangle(reason, message + ", skipped")
+
+
+def read_each(items, read_one, report: ReadReport, *, strict: bool):
+    """Yield ``read_one(item)`` for each item, counting images and grasps in ``report``; an item
+    whose read raises DataError is skipped and counted (re-raised when ``strict``)."""
+    for item in items:
+        report.images_read += 1
+        try:
+            sample = read_one(item)
+        except DataError as err:
+            if strict:
+                raise
+            report.skip_image(err.reason, str(err))
+            continue
+        report.images_kept += 1
+        report.grasps_kept += len(sample.grasps)
+        report.negatives_kept += 0 if sample.negatives is None else len(sample.negatives)
+        yield sample

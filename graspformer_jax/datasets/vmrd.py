@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import geometry
-from .sample import DataError, ReadReport, Sample, read_rgb
+from .sample import DataError, ReadReport, Sample, read_each, read_rgb, reject_rectangle
 
 #: The 31 VMRD categories in index order 0..30 (the background class is not counted).
 VMRD_CLASSES = (
@@ -139,11 +139,8 @@ def read_grasps(path, *, report: ReadReport | None = None,
             if g[2] <= 0 or g[3] <= 0:
                 reason = "degenerate"
         if reason is not None:
-            message = f"{path}:{lineno}: rectangle with {reason.replace('_', ' ')}"
-            if strict:
-                raise DataError(message, reason)
-            if report is not None:
-                report.skip_rectangle(reason, message + ", skipped")
+            reject_rectangle(report, reason, f"{path}:{lineno}: rectangle with "
+                             f"{reason.replace('_', ' ')}", strict=strict)
             continue
         rects.append(coords)
         indices.append(int(index))
@@ -210,16 +207,7 @@ def iter_vmrd(root, image_ids=None, *, report: ReadReport | None = None, strict:
     """Yield Samples for ``image_ids`` (default: every annotated image); bad images are
     skipped with a message in ``report`` (``strict`` raises)."""
     report = report if report is not None else ReadReport()
-    for image_id in (find_vmrd_ids(root) if image_ids is None else image_ids):
-        report.images_read += 1
-        try:
-            sample = read_vmrd_sample(root, image_id, report=report, strict=strict,
-                                      include_difficult=include_difficult)
-        except DataError as err:
-            if strict:
-                raise
-            report.skip_image(err.reason, str(err))
-            continue
-        report.images_kept += 1
-        report.grasps_kept += len(sample.grasps)
-        yield sample
+    image_ids = find_vmrd_ids(root) if image_ids is None else image_ids
+    yield from read_each(image_ids, lambda image_id: read_vmrd_sample(
+        root, image_id, report=report, strict=strict, include_difficult=include_difficult),
+        report, strict=strict)
