@@ -7,6 +7,13 @@ iterator's ``(epoch, position)`` (its shuffling and augmentation are pure functi
 ``(seed, epoch, sample)``), and the per-step key ``fold_in(step_key, step)``. Hence a run killed
 with SIGKILL and resumed logs the same losses, bit for bit, as one that never stopped.
 
+Devices: with more than one device (several local devices, or several processes started by
+``training.sharding.initialize_distributed`` from ``GRASPFORMER_*`` variables) the step is
+data parallel over all of them (``sharding.DataParallel``: replicated state, the batch split
+over devices, each process reading its own ``batch_size / process_count`` rows); with one
+device it is the plain jitted step. Only process 0 prints and writes logs, the config and
+``result.json``; every process saves and restores the (orbax) checkpoints.
+
 Validation: top-1 rectangle metric (angle < 30 deg, Jaccard > 0.25) on the held-out split, via
 ``evaluation.decode.decode_grasps`` and ``evaluation.metrics.rectangle_accuracy``.
 """
@@ -132,12 +139,28 @@ def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) ->
     return out
 
 
-def make_iterators(cfg: TrainConfig, data_dir: Path):
+def process_batch_size(global_batch: int, device_count: int, process_count: int) -> int:
+    """Rows each process reads per step: ``global_batch / process_count`` (the global batch must
+    split evenly over all devices)."""
+    if global_batch % device_count:
+        raise config_lib.ConfigError(
+            f"data.batch_size={global_batch} must be divisible by the {device_count} devices "
+            f"(data parallel over {process_count} process(es)); set data.batch_size to a "
+            f"multiple of {device_count}")
+    return global_batch // process_count
+
+
+def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
+                   process_count: int = 1):
+    """Train iterator (this process's share: ``batch_size / process_count`` rows) and the
+    whole validation split (every process evaluates all of it)."""
     from graspformer_jax.iterator import ShardIterator
 
+    local_batch = cfg.data.batch_size // process_count
     train_it = ShardIterator(
-        data_dir / "train", cfg.data.batch_size, shuffle=True, seed=cfg.loop.seed,
-        drop_remainder=True, prefetch=cfg.data.prefetch,
+        data_dir / "train", local_batch, shuffle=True, seed=cfg.loop.seed,
+        drop_remainder=True, process_index=process_index, process_count=process_count,
+        prefetch=cfg.data.prefetch,
         augment=None if cfg.data.augment is None else cfg.data.augment,
     )
     val_it = ShardIterator(
@@ -249,6 +272,25 @@ def _hang_if_asked(step: int) -> None:
             time.sleep(1.0)
 
 
+class _NullLogger:
+    """Stands in for MetricLogger on processes other than 0 (they write no logs)."""
+
+    path = None
+
+    def write(self, *args, **kwargs) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _barrier(name: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
 @dataclasses.dataclass
 class _Start:
     state: Any
@@ -259,12 +301,16 @@ class _Start:
     last_accuracy: float | None
 
 
-def _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, say) -> _Start:
+def _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, say,
+                    dp=None) -> _Start:
     """The latest checkpoint (``resume``; the iterator is moved to its position) or a fresh
-    state (with ``cfg.init_from``'s encoder). Refuses to start afresh over old checkpoints."""
+    state (with ``cfg.init_from``'s encoder). Refuses to start afresh over old checkpoints.
+    With ``dp`` (a `sharding.DataParallel`) the state is created, or restored, in its layout."""
     restored_from = checkpointer.latest_step() if resume else None
+    abstract = jax.eval_shape(init_state, init_key)  # no init compile on resume
+    if dp is not None:
+        abstract = dp.abstract_state(abstract)  # sharded restore target; sets dp's layout
     if restored_from is not None:
-        abstract = jax.eval_shape(init_state, init_key)  # no init compile on resume
         state, it_state, meta = checkpointer.restore(restored_from, abstract)
         train_it.set_state(it_state)
         say(f"resume: step {meta['step']} from {checkpointer.step_dir(restored_from)} "
@@ -278,9 +324,14 @@ def _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, s
             f"{checkpointer.directory.parent}: holds checkpoints (steps "
             f"{checkpointer.all_steps()}) of an earlier run; pass --resume to continue it or "
             "choose a new --workdir")
-    state = jax.jit(init_state)(init_key)
+    if dp is None:
+        state = jax.jit(init_state)(init_key)
+    else:
+        state = jax.jit(init_state, out_shardings=dp.state_sharding)(init_key)
     if cfg.init_from:
         state = state.replace(params=_init_params_from(cfg.init_from, state.params, say))
+        if dp is not None:
+            state = dp.place_state(state)
     return _Start(state, 0, None, None, None, None)
 
 
@@ -294,12 +345,18 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     Raises TrainingDiverged on a non-finite loss (the last good checkpoint stays).
     """
     from graspformer_jax.models.detector import GraspDetector, count_params
+    from graspformer_jax.training import sharding
     from graspformer_jax.training.optim import make_optimizer
     from graspformer_jax.training.state import create_train_state
-    from graspformer_jax.training.step import make_train_step
+    from graspformer_jax.training.step import BATCH_KEYS, make_train_step
+
+    sharding.initialize_distributed()  # no-op unless launched as several processes
+    process_index, process_count = jax.process_index(), jax.process_count()
+    lead = process_index == 0
 
     def say(text: str) -> None:
-        (log or (lambda t: print(t, flush=True)))(text)
+        if lead:
+            (log or (lambda t: print(t, flush=True)))(text)
 
     t_start = time.perf_counter()
     workdir = Path(workdir).absolute()
@@ -307,13 +364,24 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     config_path = workdir / ckpt_lib.CONFIG_FILENAME
     if resume and config_path.exists():
         check_resume_config(config_lib.load_config(config_path), cfg, config_path)
-    config_lib.save_config(cfg, config_path)
     result_path = workdir / RESULT_FILENAME
-    if result_path.exists():
-        result_path.unlink()
+    if lead:
+        config_lib.save_config(cfg, config_path)
+        if result_path.exists():
+            result_path.unlink()
 
-    data_dir = prepare_data(cfg, workdir, say)
-    train_it, val_it = make_iterators(cfg, data_dir)
+    device_count = jax.device_count()
+    dp = sharding.DataParallel(fsdp_size=1) if device_count > 1 else None
+    process_batch_size(cfg.data.batch_size, device_count, process_count)
+    if lead:
+        data_dir = prepare_data(cfg, workdir, say)
+    _barrier("graspformer_prepare_data")  # process 0 prepares the shards, the others wait
+    if not lead:
+        data_dir = prepare_data(cfg, workdir, say) if cfg.data.shards else workdir / "data"
+    train_it, val_it = make_iterators(cfg, data_dir, process_index, process_count)
+    if dp is not None:
+        say(f"data parallel: {device_count} devices in {process_count} process(es), "
+            f"{cfg.data.batch_size // device_count} rows per device")
     steps_per_epoch = train_it.steps_per_epoch
     total = total_steps_of(cfg, steps_per_epoch)
     batch_size = cfg.data.batch_size
@@ -329,7 +397,7 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     checkpointer = ckpt_lib.Checkpointer(
         workdir / ckpt_lib.CHECKPOINTS_SUBDIR, keep_last=cfg.loop.keep_last,
         keep_best=cfg.loop.keep_best, async_save=cfg.loop.async_checkpoints)
-    start = _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, say)
+    start = _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, say, dp)
     state, start_step, restored_from = start.state, start.step, start.restored_from
     best_acc, best_step, last_acc = start.best_accuracy, start.best_step, start.last_accuracy
     say(f"model: {count_params(state.params):,} parameters; data: {train_it.shards.num_samples} "
@@ -337,9 +405,18 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
         f"{total} steps")
 
     train_step = make_train_step(model, tx, cfg.objective)
+    to_device = lambda batch: batch  # noqa: E731  (the plain jit takes host arrays)
+    if dp is not None:
+        train_step = dp.wrap_step(train_step)
+
+        def to_device(batch):
+            return dp.global_batch({k: batch[k] for k in BATCH_KEYS})
     evaluate = make_evaluator(model, cfg, val_it)
-    logger = MetricLogger(workdir, tensorboard=cfg.loop.tensorboard,
-                          resume_step=start_step if restored_from is not None else None)
+    if lead:
+        logger = MetricLogger(workdir, tensorboard=cfg.loop.tensorboard,
+                              resume_step=start_step if restored_from is not None else None)
+    else:
+        logger = _NullLogger()
     progress = ProgressLine(total, start_step=start_step)
 
     def meta_for(step: int, acc: float | None) -> dict:
@@ -358,7 +435,7 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     saved_step = restored_from
     try:
         while step < total:
-            batch = _poison_if_asked(next(train_it), step + 1)
+            batch = to_device(_poison_if_asked(next(train_it), step + 1))
             state, metrics = train_step(state, batch, jax.random.fold_in(step_key, step))
             step += 1
             values = {k: float(v) for k, v in jax.device_get(metrics).items()}
@@ -374,7 +451,9 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
             count += 1
             if step % cfg.loop.log_every == 0 or step == total:
                 means = {k: v / count for k, v in sums.items()}
-                progress.print(step, (step - 1) // steps_per_epoch, means, count * batch_size)
+                if lead:
+                    progress.print(step, (step - 1) // steps_per_epoch, means,
+                                   count * batch_size)
                 logger.write("train", step, values, tensorboard=means)
                 sums, count = {}, 0
             else:
@@ -417,22 +496,27 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     if best_ckpt is not None and not best_ckpt.exists():
         best_ckpt = None
     curves_path = None
-    try:
-        from graspformer_jax.training.curves import CURVES_FILENAME, plot_run
+    if lead:
+        try:
+            from graspformer_jax.training.curves import CURVES_FILENAME, plot_run
 
-        curves_path = str(plot_run(logger.path, workdir / CURVES_FILENAME,
-                                   title=f"{cfg.recipe}: {workdir.name}"))
-    except ValueError as err:  # no points to plot
-        say(f"curves: not written ({err})")
+            curves_path = str(plot_run(logger.path, workdir / CURVES_FILENAME,
+                                       title=f"{cfg.recipe}: {workdir.name}"))
+        except ValueError as err:  # no points to plot
+            say(f"curves: not written ({err})")
     result = TrainResult(
         workdir=str(workdir), steps=step, epochs=step / steps_per_epoch,
         val_accuracy=last_acc, best_val_accuracy=best_acc, best_step=best_step,
         checkpoint=str(final_ckpt), best_checkpoint=None if best_ckpt is None else str(best_ckpt),
-        final_losses=final_losses(read_jsonl(logger.path), cfg.loop.log_every),
+        # processes other than 0 keep no metrics file: their final_losses stay empty
+        final_losses=(final_losses(read_jsonl(logger.path), cfg.loop.log_every) if lead
+                      else {}),
         seconds=round(time.perf_counter() - t_start, 2),
         curves=curves_path,
     )
-    config_lib.atomic_write_text(result_path, json.dumps(dataclasses.asdict(result), indent=2))
+    if lead:
+        config_lib.atomic_write_text(result_path,
+                                     json.dumps(dataclasses.asdict(result), indent=2))
     say(summary_line(result, val_it.shards.num_samples))
     return result
 
