@@ -312,6 +312,10 @@ def _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, s
         abstract = dp.abstract_state(abstract)  # sharded restore target; sets dp's layout
     if restored_from is not None:
         state, it_state, meta = checkpointer.restore(restored_from, abstract)
+        if it_state.get("process_count") == train_it.process_count:
+            # The stored iterator state is process 0's; all processes step in lockstep, so
+            # (epoch, position) hold for each, with its own process index.
+            it_state = {**it_state, "process_index": train_it.process_index}
         train_it.set_state(it_state)
         say(f"resume: step {meta['step']} from {checkpointer.step_dir(restored_from)} "
             f"(epoch {it_state['epoch']}, batch {it_state['position']})")
