@@ -77,17 +77,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.print_config:
         print(config_lib.config_to_json(cfg))
         return 0
-    print(f"config (recipe {cfg.recipe}, workdir {workdir}; saved as {workdir / 'config.json'}):")
-    print(config_lib.format_config(cfg), flush=True)
+    import jax
 
     from graspformer_jax.datasets.sample import DataError
     from graspformer_jax.models.import_weights import WeightImportError
-    from graspformer_jax.training import loop
+    from graspformer_jax.training import loop, sharding
     from graspformer_jax.training.checkpoints import CheckpointError
 
     logging.getLogger("absl").setLevel(logging.ERROR)  # orbax's info/warning chatter
+    sharding.initialize_distributed()  # no-op for one process; must precede any computation
     cache = loop.enable_compilation_cache()
-    print(f"compilation cache: {cache}", flush=True)
+    if jax.process_index() == 0:  # in a multi-process launch only the first process reports
+        print(f"config (recipe {cfg.recipe}, workdir {workdir}; "
+              f"saved as {workdir / 'config.json'}):")
+        print(config_lib.format_config(cfg), flush=True)
+        print(f"compilation cache: {cache}", flush=True)
     try:
         loop.train(cfg, workdir, resume=args.resume)
     except loop.TrainingDiverged as err:
