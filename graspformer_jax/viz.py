@@ -141,10 +141,22 @@ def detection_panel(image: np.ndarray, grasps, *, heatmap=None, ground_truth=Non
     return np.concatenate([left, right], axis=1)
 
 
+def save_figure(fig, path, *, dpi: int = 80) -> Path:
+    """Save a matplotlib figure as PNG, atomically, and close it. Returns the path."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return Path(path)
+
+
 def plot_curves(history: dict, path, *, title: str = "") -> Path:
     """Line plots of ``history = {name: [(step, value), ...]}``, one panel per name, saved as
     a PNG (matplotlib Agg, atomic). Returns the path."""
-    import io
 
     import matplotlib
 
@@ -168,8 +180,4 @@ def plot_curves(history: dict, path, *, title: str = "") -> Path:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
-    return Path(path)
+    return save_figure(fig, path)

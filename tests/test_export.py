@@ -10,26 +10,14 @@ from flax import serialization
 
 from graspformer_jax import config as config_lib
 from graspformer_jax import inference
-from graspformer_jax.training.checkpoints import abstract_params
 
 SIZE = 64
 
 
-def random_params(model_cfg, seed=0):
-    """Parameters of the right shapes without running model.init (LayerNorm scales near 1)."""
-    rng = np.random.default_rng(seed)
-
-    def leaf(path, a):
-        base = 1.0 if "scale" in jax.tree_util.keystr(path) else 0.0
-        return (base + 0.05 * rng.standard_normal(a.shape)).astype(a.dtype)
-
-    return jax.tree_util.tree_map_with_path(leaf, abstract_params(model_cfg, SIZE))
-
-
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, random_params):
     cfg = config_lib.TrainConfig(model="swin_test", data=config_lib.DataConfig(image_size=SIZE))
-    params = random_params(cfg.model)
+    params = random_params(cfg.model, SIZE)
     out = tmp_path_factory.mktemp("export") / "bundle"
     # The built-in check against the live model (verify=True) is asserted in the end-to-end
     # test; here the comparison is done once, below, at a batch size the export never saw.

@@ -7,34 +7,22 @@ import shutil
 import subprocess
 import sys
 
-import jax
 import numpy as np
 import pytest
 from flax import serialization
 
 from graspformer_jax import config as config_lib
 from graspformer_jax import inference, transforms
-from graspformer_jax.training.checkpoints import abstract_params
 
 SIZE = 64
 
 
-def random_params(model_cfg, seed=0):
-    rng = np.random.default_rng(seed)
-
-    def leaf(path, a):
-        base = 1.0 if "scale" in jax.tree_util.keystr(path) else 0.0
-        return (base + 0.05 * rng.standard_normal(a.shape)).astype(a.dtype)
-
-    return jax.tree_util.tree_map_with_path(leaf, abstract_params(model_cfg, SIZE))
-
-
 @pytest.fixture(scope="module")
-def bundle_dir(tmp_path_factory):
+def bundle_dir(tmp_path_factory, random_params):
     cfg = config_lib.TrainConfig(model="swin_test", data=config_lib.DataConfig(image_size=SIZE))
     out = tmp_path_factory.mktemp("inference") / "bundle"
     settings = inference.DecodeSettings(score_threshold=0.0, nms_iou=0.5, max_grasps=4)
-    inference.export_bundle(cfg, random_params(cfg.model), out, top_k=20, settings=settings,
+    inference.export_bundle(cfg, random_params(cfg.model, SIZE), out, top_k=20, settings=settings,
                             verify=False)
     return out
 

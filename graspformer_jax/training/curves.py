@@ -3,11 +3,9 @@ Agg, atomic writes)."""
 
 from __future__ import annotations
 
-import io
 from collections.abc import Sequence
 from pathlib import Path
 
-from graspformer_jax.fileio import atomic_write_bytes
 from graspformer_jax.training.logging import history, read_jsonl
 
 CURVES_FILENAME = "curves.png"
@@ -60,8 +58,6 @@ def plot_sweep(labels: Sequence[str], final: Sequence[float | None], best: Seque
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80)
-    plt.close(fig)
-    atomic_write_bytes(png_path, buf.getvalue())
-    return Path(png_path)
+    from graspformer_jax.viz import save_figure
+
+    return save_figure(fig, png_path)
