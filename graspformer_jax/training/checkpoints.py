@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -90,6 +91,11 @@ class Checkpointer:
         self.directory = Path(directory).absolute()
         if keep_last < 1:
             raise ValueError(f"keep_last must be >= 1, got {keep_last}")
+        if not read_only and self.directory.is_dir():
+            # Leftovers of a save cut by a kill; removed here, synchronously, before orbax looks
+            # (orbax's own cleanup below may run in a background thread).
+            for leftover in self.directory.glob("*.orbax-checkpoint-tmp-*"):
+                shutil.rmtree(leftover, ignore_errors=True)
         policies = [ocm.LatestN(n=keep_last)]
         if keep_best > 0:
             policies.append(
