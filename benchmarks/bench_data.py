@@ -47,9 +47,10 @@ except ImportError:  # a minimal stand-in so this script also runs on its own
             os.replace(tmp, results_dir / f"{name}{suffix}")
         return results_dir / f"{name}.json"
 
-from graspformer_jax.datasets import cornell  # noqa: E402
-from graspformer_jax.iterator import Augment, ShardIterator  # noqa: E402
-from graspformer_jax.preparation import prepare_cornell  # noqa: E402
+from graspformer_jax.data.augment import Augment  # noqa: E402
+from graspformer_jax.data.iterator import ShardIterator  # noqa: E402
+from graspformer_jax.data.prepare import prepare_cornell  # noqa: E402
+from graspformer_jax.data.readers import cornell  # noqa: E402
 
 SHARED = HERE.parents[1] / "shared" / "data" / "cornell_sample"
 TRAIN_SAMPLES_PER_S = 8 / 0.3  # the fastest CPU train step we expect: batch 8 in 0.3 s

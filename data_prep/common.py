@@ -54,9 +54,9 @@ def common_kwargs(args) -> dict:
 
 def run(prepare, args, **kwargs) -> int:
     """Call ``prepare(src, out, **kwargs)``, print the closing report; exit code 0/1."""
-    from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.data.prepare import format_report
+    from graspformer_jax.data.readers.sample import DataError
     from graspformer_jax.fileio import atomic_write_json
-    from graspformer_jax.preparation import format_report
 
     try:
         report = prepare(args.src, args.out, **kwargs)

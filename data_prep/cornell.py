@@ -19,7 +19,7 @@ def main(argv=None) -> int:
     p.add_argument("--object-map", type=Path, default=None,
                    help="file of '<image id> <object id>' lines for --split object")
     args = p.parse_args(argv)
-    from graspformer_jax.preparation import prepare_cornell
+    from graspformer_jax.data.prepare import prepare_cornell
 
     return run(prepare_cornell, args, split=args.split, object_map=args.object_map,
                **common_kwargs(args))

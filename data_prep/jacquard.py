@@ -14,7 +14,7 @@ def main(argv=None) -> int:
     p = base_parser("Jacquard -> train/val shard sets", default_crop="full")
     p.add_argument("--split", choices=("image", "object"), default="image")
     args = p.parse_args(argv)
-    from graspformer_jax.preparation import prepare_jacquard
+    from graspformer_jax.data.prepare import prepare_jacquard
 
     return run(prepare_jacquard, args, split=args.split, **common_kwargs(args))
 

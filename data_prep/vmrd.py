@@ -16,7 +16,7 @@ def main(argv=None) -> int:
     p.add_argument("--skip-difficult", action="store_true",
                    help="drop objects marked difficult (and their grasps)")
     args = p.parse_args(argv)
-    from graspformer_jax.preparation import prepare_vmrd
+    from graspformer_jax.data.prepare import prepare_vmrd
 
     return run(prepare_vmrd, args, split=args.split,
                include_difficult=not args.skip_difficult, **common_kwargs(args))

@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     quiet_libraries()
     from graspformer_jax import config as config_lib
     from graspformer_jax import inference
-    from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.data.readers.sample import DataError
     from graspformer_jax.evaluation import report as report_lib
 
     try:

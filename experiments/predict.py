@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
 
     quiet_libraries()
     from graspformer_jax import inference, viz
-    from graspformer_jax.datasets.sample import DataError, read_rgb
+    from graspformer_jax.data.readers.sample import DataError, read_rgb
 
     try:
         crop = parse_crop(args.crop)

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     import jax
 
-    from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.data.readers.sample import DataError
     from graspformer_jax.models.import_weights import WeightImportError
     from graspformer_jax.training import loop, sharding
     from graspformer_jax.training.checkpoints import CheckpointError

@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 from graspformer_jax.fileio import atomic_write_text  # noqa: F401  (re-exported for the CLIs)
 
 if TYPE_CHECKING:  # the real classes are imported lazily (see _lazy_namespace)
-    from graspformer_jax.iterator import Augment
+    from graspformer_jax.data.augment import Augment
     from graspformer_jax.models.detector import DetectorConfig
     from graspformer_jax.objective.config import ObjectiveConfig
     from graspformer_jax.training.optim import OptimConfig
@@ -50,7 +50,7 @@ class ConfigError(ValueError):
 
 def _lazy_namespace() -> dict[str, type]:
     """The config classes that live in other modules (imported on first use)."""
-    from graspformer_jax.iterator import Augment
+    from graspformer_jax.data.augment import Augment
     from graspformer_jax.models.detector import DetectorConfig
     from graspformer_jax.objective.config import ObjectiveConfig
     from graspformer_jax.training.optim import OptimConfig
@@ -82,7 +82,7 @@ class DataConfig:
     ``shards`` is a directory holding ``train/`` and ``val/`` shard sets (``data_prep`` output).
     When it is None the raw Cornell folder ``source`` (None: the sample embedded in the package;
     a relative path is looked up from the working directory, then from the repository root) is
-    prepared on first use into ``<workdir>/data`` with ``preparation.prepare_cornell``:
+    prepared on first use into ``<workdir>/data`` with ``data.prepare.prepare_cornell``:
     ``image_size`` pixels, ``rotations`` rotated copies of each training image,
     ``val_rotations`` of each validation image, an image-wise (``split="image"``) or
     object-wise split holding out ``val_fraction`` (or k-fold ``fold`` of ``folds``) drawn

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from graspformer_jax import transforms
+from graspformer_jax.data import transforms
 from graspformer_jax.evaluation import decode
 
 BUNDLE_FORMAT = "graspformer-bundle"
@@ -80,8 +80,8 @@ class Prediction:
 
 def resolve_crop(spec, width: int, height: int) -> tuple[int, int, int]:
     """Label-free crop box for a ``width x height`` image: ``"centre"``, ``"pad"``, ``"full"``
-    or ``(x0, y0, side)`` / ``"x0,y0,side"`` (see ``preparation.resolve_crop``)."""
-    from graspformer_jax.preparation import resolve_crop as _resolve
+    or ``(x0, y0, side)`` / ``"x0,y0,side"`` (see ``data.prepare.resolve_crop``)."""
+    from graspformer_jax.data.prepare import resolve_crop as _resolve
 
     if isinstance(spec, str) and "," in spec:
         spec = tuple(int(v) for v in spec.split(","))
@@ -277,7 +277,7 @@ def class_names_for(model_cfg) -> list[str] | None:
     """VMRD's category names for a 31-class model, else None."""
     if int(model_cfg.n_classes) <= 1:
         return None
-    from graspformer_jax.datasets.vmrd import VMRD_CLASSES
+    from graspformer_jax.data.readers.vmrd import VMRD_CLASSES
 
     return list(VMRD_CLASSES) if int(model_cfg.n_classes) == len(VMRD_CLASSES) else None
 

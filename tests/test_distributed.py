@@ -31,8 +31,8 @@ TIMEOUT_S = 400
 
 def write_synthetic_shards(directory: Path, n: int = SAMPLES) -> Path:
     """A train shard set of ``n`` random S x S images with 1-4 random grasps each."""
-    from graspformer_jax import shards, transforms
-    from graspformer_jax.datasets.sample import Sample
+    from graspformer_jax.data import shards, transforms
+    from graspformer_jax.data.readers.sample import Sample
 
     rng = np.random.default_rng(0)
     ids = [f"synthetic/{i}" for i in range(n)]
@@ -58,7 +58,7 @@ def worker(process_id: int, port: int, shard_dir: str, out_dir: str) -> None:
                                     initialization_timeout=120)
     import jax
 
-    from graspformer_jax.iterator import ShardIterator
+    from graspformer_jax.data.iterator import ShardIterator
     from graspformer_jax.models.detector import GraspDetector, detector_config
     from graspformer_jax.objective.config import ObjectiveConfig
     from graspformer_jax.training.checkpoints import Checkpointer

@@ -14,9 +14,9 @@ from experiments import export as export_cli
 from experiments import predict as predict_cli
 from experiments import train as train_cli
 from graspformer_jax import inference
-from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
-from graspformer_jax.datasets.sample import read_rgb
-from graspformer_jax.preparation import prepare_cornell
+from graspformer_jax.data.prepare import prepare_cornell
+from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
+from graspformer_jax.data.readers.sample import read_rgb
 
 pytestmark = pytest.mark.slow
 

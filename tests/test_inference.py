@@ -12,7 +12,8 @@ import pytest
 from flax import serialization
 
 from graspformer_jax import config as config_lib
-from graspformer_jax import inference, transforms
+from graspformer_jax import inference
+from graspformer_jax.data import transforms
 
 SIZE = 64
 

@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 import shapely
 
-from graspformer_jax import geometry, iterator, shards, transforms
-from graspformer_jax.datasets import cornell
-from graspformer_jax.datasets.sample import Sample
-from graspformer_jax.iterator import Augment, ShardIterator
-from graspformer_jax.preparation import prepare_cornell
+from graspformer_jax import geometry
+from graspformer_jax.data import augment, shards, transforms
+from graspformer_jax.data.augment import Augment
+from graspformer_jax.data.iterator import ShardIterator
+from graspformer_jax.data.prepare import prepare_cornell
+from graspformer_jax.data.readers import cornell
+from graspformer_jax.data.readers.sample import Sample
 
 
 @pytest.fixture(scope="module")
@@ -163,10 +165,10 @@ def test_colour_jitter_keeps_geometry_and_matches_a_float_reference(data):
     jittered = next(ShardIterator(data, 8, seed=4, shuffle=False, augment=aug, prefetch=0))
     np.testing.assert_array_equal(plain["grasps"], jittered["grasps"])
     assert not np.array_equal(plain["image"], jittered["image"])
-    assert iterator.colour_matrix(np.random.default_rng(0), Augment(
+    assert augment.colour_matrix(np.random.default_rng(0), Augment(
         brightness=0, contrast=0, saturation=0), plain["image"][0]) is None
     image = plain["image"][0]
-    m = iterator.colour_matrix(np.random.default_rng(7), aug, image)
+    m = augment.colour_matrix(np.random.default_rng(7), aug, image)
     b, c, s = np.random.default_rng(7).uniform(0.7, 1.3, 3)
     x = image.astype(np.float64) * b  # brightness
     grey = lambda y: y @ np.array([0.299, 0.587, 0.114])  # noqa: E731

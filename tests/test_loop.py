@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from graspformer_jax import config as C
-from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
-from graspformer_jax.preparation import prepare_cornell
+from graspformer_jax.data.prepare import prepare_cornell
+from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.training import checkpoints as ck
 from graspformer_jax.training import loop
 from graspformer_jax.training.logging import read_jsonl

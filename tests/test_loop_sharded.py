@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
-from graspformer_jax.preparation import prepare_cornell
+from graspformer_jax.data.prepare import prepare_cornell
+from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = [

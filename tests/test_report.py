@@ -6,10 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graspformer_jax import geometry, transforms
-from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
+from graspformer_jax import geometry
+from graspformer_jax.data import transforms
+from graspformer_jax.data.prepare import prepare_cornell
+from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.evaluation import report as rep
-from graspformer_jax.preparation import prepare_cornell
 
 VMRD_FIXTURE = Path(__file__).parent / "fixtures" / "vmrd"
 SIZE = 64

@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graspformer_jax import geometry, shards, transforms
-from graspformer_jax.datasets import cornell
-from graspformer_jax.preparation import prepare_cornell
+from graspformer_jax import geometry
+from graspformer_jax.data import shards, transforms
+from graspformer_jax.data.prepare import prepare_cornell
+from graspformer_jax.data.readers import cornell
 
 REPO = Path(__file__).resolve().parent.parent
 SMALL = dict(size=64, rotations=3, val_fraction=0.25, seed=0, shard_size=7, progress=False)
@@ -79,9 +80,9 @@ def test_changed_config_rebuilds(clean, tmp_path):
 
 KILLER = textwrap.dedent("""
     import os, signal, sys
-    from graspformer_jax import shards
-    from graspformer_jax.datasets import cornell
-    from graspformer_jax.preparation import prepare_cornell
+    from graspformer_jax.data import shards
+    from graspformer_jax.data.readers import cornell
+    from graspformer_jax.data.prepare import prepare_cornell
     target, where = int(sys.argv[2]), sys.argv[3]
     calls = [0]
     def killing(real):
@@ -190,7 +191,7 @@ def test_lazy_verification_and_source_ids(clean, tmp_path):
 def test_second_writer_waits_for_the_first(clean, tmp_path):
     import threading
 
-    from graspformer_jax.datasets.cornell import read_cornell_sample
+    from graspformer_jax.data.readers.cornell import read_cornell_sample
 
     stem = cornell.EMBEDDED_CORNELL / "01" / "pcd0103"
     t = transforms.transform_sample(read_cornell_sample(stem), cornell.CORNELL_CROP, 32)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graspformer_jax.datasets import splits
+from graspformer_jax.data import splits
 
 
 def test_image_split_is_seeded_and_disjoint():

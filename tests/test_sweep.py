@@ -9,8 +9,8 @@ import pytest
 
 from experiments import sweep as S
 from graspformer_jax import config as C
-from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
-from graspformer_jax.preparation import prepare_cornell
+from graspformer_jax.data.prepare import prepare_cornell
+from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.training.loop import enable_compilation_cache
 
 # Same shapes, model and objective as tests/test_loop.py (compiles are shared through the

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import shapely
 
-from graspformer_jax import geometry, transforms
-from graspformer_jax.datasets import cornell
-from graspformer_jax.datasets.sample import Sample
+from graspformer_jax import geometry
+from graspformer_jax.data import transforms
+from graspformer_jax.data.readers import cornell
+from graspformer_jax.data.readers.sample import Sample
 
 
 def _sample(image, grasps):

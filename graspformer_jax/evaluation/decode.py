@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from graspformer_jax.data.transforms import to_original  # noqa: F401  (re-exported, see docstring)
 from graspformer_jax.geometry import bin_to_angle, iou_matrix, wrap_angle
-from graspformer_jax.transforms import to_original  # noqa: F401  (re-exported, see docstring)
 
 LEVEL_STRIDES = (("s8", 8), ("s16", 16), ("s32", 32))
 GRASP_COLUMNS = ("x", "y", "w", "h", "theta", "class", "score")

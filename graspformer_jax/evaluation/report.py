@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from graspformer_jax import geometry, transforms
+from graspformer_jax import geometry
+from graspformer_jax.data import transforms
 from graspformer_jax.evaluation import metrics
 from graspformer_jax.progress import Progress
 
@@ -51,7 +52,7 @@ class ShardSource:
     has_categories = False
 
     def __init__(self, directory):
-        from graspformer_jax.shards import ShardError, ShardSet
+        from graspformer_jax.data.shards import ShardError, ShardSet
 
         try:
             self.set = ShardSet(directory)
@@ -88,7 +89,7 @@ class RawSource:
         return len(self.items)
 
     def item(self, i: int, size: int) -> EvalItem:
-        from graspformer_jax.preparation import resolve_crop
+        from graspformer_jax.data.prepare import resolve_crop
 
         sample = self._read(self.items[i])
         h, w = sample.image.shape[:2]
@@ -98,8 +99,8 @@ class RawSource:
 
 
 def _raw_source(path: Path, crop, vmrd_set: str = "test") -> RawSource | None:
-    from graspformer_jax.datasets import cornell, jacquard, vmrd
-    from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.data.readers import cornell, jacquard, vmrd
+    from graspformer_jax.data.readers.sample import DataError
 
     if (path / "Annotations").is_dir() and (path / "Grasps").is_dir():
         ids = None
@@ -167,7 +168,7 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
     ``per_image``, throughput (``images_per_s`` = model + host decoding per image, after the
     first batch that compiles), skipped images, and the written ``pictures``.
     """
-    from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.data.readers.sample import DataError
 
     size = predictor.image_size
     if source.image_size is not None and source.image_size != size:

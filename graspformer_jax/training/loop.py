@@ -94,7 +94,7 @@ def enable_compilation_cache(path: str | None = None) -> str:
 def resolve_source(source: str | None) -> Path:
     """The raw Cornell folder: the embedded sample when None; a relative path is tried from the
     working directory, then from the repository root."""
-    from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
+    from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 
     if source is None:
         return EMBEDDED_CORNELL
@@ -116,7 +116,7 @@ def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) ->
                     f"{root}: expected shard sets {root / 'train'} and {root / 'val'} "
                     f"(from data_prep), {root / split} is missing")
         return root
-    from graspformer_jax.preparation import format_report, prepare_cornell
+    from graspformer_jax.data.prepare import format_report, prepare_cornell
 
     src = resolve_source(data.source)
     out = workdir / "data"
@@ -154,7 +154,7 @@ def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
                    process_count: int = 1):
     """Train iterator (this process's share: ``batch_size / process_count`` rows) and the
     whole validation split (every process evaluates all of it)."""
-    from graspformer_jax.iterator import ShardIterator
+    from graspformer_jax.data.iterator import ShardIterator
 
     local_batch = cfg.data.batch_size // process_count
     train_it = ShardIterator(

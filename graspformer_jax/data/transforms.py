@@ -17,8 +17,8 @@ import dataclasses
 import cv2
 import numpy as np
 
-from . import geometry
-from .datasets.sample import Sample
+from graspformer_jax import geometry
+from graspformer_jax.data.readers.sample import Sample
 
 
 def centre_crop_box(width: int, height: int, side: int | None = None) -> tuple[int, int, int]:

@@ -14,8 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import geometry
-from .sample import DataError, ReadReport, Sample, read_depth, read_rgb, reject_rectangle
+from graspformer_jax import geometry
+from graspformer_jax.data.readers.sample import (
+    DataError,
+    ReadReport,
+    Sample,
+    read_depth,
+    read_rgb,
+    reject_rectangle,
+)
 
 _VIEW = re.compile(r"^(\d+)_(.+)_grasps\.txt$")
 

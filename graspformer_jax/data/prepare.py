@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import shards, transforms
-from .datasets import cornell, jacquard, splits, vmrd
-from .datasets.sample import DataError, ReadReport, Sample
-from .progress import Progress
+from graspformer_jax.data import shards, splits, transforms
+from graspformer_jax.data.readers import cornell, jacquard, vmrd
+from graspformer_jax.data.readers.sample import DataError, ReadReport, Sample
+from graspformer_jax.progress import Progress
 
 
 def resolve_crop(spec, width: int, height: int) -> tuple[int, int, int]:

@@ -18,8 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import geometry
-from .sample import DataError, ReadReport, Sample, read_each, read_rgb, reject_rectangle
+from graspformer_jax import geometry
+from graspformer_jax.data.readers.sample import (
+    DataError,
+    ReadReport,
+    Sample,
+    read_each,
+    read_rgb,
+    reject_rectangle,
+)
 
 #: The 31 VMRD categories in index order 0..30 (the background class is not counted).
 VMRD_CLASSES = (

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 import shapely
 
-from graspformer_jax import geometry, shards
-from graspformer_jax.datasets import vmrd
-from graspformer_jax.datasets.sample import DataError, ReadReport
-from graspformer_jax.iterator import ShardIterator
-from graspformer_jax.preparation import prepare_vmrd
+from graspformer_jax import geometry
+from graspformer_jax.data import shards
+from graspformer_jax.data.iterator import ShardIterator
+from graspformer_jax.data.prepare import prepare_vmrd
+from graspformer_jax.data.readers import vmrd
+from graspformer_jax.data.readers.sample import DataError, ReadReport
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "vmrd"
 

@@ -20,99 +20,12 @@ import math
 import queue
 import threading
 
-import cv2
 import numpy as np
 
-from . import geometry, transforms
-from .shards import ShardSet
+from graspformer_jax.data.augment import Augment, augment_sample
+from graspformer_jax.data.shards import ShardSet
 
 STATE_VERSION = 1
-_LUMA = np.array([0.299, 0.587, 0.114])  # RGB weights of the grey level
-
-
-@dataclasses.dataclass(frozen=True)
-class Augment:
-    """Online augmentation (applied per sample, deterministic given seed, epoch and index).
-
-    ``flip``: horizontal flip with probability 0.5 (``vflip`` vertical); ``shift``: uniform
-    shift up to this fraction of the image side in x and y; ``scale``: uniform zoom range about
-    the centre; ``rotate``: uniform extra rotation in degrees (+-); ``brightness``,
-    ``contrast``, ``saturation``: factors drawn from ``[1 - a, 1 + a]``. Grasps move with the
-    image (``geometry.transform_grasps``) and those whose centre leaves it are dropped; if none
-    would be left the geometric part is skipped for that sample.
-    """
-
-    flip: bool = True
-    vflip: bool = False
-    shift: float = 0.1
-    scale: tuple = (0.9, 1.1)
-    rotate: float = 0.0
-    brightness: float = 0.2
-    contrast: float = 0.2
-    saturation: float = 0.2
-
-    @classmethod
-    def from_any(cls, value) -> Augment | None:
-        """``None``/``False`` -> None, ``True`` -> defaults, a dict -> fields, an Augment."""
-        if value is None or value is False:
-            return None
-        if value is True:
-            return cls()
-        if isinstance(value, dict):
-            return cls(**value)
-        if isinstance(value, cls):
-            return value
-        raise TypeError(f"augment must be None, bool, dict or Augment, got {type(value)}")
-
-
-def augment_matrix(rng: np.random.Generator, aug: Augment, size: int) -> np.ndarray:
-    """A random 2x3 geometric augmentation about the image centre."""
-    c = (size - 1) / 2.0
-    sx = sy = rng.uniform(aug.scale[0], aug.scale[1]) if aug.scale else 1.0
-    if aug.flip and rng.random() < 0.5:
-        sx = -sx
-    if aug.vflip and rng.random() < 0.5:
-        sy = -sy
-    angle = math.radians(rng.uniform(-aug.rotate, aug.rotate)) if aug.rotate else 0.0
-    dx, dy = (rng.uniform(-aug.shift, aug.shift, 2) * size) if aug.shift else (0.0, 0.0)
-    cos, sin = math.cos(angle), math.sin(angle)
-    # rows grow downwards: a CCW-on-screen rotation is [[cos, sin], [-sin, cos]]
-    linear = np.array([[cos, sin], [-sin, cos]]) @ np.diag([sx, sy])
-    offset = np.array([c + dx, c + dy]) - linear @ np.array([c, c])
-    return np.concatenate([linear, offset[:, None]], axis=1)
-
-
-def colour_matrix(rng: np.random.Generator, aug: Augment, image: np.ndarray) -> np.ndarray | None:
-    """A random 3x4 colour transform (brightness, contrast about the mean grey, saturation)
-    for ``cv2.transform`` on an RGB uint8 image; None when colour jitter is off."""
-    if not (aug.brightness or aug.contrast or aug.saturation):
-        return None
-    b = rng.uniform(1 - aug.brightness, 1 + aug.brightness)
-    c = rng.uniform(1 - aug.contrast, 1 + aug.contrast)
-    s = rng.uniform(1 - aug.saturation, 1 + aug.saturation)
-    mean_grey = float(np.dot(cv2.mean(image)[:3], _LUMA))
-    mix = s * np.eye(3) + (1 - s) * np.outer(np.ones(3), _LUMA)
-    linear = mix * (c * b)
-    offset = np.full(3, (1 - c) * b * mean_grey)
-    return np.concatenate([linear, offset[:, None]], axis=1)
-
-
-def augment_sample(image: np.ndarray, grasps: np.ndarray, classes: np.ndarray,
-                   instances: np.ndarray, aug: Augment, rng: np.random.Generator):
-    """Augment one sample (image (S, S, 3) uint8; grasps (N, 5)); returns the new image and
-    the kept grasps, classes and instances."""
-    size = image.shape[0]
-    m = augment_matrix(rng, aug, size)
-    colour = colour_matrix(rng, aug, image)
-    moved = geometry.transform_grasps(grasps, m)
-    keep = transforms.centres_inside(moved, size)
-    if keep.any():
-        image = cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        grasps, classes, instances = moved[keep], classes[keep], instances[keep]
-    if colour is not None:
-        image = cv2.transform(image, colour)
-    return image, grasps, classes, instances
 
 
 class ShardIterator:

@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from graspformer_jax.datasets import cornell
-from graspformer_jax.datasets.sample import DataError, ReadReport
-from graspformer_jax.preparation import prepare_cornell
+from graspformer_jax.data.prepare import prepare_cornell
+from graspformer_jax.data.readers import cornell
+from graspformer_jax.data.readers.sample import DataError, ReadReport
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "cornell_sample"
 EMBEDDED_IDS = ["0103", "0105", "0110", "0111", "0119", "0120", "0122", "0123", "0127", "0128",
@@ -133,7 +133,7 @@ def test_object_split_keeps_objects_apart(tmp_path):
                              split="object", val_fraction=0.2, progress=False)
     assert report["config"]["object_ids"].startswith("objects.txt sha256:")
     objects = cornell.load_object_map(cornell.EMBEDDED_CORNELL_OBJECTS)
-    from graspformer_jax.shards import ShardSet
+    from graspformer_jax.data.shards import ShardSet
     ids = {name: {objects[s.split("pcd")[1]] for s in ShardSet(tmp_path / name).source_ids}
            for name in ("train", "val")}
     assert ids["val"] and not ids["train"] & ids["val"]

@@ -14,11 +14,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import geometry
-from .sample import DataError, ReadReport, Sample, read_depth, read_each, read_rgb, reject_rectangle
+from graspformer_jax import geometry
+from graspformer_jax.data.readers.sample import (
+    DataError,
+    ReadReport,
+    Sample,
+    read_depth,
+    read_each,
+    read_rgb,
+    reject_rectangle,
+)
 
 #: The embedded default data: 20 samples of Cornell folder 01 (see its README.md).
-EMBEDDED_CORNELL = Path(__file__).resolve().parent.parent / "data" / "cornell_mini"
+EMBEDDED_CORNELL = Path(__file__).resolve().parents[2] / "assets" / "cornell_mini"
 #: A hand-made object-id map for the 70 Cornell samples in ``shared/data/cornell_sample`` (and
 #: so the embedded subset): consecutive images of the same object grouped by eye.
 EMBEDDED_CORNELL_OBJECTS = EMBEDDED_CORNELL / "objects.txt"

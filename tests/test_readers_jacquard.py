@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 import shapely
 
-from graspformer_jax import geometry, shards
-from graspformer_jax.datasets import jacquard
-from graspformer_jax.datasets.sample import DataError, ReadReport
-from graspformer_jax.preparation import prepare_jacquard
+from graspformer_jax import geometry
+from graspformer_jax.data import shards
+from graspformer_jax.data.prepare import prepare_jacquard
+from graspformer_jax.data.readers import jacquard
+from graspformer_jax.data.readers.sample import DataError, ReadReport
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "jacquard_sample"
 
