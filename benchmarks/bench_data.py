@@ -47,7 +47,7 @@ except ImportError:  # a minimal stand-in so this script also runs on its own
             os.replace(tmp, results_dir / f"{name}{suffix}")
         return results_dir / f"{name}.json"
 
-from graspformer_jax.data.augment import Augment  # noqa: E402
+from graspformer_jax.configs import Augment  # noqa: E402
 from graspformer_jax.data.iterator import ShardIterator  # noqa: E402
 from graspformer_jax.data.prepare import prepare_cornell  # noqa: E402
 from graspformer_jax.data.readers import cornell  # noqa: E402

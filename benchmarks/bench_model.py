@@ -50,8 +50,7 @@ TORCH_PYTHON = "/tmp/torchbench/bin/python"
 
 def model_config(name: str, remat: bool = False, dtype: str = "float32"):
     """The named detector config, with Swin-block rematerialisation when the model has it."""
-    from graspformer_jax.models.detector import detector_config
-    from graspformer_jax.models.swin import SwinConfig
+    from graspformer_jax.configs import SwinConfig, detector_config
 
     names = {f.name for f in dataclasses.fields(SwinConfig)}
     cfg = detector_config(name)
@@ -85,10 +84,10 @@ def detector_train(name: str, size: int, batch: int, micro: int = 1, remat: bool
     ``micro`` accumulation micro-batches, remat, or a bf16 compute policy."""
     import jax
 
+    from graspformer_jax.configs import ObjectiveConfig, get_recipe
     from graspformer_jax.models.detector import GraspDetector
-    from graspformer_jax.objective.config import ObjectiveConfig
     from graspformer_jax.training import sharding
-    from graspformer_jax.training.optim import PAPER, make_optimizer
+    from graspformer_jax.training.optim import make_optimizer
     from graspformer_jax.training.precision import MixedPrecisionModel
     from graspformer_jax.training.state import create_train_state
     from graspformer_jax.training.step import make_train_step
@@ -96,8 +95,9 @@ def detector_train(name: str, size: int, batch: int, micro: int = 1, remat: bool
     model = GraspDetector(model_config(name, remat))
     if dtype != "float32":
         model = MixedPrecisionModel(model, dtype)
+    paper_sgd = get_recipe("paper").optim
     tx = sharding.accumulating_optimizer(
-        make_optimizer(PAPER, None, steps_per_epoch=100, total_steps=1000), micro)
+        make_optimizer(paper_sgd, None, steps_per_epoch=100, total_steps=1000), micro)
     step = sharding.microbatched_step(make_train_step(model, tx, ObjectiveConfig()), micro)
     state = jax.jit(lambda: create_train_state(model, tx, jax.random.PRNGKey(0), size))()
     jitted = jax.jit(step, donate_argnums=(0,))
@@ -272,7 +272,7 @@ def compile_rows(args) -> list[dict]:
 
 
 def memory_rows(args) -> list[dict]:
-    from graspformer_jax.models.swin import SwinConfig
+    from graspformer_jax.configs import SwinConfig
 
     has_remat = "remat" in {f.name for f in dataclasses.fields(SwinConfig)}
     # (batch, micro-batches, remat, compile only): batch 64 in one piece is only compiled (XLA's

@@ -21,6 +21,8 @@ import json
 import sys
 from pathlib import Path
 
+from graspformer_jax.fileio import atomic_write_text
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.eval",
@@ -68,7 +70,7 @@ def parse_crop(text):
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     quiet_libraries()
-    from graspformer_jax import config as config_lib
+    from graspformer_jax import configs as config_lib
     from graspformer_jax import inference
     from graspformer_jax.data.readers.sample import DataError
     from graspformer_jax.evaluation import report as report_lib
@@ -98,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
                            "candidates": args.top_k, "crop": source.crop
                            if hasattr(source, "crop") else "from the shards"}, **result}
-    config_lib.atomic_write_text(out / "report.json", json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out / "report.json", json.dumps(result, indent=2) + "\n")
     print(report_lib.format_summary(result))
     print(f"report: {out / 'report.json'}")
     for kind in ("best", "worst"):

@@ -14,8 +14,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from graspformer_jax.configs import swin_config
 from graspformer_jax.models.import_weights import WeightImportError, import_checkpoint
-from graspformer_jax.models.swin import swin_config
 
 
 def main(argv=None) -> int:

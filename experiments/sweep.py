@@ -32,7 +32,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from graspformer_jax import config as config_lib
+from graspformer_jax import configs as config_lib
+from graspformer_jax.fileio import atomic_write_text
 
 LOSS_TERMS = ("loss", "box", "angle", "class", "conf")
 DIVERGED_FILENAME = "diverged.json"
@@ -182,7 +183,7 @@ def write_tables(out: Path, rows: list[dict], swept_keys: list[str], title: str)
     writer.writeheader()
     for r in rows:
         writer.writerow({c: r.get(c) for c in cols})
-    config_lib.atomic_write_text(out / "results.csv", buf.getvalue())
+    atomic_write_text(out / "results.csv", buf.getvalue())
 
     lines = [f"# {title}", "",
              "Top-1 rectangle accuracy (angle < 30 deg, Jaccard > 0.25) on the validation split. "
@@ -191,7 +192,7 @@ def write_tables(out: Path, rows: list[dict], swept_keys: list[str], title: str)
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         lines.append("| " + " | ".join(_fmt(r.get(c)).replace("|", "/") for c in cols) + " |")
-    config_lib.atomic_write_text(out / "results.md", "\n".join(lines) + "\n")
+    atomic_write_text(out / "results.md", "\n".join(lines) + "\n")
 
     from graspformer_jax.training.curves import plot_sweep
 
@@ -210,7 +211,7 @@ def sweep(recipe: str, base_overrides: list[str], runs: list[SweepRun], out: Pat
     swept_keys = list(dict.fromkeys(k for r in runs for k, _ in r.assignments))
     plan = {"recipe": recipe, "set": base_overrides, "seed": seed,
             "runs": [{"dir": r.dirname(), "set": r.overrides()} for r in runs]}
-    config_lib.atomic_write_text(out / "sweep.json", json.dumps(plan, indent=2) + "\n")
+    atomic_write_text(out / "sweep.json", json.dumps(plan, indent=2) + "\n")
     title = f"sweep of {recipe} over {', '.join(swept_keys)}"
     rows = []
     for run, cfg in zip(runs, configs, strict=True):
@@ -229,7 +230,7 @@ def sweep(recipe: str, base_overrides: list[str], runs: list[SweepRun], out: Pat
                 status = "finished"
             except loop.TrainingDiverged as err:
                 status = "diverged"
-                config_lib.atomic_write_text(workdir / DIVERGED_FILENAME, json.dumps(
+                atomic_write_text(workdir / DIVERGED_FILENAME, json.dumps(
                     {"message": str(err), "seconds": round(time.perf_counter() - t0, 2)}))
                 log(f"{head}: diverged: {err}")
         rows.append(collect_row(run, workdir, status))

@@ -19,7 +19,7 @@ import logging
 import sys
 from pathlib import Path
 
-from graspformer_jax import config as config_lib
+from graspformer_jax import configs as config_lib
 
 DEFAULT_WORKDIR = "runs/default"
 

@@ -387,7 +387,7 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
     import orbax.checkpoint as ocp
     from flax import serialization
 
-    from graspformer_jax import config as config_lib
+    from graspformer_jax import configs as config_lib
 
     out_dir = Path(out_dir).absolute()
     if out_dir.exists() and not overwrite:

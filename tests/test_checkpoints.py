@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 
-from graspformer_jax import config as C
+from graspformer_jax import configs as C
 from graspformer_jax.training import checkpoints as ck
 from graspformer_jax.training.optim import make_optimizer
 from graspformer_jax.training.state import TrainState

@@ -1,11 +1,17 @@
-"""Typed configs: recipes, ``--set`` overrides (coercion, errors), JSON round trip."""
+"""Typed configs: recipes, ``--set`` overrides (coercion, errors), JSON round trip, one
+conversion path for both, choice fields, and a package that imports no JAX."""
 
 import json
+import os
+import subprocess
+import sys
+import typing
+from pathlib import Path
 
 import pytest
 
-from graspformer_jax import config as C
-from graspformer_jax.models.detector import DetectorConfig, detector_config
+from graspformer_jax import configs as C
+from graspformer_jax.configs import DetectorConfig, detector_config
 
 
 def test_recipes_resolve_model_names():
@@ -55,15 +61,17 @@ def test_model_set_by_name_then_field():
     ("optim.lrr=1", "did you mean optim.lr"),
     ("nope=1", "valid keys under the top level: recipe, model, data"),
     ("loop.steps=abc", "loop.steps: expected int or None, got 'abc'"),
-    ("loop.tensorboard=maybe", "expected a bool"),
+    ("loop.tensorboard=maybe", "loop.tensorboard: expected bool, got 'maybe'"),
     ("data.augment=maybe", "expected Augment or None"),
     ("model.encoder.depths=1,2", "model.encoder.depths=1,2: SwinConfig: depths (1, 2)"),
     ("model=not_a_model", "unknown model config 'not_a_model'"),
-    ("optim.name=bogus", "OptimConfig.name"),
+    ("optim.name=bogus", "optim.name: 'bogus' is not one of ('sgd', 'adamw')"),
+    ("model.dtype=float64", "model.dtype: 'float64' is not one of"),
+    ("loop.microbatches=0", "loop.microbatches=0: LoopConfig.microbatches must be >= 1"),
     ("data=3", "set the fields of this section"),
     ("loop.steps", "must look like key=value"),
     ("loop.seed.x=1", "has no field 'x'"),
-    ("loop.seed=None", "expected an int"),
+    ("loop.seed=None", "loop.seed: expected int, got None"),
 ])
 def test_override_errors_are_clear(assignment, needle):
     with pytest.raises(C.ConfigError) as err:
@@ -153,3 +161,58 @@ def test_cornell_sample_cpu_recipe_follows_docs_objective():
             "optim.schedule=cosine", "optim.warmup_steps=100", "optim.clip_norm=1.0",
             "loop.steps=1800", "loop.eval_every=300", "loop.checkpoint_every=600"]
     assert C.build_config("cornell_sample_cpu", sets) == cfg
+
+
+def test_configs_import_no_jax():
+    """The configs are plain Python: a CLI can parse and print them without loading JAX."""
+    code = ("import sys, graspformer_jax.configs as C; C.build_config('paper'); "
+            "heavy = [m for m in sys.modules if m.split('.')[0] in ('jax', 'flax', 'optax', "
+            "'numpy', 'orbax')]; print(heavy); sys.exit(1 if heavy else 0)")
+    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(root)}, cwd=root, timeout=60)
+    assert run.returncode == 0, run.stdout + run.stderr
+
+
+@pytest.mark.parametrize("text, json_value, tp", [
+    ("1,2,3", [1, 2, 3], tuple[int, ...]),
+    ("(0.8, 1.25)", [0.8, 1.25], tuple[float, ...]),
+    ("norm", ["norm"], tuple[str, ...]),
+    ("3", 3.0, float),
+    ("1e3", 1000, int),
+    ("off", False, bool),
+    ("None", None, int | None),
+    ("2024", "2024", str | None),
+    ("adamw", "adamw", typing.Literal["sgd", "adamw"]),
+])
+def test_text_and_json_take_one_conversion_path(text, json_value, tp):
+    """--set text is read as a literal, then goes through the JSON path: both agree."""
+    assert C.value_from_text(text, tp, "k") == C.from_jsonable(json_value, tp, "k")
+
+
+def test_choice_fields_are_checked_on_creation():
+    with pytest.raises(C.ConfigError, match=r"OptimConfig.schedule: 'linear' is not one of"):
+        C.OptimConfig(schedule="linear")
+    with pytest.raises(C.ConfigError, match=r"DataConfig.split: 'random' is not one of"):
+        C.DataConfig(split="random")
+    with pytest.raises(C.ConfigError, match=r"model\.dtype: 'half' is not one of"):
+        C.config_from_json({"model": {"dtype": "half"}})
+
+
+def test_new_step_fields_reach_set_list_keys_and_json(tmp_path):
+    keys = C.valid_keys(C.TrainConfig)
+    for key in ("model.dtype", "loop.microbatches", "loop.fsdp"):
+        assert key in keys
+    cfg = C.build_config("default", ["model.dtype=bfloat16", "loop.microbatches=4",
+                                     "loop.fsdp=2"])
+    assert (cfg.model.dtype, cfg.loop.microbatches, cfg.loop.fsdp) == ("bfloat16", 4, 2)
+    C.save_config(cfg, tmp_path / "config.json")
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["model"]["dtype"] == "bfloat16"
+    assert (saved["loop"]["microbatches"], saved["loop"]["fsdp"]) == (4, 2)
+    assert C.load_config(tmp_path / "config.json") == cfg
+
+
+def test_a_folder_named_by_digits_stays_a_string():
+    cfg = C.build_config("default", ["data.shards=2024", "init_from=runs/1,2"])
+    assert cfg.data.shards == "2024" and cfg.init_from == "runs/1,2"

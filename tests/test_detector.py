@@ -5,13 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from graspformer_jax.models.detector import (
-    DetectorConfig,
-    GraspDetector,
-    count_params,
-    detector_config,
-    normalize_images,
-)
+from graspformer_jax.configs import DetectorConfig, detector_config
+from graspformer_jax.models.detector import GraspDetector, count_params, normalize_images
 from graspformer_jax.models.head import GraspHeadOutput, decode_box, prior_logit
 
 
@@ -93,7 +88,7 @@ def test_named_configs():
         assert cfg.n_angle_bins == 18 and cfg.n_classes == 1 and cfg.out_strides == (8, 16, 32)
     assert detector_config("swin_t", n_classes=31).n_classes == 31
     assert detector_config("swin_cpu", encoder="swin_test").encoder.embed_dim == 16
-    with pytest.raises(ValueError, match="unknown detector config"):
+    with pytest.raises(ValueError, match="unknown model config"):
         detector_config("swin_xl")
 
 

@@ -58,11 +58,11 @@ def worker(process_id: int, port: int, shard_dir: str, out_dir: str) -> None:
                                     initialization_timeout=120)
     import jax
 
+    from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config
     from graspformer_jax.data.iterator import ShardIterator
-    from graspformer_jax.models.detector import GraspDetector, detector_config
-    from graspformer_jax.objective.config import ObjectiveConfig
+    from graspformer_jax.models.detector import GraspDetector
     from graspformer_jax.training.checkpoints import Checkpointer
-    from graspformer_jax.training.optim import OptimConfig, make_optimizer
+    from graspformer_jax.training.optim import make_optimizer
     from graspformer_jax.training.state import create_train_state
     from graspformer_jax.training.step import make_train_step
 

@@ -8,7 +8,7 @@ import orbax.checkpoint as ocp
 import pytest
 from flax import serialization
 
-from graspformer_jax import config as config_lib
+from graspformer_jax import configs as config_lib
 from graspformer_jax import inference
 
 SIZE = 64
@@ -16,7 +16,7 @@ SIZE = 64
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory, random_params):
-    cfg = config_lib.TrainConfig(model="swin_test", data=config_lib.DataConfig(image_size=SIZE))
+    cfg = config_lib.TrainConfig(data=config_lib.DataConfig(image_size=SIZE))
     params = random_params(cfg.model, SIZE)
     out = tmp_path_factory.mktemp("export") / "bundle"
     # The built-in check against the live model (verify=True) is asserted in the end-to-end

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from experiments import import_swin
-from graspformer_jax.models.detector import GraspDetector, detector_config
+from graspformer_jax.configs import SwinConfig, detector_config
+from graspformer_jax.models.detector import GraspDetector
 from graspformer_jax.models.import_weights import (
     WeightImportError,
     convert_state_dict,
@@ -21,7 +22,7 @@ from graspformer_jax.models.import_weights import (
     read_state_dict,
     unflatten,
 )
-from graspformer_jax.models.swin import SwinConfig, SwinEncoder
+from graspformer_jax.models.swin import SwinEncoder
 
 FIXTURE = Path(__file__).parent / "fixtures" / "swin_parity.npz"
 

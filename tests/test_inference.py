@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from graspformer_jax import config as config_lib
+from graspformer_jax import configs as config_lib
 from graspformer_jax import inference
 from graspformer_jax.data import transforms
 
@@ -20,7 +20,7 @@ SIZE = 64
 
 @pytest.fixture(scope="module")
 def bundle_dir(tmp_path_factory, random_params):
-    cfg = config_lib.TrainConfig(model="swin_test", data=config_lib.DataConfig(image_size=SIZE))
+    cfg = config_lib.TrainConfig(data=config_lib.DataConfig(image_size=SIZE))
     out = tmp_path_factory.mktemp("inference") / "bundle"
     settings = inference.DecodeSettings(score_threshold=0.0, nms_iou=0.5, max_grasps=4)
     inference.export_bundle(cfg, random_params(cfg.model, SIZE), out, top_k=20, settings=settings,

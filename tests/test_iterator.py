@@ -10,8 +10,8 @@ import pytest
 import shapely
 
 from graspformer_jax import geometry
+from graspformer_jax.configs import Augment
 from graspformer_jax.data import augment, shards, transforms
-from graspformer_jax.data.augment import Augment
 from graspformer_jax.data.iterator import ShardIterator
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers import cornell

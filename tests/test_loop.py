@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from graspformer_jax import config as C
+from graspformer_jax import configs as C
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.training import checkpoints as ck

@@ -30,7 +30,7 @@ RTOL = 1e-4
 SCRIPT = textwrap.dedent("""
     import json, sys
     import jax
-    from graspformer_jax import config as C
+    from graspformer_jax import configs as C
     from graspformer_jax.training import loop
     from graspformer_jax.training.logging import read_jsonl
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from graspformer_jax.objective.config import ObjectiveConfig
+from graspformer_jax.configs import ObjectiveConfig
 from graspformer_jax.objective.losses import ciou_loss, confidence_loss, softmax_ce, total_loss
 from graspformer_jax.objective.targets import LevelTargets
 

@@ -8,14 +8,8 @@ import numpy as np
 import optax
 import pytest
 
-from graspformer_jax.training.optim import (
-    ADAMW_COSINE,
-    PAPER,
-    OptimConfig,
-    make_optimizer,
-    make_schedule,
-    weight_decay_mask,
-)
+from graspformer_jax.configs import OptimConfig, get_recipe
+from graspformer_jax.training.optim import make_optimizer, make_schedule, weight_decay_mask
 
 
 def _tree():
@@ -54,6 +48,7 @@ def test_mask_on_hand_made_tree():
 
 
 def test_paper_preset_values_and_step_schedule():
+    PAPER = get_recipe("paper").optim
     assert (PAPER.name, PAPER.lr, PAPER.momentum, PAPER.schedule) == ("sgd", 1e-3, 0.99, "step")
     spe = 7
     lr = make_schedule(PAPER, steps_per_epoch=spe, total_steps=300)
@@ -64,7 +59,8 @@ def test_paper_preset_values_and_step_schedule():
 
 
 def test_cosine_with_warmup():
-    cfg = dataclasses.replace(ADAMW_COSINE, lr=2e-3, warmup_steps=10, final_lr_ratio=0.1)
+    cfg = OptimConfig(name="adamw", lr=2e-3, weight_decay=0.05, schedule="cosine",
+                      warmup_steps=10, clip_norm=1.0, final_lr_ratio=0.1)
     lr = make_schedule(cfg, steps_per_epoch=5, total_steps=110)
     assert float(lr(0)) == pytest.approx(0.0)
     assert float(lr(5)) == pytest.approx(1e-3)

@@ -77,9 +77,9 @@ def perturbed(params, scale: float = 0.02):
 
 
 def test_bf16_detector_loss_matches_float32_and_trains_float32_params():
-    from graspformer_jax.models.detector import GraspDetector, detector_config
-    from graspformer_jax.objective.config import ObjectiveConfig
-    from graspformer_jax.training.optim import OptimConfig, make_optimizer
+    from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config
+    from graspformer_jax.models.detector import GraspDetector
+    from graspformer_jax.training.optim import make_optimizer
     from graspformer_jax.training.state import create_train_state
     from graspformer_jax.training.step import make_loss_fn, make_train_step
 

@@ -16,7 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from graspformer_jax.models.swin import SwinEncoder, swin_config
+from graspformer_jax.configs import swin_config
+from graspformer_jax.models.swin import SwinEncoder
 
 
 def test_remat_blocks_keep_parameters_outputs_and_gradients():

@@ -52,9 +52,9 @@ def build_training(model_name: str = "swin_test"):
     """(model, tx, train_step, fresh-state factory) of the project's own training code."""
     import jax
 
-    from graspformer_jax.models.detector import GraspDetector, detector_config
-    from graspformer_jax.objective.config import ObjectiveConfig
-    from graspformer_jax.training.optim import OptimConfig, make_optimizer
+    from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config
+    from graspformer_jax.models.detector import GraspDetector
+    from graspformer_jax.training.optim import make_optimizer
     from graspformer_jax.training.state import create_train_state
     from graspformer_jax.training.step import make_train_step
 

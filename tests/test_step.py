@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from graspformer_jax.objective.config import ObjectiveConfig
-from graspformer_jax.training.optim import OptimConfig, make_optimizer, weight_decay_mask
+from graspformer_jax.configs import ObjectiveConfig, OptimConfig
+from graspformer_jax.training.optim import make_optimizer, weight_decay_mask
 from graspformer_jax.training.state import TrainState, create_train_state
 from graspformer_jax.training.step import make_eval_loss_step, make_eval_step, make_train_step
 

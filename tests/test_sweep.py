@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from experiments import sweep as S
-from graspformer_jax import config as C
+from graspformer_jax import configs as C
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.training.loop import enable_compilation_cache

@@ -8,14 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from graspformer_jax.configs import SwinConfig, swin_config
 from graspformer_jax.models.detector import count_params
 from graspformer_jax.models.swin import (
-    SwinConfig,
     SwinEncoder,
     WindowAttention,
     relative_position_index,
     shifted_window_mask,
-    swin_config,
     window_geometry,
     window_partition,
 )

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from graspformer_jax import geometry
-from graspformer_jax.objective.config import ObjectiveConfig
+from graspformer_jax.configs import ObjectiveConfig
 from graspformer_jax.objective.targets import angle_to_bin_jnp, assign_targets
 
 S = 64

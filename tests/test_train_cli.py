@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from experiments import train as T
-from graspformer_jax import config as C
+from graspformer_jax import configs as C
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -9,51 +9,16 @@ iterator seeds with ``(seed, epoch, sample index)``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import cv2
 import numpy as np
 
 from graspformer_jax import geometry
+from graspformer_jax.configs.data import Augment
 from graspformer_jax.data import transforms
 
 _LUMA = np.array([0.299, 0.587, 0.114])  # RGB weights of the grey level
-
-
-@dataclasses.dataclass(frozen=True)
-class Augment:
-    """Online augmentation (applied per sample, deterministic given seed, epoch and index).
-
-    ``flip``: horizontal flip with probability 0.5 (``vflip`` vertical); ``shift``: uniform
-    shift up to this fraction of the image side in x and y; ``scale``: uniform zoom range about
-    the centre; ``rotate``: uniform extra rotation in degrees (+-); ``brightness``,
-    ``contrast``, ``saturation``: factors drawn from ``[1 - a, 1 + a]``. Grasps move with the
-    image (``geometry.transform_grasps``) and those whose centre leaves it are dropped; if none
-    would be left the geometric part is skipped for that sample.
-    """
-
-    flip: bool = True
-    vflip: bool = False
-    shift: float = 0.1
-    scale: tuple = (0.9, 1.1)
-    rotate: float = 0.0
-    brightness: float = 0.2
-    contrast: float = 0.2
-    saturation: float = 0.2
-
-    @classmethod
-    def from_any(cls, value) -> Augment | None:
-        """``None``/``False`` -> None, ``True`` -> defaults, a dict -> fields, an Augment."""
-        if value is None or value is False:
-            return None
-        if value is True:
-            return cls()
-        if isinstance(value, dict):
-            return cls(**value)
-        if isinstance(value, cls):
-            return value
-        raise TypeError(f"augment must be None, bool, dict or Augment, got {type(value)}")
 
 
 def augment_matrix(rng: np.random.Generator, aug: Augment, size: int) -> np.ndarray:

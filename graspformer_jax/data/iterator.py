@@ -22,7 +22,8 @@ import threading
 
 import numpy as np
 
-from graspformer_jax.data.augment import Augment, augment_sample
+from graspformer_jax.configs import Augment
+from graspformer_jax.data.augment import augment_sample
 from graspformer_jax.data.shards import ShardSet
 
 STATE_VERSION = 1

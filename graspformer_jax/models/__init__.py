@@ -1,8 +1,4 @@
-"""The network: Swin encoder, fusion decoder, grasp heads (see ``detector.py``)."""
-
-from graspformer_jax.models.detector import DetectorConfig, GraspDetector, detector_config
-from graspformer_jax.models.head import GraspHeadOutput, decode_box
-from graspformer_jax.models.swin import SwinConfig, swin_config
-
-__all__ = ["DetectorConfig", "GraspDetector", "GraspHeadOutput", "SwinConfig", "decode_box",
-           "detector_config", "swin_config"]
+"""The network: Swin encoder (``swin.py``), fusion decoder (``decoder.py``), grasp heads
+(``head.py``), assembled in ``detector.py``; level names and strides in ``levels.py``; the
+importer of official Swin weights in ``import_weights.py``. Configs: ``graspformer_jax.configs``.
+"""

@@ -24,8 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from graspformer_jax.models.head import ConvNormAct
-
-LEVELS = ("s8", "s16", "s32")
+from graspformer_jax.models.levels import LEVELS
 
 
 def upsample2(x: jax.Array) -> jax.Array:

@@ -35,8 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from graspformer_jax.configs import SwinConfig
 from graspformer_jax.fileio import atomic_write_bytes, atomic_write_json
-from graspformer_jax.models.swin import SwinConfig, SwinEncoder
+from graspformer_jax.models.swin import SwinEncoder
 
 ENCODER_FILE = "encoder_params.npz"
 META_FILE = "encoder_meta.json"

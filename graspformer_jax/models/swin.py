@@ -17,8 +17,6 @@ importer (``import_weights.py``) a plain renaming.
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
 from functools import lru_cache
 
 import flax.linen as nn
@@ -26,65 +24,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from graspformer_jax.configs.model import SwinConfig
 from graspformer_jax.models import initializers
+from graspformer_jax.models.levels import level_name
 
 LN_EPS = 1e-5  # PyTorch's LayerNorm default (Flax's is 1e-6)
-STAGE_STRIDES = (4, 8, 16, 32)
 # The official init is timm's trunc_normal_(std=0.02), whose bounds are +-2 in absolute units
 # (+-100 std): in effect a plain normal, drawn here with the fast-compiling initialiser.
 TRUNC_NORMAL_002 = initializers.normal(0.02)
-
-
-@dataclass(frozen=True)
-class SwinConfig:
-    """Swin encoder hyper-parameters.
-
-    ``out_indices`` selects the returned stages (0..3 = strides 4, 8, 16, 32); each returned map
-    gets its own LayerNorm ``norm{i}`` as in the detection backbone.
-    """
-
-    embed_dim: int = 96
-    depths: tuple[int, ...] = (2, 2, 6, 2)
-    num_heads: tuple[int, ...] = (3, 6, 12, 24)
-    window_size: int = 7
-    mlp_ratio: float = 4.0
-    patch_size: int = 4
-    qkv_bias: bool = True
-    drop_path_rate: float = 0.2
-    out_indices: tuple[int, ...] = (1, 2, 3)
-    remat: bool = False  # recompute each block's activations in the backward pass (saves memory)
-
-    def __post_init__(self):
-        if len(self.depths) != len(self.num_heads):
-            raise ValueError(
-                f"SwinConfig: depths {self.depths} and num_heads {self.num_heads} differ in length")
-        for i, h in enumerate(self.num_heads):
-            if (self.embed_dim * 2**i) % h:
-                raise ValueError(f"SwinConfig: stage {i} width {self.embed_dim * 2**i} is not "
-                                 f"divisible by {h} heads")
-        if not self.out_indices or any(not 0 <= i < len(self.depths) for i in self.out_indices):
-            raise ValueError(f"SwinConfig: out_indices {self.out_indices} outside "
-                             f"0..{len(self.depths) - 1}")
-
-    def stage_dim(self, i: int) -> int:
-        """Channels of stage ``i`` (C * 2**i)."""
-        return self.embed_dim * 2**i
-
-
-_SWIN_CONFIGS = {
-    "swin_t": SwinConfig(96, (2, 2, 6, 2), (3, 6, 12, 24), drop_path_rate=0.2),
-    "swin_s": SwinConfig(96, (2, 2, 18, 2), (3, 6, 12, 24), drop_path_rate=0.3),
-    "swin_b": SwinConfig(128, (2, 2, 18, 2), (4, 8, 16, 32), drop_path_rate=0.5),
-    "swin_cpu": SwinConfig(32, (2, 2, 2, 2), (1, 2, 4, 8), drop_path_rate=0.1),
-    "swin_test": SwinConfig(16, (2, 2, 2, 2), (1, 2, 4, 8), drop_path_rate=0.1),
-}
-
-
-def swin_config(name: str, **overrides) -> SwinConfig:
-    """Named encoder config (``swin_t``, ``swin_s``, ``swin_b``, ``swin_cpu``, ``swin_test``)."""
-    if name not in _SWIN_CONFIGS:
-        raise ValueError(f"unknown Swin config {name!r}; known: {sorted(_SWIN_CONFIGS)}")
-    return dataclasses.replace(_SWIN_CONFIGS[name], **overrides)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -335,8 +282,8 @@ class SwinEncoder(nn.Module):
     """Swin Transformer backbone.
 
     Input (B, H, W, 3) float, already normalised, H and W multiples of ``patch_size * 2**3``
-    for exact strides. Returns ``{f"s{stride}": (B, H/stride, W/stride, C*2**i)}`` for the stages
-    in ``config.out_indices``, each through its own LayerNorm ``norm{i}``.
+    for exact strides. Returns ``{level_name(stride): (B, H/stride, W/stride, C*2**i)}`` (e.g.
+    ``"s8"``) for the stages in ``config.out_indices``, each through its own LayerNorm ``norm{i}``.
     """
 
     config: SwinConfig
@@ -358,5 +305,5 @@ class SwinEncoder(nn.Module):
             out, x = stage(x, train)
             if i in cfg.out_indices:
                 stride = cfg.patch_size * 2**i
-                outputs[f"s{stride}"] = _layer_norm(f"norm{i}")(out)
+                outputs[level_name(stride)] = _layer_norm(f"norm{i}")(out)
         return outputs

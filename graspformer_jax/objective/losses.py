@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from graspformer_jax.objective.config import ObjectiveConfig
+from graspformer_jax.configs import ObjectiveConfig
 
 EPS = 1e-7
 

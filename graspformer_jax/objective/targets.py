@@ -22,7 +22,7 @@ import math
 import flax.struct
 import jax.numpy as jnp
 
-from graspformer_jax.objective.config import ObjectiveConfig
+from graspformer_jax.configs import ObjectiveConfig
 
 
 @flax.struct.dataclass

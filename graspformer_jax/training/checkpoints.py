@@ -299,7 +299,7 @@ def load_for_inference(
     ``expected_model`` (a DetectorConfig or name), when given, must equal the checkpoint's model
     config, otherwise CheckpointError lists the differing keys.
     """
-    from graspformer_jax import config as config_lib
+    from graspformer_jax import configs as config_lib
 
     directory, step = resolve_checkpoint(checkpoint_dir, which)
     where = f"{directory / str(step)}"

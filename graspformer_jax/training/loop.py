@@ -1,6 +1,6 @@
 """The training loop: data, state, jitted steps, validation, checkpoints, logs, resume.
 
-``train(cfg, workdir, resume=...)`` runs a whole :class:`~graspformer_jax.config.TrainConfig`
+``train(cfg, workdir, resume=...)`` runs a whole :class:`~graspformer_jax.configs.TrainConfig`
 and returns a :class:`TrainResult`. Everything that shapes the batch stream and the updates comes
 from the config and, on resume, from the checkpoint: the parameters and optimiser state, the
 iterator's ``(epoch, position)`` (its shuffling and augmentation are pure functions of
@@ -33,8 +33,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from graspformer_jax import config as config_lib
-from graspformer_jax.config import TrainConfig
+from graspformer_jax import configs as config_lib
+from graspformer_jax.configs import TrainConfig
+from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.training import checkpoints as ckpt_lib
 from graspformer_jax.training.logging import (
     MetricLogger,
@@ -519,7 +520,7 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
         curves=curves_path,
     )
     if lead:
-        config_lib.atomic_write_text(result_path,
+        atomic_write_text(result_path,
                                      json.dumps(dataclasses.asdict(result), indent=2))
     say(summary_line(result, val_it.shards.num_samples))
     return result

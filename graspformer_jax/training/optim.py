@@ -2,69 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import optax
 
-OPTIMIZERS = ("sgd", "adamw")
-SCHEDULES = ("step", "cosine", "constant")
-# Parameter-path fragments that never get weight decay (besides every leaf with ndim < 2:
-# biases, norm scales). Matched case-insensitively against "/"-joined paths.
-NO_DECAY_PATTERNS = (
-    "relative_position_bias_table",
-    "relative_position",
-    "norm",
-    "pos_embed",
-    "mask_token",
-)
-
-
-@dataclasses.dataclass(frozen=True)
-class OptimConfig:
-    """Optimiser and schedule.
-
-    name: "sgd" (momentum, PyTorch-style coupled weight decay) or "adamw" (decoupled decay).
-    lr: peak learning rate. schedule: "step" (lr * decay_factor every decay_every_epochs),
-    "cosine" (to lr * final_lr_ratio at total_steps) or "constant"; each after a linear warm-up
-    of warmup_steps from 0. clip_norm: global gradient-norm clip, None = off.
-    """
-
-    name: str = "sgd"
-    lr: float = 1e-3
-    momentum: float = 0.99
-    nesterov: bool = False
-    weight_decay: float = 0.0
-    b1: float = 0.9
-    b2: float = 0.999
-    eps: float = 1e-8
-    schedule: str = "step"
-    warmup_steps: int = 0
-    decay_every_epochs: float = 10.0
-    decay_factor: float = 0.1
-    final_lr_ratio: float = 0.0
-    clip_norm: float | None = None
-    no_decay_patterns: tuple[str, ...] = NO_DECAY_PATTERNS
-
-    def __post_init__(self):
-        if self.name not in OPTIMIZERS:
-            raise ValueError(f"OptimConfig.name: {self.name!r} is not one of {OPTIMIZERS}")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"OptimConfig.schedule: {self.schedule!r} is not one of {SCHEDULES}")
-        if self.lr <= 0:
-            raise ValueError(f"OptimConfig.lr must be > 0, got {self.lr}")
-        if self.warmup_steps < 0:
-            raise ValueError(f"OptimConfig.warmup_steps must be >= 0, got {self.warmup_steps}")
-        if self.clip_norm is not None and self.clip_norm <= 0:
-            raise ValueError(f"OptimConfig.clip_norm must be > 0 or None, got {self.clip_norm}")
-
-
-# The paper's recipe: SGD, momentum 0.99, lr 1e-3 divided by 10 every 10 epochs (batch 64).
-PAPER = OptimConfig(name="sgd", lr=1e-3, momentum=0.99, schedule="step", decay_every_epochs=10.0)
-# The alternative: AdamW with a linear warm-up and cosine decay.
-ADAMW_COSINE = OptimConfig(
-    name="adamw", lr=1e-3, weight_decay=0.05, schedule="cosine", warmup_steps=100, clip_norm=1.0
-)
+from graspformer_jax.configs.optim import NO_DECAY_PATTERNS, OptimConfig
 
 
 def make_schedule(cfg: OptimConfig, *, steps_per_epoch: int, total_steps: int) -> optax.Schedule:

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from graspformer_jax.objective.config import ObjectiveConfig
+from graspformer_jax.configs import ObjectiveConfig
 from graspformer_jax.objective.losses import total_loss
 from graspformer_jax.objective.targets import assign_targets
 from graspformer_jax.training.state import TrainState

@@ -1,14 +1,17 @@
-"""Typed settings of the training objective: loss weights and target assignment."""
+"""The objective's config: loss weights and target assignment (``objective/``)."""
 
 from __future__ import annotations
 
-import dataclasses
+from dataclasses import dataclass
+from typing import Literal
 
-LEVEL_ASSIGNMENTS = ("size", "all")
-CONF_LOSSES = ("bce", "focal")
+from graspformer_jax.configs.base import check_choices, require
+
+#: The loss terms, in the order they are summed; each has a weight ``<term>_weight``.
+LOSS_TERMS = ("box", "angle", "class", "conf")
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclass(frozen=True)
 class ObjectiveConfig:
     """Loss weights and target-assignment parameters (see docs/objective.md).
 
@@ -42,11 +45,11 @@ class ObjectiveConfig:
     angle_weight: float = 0.25
     class_weight: float = 0.5
     conf_weight: float = 1.0
-    level_assignment: str = "size"
+    level_assignment: Literal["size", "all"] = "size"
     pos_radius: float = 1.5
     ignore_radius: float = 0.0
-    conf_loss: str = "bce"
-    conf_normalizer: str = "cells"
+    conf_loss: Literal["bce", "focal"] = "bce"
+    conf_normalizer: Literal["cells", "positives"] = "cells"
     pos_conf_weight: float = 1.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
@@ -55,32 +58,19 @@ class ObjectiveConfig:
     box_centre_margin: float = 0.05
 
     def __post_init__(self):
-        if self.level_assignment not in LEVEL_ASSIGNMENTS:
-            raise ValueError(
-                f"ObjectiveConfig.level_assignment: {self.level_assignment!r} is not one of "
-                f"{LEVEL_ASSIGNMENTS}"
-            )
-        if self.conf_loss not in CONF_LOSSES:
-            raise ValueError(
-                f"ObjectiveConfig.conf_loss: {self.conf_loss!r} is not one of {CONF_LOSSES}"
-            )
-        if self.conf_normalizer not in ("cells", "positives"):
-            raise ValueError(
-                f"ObjectiveConfig.conf_normalizer: {self.conf_normalizer!r} is not 'cells' or "
-                "'positives'"
-            )
-        if self.pos_radius <= 0:
-            raise ValueError(f"ObjectiveConfig.pos_radius must be > 0, got {self.pos_radius}")
-        for name in ("box_weight", "angle_weight", "class_weight", "conf_weight"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"ObjectiveConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 <= self.box_centre_margin < 0.5:
-            raise ValueError(
+        check_choices(self)
+        require(self.pos_radius > 0,
+                f"ObjectiveConfig.pos_radius must be > 0, got {self.pos_radius}")
+        for term in LOSS_TERMS:
+            require(self.weight(term) >= 0,
+                    f"ObjectiveConfig.{term}_weight must be >= 0, got {self.weight(term)}")
+        require(0.0 <= self.box_centre_margin < 0.5,
                 "ObjectiveConfig.box_centre_margin must be in [0, 0.5), got "
-                f"{self.box_centre_margin}"
-            )
-        if not 0.0 <= self.angle_label_smoothing < 1.0:
-            raise ValueError(
+                f"{self.box_centre_margin}")
+        require(0.0 <= self.angle_label_smoothing < 1.0,
                 "ObjectiveConfig.angle_label_smoothing must be in [0, 1), got "
-                f"{self.angle_label_smoothing}"
-            )
+                f"{self.angle_label_smoothing}")
+
+    def weight(self, term: str) -> float:
+        """The weight of a loss term (one of ``LOSS_TERMS``)."""
+        return getattr(self, f"{term}_weight")

@@ -1,0 +1,82 @@
+"""Data configs: where the shards come from, how they are batched, the online augmentation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from graspformer_jax.configs.base import check_choices, require
+
+
+@dataclass(frozen=True)
+class Augment:
+    """Online augmentation (``data/augment.py``; per sample, deterministic given the seed, the
+    epoch and the sample index).
+
+    ``flip``: horizontal flip with probability 0.5 (``vflip`` vertical); ``shift``: uniform
+    shift up to this fraction of the image side in x and y; ``scale``: uniform zoom range about
+    the centre (empty: off); ``rotate``: uniform extra rotation in degrees (+-); ``brightness``,
+    ``contrast``, ``saturation``: factors drawn from ``[1 - a, 1 + a]``. Grasps move with the
+    image and those whose centre leaves it are dropped; if none would be left the geometric
+    part is skipped for that sample.
+    """
+
+    flip: bool = True
+    vflip: bool = False
+    shift: float = 0.1
+    scale: tuple[float, ...] = (0.9, 1.1)
+    rotate: float = 0.0
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+
+    @classmethod
+    def from_any(cls, value) -> Augment | None:
+        """``None``/``False`` -> None, ``True`` -> defaults, a dict -> fields, an Augment."""
+        if value is None or value is False:
+            return None
+        if value is True:
+            return cls()
+        if isinstance(value, dict):
+            return cls(**value)
+        if isinstance(value, cls):
+            return value
+        raise TypeError(f"augment must be None, bool, dict or Augment, got {type(value)}")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the data comes from and how it is batched.
+
+    ``shards`` is a directory holding ``train/`` and ``val/`` shard sets (``data_prep`` output).
+    When it is None the raw Cornell folder ``source`` (None: the sample embedded in the package;
+    a relative path is looked up from the working directory, then from the repository root) is
+    prepared on first use into ``<workdir>/data`` with ``data.prepare.prepare_cornell``:
+    ``image_size`` pixels, ``rotations`` rotated copies of each training image,
+    ``val_rotations`` of each validation image, an image-wise (``split="image"``) or
+    object-wise split holding out ``val_fraction`` (or k-fold ``fold`` of ``folds``) drawn
+    with ``split_seed``. ``augment`` is the iterator's online augmentation (None: off).
+    ``batch_size`` is the global batch (over all devices and processes).
+    """
+
+    shards: str | None = None
+    source: str | None = None
+    image_size: int = 224
+    rotations: int = 18
+    val_rotations: int = 1
+    val_fraction: float = 0.2
+    split: Literal["image", "object"] = "image"
+    split_seed: int = 0
+    fold: int | None = None
+    folds: int = 5
+    batch_size: int = 8
+    eval_batch_size: int = 8
+    augment: Augment | None = field(default_factory=Augment)
+    prefetch: int = 2
+
+    def __post_init__(self):
+        check_choices(self)
+        require(self.image_size % 32 == 0,
+                f"DataConfig.image_size must be a multiple of 32, got {self.image_size}")
+        require(self.batch_size >= 1 and self.eval_batch_size >= 1,
+                "DataConfig: batch sizes must be >= 1")

@@ -1,0 +1,78 @@
+"""Named training recipes, one small function each (``--recipe NAME``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+
+from graspformer_jax.configs.data import Augment, DataConfig
+from graspformer_jax.configs.model import detector_config, swin_config
+from graspformer_jax.configs.objective import ObjectiveConfig
+from graspformer_jax.configs.optim import OptimConfig
+from graspformer_jax.configs.parse import apply_overrides
+from graspformer_jax.configs.train import LoopConfig, TrainConfig
+from graspformer_jax.errors import ConfigError
+
+
+def default() -> TrainConfig:
+    """The no-argument run: the embedded 20-image Cornell sample (16 train / 4 val images, each
+    training image rotated 18 times), the small ``swin_cpu`` model at 96x96, AdamW with warm-up
+    and cosine decay; a few minutes on a 2-core CPU, compile included."""
+    return TrainConfig(
+        recipe="default",
+        model=detector_config("swin_cpu"),
+        data=DataConfig(image_size=96, rotations=18, batch_size=8, eval_batch_size=4,
+                        val_fraction=0.2),
+        optim=OptimConfig(name="adamw", lr=2e-3, weight_decay=0.05, schedule="cosine",
+                          warmup_steps=30, clip_norm=1.0),
+        loop=LoopConfig(epochs=8, log_every=12, keep_last=2),
+    )
+
+
+def cornell_sample_cpu() -> TrainConfig:
+    """The learning recipe on the 70-image Cornell sample (56 train / 14 val images, image-wise
+    split), <= 60 minutes on 2 CPU cores. Values and their reasons: docs/objective.md,
+    "cornell_sample_cpu recipe" (swin_cpu with window 5 at 160 px, box weight 0.5 with the
+    box-centre clip, AdamW with warm-up and cosine decay, 1800 steps of batch 8, online +-10 deg
+    rotation). Measured there (run r4, the same config): 0.929 top-1 on the 14 val images."""
+    return TrainConfig(
+        recipe="cornell_sample_cpu",
+        model=detector_config("swin_cpu", encoder=swin_config("swin_cpu", window_size=5)),
+        data=DataConfig(source="../shared/data/cornell_sample", image_size=160, rotations=18,
+                        batch_size=8, eval_batch_size=7, val_fraction=0.2, split="image",
+                        split_seed=0, augment=Augment(rotate=10.0)),
+        objective=ObjectiveConfig(box_weight=0.5, clip_box_centre=True),
+        optim=OptimConfig(name="adamw", lr=1e-3, weight_decay=0.05, schedule="cosine",
+                          warmup_steps=100, clip_norm=1.0, final_lr_ratio=0.0),
+        loop=LoopConfig(epochs=None, steps=1800, log_every=50, eval_every=300,
+                        checkpoint_every=600, keep_last=2, seed=0, eval_candidates=20),
+    )
+
+
+def paper() -> TrainConfig:
+    """The paper's setting: Swin-T, batch 64, SGD momentum 0.99, lr 1e-3 / 10 every 10 epochs."""
+    return TrainConfig(
+        recipe="paper",
+        model=detector_config("swin_t"),
+        data=DataConfig(image_size=224, batch_size=64, eval_batch_size=32),
+        objective=ObjectiveConfig(),
+        optim=OptimConfig(),
+        loop=LoopConfig(epochs=30, log_every=20, keep_last=3),
+    )
+
+
+RECIPES: dict[str, Callable[[], TrainConfig]] = {
+    "default": default,
+    "cornell_sample_cpu": cornell_sample_cpu,
+    "paper": paper,
+}
+
+
+def get_recipe(name: str) -> TrainConfig:
+    if name not in RECIPES:
+        raise ConfigError(f"unknown recipe {name!r}; known: {', '.join(RECIPES)}")
+    return RECIPES[name]()
+
+
+def build_config(recipe: str = "default", overrides: Iterable[str] = ()) -> TrainConfig:
+    """A named recipe with ``key=value`` overrides applied in order."""
+    return apply_overrides(get_recipe(recipe), overrides)

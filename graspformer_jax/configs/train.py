@@ -1,0 +1,68 @@
+"""The run's config: the training loop's settings and the whole :class:`TrainConfig`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from graspformer_jax.configs.base import require
+from graspformer_jax.configs.data import DataConfig
+from graspformer_jax.configs.model import DetectorConfig, detector_config
+from graspformer_jax.configs.objective import ObjectiveConfig
+from graspformer_jax.configs.optim import OptimConfig
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Length, intervals (in optimiser steps; 0 = once per epoch), checkpoint retention and how
+    a step is computed.
+
+    ``steps`` (when set) wins over ``epochs``. ``eval_every`` / ``checkpoint_every`` 0 means
+    at the end of every epoch; a final evaluation and checkpoint always happen. Validation
+    decodes ``eval_candidates`` cells per image (score threshold, rotated NMS) and reports
+    top-1 and top-``eval_top_k`` rectangle accuracy; top-1 is *the* accuracy.
+
+    ``microbatches``: each step's batch is split into this many slices whose gradients are
+    accumulated before the one update (the same update as the whole batch, with the peak
+    activation memory of one slice; ``data.batch_size`` must divide by it). ``fsdp``: this many
+    devices share one copy of the parameters and optimiser state (FSDP-style sharding over the
+    mesh's ``"fsdp"`` axis; 1 = every device holds a replica); it must divide the device count.
+    """
+
+    epochs: int | None = 10
+    steps: int | None = None
+    log_every: int = 10
+    eval_every: int = 0
+    checkpoint_every: int = 0
+    keep_last: int = 2
+    keep_best: int = 1
+    seed: int = 0
+    microbatches: int = 1
+    fsdp: int = 1
+    tensorboard: bool = True
+    async_checkpoints: bool = True
+    eval_score_threshold: float = 0.0
+    eval_nms_iou: float = 0.5
+    eval_candidates: int = 100
+    eval_top_k: int = 5
+
+    def __post_init__(self):
+        require(self.epochs is None or self.epochs >= 1,
+                f"LoopConfig.epochs must be >= 1 or None, got {self.epochs}")
+        require(self.steps is None or self.steps >= 1,
+                f"LoopConfig.steps must be >= 1 or None, got {self.steps}")
+        for name in ("log_every", "keep_last", "microbatches", "fsdp"):
+            require(getattr(self, name) >= 1,
+                    f"LoopConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a training run (and nothing about where it is written)."""
+
+    recipe: str = "custom"
+    model: DetectorConfig = field(default_factory=lambda: detector_config("swin_test"))
+    data: DataConfig = field(default_factory=DataConfig)
+    objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    init_from: str | None = None
