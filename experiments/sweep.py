@@ -34,9 +34,10 @@ from pathlib import Path
 
 from graspformer_jax import configs as config_lib
 from graspformer_jax.fileio import atomic_write_text
-
-LOSS_TERMS = ("loss", "box", "angle", "class", "conf")
-DIVERGED_FILENAME = "diverged.json"
+from graspformer_jax.training.logging import TRAIN_TERMS as LOSS_TERMS
+from graspformer_jax.training.rundir import CONFIG_FILE
+from graspformer_jax.training.rundir import DIVERGED_FILE as DIVERGED_FILENAME
+from graspformer_jax.training.rundir import RESULT_FILE as RESULT_FILENAME
 
 
 @dataclass(frozen=True)
@@ -118,9 +119,7 @@ def run_config(base_recipe: str, base_overrides: list[str], run: SweepRun,
 
 def run_status(workdir: Path, cfg: config_lib.TrainConfig) -> str:
     """``new``, ``finished``, ``diverged``, ``interrupted`` (raises on a config mismatch)."""
-    from graspformer_jax.training.loop import RESULT_FILENAME
-
-    config_path = workdir / "config.json"
+    config_path = workdir / CONFIG_FILE
     if not config_path.exists():
         return "new"
     saved = config_lib.load_config(config_path)
@@ -138,11 +137,9 @@ def run_status(workdir: Path, cfg: config_lib.TrainConfig) -> str:
 
 def collect_row(run: SweepRun, workdir: Path, status: str) -> dict:
     """One results-table row from a run's result.json (or its divergence record)."""
-    from graspformer_jax.training.loop import RESULT_FILENAME
-
     row = {"run": run.dirname(), "status": status}
     row.update({k: v for k, v in run.assignments})
-    cfg = config_lib.load_config(workdir / "config.json") if (workdir / "config.json").exists() \
+    cfg = config_lib.load_config(workdir / CONFIG_FILE) if (workdir / CONFIG_FILE).exists() \
         else None
     row["seed"] = None if cfg is None else cfg.loop.seed
     result_path = workdir / RESULT_FILENAME

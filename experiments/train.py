@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from graspformer_jax import configs as config_lib
+from graspformer_jax.training.rundir import RunDir
 
 DEFAULT_WORKDIR = "runs/default"
 
@@ -58,7 +59,7 @@ def resolve_config(args) -> tuple[config_lib.TrainConfig, Path]:
         overrides.append(f"data.shards={args.data}")
     if args.init_from is not None:
         overrides.append(f"init_from={args.init_from}")
-    saved = workdir / "config.json"
+    saved = RunDir(workdir).config
     if args.resume and args.recipe is None and not overrides and saved.exists():
         return config_lib.load_config(saved), workdir
     return config_lib.build_config(recipe, overrides), workdir
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     cache = loop.enable_compilation_cache()
     if jax.process_index() == 0:  # in a multi-process launch only the first process reports
         print(f"config (recipe {cfg.recipe}, workdir {workdir}; "
-              f"saved as {workdir / 'config.json'}):")
+              f"saved as {RunDir(workdir).config}):")
         print(config_lib.format_config(cfg), flush=True)
         print(f"compilation cache: {cache}", flush=True)
     try:

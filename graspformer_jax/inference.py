@@ -43,7 +43,7 @@ BUNDLE_JSON = "bundle.json"
 EXPORTED_FILE = "inference.jaxexport"
 PARAMS_FILE = "params.msgpack"
 ORBAX_DIR = "params_orbax"
-CONFIG_FILE = "config.json"
+CONFIG_FILE = "config.json"  # the name training/rundir.py gives a run's config
 
 
 class InferenceError(RuntimeError):

@@ -7,17 +7,19 @@ with a carriage return; otherwise (logs, pipes) it prints a full line at most ev
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 
 
-def _format_seconds(seconds: float) -> str:
-    if seconds != seconds or seconds == float("inf"):  # NaN or inf
+def format_duration(seconds: float) -> str:
+    """``h:mm:ss`` or ``m:ss``; ``?`` when unknown (NaN or infinite)."""
+    if not math.isfinite(seconds):
         return "?"
     seconds = int(round(seconds))
     minutes, secs = divmod(seconds, 60)
     hours, minutes = divmod(minutes, 60)
-    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes:d}:{secs:02d}"
+    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
 
 
 class Progress:
@@ -57,9 +59,9 @@ class Progress:
             pct = 100.0 * self.n / self.total
             eta = (self.total - self.n) / rate if rate and rate > 0 else float("nan")
             return (f"{head}{self.n}/{self.total} ({pct:.0f}%) {rate:.1f} {self.unit}/s "
-                    f"elapsed {_format_seconds(elapsed)} ETA {_format_seconds(eta)}")
+                    f"elapsed {format_duration(elapsed)} ETA {format_duration(eta)}")
         return (f"{head}{self.n} {self.unit} {rate:.1f} {self.unit}/s "
-                f"elapsed {_format_seconds(elapsed)}")
+                f"elapsed {format_duration(elapsed)}")
 
     def update(self, n: int = 1) -> None:
         self.n += n

@@ -7,6 +7,7 @@ import pytest
 
 from graspformer_jax.evaluation import decode as d
 from graspformer_jax.models.head import GraspHeadOutput
+from graspformer_jax.models.levels import LEVELS, STRIDES, level_stride
 
 N_BINS = 18
 ANCHOR_SCALE = 4.0
@@ -25,7 +26,7 @@ def logit(p):
 def empty_outputs(batch=1, n_classes=1):
     """All cells very unlikely (sigmoid(-20) ~ 2e-9), angle bin 9, raw box zeros."""
     out = {}
-    for name, stride in d.LEVEL_STRIDES:
+    for name, stride in zip(LEVELS, STRIDES, strict=True):
         n = SIZE // stride
         angle = np.zeros((batch, n, n, N_BINS), np.float32)
         angle[..., 9] = 5.0
@@ -37,7 +38,7 @@ def empty_outputs(batch=1, n_classes=1):
 
 def put(out, level, b, row, col, *, x, y, w, h, bin_, conf, category=None):
     """Write raw values that decode (by the head's contract) to the given grasp."""
-    stride = dict(d.LEVEL_STRIDES)[level]
+    stride = level_stride(level)
     anchor = ANCHOR_SCALE * stride
     lv = out[level]
     lv["box"][b, row, col] = [logit(x / stride - col), logit(y / stride - row),

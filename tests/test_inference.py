@@ -127,7 +127,8 @@ def test_bundle_runs_without_model_or_training_code(bundle_dir, tmp_path):
         f"b = inference.load({str(bundle_dir)!r})\n"
         f"rec = b.predict(cv2.imread({str(image)!r})[:, :, ::-1].copy())\n"
         "assert rec and 'theta_deg' in rec[0]\n"
-        "print(sorted(m for m in sys.modules if m.startswith(('graspformer_jax.models', "
+        "print(sorted(m for m in sys.modules if m.startswith(('graspformer_jax.models.detector', "
+        "'graspformer_jax.models.swin', 'graspformer_jax.models.decoder', "
         "'graspformer_jax.training', 'graspformer_jax.objective'))))\n")
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})

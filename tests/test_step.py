@@ -6,12 +6,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from graspformer_jax.configs import ObjectiveConfig, OptimConfig
+from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config
+from graspformer_jax.models.detector import GraspDetector
 from graspformer_jax.training.optim import make_optimizer, weight_decay_mask
 from graspformer_jax.training.state import TrainState, create_train_state
 from graspformer_jax.training.step import make_eval_loss_step, make_eval_step, make_train_step
-
-models = pytest.importorskip("graspformer_jax.models.detector")
 
 S = 64
 
@@ -34,7 +33,7 @@ def _batch(seed=0, b=2, g=4):
 
 @pytest.fixture(scope="module")
 def setup():
-    model = models.GraspDetector(models.detector_config("swin_test"))
+    model = GraspDetector(detector_config("swin_test"))
     cfg = OptimConfig(name="adamw", lr=3e-3, weight_decay=0.01, schedule="constant",
                       clip_norm=5.0)
     tx = make_optimizer(cfg, None, steps_per_epoch=1, total_steps=100)

@@ -29,9 +29,8 @@ import numpy as np
 
 from graspformer_jax.data.transforms import to_original  # noqa: F401  (re-exported, see docstring)
 from graspformer_jax.geometry import bin_to_angle, iou_matrix, wrap_angle
-
-LEVEL_STRIDES = (("s8", 8), ("s16", 16), ("s32", 32))
-GRASP_COLUMNS = ("x", "y", "w", "h", "theta", "class", "score")
+from graspformer_jax.models.head import decode_box
+from graspformer_jax.models.levels import LEVELS, STRIDES, level_name
 
 
 def _field(level_output, name: str):
@@ -67,8 +66,6 @@ def best_bin_angle(angle_logits: jax.Array) -> jax.Array:
 
 def _level_cells(out, stride: int, anchor_scale: float, refine: bool):
     """One level -> flat per-cell (B, h*w, 5) grasps, (B, h*w) classes and scores."""
-    from graspformer_jax.models.head import decode_box  # lazily: bundles run without models/
-
     conf = _field(out, "confidence").astype(jnp.float32)
     b = conf.shape[0]
     box = decode_box(_field(out, "box").astype(jnp.float32), stride, anchor_scale * stride)
@@ -98,11 +95,11 @@ def candidate_grasps(outputs, anchor_scale: float, top_k: int = 100,
     Returns ``{"grasps": (B, K, 5) float32, "classes": (B, K) int32, "scores": (B, K) float32}``
     sorted by score, descending; pixels of the model input.
     """
-    missing = [name for name, _ in LEVEL_STRIDES if name not in outputs]
+    missing = [name for name in LEVELS if name not in outputs]
     if missing:
         raise ValueError(f"head outputs lack levels {missing}; got {sorted(outputs)}")
-    parts = [_level_cells(outputs[name], stride, anchor_scale, refine)
-             for name, stride in LEVEL_STRIDES]
+    parts = [_level_cells(outputs[level_name(stride)], stride, anchor_scale, refine)
+             for stride in STRIDES]
     grasps = jnp.concatenate([p[0] for p in parts], axis=1)
     classes = jnp.concatenate([p[1] for p in parts], axis=1)
     scores = jnp.concatenate([p[2] for p in parts], axis=1)
@@ -126,9 +123,9 @@ def score_heatmap(outputs) -> jax.Array:
     """(B, H/8, W/8) graspable-score map: per stride-8 cell, the maximum over the three levels
     of the score of the cell covering it (coarser levels repeated 2x / 4x). Values in [0, 1]."""
     maps = []
-    for name, stride in LEVEL_STRIDES:
-        m = _cell_scores(outputs[name])
-        rep = stride // 8
+    for stride in STRIDES:
+        m = _cell_scores(outputs[level_name(stride)])
+        rep = stride // STRIDES[0]
         maps.append(jnp.repeat(jnp.repeat(m, rep, axis=1), rep, axis=2))
     return jnp.max(jnp.stack(maps, axis=0), axis=0)
 

@@ -5,13 +5,17 @@ All functions are pure jnp and run inside the jitted train step (see docs/object
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 
 import jax
 import jax.numpy as jnp
 import optax
 
-from graspformer_jax.configs import ObjectiveConfig
+from graspformer_jax.configs import LOSS_TERMS, ObjectiveConfig
+from graspformer_jax.models.head import decode_box
+from graspformer_jax.models.levels import level_stride
 
 EPS = 1e-7
 
@@ -65,58 +69,57 @@ def confidence_loss(logits, positive, cfg: ObjectiveConfig):
     return per_cell * jnp.where(positive > 0, cfg.pos_conf_weight, 1.0)
 
 
-def _default_decode_box(raw, stride, anchor):
-    from graspformer_jax.models.head import decode_box
+def level_losses(out, tgt, stride: int, cfg: ObjectiveConfig, anchor_scale: float,
+                 decode_fn=decode_box) -> dict[str, jax.Array]:
+    """Summed (unnormalised) loss terms of one level, and its counts ``n_pos`` (positive cells)
+    and ``conf_cells`` (cells counted by the confidence loss)."""
+    pos = tgt.positive
+    pred_xywh = decode_fn(out.box, stride, anchor_scale * stride)
+    # Negative cells get a harmless dummy target so no NaN leaks through the mask.
+    gt_xywh = jnp.where(pos[..., None] > 0, tgt.box, jnp.asarray([0.0, 0.0, 1.0, 1.0]))
+    angle_ce = softmax_ce(out.angle, tgt.angle_bin, cfg.angle_label_smoothing)
+    return {
+        "box": jnp.sum(ciou_loss(pred_xywh, gt_xywh) * pos),
+        "angle": jnp.sum(angle_ce * pos),
+        "class": jnp.sum(softmax_ce(out.category, tgt.category) * pos),
+        "conf": jnp.sum(confidence_loss(out.confidence, pos, cfg) * tgt.cell_weight),
+        "n_pos": jnp.sum(pos),
+        "conf_cells": jnp.sum(tgt.cell_weight),
+    }
 
-    return decode_box(raw, stride, anchor)
+
+def loss_normalizers(n_pos, conf_cells, cfg: ObjectiveConfig) -> dict[str, jax.Array]:
+    """Each term's denominator: box, angle and class divide by the positive cells, conf by the
+    counted cells (``conf_normalizer="cells"``) or the positive cells; never by less than 1."""
+    pos_norm = jnp.maximum(n_pos, 1.0)
+    conf_norm = pos_norm if cfg.conf_normalizer == "positives" else jnp.maximum(conf_cells, 1.0)
+    return {"box": pos_norm, "angle": pos_norm, "class": pos_norm, "conf": conf_norm}
 
 
-def total_loss(outputs, targets, cfg: ObjectiveConfig, *, anchor_scale: float, decode_fn=None):
+def total_loss(outputs, targets, cfg: ObjectiveConfig, *, anchor_scale: float,
+               decode_fn=decode_box, normalizers=None):
     """Weighted training loss over all levels.
 
     outputs: {"s8": GraspHeadOutput, ...} (confidence (B, h, w), box (B, h, w, 4) raw,
     angle (B, h, w, n_bins), category (B, h, w, n_classes) logits).
     targets: {"s8": LevelTargets, ...} from ``assign_targets`` with the same keys.
-    decode_fn(raw, stride, anchor) -> (B, h, w, 4) pixel xywh; default ``models.head.decode_box``.
-    Returns (loss, terms) where terms has "box", "angle", "class", "conf" (each normalised:
-    box/angle/class by the number of positive cells, conf by ``cfg.conf_normalizer``),
-    "total" (= loss) and "n_pos".
+    decode_fn(raw, stride, anchor) -> (B, h, w, 4) pixel xywh (``models.head.decode_box``).
+    normalizers: the terms' denominators (:func:`loss_normalizers`); None: this batch's. A
+    micro-batch passes the whole batch's, so that its gradients add up to the batch's.
+    Returns (loss, terms) where terms has the ``LOSS_TERMS`` "box", "angle", "class", "conf"
+    (each normalised), "total" (= loss = the weighted sum of the terms) and "n_pos".
     """
-    decode_fn = decode_fn or _default_decode_box
     if set(outputs) != set(targets):
         raise ValueError(
             f"total_loss: output levels {sorted(outputs)} != target levels {sorted(targets)}"
         )
-    box_sum = angle_sum = class_sum = conf_sum = 0.0
-    n_pos = conf_cells = 0.0
+    sums = dict.fromkeys((*LOSS_TERMS, "n_pos", "conf_cells"), 0.0)
     for name in sorted(outputs):
-        out, tgt = outputs[name], targets[name]
-        stride = int(name.lstrip("s"))
-        pos = tgt.positive
-        pred_xywh = decode_fn(out.box, stride, anchor_scale * stride)
-        # Negative cells get a harmless dummy target so no NaN leaks through the mask.
-        gt_xywh = jnp.where(pos[..., None] > 0, tgt.box, jnp.asarray([0.0, 0.0, 1.0, 1.0]))
-        box_sum = box_sum + jnp.sum(ciou_loss(pred_xywh, gt_xywh) * pos)
-        angle_ce = softmax_ce(out.angle, tgt.angle_bin, cfg.angle_label_smoothing)
-        angle_sum = angle_sum + jnp.sum(angle_ce * pos)
-        class_sum = class_sum + jnp.sum(softmax_ce(out.category, tgt.category) * pos)
-        conf_sum = conf_sum + jnp.sum(confidence_loss(out.confidence, pos, cfg) * tgt.cell_weight)
-        n_pos = n_pos + jnp.sum(pos)
-        conf_cells = conf_cells + jnp.sum(tgt.cell_weight)
-    pos_norm = jnp.maximum(n_pos, 1.0)
-    conf_norm = pos_norm if cfg.conf_normalizer == "positives" else jnp.maximum(conf_cells, 1.0)
-    terms = {
-        "box": box_sum / pos_norm,
-        "angle": angle_sum / pos_norm,
-        "class": class_sum / pos_norm,
-        "conf": conf_sum / conf_norm,
-    }
-    loss = (
-        cfg.box_weight * terms["box"]
-        + cfg.angle_weight * terms["angle"]
-        + cfg.class_weight * terms["class"]
-        + cfg.conf_weight * terms["conf"]
-    )
-    terms["total"] = loss
-    terms["n_pos"] = n_pos
-    return loss, terms
+        level = level_losses(outputs[name], targets[name], level_stride(name), cfg,
+                             anchor_scale, decode_fn)
+        sums = {k: sums[k] + level[k] for k in sums}
+    if normalizers is None:
+        normalizers = loss_normalizers(sums["n_pos"], sums["conf_cells"], cfg)
+    terms = {t: sums[t] / normalizers[t] for t in LOSS_TERMS}
+    loss = functools.reduce(operator.add, [cfg.weight(t) * terms[t] for t in LOSS_TERMS])
+    return loss, {**terms, "total": loss, "n_pos": sums["n_pos"]}

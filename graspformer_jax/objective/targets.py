@@ -23,6 +23,7 @@ import flax.struct
 import jax.numpy as jnp
 
 from graspformer_jax.configs import ObjectiveConfig
+from graspformer_jax.models.levels import STRIDES, level_name
 
 
 @flax.struct.dataclass
@@ -44,11 +45,6 @@ class LevelTargets:
     angle_bin: jnp.ndarray
     category: jnp.ndarray
     grasp_index: jnp.ndarray
-
-
-def level_name(stride: int) -> str:
-    """Head level key of a stride: 8 -> "s8"."""
-    return f"s{int(stride)}"
 
 
 def angle_to_bin_jnp(theta, n_bins: int):
@@ -124,7 +120,7 @@ def assign_targets(
     classes,
     *,
     image_size,
-    strides=(8, 16, 32),
+    strides=STRIDES,
     anchor_scale: float,
     n_angle_bins: int,
     cfg: ObjectiveConfig,

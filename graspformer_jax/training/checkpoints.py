@@ -28,8 +28,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as ocm
 
-CHECKPOINTS_SUBDIR = "checkpoints"
-CONFIG_FILENAME = "config.json"
+from graspformer_jax.training.rundir import CHECKPOINTS_DIR
+
 FORMAT_VERSION = 1
 _METRIC = "val_accuracy"
 
@@ -234,11 +234,11 @@ def resolve_checkpoint(path: str | Path, which: str = "latest") -> tuple[Path, i
         raise CheckpointError(f"{path}: no such directory")
     if _is_step_dir(path):
         return path.parent.absolute(), int(path.name)
-    directory = path / CHECKPOINTS_SUBDIR if _has_steps(path / CHECKPOINTS_SUBDIR) else path
+    directory = path / CHECKPOINTS_DIR if _has_steps(path / CHECKPOINTS_DIR) else path
     if not _has_steps(directory):
         raise CheckpointError(
             f"{path}: not a checkpoint directory (expected a training workdir holding "
-            f"{CHECKPOINTS_SUBDIR}/<step>/, a {CHECKPOINTS_SUBDIR}/ folder, or a <step>/ folder "
+            f"{CHECKPOINTS_DIR}/<step>/, a {CHECKPOINTS_DIR}/ folder, or a <step>/ folder "
             "with params/ inside)"
         )
     if which not in ("best", "latest"):

@@ -6,10 +6,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from graspformer_jax.training.logging import history, read_jsonl
-
-CURVES_FILENAME = "curves.png"
-TRAIN_TERMS = ("loss", "box", "angle", "class", "conf")
+from graspformer_jax.training.logging import TRAIN_TERMS, history, read_jsonl
 
 
 def run_history(metrics_path: str | Path) -> dict:

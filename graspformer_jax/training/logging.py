@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -21,18 +20,13 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TextIO
 
-METRICS_FILENAME = "metrics.jsonl"
-TENSORBOARD_SUBDIR = "tensorboard"
+from graspformer_jax.configs import LOSS_TERMS
+from graspformer_jax.progress import format_duration
+from graspformer_jax.training.rundir import RunDir
 
-
-def format_seconds(seconds: float) -> str:
-    """``h:mm:ss`` or ``m:ss``; ``?`` when unknown."""
-    if not math.isfinite(seconds):
-        return "?"
-    seconds = int(round(seconds))
-    minutes, secs = divmod(seconds, 60)
-    hours, minutes = divmod(minutes, 60)
-    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
+#: What the progress line, the curves and the sweep tables show: the weighted total, then the
+#: unweighted terms.
+TRAIN_TERMS = ("loss", *LOSS_TERMS)
 
 
 def read_jsonl(path: str | Path) -> list[dict]:
@@ -102,7 +96,7 @@ class MetricLogger:
                  resume_step: int | None = None):
         self.workdir = Path(workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
-        self.path = self.workdir / METRICS_FILENAME
+        self.path = RunDir(self.workdir).metrics
         if resume_step is not None and self.path.exists():
             truncate_jsonl(self.path, resume_step)
         elif resume_step is None and self.path.exists():
@@ -113,7 +107,7 @@ class MetricLogger:
             from tensorboardX import SummaryWriter
 
             self._tb = SummaryWriter(
-                str(self.workdir / TENSORBOARD_SUBDIR),
+                str(RunDir(self.workdir).tensorboard),
                 purge_step=None if resume_step is None else resume_step + 1,
             )
 
@@ -155,7 +149,7 @@ class ProgressLine:
     """
 
     def __init__(self, total_steps: int, *, start_step: int = 0, stream: TextIO | None = None,
-                 terms: tuple[str, ...] = ("loss", "box", "angle", "class", "conf")):
+                 terms: tuple[str, ...] = TRAIN_TERMS):
         self.total_steps = total_steps
         self.terms = terms
         self.stream = stream
@@ -188,8 +182,8 @@ class ProgressLine:
         pct = 100.0 * step / max(self.total_steps, 1)
         terms = " ".join(f"{k} {means[k]:.4f}" for k in self.terms if k in means)
         return (f"step {step}/{self.total_steps} ({pct:.0f}%) ep {epoch} | {terms} | "
-                f"{rate:.1f} img/s{note} | {format_seconds(now - self.start_time)} elapsed, "
-                f"ETA {format_seconds(eta)}")
+                f"{rate:.1f} img/s{note} | {format_duration(now - self.start_time)} elapsed, "
+                f"ETA {format_duration(eta)}")
 
     def print(self, step: int, epoch: int, means: Mapping[str, float], images: int) -> str:
         text = self.line(step, epoch, means, images)

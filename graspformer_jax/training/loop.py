@@ -36,15 +36,15 @@ import numpy as np
 from graspformer_jax import configs as config_lib
 from graspformer_jax.configs import TrainConfig
 from graspformer_jax.fileio import atomic_write_text
+from graspformer_jax.progress import format_duration
 from graspformer_jax.training import checkpoints as ckpt_lib
 from graspformer_jax.training.logging import (
     MetricLogger,
     ProgressLine,
-    format_seconds,
     read_jsonl,
 )
+from graspformer_jax.training.rundir import RunDir
 
-RESULT_FILENAME = "result.json"
 CACHE_ENV = "GRASPFORMER_JAX_CACHE"
 # Test hooks: after step N is logged the process sleeps (a test then kills it with SIGKILL);
 # the batch of step N gets infinite grasp sizes (to exercise the NaN guard without a new compile).
@@ -366,10 +366,10 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     t_start = time.perf_counter()
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
-    config_path = workdir / ckpt_lib.CONFIG_FILENAME
+    config_path = RunDir(workdir).config
     if resume and config_path.exists():
         check_resume_config(config_lib.load_config(config_path), cfg, config_path)
-    result_path = workdir / RESULT_FILENAME
+    result_path = RunDir(workdir).result
     if lead:
         config_lib.save_config(cfg, config_path)
         if result_path.exists():
@@ -400,7 +400,7 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
         return create_train_state(model, tx, key, cfg.data.image_size)
 
     checkpointer = ckpt_lib.Checkpointer(
-        workdir / ckpt_lib.CHECKPOINTS_SUBDIR, keep_last=cfg.loop.keep_last,
+        RunDir(workdir).checkpoints, keep_last=cfg.loop.keep_last,
         keep_best=cfg.loop.keep_best, async_save=cfg.loop.async_checkpoints)
     start = _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, say, dp)
     state, start_step, restored_from = start.state, start.step, start.restored_from
@@ -503,9 +503,9 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     curves_path = None
     if lead:
         try:
-            from graspformer_jax.training.curves import CURVES_FILENAME, plot_run
+            from graspformer_jax.training.curves import plot_run
 
-            curves_path = str(plot_run(logger.path, workdir / CURVES_FILENAME,
+            curves_path = str(plot_run(logger.path, RunDir(workdir).curves,
                                        title=f"{cfg.recipe}: {workdir.name}"))
         except ValueError as err:  # no points to plot
             say(f"curves: not written ({err})")
@@ -533,5 +533,5 @@ def summary_line(result: TrainResult, n_val_images: int) -> str:
     best = ("n/a" if result.best_val_accuracy is None
             else f"{result.best_val_accuracy:.3f} at step {result.best_step}")
     return (f"done: {result.steps} steps ({result.epochs:.1f} epochs) in "
-            f"{format_seconds(result.seconds)}; val accuracy {acc} (top-1, {n_val_images} "
+            f"{format_duration(result.seconds)}; val accuracy {acc} (top-1, {n_val_images} "
             f"images; best {best}); checkpoint {result.checkpoint}")

@@ -6,18 +6,14 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from graspformer_jax.configs import ObjectiveConfig
+from graspformer_jax.configs import LOSS_TERMS, ObjectiveConfig
+from graspformer_jax.models.levels import STRIDES
 from graspformer_jax.objective.losses import total_loss
 from graspformer_jax.objective.targets import assign_targets
 from graspformer_jax.training.state import TrainState
 
 # Iterator batch keys the train step reads (others, e.g. "index", stay outside jit).
 BATCH_KEYS = ("image", "grasps", "count", "classes", "valid")
-METRIC_KEYS = ("loss", "box", "angle", "class", "conf", "grad_norm", "n_pos")
-
-
-def _strides_of(outputs) -> tuple[int, ...]:
-    return tuple(sorted(int(name.lstrip("s")) for name in outputs))
 
 
 def make_loss_fn(model, objective_cfg: ObjectiveConfig):
@@ -35,7 +31,7 @@ def make_loss_fn(model, objective_cfg: ObjectiveConfig):
             batch["count"],
             batch["classes"],
             image_size=tuple(images.shape[1:3]),
-            strides=_strides_of(outputs),
+            strides=STRIDES,
             anchor_scale=anchor_scale,
             n_angle_bins=n_angle_bins,
             cfg=objective_cfg,
@@ -62,15 +58,8 @@ def make_train_step(model, tx: optax.GradientTransformation, objective_cfg: Obje
         )
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = {
-            "loss": loss,
-            "box": terms["box"],
-            "angle": terms["angle"],
-            "class": terms["class"],
-            "conf": terms["conf"],
-            "grad_norm": optax.tree.norm(grads),
-            "n_pos": terms["n_pos"],
-        }
+        metrics = {"loss": loss, **{t: terms[t] for t in LOSS_TERMS},
+                   "grad_norm": optax.tree.norm(grads), "n_pos": terms["n_pos"]}
         new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state)
         return new_state, metrics
 
