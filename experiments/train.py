@@ -81,9 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     from graspformer_jax.data.readers.sample import DataError
+    from graspformer_jax.data.shards import ShardError
+    from graspformer_jax.errors import GraspformerError
     from graspformer_jax.models.import_weights import WeightImportError
     from graspformer_jax.training import loop, sharding
-    from graspformer_jax.training.checkpoints import CheckpointError
 
     logging.getLogger("absl").setLevel(logging.ERROR)  # orbax's info/warning chatter
     sharding.initialize_distributed()  # no-op for one process; must precede any computation
@@ -95,11 +96,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"compilation cache: {cache}", flush=True)
     try:
         loop.train(cfg, workdir, resume=args.resume)
-    except loop.TrainingDiverged as err:
+    except GraspformerError as err:  # config, checkpoint, diverged (exit 3)
         print(f"error: {err}", file=sys.stderr)
-        return 3
-    except (config_lib.ConfigError, FileExistsError, FileNotFoundError, DataError,
-            WeightImportError, CheckpointError, ValueError) as err:
+        return err.exit_code
+    except (FileExistsError, FileNotFoundError, DataError, ShardError, WeightImportError,
+            ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

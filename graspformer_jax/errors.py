@@ -11,10 +11,10 @@ in ``data/shards.py``, ``CheckpointError`` in ``training/checkpoints.py``, ...);
 
 from __future__ import annotations
 
-#: Exit codes of every CLI (``experiments.*``, ``data_prep.*``).
-EXIT_OK = 0
+#: Exit codes of every CLI (``experiments.*``, ``data_prep.*``) besides 0 (done).
 EXIT_BAD_INPUT = 2  # bad arguments (argparse), config, data, shards, checkpoint or bundle
-EXIT_DIVERGED = 3  # training stopped on a non-finite loss; export does not reproduce the model
+EXIT_DIVERGED = 3  # training stopped on a non-finite loss (the last good checkpoint is kept)
+EXIT_NOT_REPRODUCED = 3  # experiments.export: the exported function differs from the model
 
 
 class GraspformerError(Exception):

@@ -24,7 +24,7 @@ def fresh_state(cfg):
     shapes = ck.abstract_params(cfg.model, IMAGE)
     rng = np.random.default_rng(0)
     params = jax.tree.map(lambda s: rng.normal(size=s.shape).astype(s.dtype), shapes)
-    tx = make_optimizer(cfg.optim, None, steps_per_epoch=2, total_steps=1000)
+    tx = make_optimizer(cfg.optim, steps_per_epoch=2, total_steps=1000)
     return TrainState(step=np.zeros((), np.int32), params=params, opt_state=tx.init(params))
 
 

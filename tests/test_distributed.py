@@ -64,26 +64,27 @@ def worker(process_id: int, port: int, shard_dir: str, out_dir: str) -> None:
     from graspformer_jax.training.checkpoints import Checkpointer
     from graspformer_jax.training.optim import make_optimizer
     from graspformer_jax.training.state import create_train_state
-    from graspformer_jax.training.step import make_train_step
+    from graspformer_jax.training.step import make_train_step, step_inputs
 
     assert jax.process_count() == 2 and jax.device_count() == 4 and jax.local_device_count() == 2
     model = GraspDetector(detector_config("swin_test"))
     tx = make_optimizer(OptimConfig(name="sgd", lr=0.05, momentum=0.9, schedule="constant"),
-                        None, steps_per_epoch=1, total_steps=100)
+                        steps_per_epoch=1, total_steps=100)
     step = make_train_step(model, tx, ObjectiveConfig(level_assignment="all"))
-    dp = sharding.DataParallel()
-    assert dp.device_count == 4
+    mesh = sharding.make_mesh()
+    assert mesh.devices.size == 4
     state = jax.jit(lambda: create_train_state(model, tx, jax.random.PRNGKey(0), S))()
     initial = jax.tree.map(np.asarray, state.params)
-    state = dp.place_state(state)
-    sharded_step = dp.wrap_step(step)
+    shardings = sharding.state_shardings(state, mesh)
+    state = jax.device_put(state, shardings)
+    sharded_step = sharding.shard_train_step(step, mesh, shardings)
     it = ShardIterator(shard_dir, PER_PROCESS_BATCH, shuffle=True, seed=0, prefetch=0,
                        process_index=jax.process_index(), process_count=jax.process_count())
     losses, seen = [], []
     for i in range(STEPS):
         local = next(it)
         seen += [int(x) for x in local["index"]]
-        batch = dp.global_batch(local)
+        batch = sharding.global_batch_from_process_local(step_inputs(local), mesh)
         state, metrics = sharded_step(state, batch, jax.random.PRNGKey(100 + i))
         losses.append(float(metrics["loss"]))
     params = jax.tree.map(np.asarray, state.params)

@@ -1,6 +1,12 @@
-"""Data-parallel training: ``loop.train`` on 2 virtual CPU devices logs the same losses as on 1
-device (within rtol 1e-4: the gradient all-reduce sums in another order), and the sharded
-state checkpoints and resumes. Tiny model (swin_test) on 64x64 shards of the embedded sample.
+"""Sharded training through the loop: on 4 virtual CPU devices with ``loop.fsdp=2`` (a 2 x 2
+mesh: data parallel over 2, every parameter copy split FSDP-style over 2) the run logs the same
+losses and ends with the same parameters as on 1 device, and the sharded state checkpoints and
+resumes bit for bit. Tiny model (swin_test) on 64x64 shards of the embedded sample.
+
+Tolerance: the sharded step sums the batch in another order (partial sums per device, then
+all-reduce / reduce-scatter), so float32 results differ by rounding only; AdamW's first steps
+(sign-like updates) amplify that in near-zero gradients. Measured over the 4 steps: 1.6e-7
+relative on the losses, 5.3e-7 absolute on the parameters; the test allows 1e-4 on both.
 
 Each run is a subprocess: ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` must be set
 before jax is imported."""
@@ -15,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from jax.sharding import PartitionSpec
 
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
@@ -26,10 +33,12 @@ TINY = [
     "loop.eval_candidates=20", "optim.warmup_steps=2", "loop.tensorboard=false",
 ]
 RTOL = 1e-4
+PARAM_ATOL = 1e-4
 
 SCRIPT = textwrap.dedent("""
     import json, sys
     import jax
+    import numpy as np
     from graspformer_jax import configs as C
     from graspformer_jax.training import loop
     from graspformer_jax.training.logging import read_jsonl
@@ -37,10 +46,19 @@ SCRIPT = textwrap.dedent("""
     shards, workdir, overrides, resume = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), \\
         sys.argv[4] == "1"
     cfg = C.build_config("default", overrides + [f"data.shards={shards}"])
-    result = loop.train(cfg, workdir, resume=resume, log=lambda t: None)
+    run = loop.setup(cfg, workdir, resume=resume, log=lambda t: None)
+    try:
+        loop.run_steps(run)
+    finally:
+        run.close()
+    specs = sorted({str(x.sharding.spec) for x in jax.tree.leaves(run.state.params)})
+    flat = jax.tree_util.tree_flatten_with_path(jax.device_get(run.state.params))[0]
+    np.savez(workdir + "/final_params.npz",
+             **{jax.tree_util.keystr(k): np.asarray(v) for k, v in flat})
+    result = loop.finish(run)
     train = [r for r in read_jsonl(result.workdir + "/metrics.jsonl") if r["kind"] == "train"]
     print("RESULT " + json.dumps({"devices": jax.device_count(), "steps": result.steps,
-                                  "losses": [r["loss"] for r in train],
+                                  "losses": [r["loss"] for r in train], "param_specs": specs,
                                   "val_accuracy": result.val_accuracy}))
 """)
 
@@ -68,20 +86,27 @@ def _run(devices: int, shards: Path, workdir: Path, overrides=TINY, resume=False
     return json.loads(line[len("RESULT "):])
 
 
-def test_two_devices_match_one_device_and_resume(tmp_path, shards):
+def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
     one = _run(1, shards, tmp_path / "one")
-    two = _run(2, shards, tmp_path / "two")
-    assert (one["devices"], two["devices"]) == (1, 2)
-    assert one["steps"] == two["steps"] == 4
-    assert len(two["losses"]) == 4 and np.all(np.isfinite(two["losses"]))
-    np.testing.assert_allclose(two["losses"], one["losses"], rtol=RTOL)
+    four = _run(4, shards, tmp_path / "four", TINY + ["loop.fsdp=2"])
+    assert (one["devices"], four["devices"]) == (1, 4)
+    assert one["steps"] == four["steps"] == 4
+    assert len(four["losses"]) == 4 and np.all(np.isfinite(four["losses"]))
+    np.testing.assert_allclose(four["losses"], one["losses"], rtol=RTOL)
+    assert one["param_specs"] == [str(PartitionSpec())]  # one device: nothing split
+    assert any("fsdp" in spec for spec in four["param_specs"])  # FSDP really split the state
+    p1 = np.load(tmp_path / "one" / "final_params.npz")
+    p4 = np.load(tmp_path / "four" / "final_params.npz")
+    assert p1.files == p4.files
+    diff = max(float(np.max(np.abs(p1[k] - p4[k]))) for k in p1.files)
+    assert diff < PARAM_ATOL, f"largest parameter difference {diff}"
     # The parameters moved: a constant loss would match trivially.
     assert len(set(one["losses"])) > 1
 
-    # Resume from the sharded checkpoint of step 2 (restored into the sharded layout): drop
-    # the step-4 checkpoint, resume on 2 devices; steps 3-4 are retrained and log the same
-    # losses bit for bit (same devices, same batches, same keys).
-    shutil.rmtree(tmp_path / "two" / "checkpoints" / "4")
-    resumed = _run(2, shards, tmp_path / "two", resume=True)
+    # Resume from the sharded checkpoint of step 2 (restored into the FSDP layout): drop the
+    # step-4 checkpoint, resume on 4 devices; steps 3-4 are retrained and log the same losses
+    # bit for bit (same devices, same batches, same keys).
+    shutil.rmtree(tmp_path / "four" / "checkpoints" / "4")
+    resumed = _run(4, shards, tmp_path / "four", TINY + ["loop.fsdp=2"], resume=True)
     assert resumed["steps"] == 4
-    np.testing.assert_array_equal(resumed["losses"], two["losses"])
+    np.testing.assert_array_equal(resumed["losses"], four["losses"])

@@ -79,7 +79,7 @@ def test_step_schedule_with_warmup_keeps_epoch_boundaries():
 def test_sgd_momentum_matches_manual_trace():
     cfg = OptimConfig(name="sgd", lr=0.1, momentum=0.99, schedule="constant")
     params = {"w": jnp.asarray([1.0, -2.0])}
-    tx = make_optimizer(cfg, params, steps_per_epoch=1, total_steps=10)
+    tx = make_optimizer(cfg, steps_per_epoch=1, total_steps=10)
     state = tx.init(params)
     g = {"w": jnp.asarray([0.5, 1.0])}
     u1, state = tx.update(g, state, params)
@@ -92,7 +92,7 @@ def test_sgd_momentum_matches_manual_trace():
 def test_weight_decay_only_touches_masked_leaves(name):
     cfg = OptimConfig(name=name, lr=0.1, momentum=0.9, weight_decay=0.5, schedule="constant")
     params = _tree()
-    tx = make_optimizer(cfg, params, steps_per_epoch=1, total_steps=10)
+    tx = make_optimizer(cfg, steps_per_epoch=1, total_steps=10)
     zero = jax.tree_util.tree_map(jnp.zeros_like, params)
     updates, _ = tx.update(zero, tx.init(params), params)
     for key, u in _flat(updates).items():
@@ -105,11 +105,11 @@ def test_weight_decay_only_touches_masked_leaves(name):
 def test_clip_norm_bounds_the_update():
     cfg = OptimConfig(name="sgd", lr=1.0, momentum=0.0, schedule="constant", clip_norm=1.0)
     params = {"a": jnp.zeros(3), "b": jnp.zeros((2, 2))}
-    tx = make_optimizer(cfg, params, steps_per_epoch=1, total_steps=1)
+    tx = make_optimizer(cfg, steps_per_epoch=1, total_steps=1)
     grads = {"a": jnp.full(3, 100.0), "b": jnp.full((2, 2), -50.0)}
     updates, _ = tx.update(grads, tx.init(params), params)
     assert float(optax.tree.norm(updates)) == pytest.approx(1.0, rel=1e-5)
-    no_clip = make_optimizer(dataclasses.replace(cfg, clip_norm=None), params, steps_per_epoch=1,
+    no_clip = make_optimizer(dataclasses.replace(cfg, clip_norm=None), steps_per_epoch=1,
                              total_steps=1)
     updates, _ = no_clip.update(grads, no_clip.init(params), params)
     assert float(optax.tree.norm(updates)) == pytest.approx(float(optax.tree.norm(grads)))

@@ -19,6 +19,7 @@ from graspformer_jax.training.precision import (
     cast_floating,
     mixed_precision_apply,
     resolve_dtype,
+    training_model,
 )
 
 LOSS_RTOL = 1e-2
@@ -87,7 +88,7 @@ def test_bf16_detector_loss_matches_float32_and_trains_float32_params():
     bf16_model = MixedPrecisionModel(model, "bfloat16")
     objective = ObjectiveConfig(level_assignment="all")
     tx = make_optimizer(OptimConfig(name="sgd", lr=0.01, momentum=0.9, schedule="constant"),
-                        None, steps_per_epoch=1, total_steps=10)
+                        steps_per_epoch=1, total_steps=10)
     state = jax.jit(lambda: create_train_state(bf16_model, tx, jax.random.PRNGKey(0), S))()
     state = state.replace(params=perturbed(state.params))
     batch = _batch()
@@ -105,8 +106,11 @@ def test_bf16_detector_loss_matches_float32_and_trains_float32_params():
         np.testing.assert_allclose(float(terms16[name]), float(terms32[name]), rtol=LOSS_RTOL,
                                    atol=1e-4, err_msg=name)
 
-    step = make_train_step(bf16_model, tx, objective)
-    new_state, metrics = step(state, batch, rng)
+    # model.dtype="bfloat16" is what turns the policy on in the train step
+    bf16_cfg = GraspDetector(detector_config("swin_test", dtype="bfloat16"))
+    assert isinstance(training_model(bf16_cfg), MixedPrecisionModel)
+    assert training_model(model) is model
+    new_state, metrics = jax.jit(make_train_step(bf16_cfg, tx, objective))(state, batch, rng)
     dtypes = {leaf.dtype for leaf in jax.tree.leaves((new_state.params, new_state.opt_state))
               if jnp.issubdtype(leaf.dtype, jnp.floating)}
     assert dtypes == {jnp.dtype(jnp.float32)}  # master weights and optimiser state stay float32

@@ -61,7 +61,7 @@ def build_training(model_name: str = "swin_test"):
     model = GraspDetector(detector_config(model_name))
     optim = OptimConfig(name="sgd", lr=0.05, momentum=0.9, weight_decay=1e-4,
                         schedule="constant")
-    tx = make_optimizer(optim, None, steps_per_epoch=1, total_steps=100)
+    tx = make_optimizer(optim, steps_per_epoch=1, total_steps=100)
     step = make_train_step(model, tx, ObjectiveConfig(level_assignment="all"))
 
     def host_state():
@@ -72,16 +72,15 @@ def build_training(model_name: str = "swin_test"):
     return model, tx, step, host_state
 
 
-def run_sharded(step, initial_state, mesh, batches, fsdp: bool):
-    """Train ``len(batches)`` steps on ``mesh`` from the host ``initial_state``; returns (losses,
-    params as NumPy, final state)."""
+def run_sharded(step, initial_state, mesh, batches):
+    """Train ``len(batches)`` steps on ``mesh`` (FSDP when its "fsdp" axis is longer than 1)
+    from the host ``initial_state``; returns (losses, params as NumPy, final state)."""
     import jax
 
     from graspformer_jax.training import sharding
 
-    state = initial_state
-    shardings = sharding.state_shardings(state, mesh, fsdp=fsdp)
-    state = sharding.shard_state(state, shardings)
+    shardings = sharding.state_shardings(initial_state, mesh)
+    state = jax.device_put(initial_state, shardings)
     sharded_step = sharding.shard_train_step(step, mesh, shardings)
     losses = []
     start = time.perf_counter()
@@ -94,10 +93,10 @@ def run_sharded(step, initial_state, mesh, batches, fsdp: bool):
     return losses, jax.tree.map(np.asarray, state.params), state
 
 
-MODES = {  # name: (fsdp_size or None for a one-device mesh, shard the parameters FSDP-style)
-    "one_device": (None, False),
-    "data_parallel_4": (1, False),
-    "fsdp_2x2": (2, True),
+MODES = {  # name: fsdp_size, or None for a one-device mesh
+    "one_device": None,
+    "data_parallel_4": 1,
+    "fsdp_2x2": 2,
 }
 
 
@@ -108,7 +107,7 @@ def worker(mode: str, out_prefix: str) -> None:
     from graspformer_jax.training import sharding
 
     assert jax.device_count() == 4, jax.devices()
-    fsdp_size, fsdp = MODES[mode]
+    fsdp_size = MODES[mode]
     if fsdp_size is None:
         mesh = sharding.make_mesh(devices=jax.devices()[:1])
     else:
@@ -118,7 +117,7 @@ def worker(mode: str, out_prefix: str) -> None:
     start = time.perf_counter()
     initial = host_state()
     print(f"init {time.perf_counter() - start:.1f} s", flush=True)
-    losses, params, state = run_sharded(step, initial, mesh, batches, fsdp)
+    losses, params, state = run_sharded(step, initial, mesh, batches)
     initial = initial.params
     moved = max(jax.tree.leaves(jax.tree.map(lambda a, b: float(np.max(np.abs(a - b))),
                                              params, initial)))
@@ -193,10 +192,11 @@ def test_make_mesh_rejects_bad_fsdp_size():
     import jax
     import pytest
 
+    from graspformer_jax.errors import ConfigError
     from graspformer_jax.training.sharding import make_mesh
 
     n = jax.device_count()
-    with pytest.raises(ValueError, match="fsdp_size"):
+    with pytest.raises(ConfigError, match="loop.fsdp"):
         make_mesh(fsdp_size=n + 1)
     mesh = make_mesh()
     assert mesh.axis_names == ("data", "fsdp") and mesh.devices.size == n
@@ -214,53 +214,21 @@ def test_global_batch_from_process_local_keeps_rows_in_order():
     np.testing.assert_array_equal(np.asarray(out["n"]), batch["n"])
 
 
-def test_microbatched_step_equals_one_full_batch_step():
-    """k micro-steps with MultiSteps = one step on the mean gradient (a mean-squared loss)."""
-    import jax
-    import jax.numpy as jnp
-    import optax
+def test_split_microbatches_interleaves_rows():
+    """Slice i holds rows i, i + k, ...: each device's contiguous block of the batch is cut into
+    its own k slices, so no rows move between devices."""
+    from graspformer_jax.errors import ConfigError
+    from graspformer_jax.training.sharding import split_microbatches
 
-    from graspformer_jax.training.sharding import (
-        accumulating_optimizer,
-        microbatched_step,
-        split_microbatches,
-    )
-
-    rng = np.random.default_rng(0)
-    x = rng.normal(size=(8, 3)).astype(np.float32)
-    y = rng.normal(size=(8,)).astype(np.float32)
-    w0 = {"w": jnp.asarray(rng.normal(size=(3,)).astype(np.float32))}
-
-    def make_step(tx):
-        def step(state, batch, rng_key):
-            params, opt_state = state
-
-            def loss_fn(p):
-                return jnp.mean((batch["x"] @ p["w"] - batch["y"]) ** 2)
-
-            loss, grads = jax.value_and_grad(loss_fn)(params)
-            updates, opt_state = tx.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), opt_state), {"loss": loss}
-
-        return step
-
-    full_tx = optax.sgd(0.1, momentum=0.9)
-    full = jax.jit(make_step(full_tx))
-    state = (w0, full_tx.init(w0))
-    for _ in range(2):
-        state, full_metrics = full(state, {"x": x, "y": y}, jax.random.PRNGKey(0))
-
-    acc_tx = accumulating_optimizer(optax.sgd(0.1, momentum=0.9), 4)
-    acc = jax.jit(microbatched_step(make_step(acc_tx), 4))
-    acc_state = (w0, acc_tx.init(w0))
-    for _ in range(2):
-        acc_state, acc_metrics = acc(acc_state, {"x": x, "y": y}, jax.random.PRNGKey(0))
-
-    np.testing.assert_allclose(acc_state[0]["w"], state[0]["w"], rtol=1e-5, atol=1e-6)
-    assert not np.allclose(acc_state[0]["w"], w0["w"])  # it did move
+    x = np.arange(16, dtype=np.float32).reshape(8, 2)
     micro = split_microbatches({"x": x}, 4)
-    np.testing.assert_array_equal(micro["x"][1], x[1::4])
-    assert np.isfinite(float(acc_metrics["loss"])) and np.isfinite(float(full_metrics["loss"]))
+    assert micro["x"].shape == (4, 2, 2)
+    for i in range(4):
+        np.testing.assert_array_equal(micro["x"][i], x[i::4])
+    import pytest
+
+    with pytest.raises(ConfigError, match="does not split into 3 micro-batches"):
+        split_microbatches({"x": x}, 3)
 
 
 if __name__ == "__main__":

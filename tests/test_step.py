@@ -1,5 +1,6 @@
-"""The jitted train step on the swin_test model: loss goes down, runs are deterministic, padding
-rows do not count, and the eval step returns the head contract's shapes."""
+"""The train step on the swin_test model (jitted as the loop jits it): loss goes down, runs are
+deterministic, padding rows do not count, and the eval step returns the head contract's
+shapes."""
 
 import jax
 import jax.numpy as jnp
@@ -8,9 +9,15 @@ import pytest
 
 from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config
 from graspformer_jax.models.detector import GraspDetector
+from graspformer_jax.training import sharding
 from graspformer_jax.training.optim import make_optimizer, weight_decay_mask
 from graspformer_jax.training.state import TrainState, create_train_state
-from graspformer_jax.training.step import make_eval_loss_step, make_eval_step, make_train_step
+from graspformer_jax.training.step import (
+    make_eval_loss_step,
+    make_eval_step,
+    make_train_step,
+    step_inputs,
+)
 
 S = 64
 
@@ -36,11 +43,17 @@ def setup():
     model = GraspDetector(detector_config("swin_test"))
     cfg = OptimConfig(name="adamw", lr=3e-3, weight_decay=0.01, schedule="constant",
                       clip_norm=5.0)
-    tx = make_optimizer(cfg, None, steps_per_epoch=1, total_steps=100)
+    tx = make_optimizer(cfg, steps_per_epoch=1, total_steps=100)
     objective = ObjectiveConfig(level_assignment="all")
-    step = make_train_step(model, tx, objective)
-    state0 = create_train_state(model, tx, jax.random.PRNGKey(0), S)
-    return model, tx, objective, step, state0
+    state0 = jax.jit(lambda: create_train_state(model, tx, jax.random.PRNGKey(0), S))()
+    return model, tx, objective, jitted(make_train_step(model, tx, objective), state0), state0
+
+
+def jitted(step, state):
+    """The loop's path: the plain step jitted once on a (1-device) mesh with its shardings."""
+    mesh = sharding.make_mesh()
+    run = sharding.shard_train_step(step, mesh, sharding.state_shardings(state, mesh))
+    return lambda st, batch, key: run(st, step_inputs(batch), key)
 
 
 def _copy(state):

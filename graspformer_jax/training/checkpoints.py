@@ -24,17 +24,21 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as ocm
 
+from graspformer_jax import configs as config_lib
+from graspformer_jax.errors import GraspformerError
+from graspformer_jax.models.detector import GraspDetector
 from graspformer_jax.training.rundir import CHECKPOINTS_DIR
 
 FORMAT_VERSION = 1
 _METRIC = "val_accuracy"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(GraspformerError, RuntimeError):
     """A checkpoint directory that is missing, malformed or does not fit the requested config."""
 
 
@@ -281,10 +285,6 @@ def check_params_match(stored: Any, expected: Any, where: str) -> None:
 
 def abstract_params(model_cfg: Any, image_size: int) -> Any:
     """Shapes and dtypes of ``GraspDetector(model_cfg)``'s parameters (no compute)."""
-    import jax.numpy as jnp
-
-    from graspformer_jax.models.detector import GraspDetector
-
     model = GraspDetector(model_cfg)
     images = jax.ShapeDtypeStruct((1, image_size, image_size, 3), jnp.uint8)
     variables = jax.eval_shape(lambda x: model.init(jax.random.key(0), x), images)
@@ -299,8 +299,6 @@ def load_for_inference(
     ``expected_model`` (a DetectorConfig or name), when given, must equal the checkpoint's model
     config, otherwise CheckpointError lists the differing keys.
     """
-    from graspformer_jax import configs as config_lib
-
     directory, step = resolve_checkpoint(checkpoint_dir, which)
     where = f"{directory / str(step)}"
     ckpt = Checkpointer(directory, read_only=True)

@@ -6,7 +6,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from graspformer_jax.training.logging import TRAIN_TERMS, history, read_jsonl
+from graspformer_jax.viz import plot_curves, save_figure
 
 
 def run_history(metrics_path: str | Path) -> dict:
@@ -21,8 +24,6 @@ def run_history(metrics_path: str | Path) -> dict:
 
 def plot_run(metrics_path: str | Path, png_path: str | Path, *, title: str = "") -> Path:
     """Loss terms and validation accuracy against the step, one panel each."""
-    from graspformer_jax.viz import plot_curves
-
     return plot_curves(run_history(metrics_path), png_path, title=title)
 
 
@@ -30,11 +31,10 @@ def plot_sweep(labels: Sequence[str], final: Sequence[float | None], best: Seque
                png_path: str | Path, *, title: str = "") -> Path:
     """Grouped bars of final and best validation accuracy per sweep run (missing values: 0,
     hatched)."""
-    import matplotlib
+    import matplotlib  # imported here: pyplot is slow to import and selects a backend
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
-    import numpy as np
 
     n = len(labels)
     if n == 0:
@@ -55,6 +55,4 @@ def plot_sweep(labels: Sequence[str], final: Sequence[float | None], best: Seque
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    from graspformer_jax.viz import save_figure
-
     return save_figure(fig, png_path)

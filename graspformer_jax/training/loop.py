@@ -1,4 +1,4 @@
-"""The training loop: data, state, jitted steps, validation, checkpoints, logs, resume.
+"""The training loop: ``setup`` (a :class:`Run`), ``run_steps`` (the step loop), ``finish``.
 
 ``train(cfg, workdir, resume=...)`` runs a whole :class:`~graspformer_jax.configs.TrainConfig`
 and returns a :class:`TrainResult`. Everything that shapes the batch stream and the updates comes
@@ -7,12 +7,13 @@ iterator's ``(epoch, position)`` (its shuffling and augmentation are pure functi
 ``(seed, epoch, sample)``), and the per-step key ``fold_in(step_key, step)``. Hence a run killed
 with SIGKILL and resumed logs the same losses, bit for bit, as one that never stopped.
 
-Devices: with more than one device (several local devices, or several processes started by
-``training.sharding.initialize_distributed`` from ``GRASPFORMER_*`` variables) the step is
-data parallel over all of them (``sharding.DataParallel``: replicated state, the batch split
-over devices, each process reading its own ``batch_size / process_count`` rows); with one
-device it is the plain jitted step. Only process 0 prints and writes logs, the config and
-``result.json``; every process saves and restores the (orbax) checkpoints.
+Devices: always a ``("data", "fsdp")`` mesh over every device of every process (one CPU is a
+1 x 1 mesh; ``loop.fsdp`` devices share one copy of the state), the train step jitted once with
+its shardings (``sharding.shard_train_step``), each process reading its own
+``batch_size / process_count`` rows. Several processes are started by the entry point
+(``experiments.train`` calls ``sharding.initialize_distributed``), not here. Only process 0
+prints and writes logs, the config and ``result.json``; every process saves and restores the
+(orbax) checkpoints.
 
 Validation: top-1 rectangle metric (angle < 30 deg, Jaccard > 0.25) on the held-out split, via
 ``evaluation.decode.decode_grasps`` and ``evaluation.metrics.rectangle_accuracy``.
@@ -24,37 +25,47 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 
 from graspformer_jax import configs as config_lib
-from graspformer_jax.configs import TrainConfig
+from graspformer_jax.configs import ConfigError, TrainConfig
+from graspformer_jax.data.iterator import ShardIterator
+from graspformer_jax.data.prepare import format_report, prepare_cornell
+from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
+from graspformer_jax.data.readers.sample import DataError
+from graspformer_jax.data.shards import ShardError
+from graspformer_jax.errors import EXIT_DIVERGED, GraspformerError
+from graspformer_jax.evaluation.decode import decode_grasps
+from graspformer_jax.evaluation.metrics import rectangle_accuracy
 from graspformer_jax.fileio import atomic_write_text
+from graspformer_jax.models import import_weights
+from graspformer_jax.models.detector import GraspDetector, count_params
 from graspformer_jax.progress import format_duration
-from graspformer_jax.training import checkpoints as ckpt_lib
-from graspformer_jax.training.logging import (
-    MetricLogger,
-    ProgressLine,
-    read_jsonl,
-)
+from graspformer_jax.training import sharding
+from graspformer_jax.training.checkpoints import Checkpointer, CheckpointError
+from graspformer_jax.training.curves import plot_run
+from graspformer_jax.training.logging import MetricLogger, ProgressLine, read_jsonl
+from graspformer_jax.training.optim import make_optimizer
 from graspformer_jax.training.rundir import RunDir
+from graspformer_jax.training.state import create_train_state
+from graspformer_jax.training.step import make_eval_step, make_train_step, step_inputs
 
 CACHE_ENV = "GRASPFORMER_JAX_CACHE"
-# Test hooks: after step N is logged the process sleeps (a test then kills it with SIGKILL);
-# the batch of step N gets infinite grasp sizes (to exercise the NaN guard without a new compile).
-HANG_ENV = "GRASPFORMER_TEST_HANG_AFTER_STEP"
-NAN_ENV = "GRASPFORMER_TEST_NAN_AT_STEP"
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
-class TrainingDiverged(RuntimeError):
+class TrainingDiverged(GraspformerError, RuntimeError):
     """A non-finite loss term; the run stopped and kept its last good checkpoint."""
+
+    exit_code = EXIT_DIVERGED
 
 
 @dataclasses.dataclass
@@ -72,6 +83,17 @@ class TrainResult:
     final_losses: dict
     seconds: float
     curves: str | None
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainHooks:
+    """Explicit hooks into the step loop (tests use them to poison a batch or to stop a run
+    where they can kill it). ``edit_batch(step, batch) -> batch`` sees the host batch of step
+    ``step`` (1-based) before it is trained on; ``after_step(step)`` runs once the step is
+    logged, validated and checkpointed."""
+
+    edit_batch: Callable[[int, dict], dict] | None = None
+    after_step: Callable[[int], None] | None = None
 
 
 def enable_compilation_cache(path: str | None = None) -> str:
@@ -95,8 +117,6 @@ def enable_compilation_cache(path: str | None = None) -> str:
 def resolve_source(source: str | None) -> Path:
     """The raw Cornell folder: the embedded sample when None; a relative path is tried from the
     working directory, then from the repository root."""
-    from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
-
     if source is None:
         return EMBEDDED_CORNELL
     path = Path(source).expanduser()
@@ -113,73 +133,62 @@ def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) ->
         root = Path(data.shards).expanduser()
         for split in ("train", "val"):
             if not (root / split).is_dir():
-                raise FileNotFoundError(
+                raise ShardError(
                     f"{root}: expected shard sets {root / 'train'} and {root / 'val'} "
                     f"(from data_prep), {root / split} is missing")
         return root
-    from graspformer_jax.data.prepare import format_report, prepare_cornell
-
-    src = resolve_source(data.source)
-    out = workdir / "data"
+    src, out = resolve_source(data.source), RunDir(workdir).data
     t0 = time.perf_counter()
     report = prepare_cornell(
         src, out, size=data.image_size, rotations=data.rotations,
         val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
-        fold=data.fold, folds=data.folds, val_rotations=data.val_rotations,
-        progress=False,
-    )
-    fresh = not all((s or {}).get("up_to_date") for s in report["splits"].values())
-    if fresh:
+        fold=data.fold, folds=data.folds, val_rotations=data.val_rotations, progress=False)
+    if not all((s or {}).get("up_to_date") for s in report["splits"].values()):
         log(format_report(report))
     else:
         log(f"data: {out} up to date ({report['train_images']} train / "
             f"{report['val_images']} val images, {time.perf_counter() - t0:.1f} s)")
     if report["splits"].get("val") is None:
-        raise ValueError(f"{src}: the split left no validation images (val_fraction "
-                         f"{data.val_fraction})")
+        raise DataError(f"{src}: the split left no validation images (val_fraction "
+                        f"{data.val_fraction})", "no_validation_images")
     return out
 
 
-def process_batch_size(global_batch: int, device_count: int, process_count: int) -> int:
-    """Rows each process reads per step: ``global_batch / process_count`` (the global batch must
-    split evenly over all devices)."""
-    if global_batch % device_count:
-        raise config_lib.ConfigError(
-            f"data.batch_size={global_batch} must be divisible by the {device_count} devices "
-            f"(data parallel over {process_count} process(es)); set data.batch_size to a "
-            f"multiple of {device_count}")
-    return global_batch // process_count
+def shared_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> Path:
+    """:func:`prepare_data` on process 0 while the others wait, then its directory for all."""
+    lead = jax.process_index() == 0
+    data_dir = prepare_data(cfg, workdir, log) if lead else None
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices("graspformer_prepare_data")
+    return data_dir or (prepare_data(cfg, workdir, log) if cfg.data.shards
+                        else RunDir(workdir).data)
+
+
+def check_batch_layout(cfg: TrainConfig, mesh) -> None:
+    """The global batch must split evenly over the devices, and so must each micro-batch."""
+    devices, k, batch = mesh.devices.size, cfg.loop.microbatches, cfg.data.batch_size
+    if batch % (devices * k):
+        raise ConfigError(
+            f"data.batch_size={batch} must be divisible by the {devices} device(s) times "
+            f"loop.microbatches={k} (data parallel over {jax.process_count()} process(es)); "
+            f"set data.batch_size to a multiple of {devices * k}")
 
 
 def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
                    process_count: int = 1):
     """Train iterator (this process's share: ``batch_size / process_count`` rows) and the
     whole validation split (every process evaluates all of it)."""
-    from graspformer_jax.data.iterator import ShardIterator
-
-    local_batch = cfg.data.batch_size // process_count
     train_it = ShardIterator(
-        data_dir / "train", local_batch, shuffle=True, seed=cfg.loop.seed,
-        drop_remainder=True, process_index=process_index, process_count=process_count,
-        prefetch=cfg.data.prefetch,
-        augment=None if cfg.data.augment is None else cfg.data.augment,
-    )
-    val_it = ShardIterator(
-        data_dir / "val", cfg.data.eval_batch_size, shuffle=False, drop_remainder=False,
-        prefetch=0, augment=None,
-    )
+        data_dir / "train", cfg.data.batch_size // process_count, shuffle=True,
+        seed=cfg.loop.seed, drop_remainder=True, process_index=process_index,
+        process_count=process_count, prefetch=cfg.data.prefetch, augment=cfg.data.augment)
+    val_it = ShardIterator(data_dir / "val", cfg.data.eval_batch_size, shuffle=False,
+                           drop_remainder=False, prefetch=0, augment=None)
     return train_it, val_it
-
-
-# ----------------------------------------------------------------------------- validation
 
 
 def make_evaluator(model, cfg: TrainConfig, val_it) -> Callable[[Any], dict]:
     """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"} over the whole val split."""
-    from graspformer_jax.evaluation.decode import decode_grasps
-    from graspformer_jax.evaluation.metrics import rectangle_accuracy
-    from graspformer_jax.training.step import make_eval_step
-
     eval_step = make_eval_step(model)
     loop = cfg.loop
 
@@ -207,7 +216,7 @@ def total_steps_of(cfg: TrainConfig, steps_per_epoch: int) -> int:
     if cfg.loop.steps is not None:
         return int(cfg.loop.steps)
     if cfg.loop.epochs is None:
-        raise config_lib.ConfigError("set loop.epochs or loop.steps")
+        raise ConfigError("set loop.epochs or loop.steps")
     return int(cfg.loop.epochs) * steps_per_epoch
 
 
@@ -219,7 +228,7 @@ def _due(step: int, every: int, steps_per_epoch: int, total: int) -> bool:
 def check_resume_config(saved: TrainConfig, cfg: TrainConfig, where: Path) -> None:
     diff = config_lib.config_diff(saved, cfg)
     if diff:
-        raise config_lib.ConfigError(
+        raise ConfigError(
             f"{where}: --resume with a config that differs from the run's saved config at "
             f"{', '.join(diff)}; resume with the same recipe and --set values (or none: the "
             "saved config is used), or start a new --workdir")
@@ -236,41 +245,18 @@ def final_losses(records: list[dict], window: int) -> dict:
     return {k: sum(float(r[k]) for r in tail) / len(tail) for k in keys}
 
 
-def _non_finite(metrics: dict) -> list[str]:
-    return [k for k, v in metrics.items() if not math.isfinite(float(v))]
-
-
 def _init_params_from(init_from: str, params: Any, log: Callable[[str], None]) -> Any:
-    from graspformer_jax.models import import_weights
-
     encoder = import_weights.load_encoder_params(init_from)
     merged = import_weights.merge_encoder_params(params, encoder)
     log(f"init: {len(jax.tree.leaves(encoder))} encoder arrays from {init_from}")
-    return jax.device_put(merged)
-
-
-def _poison_if_asked(batch: dict, step: int) -> dict:
-    target = os.environ.get(NAN_ENV)
-    if target is not None and step == int(target):
-        grasps = batch["grasps"].copy()
-        grasps[..., 2:4] = np.inf  # infinite widths and heights: the centres still pick cells
-        return {**batch, "grasps": grasps}
-    return batch
+    return merged
 
 
 @jax.jit
 def _all_finite(tree) -> jax.Array:
-    leaves = [jax.numpy.isfinite(x).all() for x in jax.tree.leaves(tree)
-              if jax.numpy.issubdtype(x.dtype, jax.numpy.inexact)]
-    return jax.numpy.stack(leaves).all() if leaves else jax.numpy.asarray(True)
-
-
-def _hang_if_asked(step: int) -> None:
-    target = os.environ.get(HANG_ENV)
-    if target is not None and step == int(target):
-        sys.stdout.flush()
-        while True:  # pragma: no cover - killed by the test
-            time.sleep(1.0)
+    leaves = [jnp.isfinite(x).all() for x in jax.tree.leaves(tree)
+              if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.stack(leaves).all() if leaves else jnp.asarray(True)
 
 
 class _NullLogger:
@@ -285,244 +271,264 @@ class _NullLogger:
         pass
 
 
-def _barrier(name: str) -> None:
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)
+# ----------------------------------------------------------------------------- setup
 
 
 @dataclasses.dataclass
-class _Start:
+class Run:
+    """A set-up run: what ``run_steps`` advances and ``finish`` reports."""
+
+    cfg: TrainConfig
+    files: RunDir
+    say: Callable[[str], None]
+    hooks: TrainHooks
+    train_it: ShardIterator
+    val_it: ShardIterator
+    total: int
+    train_step: Callable
+    to_device: Callable[[dict], Any]
+    step_key: Any
+    evaluate: Callable[[Any], dict]
+    checkpointer: Checkpointer
+    logger: Any
+    progress: ProgressLine
     state: Any
     step: int
-    restored_from: int | None
-    best_accuracy: float | None
-    best_step: int | None
-    last_accuracy: float | None
+    saved_step: int | None
+    best_acc: float | None = None
+    best_step: int | None = None
+    last_acc: float | None = None
+    sums: dict = dataclasses.field(default_factory=dict)
+    count: int = 0
+    t_start: float = dataclasses.field(default_factory=time.perf_counter)
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return self.train_it.steps_per_epoch
+
+    def last_good(self) -> str:
+        if self.saved_step is None:
+            return "no checkpoint was written"
+        return f"the last good checkpoint is {self.checkpointer.step_dir(self.saved_step)}"
+
+    def close(self) -> None:
+        """Stop the prefetch thread, close the logs, finish pending checkpoint writes."""
+        self.train_it.close()
+        self.logger.close()
+        try:
+            self.checkpointer.wait()
+        finally:
+            self.checkpointer.close()
 
 
-def _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, say,
-                    dp=None) -> _Start:
-    """The latest checkpoint (``resume``; the iterator is moved to its position) or a fresh
-    state (with ``cfg.init_from``'s encoder). Refuses to start afresh over old checkpoints.
-    With ``dp`` (a `sharding.DataParallel`) the state is created, or restored, in its layout."""
-    restored_from = checkpointer.latest_step() if resume else None
-    abstract = jax.eval_shape(init_state, init_key)  # no init compile on resume
-    if dp is not None:
-        abstract = dp.abstract_state(abstract)  # sharded restore target; sets dp's layout
-    if restored_from is not None:
-        state, it_state, meta = checkpointer.restore(restored_from, abstract)
+def _open_run_dir(cfg: TrainConfig, workdir, resume: bool) -> RunDir:
+    """The run directory, created; ``config.json`` written (checked against on resume) and an
+    old ``result.json`` removed (process 0)."""
+    files = RunDir(Path(workdir).absolute())
+    files.root.mkdir(parents=True, exist_ok=True)
+    if resume and files.config.exists():
+        check_resume_config(config_lib.load_config(files.config), cfg, files.config)
+    if jax.process_index() == 0:
+        config_lib.save_config(cfg, files.config)
+        files.result.unlink(missing_ok=True)
+    return files
+
+
+def _starting_state(cfg, checkpointer, train_it, init_state, init_key, shardings, resume,
+                    say) -> tuple[Any, dict | None]:
+    """``(state, meta)``: the latest checkpoint's (``resume``; the iterator moves to its
+    position) or a fresh state with ``cfg.init_from``'s encoder (meta None), in the mesh layout.
+    Refuses to start afresh over the checkpoints of an earlier run."""
+    latest = checkpointer.latest_step() if resume else None
+    abstract = sharding.on_mesh(jax.eval_shape(init_state, init_key), shardings)
+    if latest is not None:
+        state, it_state, meta = checkpointer.restore(latest, abstract)
         if it_state.get("process_count") == train_it.process_count:
             # The stored iterator state is process 0's; all processes step in lockstep, so
             # (epoch, position) hold for each, with its own process index.
             it_state = {**it_state, "process_index": train_it.process_index}
         train_it.set_state(it_state)
-        say(f"resume: step {meta['step']} from {checkpointer.step_dir(restored_from)} "
+        say(f"resume: step {meta['step']} from {checkpointer.step_dir(latest)} "
             f"(epoch {it_state['epoch']}, batch {it_state['position']})")
-        return _Start(state, int(meta["step"]), restored_from, meta.get("best_val_accuracy"),
-                      meta.get("best_step"), meta.get("val_accuracy"))
+        return state, meta
     if resume:
         say(f"resume: no checkpoint in {checkpointer.directory}, starting from scratch")
     if checkpointer.all_steps():
-        raise FileExistsError(
+        raise CheckpointError(
             f"{checkpointer.directory.parent}: holds checkpoints (steps "
             f"{checkpointer.all_steps()}) of an earlier run; pass --resume to continue it or "
             "choose a new --workdir")
-    if dp is None:
-        state = jax.jit(init_state)(init_key)
-    else:
-        state = jax.jit(init_state, out_shardings=dp.state_sharding)(init_key)
+    state = jax.jit(init_state, out_shardings=shardings)(init_key)
     if cfg.init_from:
-        state = state.replace(params=_init_params_from(cfg.init_from, state.params, say))
-        if dp is not None:
-            state = dp.place_state(state)
-    return _Start(state, 0, None, None, None, None)
+        params = _init_params_from(cfg.init_from, state.params, say)
+        state = state.replace(params=jax.device_put(params, shardings.params))
+    return state, None
 
 
-# ----------------------------------------------------------------------------- train
-
-
-def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
-          log: Callable[[str], None] | None = None) -> TrainResult:
-    """Train ``cfg`` in ``workdir`` (created); ``resume`` continues from its latest checkpoint.
-
-    Raises TrainingDiverged on a non-finite loss (the last good checkpoint stays).
-    """
-    from graspformer_jax.models.detector import GraspDetector, count_params
-    from graspformer_jax.training import sharding
-    from graspformer_jax.training.optim import make_optimizer
-    from graspformer_jax.training.state import create_train_state
-    from graspformer_jax.training.step import BATCH_KEYS, make_train_step
-
-    sharding.initialize_distributed()  # no-op unless launched as several processes
-    process_index, process_count = jax.process_index(), jax.process_count()
-    lead = process_index == 0
+def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
+          log: Callable[[str], None] | None = None, hooks: TrainHooks | None = None) -> Run:
+    """Everything a run needs before its first step: the run directory, the mesh, the data,
+    the model and optimiser, the (fresh or restored) state, the jitted step and the logs."""
+    lead = jax.process_index() == 0
 
     def say(text: str) -> None:
         if lead:
             (log or (lambda t: print(t, flush=True)))(text)
 
     t_start = time.perf_counter()
-    workdir = Path(workdir).absolute()
-    workdir.mkdir(parents=True, exist_ok=True)
-    config_path = RunDir(workdir).config
-    if resume and config_path.exists():
-        check_resume_config(config_lib.load_config(config_path), cfg, config_path)
-    result_path = RunDir(workdir).result
-    if lead:
-        config_lib.save_config(cfg, config_path)
-        if result_path.exists():
-            result_path.unlink()
-
-    device_count = jax.device_count()
-    dp = sharding.DataParallel(fsdp_size=1) if device_count > 1 else None
-    process_batch_size(cfg.data.batch_size, device_count, process_count)
-    if lead:
-        data_dir = prepare_data(cfg, workdir, say)
-    _barrier("graspformer_prepare_data")  # process 0 prepares the shards, the others wait
-    if not lead:
-        data_dir = prepare_data(cfg, workdir, say) if cfg.data.shards else workdir / "data"
-    train_it, val_it = make_iterators(cfg, data_dir, process_index, process_count)
-    if dp is not None:
-        say(f"data parallel: {device_count} devices in {process_count} process(es), "
-            f"{cfg.data.batch_size // device_count} rows per device")
-    steps_per_epoch = train_it.steps_per_epoch
-    total = total_steps_of(cfg, steps_per_epoch)
-    batch_size = cfg.data.batch_size
-
+    files = _open_run_dir(cfg, workdir, resume)
+    mesh = sharding.make_mesh(cfg.loop.fsdp)
+    check_batch_layout(cfg, mesh)
+    train_it, val_it = make_iterators(cfg, shared_data(cfg, files.root, say),
+                                      jax.process_index(), jax.process_count())
+    total = total_steps_of(cfg, train_it.steps_per_epoch)
     model = GraspDetector(cfg.model)
-    tx = make_optimizer(cfg.optim, None, steps_per_epoch=steps_per_epoch, total_steps=total)
-    seed_key = jax.random.key(cfg.loop.seed)
-    init_key, step_key = jax.random.split(seed_key)
+    tx = make_optimizer(cfg.optim, steps_per_epoch=train_it.steps_per_epoch, total_steps=total)
+    init_key, step_key = jax.random.split(jax.random.key(cfg.loop.seed))
 
     def init_state(key):
         return create_train_state(model, tx, key, cfg.data.image_size)
 
-    checkpointer = ckpt_lib.Checkpointer(
-        RunDir(workdir).checkpoints, keep_last=cfg.loop.keep_last,
-        keep_best=cfg.loop.keep_best, async_save=cfg.loop.async_checkpoints)
-    start = _starting_point(cfg, checkpointer, train_it, init_state, init_key, resume, say, dp)
-    state, start_step, restored_from = start.state, start.step, start.restored_from
-    best_acc, best_step, last_acc = start.best_accuracy, start.best_step, start.last_accuracy
+    shardings = sharding.state_shardings(jax.eval_shape(init_state, init_key), mesh)
+    checkpointer = Checkpointer(files.checkpoints, keep_last=cfg.loop.keep_last,
+                                keep_best=cfg.loop.keep_best,
+                                async_save=cfg.loop.async_checkpoints)
+    state, meta = _starting_state(cfg, checkpointer, train_it, init_state, init_key, shardings,
+                                  resume, say)
+    start = 0 if meta is None else int(meta["step"])
     say(f"model: {count_params(state.params):,} parameters; data: {train_it.shards.num_samples} "
-        f"train / {val_it.shards.num_samples} val samples, {steps_per_epoch} steps/epoch, "
-        f"{total} steps")
+        f"train / {val_it.shards.num_samples} val samples, {train_it.steps_per_epoch} "
+        f"steps/epoch, {total} steps; mesh {dict(mesh.shape)} over {jax.process_count()} "
+        f"process(es), {cfg.model.dtype} compute, {cfg.loop.microbatches} micro-batch(es)")
+    step = make_train_step(model, tx, cfg.objective, microbatches=cfg.loop.microbatches,
+                           mesh=mesh)
+    logger = (MetricLogger(files.root, tensorboard=cfg.loop.tensorboard,
+                           resume_step=None if meta is None else start)
+              if lead else _NullLogger())
+    meta = meta or {}
+    return Run(
+        cfg=cfg, files=files, say=say, hooks=hooks or TrainHooks(), train_it=train_it,
+        val_it=val_it, total=total, train_step=sharding.shard_train_step(step, mesh, shardings),
+        to_device=lambda batch: sharding.global_batch_from_process_local(step_inputs(batch),
+                                                                         mesh),
+        step_key=step_key, evaluate=make_evaluator(model, cfg, val_it),
+        checkpointer=checkpointer, logger=logger,
+        progress=ProgressLine(total, start_step=start), state=state, step=start,
+        saved_step=None if not meta else start, best_acc=meta.get("best_val_accuracy"),
+        best_step=meta.get("best_step"), last_acc=meta.get("val_accuracy"), t_start=t_start)
 
-    train_step = make_train_step(model, tx, cfg.objective)
-    to_device = lambda batch: batch  # noqa: E731  (the plain jit takes host arrays)
-    if dp is not None:
-        train_step = dp.wrap_step(train_step)
 
-        def to_device(batch):
-            return dp.global_batch({k: batch[k] for k in BATCH_KEYS})
-    evaluate = make_evaluator(model, cfg, val_it)
+# ----------------------------------------------------------------------------- steps
+
+
+def train_one_step(run: Run) -> dict[str, float]:
+    """Advance ``run`` by one optimiser step; returns its metrics (host floats). Raises
+    TrainingDiverged on a non-finite loss term."""
+    batch = next(run.train_it)
+    if run.hooks.edit_batch is not None:
+        batch = run.hooks.edit_batch(run.step + 1, batch)
+    key = jax.random.fold_in(run.step_key, run.step)
+    run.state, metrics = run.train_step(run.state, run.to_device(batch), key)
+    run.step += 1
+    values = {k: float(v) for k, v in jax.device_get(metrics).items()}
+    bad = [k for k, v in values.items() if not math.isfinite(v)]
+    if bad:
+        terms = ", ".join(f"{k}={values[k]}" for k in bad)
+        raise TrainingDiverged(
+            f"non-finite loss at step {run.step} (epoch {(run.step - 1) // run.steps_per_epoch}"
+            f"): {terms}; stopping, {run.last_good()}. Lower optim.lr or set optim.clip_norm.")
+    return values
+
+
+def log_step(run: Run, values: dict[str, float]) -> None:
+    """metrics.jsonl every step; the progress line and TensorBoard (interval means) every
+    ``loop.log_every`` steps and at the last."""
+    for k, v in values.items():
+        run.sums[k] = run.sums.get(k, 0.0) + v
+    run.count += 1
+    if run.step % run.cfg.loop.log_every and run.step != run.total:
+        run.logger.write("train", run.step, values)
+        return
+    means = {k: v / run.count for k, v in run.sums.items()}
+    if jax.process_index() == 0:
+        run.progress.print(run.step, (run.step - 1) // run.steps_per_epoch, means,
+                           run.count * run.cfg.data.batch_size)
+    run.logger.write("train", run.step, values, tensorboard=means)
+    run.sums, run.count = {}, 0
+
+
+def validate(run: Run) -> float:
+    """Validation accuracy of the current parameters (logged; tracks the best)."""
+    t0 = time.perf_counter()
+    val = run.evaluate(run.state.params)
+    acc = run.last_acc = val["accuracy"]
+    if run.best_acc is None or acc >= run.best_acc:  # ties: the later step (as orbax BestN)
+        run.best_acc, run.best_step = acc, run.step
+    record = {**val, "best_accuracy": run.best_acc}
+    run.logger.write("val", run.step, record, tensorboard=record)
+    run.say(f"val step {run.step}: accuracy {acc:.3f} (top-{run.cfg.loop.eval_top_k} "
+            f"{val['top_k_accuracy']:.3f}, {val['n_images']} images, "
+            f"{time.perf_counter() - t0:.1f} s); best {run.best_acc:.3f} at step {run.best_step}")
+    return acc
+
+
+def save_checkpoint(run: Run, acc: float | None) -> None:
+    """A checkpoint of the current state (refused when a parameter is not finite)."""
+    if not bool(_all_finite(run.state.params)):
+        raise TrainingDiverged(
+            f"non-finite parameters after step {run.step} (the loss was finite); not saving, "
+            f"{run.last_good()}. Lower optim.lr or set optim.clip_norm.")
+    meta = {"config": config_lib.to_dict(run.cfg), "epoch": run.step / run.steps_per_epoch,
+            "val_accuracy": acc, "best_val_accuracy": run.best_acc, "best_step": run.best_step,
+            "total_steps": run.total}
+    run.checkpointer.save(run.step, run.state, iterator_state=run.train_it.get_state(),
+                          meta=meta, val_accuracy=acc)
+    run.saved_step = run.step
+
+
+def run_steps(run: Run) -> None:
+    """Train until ``loop.steps`` (or ``epochs``), validating and checkpointing when due."""
+    loop = run.cfg.loop
+    while run.step < run.total:
+        log_step(run, train_one_step(run))
+        t_side = time.perf_counter()
+        acc = None
+        if _due(run.step, loop.eval_every, run.steps_per_epoch, run.total):
+            acc = validate(run)
+        if _due(run.step, loop.checkpoint_every, run.steps_per_epoch, run.total):
+            save_checkpoint(run, acc)
+        run.progress.pause(time.perf_counter() - t_side)
+        if run.hooks.after_step is not None:
+            run.hooks.after_step(run.step)
+    run.checkpointer.wait()
+
+
+# ----------------------------------------------------------------------------- finish
+
+
+def finish(run: Run) -> TrainResult:
+    """The run's curves, ``result.json`` and summary line (process 0 writes and prints)."""
+    lead = jax.process_index() == 0
+    best_ckpt = None if run.best_step is None else run.checkpointer.step_dir(run.best_step)
+    curves = None
     if lead:
-        logger = MetricLogger(workdir, tensorboard=cfg.loop.tensorboard,
-                              resume_step=start_step if restored_from is not None else None)
-    else:
-        logger = _NullLogger()
-    progress = ProgressLine(total, start_step=start_step)
-
-    def meta_for(step: int, acc: float | None) -> dict:
-        return {"config": config_lib.to_dict(cfg), "epoch": step / steps_per_epoch,
-                "val_accuracy": acc, "best_val_accuracy": best_acc, "best_step": best_step,
-                "total_steps": total}
-
-    def last_good(saved: int | None) -> str:
-        if saved is None:
-            return "no checkpoint was written"
-        return f"the last good checkpoint is {checkpointer.step_dir(saved)}"
-
-    step = start_step
-    sums: dict[str, float] = {}
-    count = 0
-    saved_step = restored_from
-    try:
-        while step < total:
-            batch = to_device(_poison_if_asked(next(train_it), step + 1))
-            state, metrics = train_step(state, batch, jax.random.fold_in(step_key, step))
-            step += 1
-            values = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            bad = _non_finite(values)
-            if bad:
-                terms = ", ".join(f"{k}={values[k]}" for k in bad)
-                raise TrainingDiverged(
-                    f"non-finite loss at step {step} (epoch {(step - 1) // steps_per_epoch}): "
-                    f"{terms}; stopping, {last_good(saved_step)}. Lower optim.lr or set "
-                    "optim.clip_norm.")
-            for k, v in values.items():
-                sums[k] = sums.get(k, 0.0) + v
-            count += 1
-            if step % cfg.loop.log_every == 0 or step == total:
-                means = {k: v / count for k, v in sums.items()}
-                if lead:
-                    progress.print(step, (step - 1) // steps_per_epoch, means,
-                                   count * batch_size)
-                logger.write("train", step, values, tensorboard=means)
-                sums, count = {}, 0
-            else:
-                logger.write("train", step, values)
-            acc = None
-            t_side = time.perf_counter()
-            if _due(step, cfg.loop.eval_every, steps_per_epoch, total):
-                t0 = time.perf_counter()
-                val = evaluate(state.params)
-                acc = last_acc = val["accuracy"]
-                if best_acc is None or acc >= best_acc:  # ties: the later step (as orbax BestN)
-                    best_acc, best_step = acc, step
-                record = {**val, "best_accuracy": best_acc}
-                logger.write("val", step, record, tensorboard=record)
-                say(f"val step {step}: accuracy {acc:.3f} (top-{cfg.loop.eval_top_k} "
-                    f"{val['top_k_accuracy']:.3f}, {val['n_images']} images, "
-                    f"{time.perf_counter() - t0:.1f} s); best {best_acc:.3f} at step {best_step}")
-            if _due(step, cfg.loop.checkpoint_every, steps_per_epoch, total):
-                if not bool(_all_finite(state.params)):
-                    raise TrainingDiverged(
-                        f"non-finite parameters after step {step} (the loss was finite); "
-                        f"not saving, {last_good(saved_step)}. Lower optim.lr or set "
-                        "optim.clip_norm.")
-                checkpointer.save(step, state, iterator_state=train_it.get_state(),
-                                  meta=meta_for(step, acc), val_accuracy=acc)
-                saved_step = step
-            progress.pause(time.perf_counter() - t_side)
-            _hang_if_asked(step)
-        checkpointer.wait()
-    finally:
-        train_it.close()
-        logger.close()
         try:
-            checkpointer.wait()
-        finally:
-            checkpointer.close()
-
-    final_ckpt = checkpointer.step_dir(step)
-    best_ckpt = checkpointer.step_dir(best_step) if best_step is not None else None
-    if best_ckpt is not None and not best_ckpt.exists():
-        best_ckpt = None
-    curves_path = None
-    if lead:
-        try:
-            from graspformer_jax.training.curves import plot_run
-
-            curves_path = str(plot_run(logger.path, RunDir(workdir).curves,
-                                       title=f"{cfg.recipe}: {workdir.name}"))
+            curves = str(plot_run(run.logger.path, run.files.curves,
+                                  title=f"{run.cfg.recipe}: {run.files.root.name}"))
         except ValueError as err:  # no points to plot
-            say(f"curves: not written ({err})")
+            run.say(f"curves: not written ({err})")
     result = TrainResult(
-        workdir=str(workdir), steps=step, epochs=step / steps_per_epoch,
-        val_accuracy=last_acc, best_val_accuracy=best_acc, best_step=best_step,
-        checkpoint=str(final_ckpt), best_checkpoint=None if best_ckpt is None else str(best_ckpt),
+        workdir=str(run.files.root), steps=run.step, epochs=run.step / run.steps_per_epoch,
+        val_accuracy=run.last_acc, best_val_accuracy=run.best_acc, best_step=run.best_step,
+        checkpoint=str(run.checkpointer.step_dir(run.step)),
+        best_checkpoint=str(best_ckpt) if best_ckpt is not None and best_ckpt.exists() else None,
         # processes other than 0 keep no metrics file: their final_losses stay empty
-        final_losses=(final_losses(read_jsonl(logger.path), cfg.loop.log_every) if lead
-                      else {}),
-        seconds=round(time.perf_counter() - t_start, 2),
-        curves=curves_path,
-    )
+        final_losses=(final_losses(read_jsonl(run.logger.path), run.cfg.loop.log_every)
+                      if lead else {}),
+        seconds=round(time.perf_counter() - run.t_start, 2), curves=curves)
     if lead:
-        atomic_write_text(result_path,
-                                     json.dumps(dataclasses.asdict(result), indent=2))
-    say(summary_line(result, val_it.shards.num_samples))
+        atomic_write_text(run.files.result, json.dumps(dataclasses.asdict(result), indent=2))
+    run.say(summary_line(result, run.val_it.shards.num_samples))
     return result
 
 
@@ -535,3 +541,18 @@ def summary_line(result: TrainResult, n_val_images: int) -> str:
     return (f"done: {result.steps} steps ({result.epochs:.1f} epochs) in "
             f"{format_duration(result.seconds)}; val accuracy {acc} (top-1, {n_val_images} "
             f"images; best {best}); checkpoint {result.checkpoint}")
+
+
+def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
+          log: Callable[[str], None] | None = None,
+          hooks: TrainHooks | None = None) -> TrainResult:
+    """Train ``cfg`` in ``workdir`` (created); ``resume`` continues from its latest checkpoint.
+
+    Raises TrainingDiverged on a non-finite loss (the last good checkpoint stays).
+    """
+    run = setup(cfg, workdir, resume=resume, log=log, hooks=hooks)
+    try:
+        run_steps(run)
+    finally:
+        run.close()
+    return finish(run)

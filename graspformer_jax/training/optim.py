@@ -6,6 +6,7 @@ import jax
 import optax
 
 from graspformer_jax.configs.optim import NO_DECAY_PATTERNS, OptimConfig
+from graspformer_jax.errors import ConfigError
 
 
 def make_schedule(cfg: OptimConfig, *, steps_per_epoch: int, total_steps: int) -> optax.Schedule:
@@ -18,7 +19,8 @@ def make_schedule(cfg: OptimConfig, *, steps_per_epoch: int, total_steps: int) -
     warm = cfg.warmup_steps
     if cfg.schedule == "cosine":
         if warm >= total_steps:
-            raise ValueError(f"make_schedule: warmup_steps {warm} >= total_steps {total_steps}")
+            raise ConfigError(f"optim.warmup_steps={warm} must be below the run's {total_steps} "
+                              "steps (a cosine schedule warms up, then decays)")
         return optax.warmup_cosine_decay_schedule(
             init_value=0.0,
             peak_value=cfg.lr,
@@ -52,17 +54,14 @@ def weight_decay_mask(params, patterns=NO_DECAY_PATTERNS):
     return jax.tree_util.tree_map_with_path(decide, params)
 
 
-def make_optimizer(
-    cfg: OptimConfig, params, *, steps_per_epoch: int, total_steps: int
-) -> optax.GradientTransformation:
+def make_optimizer(cfg: OptimConfig, *, steps_per_epoch: int,
+                   total_steps: int) -> optax.GradientTransformation:
     """Build the optax transformation: [clip] -> [masked decay] -> SGD or AdamW with schedule.
 
-    ``params`` (may be None) is only checked: the decay mask is computed from the parameter
-    tree the transformation is initialised with, so the tx can be built before the model.
+    The decay mask is computed from the parameter tree the transformation is initialised with,
+    so the transformation can be built before the model.
     """
     schedule = make_schedule(cfg, steps_per_epoch=steps_per_epoch, total_steps=total_steps)
-    if params is not None:
-        weight_decay_mask(params, cfg.no_decay_patterns)  # fails early on a strange tree
 
     def mask(tree):
         return weight_decay_mask(tree, cfg.no_decay_patterns)

@@ -4,14 +4,11 @@ The policy is the usual one for GPUs and TPUs: the master parameters, the gradie
 optimiser state stay float32; the forward and backward passes run in the compute dtype; the
 model's outputs are cast back to float32 before the loss (log-sum-exp, IoU) is computed.
 
-Two ways to apply it:
-
-- `compute_dtype` on the model config (``detector_config(name, dtype="bfloat16")``) when the
-  modules take a ``dtype``: Flax layers then compute in bf16 from float32 parameters, and the
-  gradients arrive in float32 by construction.
-- `cast_floating` / `mixed_precision_apply` for any Flax apply function: the float32 parameters
-  and the inputs are cast to the compute dtype inside the differentiated function, so the
-  gradient of the cast brings the cotangents back to float32.
+``model.dtype`` in the config (``--set model.dtype=bfloat16``) turns it on for the train step:
+``training_model`` wraps the detector in :class:`MixedPrecisionModel`, whose ``apply`` casts the
+float32 parameters and the inputs to the compute dtype inside the differentiated function, so
+that the gradient of the cast brings the cotangents back to float32. Validation, evaluation and
+export run the plain float32 model.
 
 On this CPU bfloat16 is slower than float32 (no native bf16 matmul in XLA's CPU backend); the
 option exists for accelerators and is tested here for agreement only.
@@ -19,17 +16,17 @@ option exists for accelerators and is tested here for agreement only.
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-DTYPES = {
-    "float32": jnp.float32,
-    "bfloat16": jnp.bfloat16,
-    "float16": jnp.float16,
-}
+from graspformer_jax.configs.model import Dtype
+
+#: The compute dtypes ``model.dtype`` may name, as jnp dtypes.
+DTYPES = {name: getattr(jnp, name) for name in typing.get_args(Dtype)}
 
 
 def resolve_dtype(dtype: str | Any) -> Any:
@@ -90,3 +87,10 @@ class MixedPrecisionModel:
 
     def __getattr__(self, name):
         return getattr(self.module, name)
+
+
+def training_model(model: Any) -> Any:
+    """The model the train step differentiates: ``model`` in its config's compute ``dtype``
+    (a :class:`MixedPrecisionModel` unless that is float32)."""
+    dtype = model.config.dtype
+    return model if dtype == "float32" else MixedPrecisionModel(model, dtype)

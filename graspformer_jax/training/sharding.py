@@ -1,13 +1,15 @@
-"""Data-parallel and FSDP-style sharding of the train step over a `jax.sharding.Mesh`.
+"""The mesh and the shardings of the train step: one path for one device and for many.
 
-The mesh has two axes, ``("data", "fsdp")``, that together span every device of every process.
-The batch is split over both axes (each device holds ``global_batch / device_count`` rows);
-parameters and optimiser state are either replicated (pure data parallelism, ``fsdp_size=1``)
-or, FSDP-style, split along one dimension over the ``"fsdp"`` axis, in which case XLA gathers
-them for the forward pass and reduce-scatters the gradients. The train step is one
-``jax.jit`` with explicit in/out shardings (no ``pmap``), so the same code runs on one CPU,
-a multi-GPU node or a TPU pod slice; multi-process launches call `initialize_distributed`
-first and feed each process's share of the batch through `global_batch_from_process_local`.
+The mesh has two axes, ``("data", "fsdp")``, that together span every device of every process
+(one CPU is a 1 x 1 mesh). The batch is split over both axes (each device holds
+``global_batch / device_count`` rows); parameters and optimiser state are either replicated
+(``loop.fsdp=1``: pure data parallelism) or, FSDP-style, split along one dimension over the
+``"fsdp"`` axis (``loop.fsdp=N``), in which case XLA gathers them for the forward pass and
+reduce-scatters the gradients. The train step is jitted once with explicit in/out shardings and
+state donation (``shard_train_step``; no ``pmap``), so the same code runs on one CPU, a
+multi-GPU node or a TPU pod slice. Multi-process launches call `initialize_distributed` first
+(``experiments.train`` does) and feed each process's share of the batch through
+`global_batch_from_process_local`.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from typing import Any
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from graspformer_jax.errors import ConfigError
 
 DATA_AXIS = "data"
 FSDP_AXIS = "fsdp"
@@ -83,7 +87,7 @@ def make_mesh(fsdp_size: int = 1, devices: Sequence[jax.Device] | None = None) -
     devices = list(jax.devices() if devices is None else devices)
     count = len(devices)
     if fsdp_size < 1 or count % fsdp_size:
-        raise ValueError(f"fsdp_size={fsdp_size} must be >= 1 and divide the {count} devices")
+        raise ConfigError(f"loop.fsdp={fsdp_size} must be >= 1 and divide the {count} devices")
     devices.sort(key=lambda d: (d.process_index, d.id))
     grid = np.array(devices, dtype=object).reshape(count // fsdp_size, fsdp_size)
     return Mesh(grid, BATCH_AXES)
@@ -115,26 +119,21 @@ def fsdp_partition_spec(shape: Sequence[int], fsdp_size: int, min_size: int = FS
     return PartitionSpec(*spec)
 
 
-def state_shardings(state: Any, mesh: Mesh, fsdp: bool | None = None) -> Any:
-    """A pytree of `NamedSharding` matching ``state`` (arrays or `jax.ShapeDtypeStruct`s).
-
-    ``fsdp`` defaults to ``mesh.shape["fsdp"] > 1``; when False everything is replicated.
-    Works for any pytree: a train state, parameters alone, an optax state.
-    """
+def state_shardings(state: Any, mesh: Mesh) -> Any:
+    """A pytree of `NamedSharding` matching ``state`` (arrays or `jax.ShapeDtypeStruct`s):
+    FSDP-split leaves when the mesh's ``"fsdp"`` axis is longer than 1, else replicated.
+    Works for any pytree: a train state, parameters alone, an optax state."""
     fsdp_size = mesh.shape[FSDP_AXIS]
-    fsdp = fsdp_size > 1 if fsdp is None else fsdp
-
-    def leaf_sharding(leaf):
-        shape = getattr(leaf, "shape", ())
-        spec = fsdp_partition_spec(shape, fsdp_size) if fsdp else PartitionSpec()
-        return NamedSharding(mesh, spec)
-
-    return jax.tree.map(leaf_sharding, state)
+    return jax.tree.map(
+        lambda leaf: NamedSharding(mesh, fsdp_partition_spec(getattr(leaf, "shape", ()),
+                                                             fsdp_size)), state)
 
 
-def shard_state(state: Any, shardings: Any) -> Any:
-    """Place ``state`` (host or device arrays, identical on every process) on the mesh."""
-    return jax.device_put(state, shardings)
+def on_mesh(abstract: Any, shardings: Any) -> Any:
+    """``jax.ShapeDtypeStruct``s of ``abstract`` carrying ``shardings`` (an orbax restore
+    target that restores straight into the mesh layout)."""
+    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+                        abstract, shardings)
 
 
 def global_batch_from_process_local(local_batch: Any, mesh: Mesh) -> Any:
@@ -182,30 +181,6 @@ def shard_train_step(
     )
 
 
-def shard_eval_step(eval_step: Callable, mesh: Mesh, state_sharding: Any) -> Callable:
-    """Jit ``eval_step(state, batch) -> outputs`` with the batch split and outputs batch-split."""
-    return jax.jit(
-        eval_step,
-        in_shardings=(state_sharding, batch_sharding(mesh)),
-        out_shardings=batch_sharding(mesh),
-    )
-
-
-def accumulating_optimizer(tx, num_microbatches: int):
-    """``tx`` applied once every ``num_microbatches`` calls to the mean of their gradients.
-
-    Pair it with `microbatched_step`; ``num_microbatches == 1`` returns ``tx`` unchanged. The
-    learning-rate schedule inside ``tx`` counts real updates, not micro-steps.
-    """
-    import optax
-
-    if num_microbatches < 1:
-        raise ValueError(f"num_microbatches={num_microbatches} must be >= 1")
-    if num_microbatches == 1:
-        return tx
-    return optax.MultiSteps(tx, every_k_schedule=num_microbatches).gradient_transformation()
-
-
 def split_microbatches(batch: Any, num_microbatches: int, mesh: Mesh | None = None) -> Any:
     """(B, ...) leaves -> (k, B / k, ...), micro-batch ``i`` = rows ``i, i + k, i + 2k, ...``.
 
@@ -216,7 +191,8 @@ def split_microbatches(batch: Any, num_microbatches: int, mesh: Mesh | None = No
 
     def split(x):
         if x.shape[0] % k:
-            raise ValueError(f"batch of {x.shape[0]} rows does not split into {k} micro-batches")
+            raise ConfigError(f"a batch of {x.shape[0]} rows does not split into {k} "
+                              "micro-batches (loop.microbatches)")
         x = x.reshape(x.shape[0] // k, k, *x.shape[1:]).swapaxes(0, 1)
         if mesh is not None:
             spec = PartitionSpec(None, BATCH_AXES)
@@ -224,75 +200,3 @@ def split_microbatches(batch: Any, num_microbatches: int, mesh: Mesh | None = No
         return x
 
     return jax.tree.map(split, batch)
-
-
-def microbatched_step(train_step: Callable, num_microbatches: int, mesh: Mesh | None = None):
-    """``train_step`` run over ``num_microbatches`` slices of the batch in one ``lax.scan``.
-
-    The optimiser of the state must come from `accumulating_optimizer` with the same count, so
-    that the parameters move once per call, by the mean gradient; peak activation memory is
-    that of one micro-batch. Metrics are averaged over the micro-batches. The state's step
-    counter advances by ``num_microbatches`` per call.
-    """
-    k = num_microbatches
-    if k == 1:
-        return train_step
-
-    def step(state, batch, rng):
-        micro = split_microbatches(batch, k, mesh)
-        rngs = jax.random.split(rng, k)
-
-        def body(carry, inputs):
-            micro_batch, micro_rng = inputs
-            return train_step(carry, micro_batch, micro_rng)
-
-        state, metrics = jax.lax.scan(body, state, (micro, rngs))
-        return state, jax.tree.map(lambda m: m.mean(axis=0), metrics)
-
-    return step
-
-
-
-class DataParallel:
-    """The pieces a training loop needs, in one object (one mesh, one state layout).
-
-    Usage::
-
-        initialize_distributed()                       # no-op in a single process
-        dp = DataParallel(fsdp_size=1)
-        it = ShardIterator(path, global_batch // jax.process_count(),
-                           process_index=jax.process_index(), process_count=jax.process_count())
-        state = dp.place_state(state)                  # replicated or FSDP-sharded
-        step = dp.wrap_step(make_train_step(model, tx, objective))
-        state, metrics = step(state, dp.global_batch(next(it)), rng)
-    """
-
-    def __init__(self, fsdp_size: int = 1, devices: Sequence[jax.Device] | None = None):
-        self.mesh = make_mesh(fsdp_size, devices)
-        self.fsdp = fsdp_size > 1
-        self.state_sharding = None
-
-    @property
-    def device_count(self) -> int:
-        return self.mesh.devices.size
-
-    def place_state(self, state: Any) -> Any:
-        """Put ``state`` on the mesh and remember its layout for `wrap_step`."""
-        self.state_sharding = state_shardings(state, self.mesh, fsdp=self.fsdp)
-        return shard_state(state, self.state_sharding)
-
-    def abstract_state(self, abstract: Any) -> Any:
-        """``jax.ShapeDtypeStruct``s with this layout (an orbax restore target)."""
-        self.state_sharding = state_shardings(abstract, self.mesh, fsdp=self.fsdp)
-        return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
-                            abstract, self.state_sharding)
-
-    def wrap_step(self, train_step: Callable, donate_state: bool = True) -> Callable:
-        """`shard_train_step` with the layout of the last `place_state` / `abstract_state`."""
-        if self.state_sharding is None:
-            raise RuntimeError("DataParallel.wrap_step: call place_state(state) first")
-        return shard_train_step(train_step, self.mesh, self.state_sharding, donate_state)
-
-    def global_batch(self, local_batch: Any) -> Any:
-        """This process's rows of the batch -> the global batch split over all devices."""
-        return global_batch_from_process_local(local_batch, self.mesh)

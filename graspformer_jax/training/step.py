@@ -1,4 +1,8 @@
-"""Jitted train and eval steps: pure functions over explicit pytrees (no Python-side state)."""
+"""The train step and the eval steps: pure functions over explicit pytrees (no Python state).
+
+``make_train_step`` returns a plain function; the loop jits it once, with its shardings and
+donation, through ``sharding.shard_train_step`` (one path for one device and for many).
+"""
 
 from __future__ import annotations
 
@@ -8,75 +12,119 @@ import optax
 
 from graspformer_jax.configs import LOSS_TERMS, ObjectiveConfig
 from graspformer_jax.models.levels import STRIDES
-from graspformer_jax.objective.losses import total_loss
+from graspformer_jax.objective.losses import loss_normalizers, total_loss
 from graspformer_jax.objective.targets import assign_targets
+from graspformer_jax.training import precision
+from graspformer_jax.training.sharding import split_microbatches
 from graspformer_jax.training.state import TrainState
 
-# Iterator batch keys the train step reads (others, e.g. "index", stay outside jit).
+#: Iterator batch keys the train step reads (others, e.g. "index", stay on the host).
 BATCH_KEYS = ("image", "grasps", "count", "classes", "valid")
 
 
-def make_loss_fn(model, objective_cfg: ObjectiveConfig):
-    """loss_fn(params, batch, rng, train) -> (loss, terms): forward, targets, total loss."""
-    anchor_scale = float(model.config.anchor_scale)
-    n_angle_bins = int(model.config.n_angle_bins)
+def step_inputs(batch: dict) -> dict:
+    """The part of an iterator batch that goes into the jitted step (``BATCH_KEYS``)."""
+    missing = [k for k in BATCH_KEYS if k not in batch]
+    if missing:
+        raise KeyError(f"train step: batch lacks keys {missing} (has {sorted(batch)})")
+    return {k: batch[k] for k in BATCH_KEYS}
 
-    def loss_fn(params, batch, rng, train: bool = True):
+
+def make_targets_fn(model_cfg, objective_cfg: ObjectiveConfig):
+    """targets(batch, image_hw) -> ``{level: LevelTargets}`` of a batch (jnp, in jit)."""
+
+    def targets(batch, image_hw):
+        return assign_targets(batch["grasps"], batch["count"], batch["classes"],
+                              image_size=image_hw, strides=STRIDES,
+                              anchor_scale=float(model_cfg.anchor_scale),
+                              n_angle_bins=int(model_cfg.n_angle_bins), cfg=objective_cfg,
+                              valid=batch["valid"])
+
+    return targets
+
+
+def make_loss_fn(model, objective_cfg: ObjectiveConfig):
+    """loss_fn(params, batch, rng, train, normalizers=None) -> (loss, terms): forward,
+    targets, total loss. ``normalizers`` (see ``losses.total_loss``) default to the batch's."""
+    targets_of = make_targets_fn(model.config, objective_cfg)
+    anchor_scale = float(model.config.anchor_scale)
+
+    def loss_fn(params, batch, rng, train: bool = True, normalizers=None):
         images = jnp.asarray(batch["image"]).astype(jnp.float32)
-        outputs = model.apply(
-            {"params": params}, images, train=train, rngs={"drop_path": rng}
-        )
-        targets = assign_targets(
-            batch["grasps"],
-            batch["count"],
-            batch["classes"],
-            image_size=tuple(images.shape[1:3]),
-            strides=STRIDES,
-            anchor_scale=anchor_scale,
-            n_angle_bins=n_angle_bins,
-            cfg=objective_cfg,
-            valid=batch["valid"],
-        )
-        return total_loss(outputs, targets, objective_cfg, anchor_scale=anchor_scale)
+        outputs = model.apply({"params": params}, images, train=train, rngs={"drop_path": rng})
+        targets = targets_of(batch, tuple(images.shape[1:3]))
+        return total_loss(outputs, targets, objective_cfg, anchor_scale=anchor_scale,
+                          normalizers=normalizers)
 
     return loss_fn
 
 
-def make_train_step(model, tx: optax.GradientTransformation, objective_cfg: ObjectiveConfig):
-    """train_step(state, batch, rng) -> (new_state, metrics).
+def batch_normalizers(targets_of, objective_cfg: ObjectiveConfig, batch) -> dict:
+    """The loss normalisers of a whole batch, from its targets alone (no forward pass)."""
+    targets = targets_of(batch, tuple(batch["image"].shape[1:3]))
+    n_pos = sum(jnp.sum(t.positive) for t in targets.values())
+    conf_cells = sum(jnp.sum(t.cell_weight) for t in targets.values())
+    return loss_normalizers(n_pos, conf_cells, objective_cfg)
 
-    batch: the iterator's dict (uint8 ``image`` (B, S, S, 3), ``grasps`` (B, G, 5), ``count``,
-    ``classes``, ``valid``; other keys are ignored). rng: PRNG key for drop-path (the loop passes
-    ``fold_in(base, step)``). The state's buffers are donated: do not reuse the old state.
-    metrics: float32 scalars ``loss, box, angle, class, conf, grad_norm, n_pos``.
+
+def make_grad_fn(model, objective_cfg: ObjectiveConfig, microbatches: int = 1, mesh=None):
+    """grads(params, batch, rng) -> ((loss, terms), grads) of the whole batch.
+
+    With ``microbatches`` k > 1 the batch is cut into k slices (``split_microbatches``) whose
+    gradients are summed in a ``lax.scan``: each slice's loss is normalised by the whole batch's
+    counts, so the sum is the whole batch's loss and gradient (up to float rounding), at the
+    activation memory of one slice. Each slice draws its own drop-path masks.
     """
-    loss_fn = make_loss_fn(model, objective_cfg)
+    value_and_grad = jax.value_and_grad(make_loss_fn(model, objective_cfg), has_aux=True)
+    if microbatches == 1:
+        return lambda params, batch, rng: value_and_grad(params, batch, rng, True)
+    targets_of = make_targets_fn(model.config, objective_cfg)
 
-    def step(state: TrainState, batch, rng):
-        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params, batch, rng, True
-        )
+    def grads(params, batch, rng):
+        norms = batch_normalizers(targets_of, objective_cfg, batch)
+        slices = split_microbatches(batch, microbatches, mesh)
+        rngs = jax.random.split(rng, microbatches)
+
+        def add_slice(total, inputs):
+            part = value_and_grad(params, *inputs, True, norms)
+            return jax.tree.map(jnp.add, total, part), None
+
+        first = jax.tree.map(lambda x: x[0], (slices, rngs))
+        shapes = jax.eval_shape(lambda p, b, r, n: value_and_grad(p, b, r, True, n), params,
+                                *first, norms)
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        total, _ = jax.lax.scan(add_slice, zeros, (slices, rngs))
+        return total
+
+    return grads
+
+
+def make_train_step(model, tx: optax.GradientTransformation, objective_cfg: ObjectiveConfig,
+                    *, microbatches: int = 1, mesh=None):
+    """train_step(state, batch, rng) -> (new_state, metrics), a plain (not jitted) function.
+
+    batch: ``step_inputs`` of an iterator batch (uint8 ``image`` (B, S, S, 3), ``grasps``
+    (B, G, 5), ``count``, ``classes``, ``valid``). rng: PRNG key for drop-path (the loop passes
+    ``fold_in(base, step)``). The model computes in ``model.config.dtype``
+    (``precision.training_model``); ``microbatches`` see :func:`make_grad_fn`. metrics: float32
+    scalars ``loss`` (the weighted total), the unweighted ``LOSS_TERMS``, ``grad_norm``, ``n_pos``.
+    """
+    grads_of = make_grad_fn(precision.training_model(model), objective_cfg, microbatches, mesh)
+
+    def train_step(state: TrainState, batch, rng):
+        (loss, terms), grads = grads_of(state.params, batch, rng)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, **{t: terms[t] for t in LOSS_TERMS},
                    "grad_norm": optax.tree.norm(grads), "n_pos": terms["n_pos"]}
-        new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state)
-        return new_state, metrics
-
-    jitted = jax.jit(step, donate_argnums=(0,))
-
-    def train_step(state: TrainState, batch, rng):
-        missing = [k for k in BATCH_KEYS if k not in batch]
-        if missing:
-            raise KeyError(f"train_step: batch lacks keys {missing} (has {sorted(batch)})")
-        return jitted(state, {k: batch[k] for k in BATCH_KEYS}, rng)
+        return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     return train_step
 
 
 def make_eval_step(model):
-    """eval_step(params, images) -> outputs dict of GraspHeadOutput (train=False, jitted).
-    images: (B, S, S, 3) uint8 or float in 0..255."""
+    """eval_step(params, images) -> outputs dict of GraspHeadOutput (train=False, jitted,
+    float32). images: (B, S, S, 3) uint8 or float in 0..255."""
 
     @jax.jit
     def eval_step(params, images):
@@ -95,7 +143,4 @@ def make_eval_loss_step(model, objective_cfg: ObjectiveConfig):
         _, terms = loss_fn(params, batch, jax.random.PRNGKey(0), False)
         return terms
 
-    def run(params, batch):
-        return eval_loss_step(params, {k: batch[k] for k in BATCH_KEYS})
-
-    return run
+    return lambda params, batch: eval_loss_step(params, step_inputs(batch))
