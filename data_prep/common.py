@@ -1,23 +1,15 @@
-"""Shared command-line plumbing for the ``data_prep`` CLIs."""
+"""Shared command-line plumbing for the ``data_prep`` CLIs. Exit status of each: 0 done,
+2 bad arguments or data (one ``error:`` line naming the file and the problem)."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-
-def crop_arg(text: str):
-    """``x0,y0,side`` or ``centre`` / ``pad`` / ``full``."""
-    if text in ("centre", "center", "pad", "full"):
-        return text
-    try:
-        x0, y0, side = (int(v) for v in text.split(","))
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(
-            f"crop must be 'x0,y0,side' (integers) or centre/pad/full, got {text!r}") from err
-    return (x0, y0, side)
+from graspformer_jax.cli import crop_arg
+from graspformer_jax.data.prepare import format_report
+from graspformer_jax.fileio import atomic_write_json
 
 
 def base_parser(description: str, *, default_crop: str) -> argparse.ArgumentParser:
@@ -53,16 +45,9 @@ def common_kwargs(args) -> dict:
 
 
 def run(prepare, args, **kwargs) -> int:
-    """Call ``prepare(src, out, **kwargs)``, print the closing report; exit code 0/1."""
-    from graspformer_jax.data.prepare import format_report
-    from graspformer_jax.data.readers.sample import DataError
-    from graspformer_jax.fileio import atomic_write_json
-
-    try:
-        report = prepare(args.src, args.out, **kwargs)
-    except (DataError, ValueError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    """Call ``prepare(src, out, **kwargs)`` and print the closing report (each CLI's ``main`` is
+    wrapped in ``cli.command``, which turns expected errors into one line and exit code 2)."""
+    report = prepare(args.src, args.out, **kwargs)
     print(format_report(report))
     if args.report_json is not None:
         atomic_write_json(args.report_json, json.loads(json.dumps(report, default=str)))

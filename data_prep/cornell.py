@@ -10,8 +10,11 @@ import sys
 from pathlib import Path
 
 from data_prep.common import base_parser, common_kwargs, run
+from graspformer_jax.cli import command
+from graspformer_jax.data.prepare import prepare_cornell
 
 
+@command
 def main(argv=None) -> int:
     p = base_parser("Cornell grasping dataset -> train/val shard sets",
                     default_crop="140,60,360")
@@ -19,8 +22,6 @@ def main(argv=None) -> int:
     p.add_argument("--object-map", type=Path, default=None,
                    help="file of '<image id> <object id>' lines for --split object")
     args = p.parse_args(argv)
-    from graspformer_jax.data.prepare import prepare_cornell
-
     return run(prepare_cornell, args, split=args.split, object_map=args.object_map,
                **common_kwargs(args))
 

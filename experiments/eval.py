@@ -11,7 +11,7 @@ back to the source image; every image in the folder is evaluated). No test-time 
 Prints a summary and writes ``<out>/report.json`` (accuracy, top-k, the angle x Jaccard grid,
 mAPg for VMRD with a multi-class model, per-image results, failures, images/s) and PNGs of the
 most confident correct (``best_*``) and failed (``worst_*``) images. Exit status: 0 done,
-2 bad arguments, checkpoint, data or config mismatch.
+2 bad arguments, checkpoint, data or config mismatch (one ``error:`` line).
 """
 
 from __future__ import annotations
@@ -21,7 +21,11 @@ import json
 import sys
 from pathlib import Path
 
+from graspformer_jax.cli import command, crop_arg, quiet_libraries
+from graspformer_jax.evaluation import report as report_lib
 from graspformer_jax.fileio import atomic_write_text
+from graspformer_jax.inference.live import open_predictor
+from graspformer_jax.inference.predictor import DecodeSettings
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
     p.add_argument("--top-k", type=int, default=100, help="candidates per image before NMS")
-    p.add_argument("--crop", default=None,
+    p.add_argument("--crop", type=crop_arg, default=None,
                    help="label-free crop for raw folders: centre, pad, full or x0,y0,side "
                         "(default: the dataset's: Cornell 140,60,360, VMRD pad, Jacquard full)")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N images")
@@ -51,50 +55,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def quiet_libraries() -> None:
-    """Hide orbax/absl's informational warnings (read-only checkpoint managers)."""
-    import logging
-
-    logging.getLogger("absl").setLevel(logging.ERROR)
-
-
-def parse_crop(text):
-    if text is None or "," not in text:
-        return text
-    try:
-        return tuple(int(v) for v in text.split(","))
-    except ValueError:
-        raise ValueError(f"--crop {text!r}: expected centre, pad, full or x0,y0,side") from None
-
-
+@command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     quiet_libraries()
-    from graspformer_jax import configs as config_lib
-    from graspformer_jax import inference
-    from graspformer_jax.data.readers.sample import DataError
-    from graspformer_jax.evaluation import report as report_lib
-
-    try:
-        crop = parse_crop(args.crop)
-        source = report_lib.open_source(args.data, split=args.split, crop=crop)
-        settings = inference.DecodeSettings(score_threshold=args.score_threshold,
-                                            nms_iou=args.nms_iou, max_grasps=None)
-        predictor = inference.open_predictor(args.checkpoint, settings=settings,
-                                             which=args.which, top_k=args.top_k)
-        predictor.settings = settings
-        out = Path(args.out) if args.out else Path(args.checkpoint) / (
-            f"eval-{Path(args.data).resolve().name}")
-        print(f"evaluating {predictor.description} on {source.layout} {args.data} "
-              f"({len(source)} images)", file=sys.stderr)
-        result = report_lib.evaluate(predictor, source, batch_size=args.batch_size, k=args.k,
-                                     limit=args.limit, progress=not args.quiet,
-                                     n_pictures=args.pictures, pictures_dir=out,
-                                     class_names=predictor.class_names)
-    except (inference.InferenceError, report_lib.SourceError, DataError, ValueError,
-            config_lib.ConfigError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    source = report_lib.open_source(args.data, split=args.split, crop=args.crop)
+    settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
+                              max_grasps=None)
+    predictor = open_predictor(args.checkpoint, settings=settings, which=args.which,
+                               top_k=args.top_k)
+    predictor.settings = settings
+    out = Path(args.out) if args.out else Path(args.checkpoint) / (
+        f"eval-{Path(args.data).resolve().name}")
+    print(f"evaluating {predictor.description} on {source.layout} {args.data} "
+          f"({len(source)} images)", file=sys.stderr)
+    result = report_lib.evaluate(predictor, source, batch_size=args.batch_size, k=args.k,
+                                 limit=args.limit, progress=not args.quiet,
+                                 n_pictures=args.pictures, pictures_dir=out,
+                                 class_names=predictor.class_names)
     result = {"checkpoint": str(args.checkpoint), "which": args.which,
               "model": predictor.description,
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,

@@ -8,7 +8,8 @@ serialized ``jax.export`` of ``f(params, images (B, S, S, 3) uint8) -> top-K can
 the graspable-score heatmap`` (B symbolic where the export allows it, lowered for CPU and CUDA
 where possible). The export is run once against the live model and the largest difference is
 printed and stored. Load it with ``graspformer_jax.inference.load(OUT)``.
-Exit status: 0 done, 2 bad arguments or checkpoint, 3 the export does not reproduce the model.
+Exit status: 0 done, 2 bad arguments or checkpoint (one ``error:`` line), 3 the export does not
+reproduce the model.
 """
 
 from __future__ import annotations
@@ -16,6 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+
+from graspformer_jax.cli import command, crop_arg, quiet_libraries
+from graspformer_jax.errors import EXIT_NOT_REPRODUCED
+from graspformer_jax.inference.export import export_bundle
+from graspformer_jax.inference.live import training_crop
+from graspformer_jax.inference.predictor import DecodeSettings
+from graspformer_jax.training.checkpoints import load_for_inference, resolve_checkpoint
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,8 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--which", default="best", choices=("best", "latest"))
     p.add_argument("--top-k", type=int, default=100, help="candidates per image (default: 100)")
-    p.add_argument("--crop", default=None, help="crop policy stored in the bundle (default: "
-                   "the training data's, else centre)")
+    p.add_argument("--crop", type=crop_arg, default=None,
+                   help="crop policy stored in the bundle (default: the training data's, else "
+                   "centre)")
     p.add_argument("--max-grasps", type=int, default=10, help="decode default stored")
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
@@ -37,40 +46,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from experiments.eval import parse_crop, quiet_libraries
-
     quiet_libraries()
-    from graspformer_jax import inference
-    from graspformer_jax.training.checkpoints import (
-        CheckpointError,
-        load_for_inference,
-        resolve_checkpoint,
-    )
-
-    try:
-        crop = parse_crop(args.crop)
-        _, step = resolve_checkpoint(args.checkpoint, args.which)
-        cfg, params = load_for_inference(args.checkpoint, which=args.which)
-        if crop is None:
-            crop = inference.training_crop(cfg, args.checkpoint) or "centre"
-        settings = inference.DecodeSettings(score_threshold=args.score_threshold,
-                                            nms_iou=args.nms_iou, max_grasps=args.max_grasps)
-        meta = inference.export_bundle(cfg, params, args.out, top_k=args.top_k, crop=crop,
-                                       settings=settings, symbolic_batch=not args.fixed_batch,
-                                       source=str(args.checkpoint), step=step,
-                                       overwrite=args.force)
-    except (CheckpointError, inference.InferenceError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    _, step = resolve_checkpoint(args.checkpoint, args.which)
+    cfg, params = load_for_inference(args.checkpoint, which=args.which)
+    crop = args.crop or training_crop(cfg, args.checkpoint) or "centre"
+    settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
+                              max_grasps=args.max_grasps)
+    meta = export_bundle(cfg, params, args.out, top_k=args.top_k, crop=crop, settings=settings,
+                         symbolic_batch=not args.fixed_batch, source=str(args.checkpoint),
+                         step=step, overwrite=args.force)
     diff = meta["verification"]["max_abs_diff"]
     print(json.dumps({"out": args.out, "step": step, "image_size": meta["image_size"],
                       "crop": meta["crop"], "symbolic_batch": meta["symbolic_batch"],
                       "platforms": meta["platforms"], "max_abs_diff_vs_live": diff}, indent=1))
     if max(diff.values()) > 1e-4:
         print("error: the exported function does not reproduce the live model", file=sys.stderr)
-        return 3
+        return EXIT_NOT_REPRODUCED
     return 0
 
 

@@ -14,10 +14,12 @@ from __future__ import annotations
 import argparse
 import sys
 
+from graspformer_jax.cli import command
 from graspformer_jax.configs import swin_config
-from graspformer_jax.models.import_weights import WeightImportError, import_checkpoint
+from graspformer_jax.models.import_weights import import_checkpoint
 
 
+@command
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--src", required=True, help="checkpoint: .pth/.pt/.bin, .safetensors or .npz")
@@ -25,12 +27,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--layout", default="auto", choices=("auto", "official", "timm"))
     args = ap.parse_args(argv)
-    try:
-        config = swin_config(args.config)
-        _, report = import_checkpoint(args.src, config, args.out, args.layout, args.config)
-    except (WeightImportError, ValueError) as err:
-        print(f"import_swin: error: {err}", file=sys.stderr)
-        return 2
+    _, report = import_checkpoint(args.src, swin_config(args.config), args.out, args.layout,
+                                  args.config)
     print(f"import_swin: {args.src} ({report['layout']} layout) -> {args.out}")
     print(f"  loaded  {len(report['loaded'])} tensors")
     print(f"  skipped {len(report['skipped'])}: " + _summary(report["skipped"]))

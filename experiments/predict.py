@@ -9,7 +9,7 @@ ranked by score, in the image's own pixels: ``x, y`` centre, ``w`` opening, ``h`
 ``--viz OUT_DIR`` it writes ``<image stem>_grasps.png``: the grasps drawn on the image (jaw
 plates thick red, opening edges blue, angle and score labels; the crop outlined in white)
 beside the graspable-score heatmap over the crop.
-Exit status: 0 done, 2 bad arguments, checkpoint or image.
+Exit status: 0 done, 2 bad arguments, checkpoint or image (one ``error:`` line).
 """
 
 from __future__ import annotations
@@ -18,6 +18,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+from graspformer_jax import viz
+from graspformer_jax.cli import command, crop_arg, quiet_libraries
+from graspformer_jax.data.readers.sample import read_rgb
+from graspformer_jax.inference.live import open_predictor
+from graspformer_jax.inference.predictor import DecodeSettings
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training workdir, its checkpoints/ or a step folder, or an export bundle")
     p.add_argument("images", nargs="+", metavar="IMAGE")
     p.add_argument("--viz", default=None, metavar="OUT_DIR", help="write detection PNGs here")
-    p.add_argument("--crop", default=None,
+    p.add_argument("--crop", type=crop_arg, default=None,
                    help="centre, pad, full or x0,y0,side (default: the bundle's, or the crop "
                         "the training data was prepared with, else centre)")
     p.add_argument("--max-grasps", type=int, default=5)
@@ -38,26 +44,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from experiments.eval import parse_crop, quiet_libraries
-
     quiet_libraries()
-    from graspformer_jax import inference, viz
-    from graspformer_jax.data.readers.sample import DataError, read_rgb
-
-    try:
-        crop = parse_crop(args.crop)
-        images = [read_rgb(p) for p in args.images]
-        settings = inference.DecodeSettings(score_threshold=args.score_threshold,
-                                            nms_iou=args.nms_iou, max_grasps=args.max_grasps)
-        predictor = inference.open_predictor(args.checkpoint, crop=crop, settings=settings,
-                                             which=args.which)
-        predictor.settings = settings
-        results = predictor.predict_arrays(images)
-    except (inference.InferenceError, DataError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    images = [read_rgb(p) for p in args.images]
+    settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
+                              max_grasps=args.max_grasps)
+    predictor = open_predictor(args.checkpoint, crop=args.crop, settings=settings,
+                               which=args.which)
+    predictor.settings = settings
+    results = predictor.predict_arrays(images)
     out = []
     for path, image, res in zip(args.images, images, results, strict=True):
         entry = {"image": str(path), "crop_box": list(res.crop_box),

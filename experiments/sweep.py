@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from graspformer_jax import configs as config_lib
+from graspformer_jax.cli import command
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.training.logging import TRAIN_TERMS as LOSS_TERMS
 from graspformer_jax.training.rundir import CONFIG_FILE
@@ -255,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     overrides = list(args.overrides)

@@ -8,18 +8,23 @@
 
 Prints the resolved config, writes it to ``<workdir>/config.json``, then trains with periodic
 progress lines, validation, checkpoints (``<workdir>/checkpoints``), ``metrics.jsonl``,
-TensorBoard events and ``curves.png``. Exit status: 0 done, 2 bad arguments or config,
+TensorBoard events and ``curves.png``. This entry point also starts JAX's distributed runtime
+when it is one of several processes (``GRASPFORMER_*`` variables; docs/scaling.md). Exit status:
+0 done, 2 bad arguments, config, data, shards, checkpoint or workdir (one ``error:`` line),
 3 non-finite loss (the last good checkpoint is kept).
 """
 
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from pathlib import Path
 
+import jax
+
 from graspformer_jax import configs as config_lib
+from graspformer_jax.cli import command, quiet_libraries
+from graspformer_jax.training import loop, sharding
 from graspformer_jax.training.rundir import RunDir
 
 DEFAULT_WORKDIR = "runs/default"
@@ -65,28 +70,17 @@ def resolve_config(args) -> tuple[config_lib.TrainConfig, Path]:
     return config_lib.build_config(recipe, overrides), workdir
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.list_keys:
         print("\n".join(config_lib.valid_keys(config_lib.TrainConfig)))
         return 0
-    try:
-        cfg, workdir = resolve_config(args)
-    except (config_lib.ConfigError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    cfg, workdir = resolve_config(args)
     if args.print_config:
         print(config_lib.config_to_json(cfg))
         return 0
-    import jax
-
-    from graspformer_jax.data.readers.sample import DataError
-    from graspformer_jax.data.shards import ShardError
-    from graspformer_jax.errors import GraspformerError
-    from graspformer_jax.models.import_weights import WeightImportError
-    from graspformer_jax.training import loop, sharding
-
-    logging.getLogger("absl").setLevel(logging.ERROR)  # orbax's info/warning chatter
+    quiet_libraries()  # orbax's info/warning chatter
     sharding.initialize_distributed()  # no-op for one process; must precede any computation
     cache = loop.enable_compilation_cache()
     if jax.process_index() == 0:  # in a multi-process launch only the first process reports
@@ -94,15 +88,7 @@ def main(argv: list[str] | None = None) -> int:
               f"saved as {RunDir(workdir).config}):")
         print(config_lib.format_config(cfg), flush=True)
         print(f"compilation cache: {cache}", flush=True)
-    try:
-        loop.train(cfg, workdir, resume=args.resume)
-    except GraspformerError as err:  # config, checkpoint, diverged (exit 3)
-        print(f"error: {err}", file=sys.stderr)
-        return err.exit_code
-    except (FileExistsError, FileNotFoundError, DataError, ShardError, WeightImportError,
-            ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    loop.train(cfg, workdir, resume=args.resume)
     return 0
 
 

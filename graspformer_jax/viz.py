@@ -8,6 +8,7 @@ rectangle's own colour, plus a label ``theta`` (degrees) and the score.
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import cv2
@@ -143,9 +144,7 @@ def detection_panel(image: np.ndarray, grasps, *, heatmap=None, ground_truth=Non
 
 def save_figure(fig, path, *, dpi: int = 80) -> Path:
     """Save a matplotlib figure as PNG, atomically, and close it. Returns the path."""
-    import io
-
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # here, not at the top: slow, and it picks a backend
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
@@ -157,8 +156,7 @@ def save_figure(fig, path, *, dpi: int = 80) -> Path:
 def plot_curves(history: dict, path, *, title: str = "") -> Path:
     """Line plots of ``history = {name: [(step, value), ...]}``, one panel per name, saved as
     a PNG (matplotlib Agg, atomic). Returns the path."""
-
-    import matplotlib
+    import matplotlib  # here, not at the top: pyplot is slow and picks a backend
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt

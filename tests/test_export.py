@@ -10,6 +10,10 @@ from flax import serialization
 
 from graspformer_jax import configs as config_lib
 from graspformer_jax import inference
+from graspformer_jax.inference import predictor
+from graspformer_jax.inference.export import export_bundle
+from graspformer_jax.inference.live import device_function
+from graspformer_jax.training.rundir import CONFIG_FILE
 
 SIZE = 64
 
@@ -21,7 +25,7 @@ def run(tmp_path_factory, random_params):
     out = tmp_path_factory.mktemp("export") / "bundle"
     # The built-in check against the live model (verify=True) is asserted in the end-to-end
     # test; here the comparison is done once, below, at a batch size the export never saw.
-    meta = inference.export_bundle(cfg, params, out, top_k=30, crop=(10, 0, 100), step=7,
+    meta = export_bundle(cfg, params, out, top_k=30, crop=(10, 0, 100), step=7,
                                    verify=False)
     return cfg, params, out, meta
 
@@ -33,7 +37,7 @@ def test_export_reproduces_the_live_model(run):
     assert meta["symbolic_batch"] and bundle.batch is None
     images = np.random.default_rng(1).integers(0, 256, (3, SIZE, SIZE, 3), dtype=np.uint8)
     got = bundle.run_batch(images)
-    want = jax.jit(inference.device_function(cfg.model, top_k=30))(params, images)
+    want = jax.jit(device_function(cfg.model, top_k=30))(params, images)
     assert got["grasps"].shape == (3, 30, 5) and got["heatmap"].shape == (3, 8, 8)
     for key in ("grasps", "classes", "scores", "heatmap"):
         np.testing.assert_allclose(got[key], np.asarray(want[key]), rtol=1e-6, atol=1e-6)
@@ -43,15 +47,15 @@ def test_export_reproduces_the_live_model(run):
 
 def test_bundle_files(run):
     cfg, params, out, meta = run
-    on_disk = json.loads((out / inference.BUNDLE_JSON).read_text())
+    on_disk = json.loads((out / predictor.BUNDLE_JSON).read_text())
     assert on_disk == json.loads(json.dumps(meta))
     assert on_disk["image_size"] == SIZE and on_disk["crop"] == [10, 0, 100]
     assert on_disk["step"] == 7 and "cpu" in on_disk["platforms"]
     assert on_disk["verification"] is None
-    assert config_lib.load_config(out / inference.CONFIG_FILE) == cfg
-    portable = serialization.msgpack_restore((out / inference.PARAMS_FILE).read_bytes())
+    assert config_lib.load_config(out / CONFIG_FILE) == cfg
+    portable = serialization.msgpack_restore((out / predictor.PARAMS_FILE).read_bytes())
     restored = ocp.StandardCheckpointer().restore(
-        out / inference.ORBAX_DIR, jax.tree.map(ocp.utils.to_shape_dtype_struct, params))
+        out / predictor.ORBAX_DIR, jax.tree.map(ocp.utils.to_shape_dtype_struct, params))
     for tree in (portable, restored):
         jax.tree.map(np.testing.assert_array_equal, tree, params)
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
@@ -60,4 +64,4 @@ def test_bundle_files(run):
 def test_existing_output_is_not_replaced_silently(run):
     cfg, params, out, _ = run
     with pytest.raises(inference.InferenceError, match="exists"):
-        inference.export_bundle(cfg, params, out)
+        export_bundle(cfg, params, out)

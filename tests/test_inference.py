@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,9 @@ from flax import serialization
 from graspformer_jax import configs as config_lib
 from graspformer_jax import inference
 from graspformer_jax.data import transforms
+from graspformer_jax.inference import predictor
+from graspformer_jax.inference.export import export_bundle
+from graspformer_jax.inference.live import open_predictor
 
 SIZE = 64
 
@@ -23,7 +27,7 @@ def bundle_dir(tmp_path_factory, random_params):
     cfg = config_lib.TrainConfig(data=config_lib.DataConfig(image_size=SIZE))
     out = tmp_path_factory.mktemp("inference") / "bundle"
     settings = inference.DecodeSettings(score_threshold=0.0, nms_iou=0.5, max_grasps=4)
-    inference.export_bundle(cfg, random_params(cfg.model, SIZE), out, top_k=20, settings=settings,
+    export_bundle(cfg, random_params(cfg.model, SIZE), out, top_k=20, settings=settings,
                             verify=False)
     return out
 
@@ -75,13 +79,13 @@ def test_bad_bundles_are_clear_errors(bundle_dir, tmp_path):
     with pytest.raises(inference.InferenceError, match="version 99"):
         inference.load(d)
     d = broken_copy(bundle_dir, tmp_path, "corrupt")
-    (d / inference.EXPORTED_FILE).write_bytes(b"not a flatbuffer")
+    (d / predictor.EXPORTED_FILE).write_bytes(b"not a flatbuffer")
     with pytest.raises(inference.InferenceError, match="cannot deserialize"):
         inference.load(d)
     d = broken_copy(bundle_dir, tmp_path, "mismatch")
-    params = serialization.msgpack_restore((d / inference.PARAMS_FILE).read_bytes())
+    params = serialization.msgpack_restore((d / predictor.PARAMS_FILE).read_bytes())
     params["head_s8"]["angle"]["bias"] = np.zeros(5, np.float32)  # 18 bins expected
-    (d / inference.PARAMS_FILE).write_bytes(serialization.msgpack_serialize(params))
+    (d / predictor.PARAMS_FILE).write_bytes(serialization.msgpack_serialize(params))
     with pytest.raises(inference.InferenceError, match=r"shape \(5,\).*expects \(18,\)"):
         inference.load(d)
     d = broken_copy(bundle_dir, tmp_path, "size")
@@ -92,9 +96,9 @@ def test_bad_bundles_are_clear_errors(bundle_dir, tmp_path):
 
 def test_open_predictor_rejects_what_is_neither_bundle_nor_checkpoint(tmp_path):
     with pytest.raises(inference.InferenceError, match="no such checkpoint or bundle"):
-        inference.open_predictor(tmp_path / "nothing")
+        open_predictor(tmp_path / "nothing")
     with pytest.raises(inference.InferenceError, match="not a checkpoint directory"):
-        inference.open_predictor(tmp_path)
+        open_predictor(tmp_path)
 
 
 def test_fixed_batch_is_padded_and_trimmed():
@@ -116,21 +120,29 @@ def test_fixed_batch_is_padded_and_trimmed():
     np.testing.assert_allclose([r[0, 6] for r in rows], [0.2, 0.4, 0.6], rtol=1e-6)
 
 
-def test_bundle_runs_without_model_or_training_code(bundle_dir, tmp_path):
+# What a robot that loads a bundle must not pull in: checkpointing, configs, the optimiser, the
+# training and objective code, the network definition, TensorBoard.
+HEAVY = ("orbax", "optax", "tensorboardX", "graspformer_jax.configs", "graspformer_jax.training",
+         "graspformer_jax.objective", "graspformer_jax.models.detector",
+         "graspformer_jax.models.swin", "graspformer_jax.models.decoder")
+
+
+def test_light_predictor_loads_a_bundle_without_heavy_modules(bundle_dir, tmp_path):
+    """bundle -> grasps in a fresh interpreter; then none of HEAVY is in sys.modules."""
     import cv2
 
     image = tmp_path / "img.png"
     cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 256, (50, 70, 3), np.uint8))
     script = (
         "import sys, cv2\n"
-        "from graspformer_jax import inference\n"
-        f"b = inference.load({str(bundle_dir)!r})\n"
+        "from graspformer_jax.inference import predictor\n"
+        f"b = predictor.load({str(bundle_dir)!r})\n"
         f"rec = b.predict(cv2.imread({str(image)!r})[:, :, ::-1].copy())\n"
         "assert rec and 'theta_deg' in rec[0]\n"
-        "print(sorted(m for m in sys.modules if m.startswith(('graspformer_jax.models.detector', "
-        "'graspformer_jax.models.swin', 'graspformer_jax.models.decoder', "
-        "'graspformer_jax.training', 'graspformer_jax.objective'))))\n")
+        f"print(sorted(m for m in sys.modules if m.startswith({HEAVY!r})))\n")
+    root = Path(__file__).resolve().parents[1]
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+                          timeout=300, cwd=root,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(root)})
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().splitlines()[-1] == "[]"

@@ -153,8 +153,25 @@ def test_cli_writes_and_reports(tmp_path, capsys):
     assert "ETA" in captured.err
     assert "train: 32 samples" in out and "val: 4 samples" in out and "images read 16" in out
     assert (tmp_path / "r.json").exists()
-    assert cli.main(["--src", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")]) == 1
-    assert "Cornell source folder does not exist" in capsys.readouterr().err
+    assert cli.main(["--src", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1  # one line, no traceback
+    assert "Cornell source folder does not exist" in err
+
+
+@pytest.mark.filterwarnings("error")  # a NumPy overflow warning would fail the test
+def test_cli_skips_absurd_coordinates_without_overflow(folder, tmp_path, capsys):
+    """Corners at +-1e308 (finite, but their squares overflow): reported as skipped."""
+    from data_prep import cornell as cli
+
+    with open(folder / "01" / "pcd0103cpos.txt", "a") as f:
+        f.write("1e308 1e308\n-1e308 1e308\n-1e308 -1e308\n1e308 -1e308\n")
+    code = cli.main(["--src", str(folder), "--out", str(tmp_path / "o"), "--size", "32",
+                     "--rotations", "1", "--quiet"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "rectangles skipped: {'out_of_range': 1}" in out
+    assert "pcd0103cpos.txt:17-20: rectangle 4 has a coordinate beyond +-1e+06 px, skipped" in out
 
 
 @pytest.mark.skipif(not SHARED.is_dir(), reason="shared Cornell sample not present")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import warnings
 from pathlib import Path
 
 import cv2
@@ -95,6 +96,12 @@ def test_bad_lines(tmp_path):
     report = ReadReport()
     s = jacquard.read_jacquard_sample(stem, report=report)
     assert len(s.grasps) == 1 and report.skipped_rectangles == {"nan_value": 1, "degenerate": 1}
+    stem = _view(tmp_path, "e", "1e308;2;3;4;5\n30;30;0;10;5\n30;30;0;1e308;5\n")
+    report = ReadReport()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no NumPy overflow on the way to the skip
+        s = jacquard.read_jacquard_sample(stem, report=report)
+    assert len(s.grasps) == 1 and report.skipped_rectangles == {"out_of_range": 2}
     stem = _view(tmp_path, "d", "nan;2;3;4;5\n")
     with pytest.raises(DataError, match="no valid grasp"):
         jacquard.read_jacquard_sample(stem)

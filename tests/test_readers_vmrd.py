@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -118,8 +119,14 @@ def test_broken_xml_and_malformed_lines(tree):
     rects, idx, lines = vmrd.read_grasps(grasps, report=report)
     assert len(rects) == 1 and idx.tolist() == [2] and lines == [2]
     assert report.skipped_rectangles == {"nan_corner": 1}
-    with pytest.raises(DataError, match="nan corner"):
+    with pytest.raises(DataError, match="NaN corner"):
         vmrd.read_grasps(grasps, strict=True)
+    grasps.write_text("1e308 2 -1e308 4 30 40 1 40 1\n10 10 50 10 50 30 10 30 2\n")
+    report = ReadReport()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no NumPy overflow on the way to the skip
+        rects, idx, _ = vmrd.read_grasps(grasps, report=report)
+    assert idx.tolist() == [2] and report.skipped_rectangles == {"out_of_range": 1}
 
 
 def test_difficult_objects_optional():

@@ -12,6 +12,8 @@ import pytest
 
 from experiments import train as T
 from graspformer_jax import configs as C
+from graspformer_jax.data.prepare import prepare_cornell
+from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -44,6 +46,57 @@ def test_list_keys(capsys):
     assert T.main(["--list-keys"]) == 0
     keys = capsys.readouterr().out.split()
     assert keys == C.valid_keys(C.TrainConfig)
+    for key in ("model.dtype", "loop.microbatches", "loop.fsdp"):
+        assert key in keys
+
+
+def test_corrupt_shard_is_one_error_line(tmp_path):
+    """A shard whose bytes changed after data_prep: one ``error:`` line naming the file, exit 2,
+    no traceback (the run stops before anything compiles)."""
+    shards = tmp_path / "shards"
+    prepare_cornell(EMBEDDED_CORNELL, shards, size=64, rotations=1, progress=False)
+    image_file = shards / "train" / "shard-00000.image.npy"
+    data = bytearray(image_file.read_bytes())
+    data[-100:] = bytes(100)  # zero the tail: same size, other content
+    image_file.write_bytes(bytes(data))
+    run = _cli(["--data", str(shards), "--workdir", str(tmp_path / "w"),
+                "--set", "model=swin_test", "--set", "data.image_size=64"], cwd=tmp_path,
+               timeout=300)
+    assert run.returncode == 2, run.stdout[-2000:] + run.stderr[-2000:]
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
+    assert lines[0] == (f"error: {image_file}: sha256 differs from the manifest (corrupt or "
+                        "modified file); rebuild the shard set")
+
+
+def test_expected_errors_share_one_base_and_exit_code():
+    """Every expected error is a GraspformerError (exit 2), a diverged run exits 3; others are
+    bugs and keep their traceback."""
+    from graspformer_jax.cli import command
+    from graspformer_jax.data.readers.sample import DataError
+    from graspformer_jax.data.shards import ShardError
+    from graspformer_jax.errors import GraspformerError
+    from graspformer_jax.evaluation.report import SourceError
+    from graspformer_jax.inference.predictor import InferenceError
+    from graspformer_jax.models.import_weights import WeightImportError
+    from graspformer_jax.training.checkpoints import CheckpointError
+    from graspformer_jax.training.loop import TrainingDiverged
+
+    for cls in (C.ConfigError, DataError, ShardError, CheckpointError, InferenceError,
+                WeightImportError, SourceError):
+        assert issubclass(cls, GraspformerError) and cls.exit_code == 2, cls
+    assert TrainingDiverged.exit_code == 3
+
+    def fails(error):
+        @command
+        def main(argv=None):
+            raise error
+        return main
+
+    assert fails(ShardError("x: corrupt"))() == 2
+    assert fails(TrainingDiverged("nan"))() == 3
+    with pytest.raises(ZeroDivisionError):
+        fails(ZeroDivisionError("a bug"))()
 
 
 def test_resume_without_arguments_uses_the_saved_config(tmp_path):

@@ -10,7 +10,8 @@ import shapely
 from graspformer_jax import geometry
 from graspformer_jax.data import transforms
 from graspformer_jax.data.readers import cornell
-from graspformer_jax.data.readers.sample import Sample
+from graspformer_jax.data.readers.sample import DataError, Sample
+from graspformer_jax.errors import ConfigError
 
 
 def _sample(image, grasps):
@@ -87,6 +88,23 @@ def test_crop_outside_the_image_is_zero_padded():
     assert transforms.centre_crop_box(20, 10, 20) == (0, -5, 20)
     with pytest.raises(ValueError, match="crop box"):
         transforms.as_crop_box((1.5, 0, 10))
+
+
+def test_one_crop_parser_for_text_and_values():
+    """CLI text, config values and manifest lists all go through parse_crop / resolve_crop."""
+    for spec in ("140,60,360", " 140, 60, 360 ", "(140, 60, 360)", [140, 60, 360], (140, 60, 360)):
+        assert transforms.parse_crop(spec) == (140, 60, 360)
+    for name in ("centre", "center", "pad", "full"):
+        assert transforms.parse_crop(name) == name
+    assert transforms.resolve_crop("centre", 640, 480) == (80, 0, 480)
+    assert transforms.resolve_crop("pad", 640, 480) == (0, -80, 640)
+    assert transforms.resolve_crop("full", 64, 64) == (0, 0, 64)
+    assert transforms.resolve_crop("1,2,30", 640, 480) == (1, 2, 30)
+    for bad in ("middle", "1,2", "1,2,0", "1.5,2,30", "a,b,c"):
+        with pytest.raises(ConfigError):
+            transforms.parse_crop(bad)
+    with pytest.raises(DataError, match="crop 'full' needs a square image, got 640x480"):
+        transforms.resolve_crop("full", 640, 480)
 
 
 def test_grasps_leaving_the_image_are_dropped():

@@ -22,23 +22,6 @@ from graspformer_jax.data.readers.sample import DataError, ReadReport, Sample
 from graspformer_jax.progress import Progress
 
 
-def resolve_crop(spec, width: int, height: int) -> tuple[int, int, int]:
-    """Crop box for one image from a label-free spec: ``(x0, y0, side)``; ``"centre"`` (the
-    centred square of the shorter side); ``"pad"`` (the centred square of the longer side, the
-    whole image letterboxed with zeros); ``"full"`` (square images only)."""
-    if isinstance(spec, str):
-        if spec in ("centre", "center"):
-            return transforms.centre_crop_box(width, height)
-        if spec == "pad":
-            return transforms.centre_crop_box(width, height, max(width, height))
-        if spec == "full":
-            if width != height:
-                raise ValueError(f"crop 'full' needs a square image, got {width}x{height}")
-            return (0, 0, width)
-        raise ValueError(f"unknown crop spec {spec!r} (use x0,y0,side, centre, pad or full)")
-    return transforms.as_crop_box(spec)
-
-
 def _fingerprint(paths: Sequence[Path]) -> str:
     """Cheap content fingerprint of the sources: label bytes (sha256) and file sizes."""
     h = hashlib.sha256()
@@ -68,6 +51,7 @@ def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str
     grasp left after the transform is dropped and counted. Returns the split's report.
     """
     start = time.perf_counter()
+    crop = transforms.parse_crop(crop)
     config = {**config, "size": size, "rotations": rotations, "split_name": name,
               "crop": list(crop) if not isinstance(crop, str) else crop}
     writer = shards.ShardWriter(out_dir, config=config, source_ids=list(source_ids), split=name,
@@ -115,7 +99,7 @@ def _write_sources(writer: shards.ShardWriter, *, items, read, crop, size: int,
             report.grasps_kept += len(sample.grasps)
             report.negatives_kept += 0 if sample.negatives is None else len(sample.negatives)
             h, w = sample.image.shape[:2]
-            box = resolve_crop(crop, w, h)
+            box = transforms.resolve_crop(crop, w, h)
             resized = transforms.crop_and_resize(sample.image, box, size)
             outputs = []
             for degrees in angles:

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from graspformer_jax.errors import GraspformerError
 from graspformer_jax.fileio import atomic_write_json
 
 FORMAT = "graspformer-shards"
@@ -43,7 +44,7 @@ LOCK = ".writer.lock"
 BOX_FIELDS = ("boxes", "box_count", "box_classes", "box_instances")
 
 
-class ShardError(RuntimeError):
+class ShardError(GraspformerError, RuntimeError):
     """A shard set that is incomplete, corrupt or disagrees with its manifest."""
 
 

@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 
 from graspformer_jax import geometry
-from graspformer_jax.data.readers.sample import Sample
+from graspformer_jax.data.readers.sample import DataError, Sample
+from graspformer_jax.errors import ConfigError
 
 
 def centre_crop_box(width: int, height: int, side: int | None = None) -> tuple[int, int, int]:
@@ -32,12 +33,49 @@ def as_crop_box(crop_box) -> tuple[int, int, int]:
     """Validate a crop box ``(x0, y0, side)``: three integers, ``side > 0``."""
     try:
         x0, y0, side = (int(v) for v in crop_box)
+        exact = (x0, y0, side) == tuple(float(v) for v in crop_box)
     except (TypeError, ValueError) as err:
-        raise ValueError(f"crop box must be (x0, y0, side) integers, got {crop_box!r}") from err
-    if side <= 0 or (x0, y0, side) != tuple(float(v) for v in crop_box):
-        raise ValueError(f"crop box must be (x0, y0, side) integers with side > 0, "
-                         f"got {crop_box!r}")
+        raise ConfigError(f"crop box must be (x0, y0, side) integers, got {crop_box!r}") from err
+    if side <= 0 or not exact:
+        raise ConfigError(f"crop box must be (x0, y0, side) integers with side > 0, "
+                          f"got {crop_box!r}")
     return x0, y0, side
+
+
+#: The label-free crops named by a word (a box is given as ``(x0, y0, side)``).
+CROP_NAMES = ("centre", "center", "pad", "full")
+
+
+def parse_crop(spec) -> str | tuple[int, int, int]:
+    """The one parser of crop specs (CLIs, configs, bundles, shard manifests): a name of
+    ``CROP_NAMES``, ``"x0,y0,side"`` text or an ``(x0, y0, side)`` sequence -> the name or an
+    int triple. ConfigError for anything else."""
+    if isinstance(spec, str):
+        text = spec.strip()
+        if text in CROP_NAMES:
+            return text
+        if "," not in text:
+            raise ConfigError(f"crop {spec!r}: expected centre, pad, full or x0,y0,side")
+        spec = text.strip("()[] ").split(",")
+    return as_crop_box(spec)
+
+
+def resolve_crop(spec, width: int, height: int) -> tuple[int, int, int]:
+    """The crop box of one ``width x height`` image for a crop spec (:func:`parse_crop`):
+    ``"centre"`` the centred square of the shorter side; ``"pad"`` the centred square of the
+    longer side (the whole image letterboxed with zeros); ``"full"`` the whole (square) image;
+    a box as it is."""
+    spec = parse_crop(spec)
+    if spec in ("centre", "center"):
+        return centre_crop_box(width, height)
+    if spec == "pad":
+        return centre_crop_box(width, height, max(width, height))
+    if spec == "full":
+        if width != height:
+            raise DataError(f"crop 'full' needs a square image, got {width}x{height}",
+                            "bad_crop")
+        return (0, 0, width)
+    return spec
 
 
 def _as3x3(m) -> np.ndarray:

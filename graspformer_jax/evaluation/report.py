@@ -21,13 +21,18 @@ from pathlib import Path
 
 import numpy as np
 
-from graspformer_jax import geometry
+from graspformer_jax import geometry, viz
 from graspformer_jax.data import transforms
+from graspformer_jax.data.readers import cornell, jacquard, vmrd
+from graspformer_jax.data.readers.sample import DataError
+from graspformer_jax.data.shards import MANIFEST, ShardError, ShardSet
+from graspformer_jax.errors import GraspformerError
 from graspformer_jax.evaluation import metrics
+from graspformer_jax.evaluation.decode import grasp_records
 from graspformer_jax.progress import Progress
 
 
-class SourceError(ValueError):
+class SourceError(GraspformerError, ValueError):
     """A data folder that is not a shard set nor a known raw layout, or does not fit the model."""
 
 
@@ -52,8 +57,6 @@ class ShardSource:
     has_categories = False
 
     def __init__(self, directory):
-        from graspformer_jax.data.shards import ShardError, ShardSet
-
         try:
             self.set = ShardSet(directory)
         except ShardError as err:
@@ -89,19 +92,14 @@ class RawSource:
         return len(self.items)
 
     def item(self, i: int, size: int) -> EvalItem:
-        from graspformer_jax.data.prepare import resolve_crop
-
         sample = self._read(self.items[i])
         h, w = sample.image.shape[:2]
-        box = resolve_crop(self.crop, w, h)
+        box = transforms.resolve_crop(self.crop, w, h)
         return EvalItem(sample.source_id, transforms.crop_and_resize(sample.image, box, size),
                         box, 0.0, sample.grasps, sample.classes, sample.instances)
 
 
 def _raw_source(path: Path, crop, vmrd_set: str = "test") -> RawSource | None:
-    from graspformer_jax.data.readers import cornell, jacquard, vmrd
-    from graspformer_jax.data.readers.sample import DataError
-
     if (path / "Annotations").is_dir() and (path / "Grasps").is_dir():
         ids = None
         if vmrd_set != "all":
@@ -131,9 +129,9 @@ def open_source(path, *, split: str = "val", crop=None, vmrd_set: str = "test"):
     path = Path(path)
     if not path.is_dir():
         raise SourceError(f"{path}: no such data directory")
-    if (path / "manifest.json").is_file():
+    if (path / MANIFEST).is_file():
         return ShardSource(path)
-    if (path / split / "manifest.json").is_file():
+    if (path / split / MANIFEST).is_file():
         return ShardSource(path / split)
     if (path / split).is_dir():
         raise SourceError(f"{path / split}: no manifest.json (an interrupted data_prep run?)")
@@ -158,6 +156,55 @@ def _gt_in_input(item: EvalItem, space: str, size: int) -> np.ndarray:
     return geometry.transform_grasps(item.grasps, m)
 
 
+@dataclasses.dataclass
+class _Predictions:
+    """What one pass of a predictor over a source collected (see :func:`_predict_all`)."""
+
+    items: list = dataclasses.field(default_factory=list)  # (source id, rows in input px)
+    preds: list = dataclasses.field(default_factory=list)  # rows in the evaluation space
+    gts: list = dataclasses.field(default_factory=list)
+    classes: list = dataclasses.field(default_factory=list)
+    instances: list = dataclasses.field(default_factory=list)
+    heatmaps: list = dataclasses.field(default_factory=list)
+    skipped: list = dataclasses.field(default_factory=list)
+    timings: list = dataclasses.field(default_factory=list)  # (images, seconds) per batch
+    read_s: float = 0.0
+    last_inputs: np.ndarray | None = None
+
+
+def _predict_all(predictor, source, n: int, batch_size: int, settings,
+                 progress: bool) -> _Predictions:
+    """Predict the first ``n`` images of ``source`` in batches (unreadable images skipped)."""
+    size, out = predictor.image_size, _Predictions()
+    bar = Progress(n, f"eval {source.layout}", unit="img", enabled=progress)
+    for start in range(0, n, batch_size):
+        t0 = time.perf_counter()
+        batch = []
+        for i in range(start, min(n, start + batch_size)):
+            try:
+                batch.append(source.item(i, size))
+            except DataError as err:
+                out.skipped.append({"id": source.ids[i], "reason": str(err)})
+        out.read_s += time.perf_counter() - t0
+        if not batch:
+            bar.update(batch_size)
+            continue
+        out.last_inputs = np.stack([it.image for it in batch])
+        t1 = time.perf_counter()
+        rows, hms = predictor.detect_batch(out.last_inputs, settings)
+        out.timings.append((len(batch), time.perf_counter() - t1))
+        for it, r, hm in zip(batch, rows, hms, strict=True):
+            out.preds.append(_to_eval_space(r, it, source.space, size))
+            out.gts.append(it.grasps)
+            out.classes.append(it.classes)
+            out.instances.append(it.instances)
+            out.heatmaps.append(hm)
+            out.items.append((it.source_id, r))
+        bar.update(len(batch))
+    bar.close()
+    return out
+
+
 def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=None,
              limit: int | None = None, progress: bool = True, n_pictures: int = 3,
              pictures_dir=None, class_names=None) -> dict:
@@ -168,59 +215,31 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
     ``per_image``, throughput (``images_per_s`` = model + host decoding per image, after the
     first batch that compiles), skipped images, and the written ``pictures``.
     """
-    from graspformer_jax.data.readers.sample import DataError
-
     size = predictor.image_size
     if source.image_size is not None and source.image_size != size:
         raise SourceError(f"{source.path}: images of "
                           f"{source.image_size} px, the model takes {size} px (config mismatch)")
     n = len(source) if limit is None else min(limit, len(source))
-    items, preds, gts, classes, instances, heatmaps, skipped = [], [], [], [], [], [], []
-    bar = Progress(n, f"eval {source.layout}", unit="img", enabled=progress)
-    timings, read_s = [], 0.0
-    for start in range(0, n, batch_size):
-        t0 = time.perf_counter()
-        batch = []
-        for i in range(start, min(n, start + batch_size)):
-            try:
-                batch.append(source.item(i, size))
-            except DataError as err:
-                skipped.append({"id": source.ids[i], "reason": str(err)})
-        read_s += time.perf_counter() - t0
-        if not batch:
-            bar.update(batch_size)
-            continue
-        inputs = np.stack([it.image for it in batch])
-        t1 = time.perf_counter()
-        rows, hms = predictor.detect_batch(inputs, settings)
-        timings.append((len(batch), time.perf_counter() - t1))
-        for it, r, hm in zip(batch, rows, hms, strict=True):
-            preds.append(_to_eval_space(r, it, source.space, size))
-            gts.append(it.grasps)
-            classes.append(it.classes)
-            instances.append(it.instances)
-            heatmaps.append(hm)
-            items.append((it.source_id, r))
-        bar.update(len(batch))
-    bar.close()
+    found = _predict_all(predictor, source, n, batch_size, settings, progress)
+    items, preds, gts, timings = found.items, found.preds, found.gts, found.timings
     model_total = sum(t for _, t in timings)
     if len(timings) == 1:  # one batch: time it again, warm, so that compilation is excluded
         t1 = time.perf_counter()
-        predictor.detect_batch(inputs, settings)
-        timings.append((len(inputs), time.perf_counter() - t1))
+        predictor.detect_batch(found.last_inputs, settings)
+        timings.append((len(found.last_inputs), time.perf_counter() - t1))
     ids = [sid for sid, _ in items]
     acc = metrics.rectangle_accuracy(preds, gts, k=k, ids=ids)
     grid = metrics.accuracy_grid(preds, gts)
     n_classes = getattr(predictor, "n_classes", 1)
     mapg = None
     if source.has_categories and n_classes > 1:
-        mapg = metrics.mapg(preds, gts, classes, instances)
+        mapg = metrics.mapg(preds, gts, found.classes, found.instances)
     steady = timings[1:]
     model_s = sum(t for _, t in steady)
     report = {
         "data": str(source.path),
         "layout": source.layout, "space": source.space, "image_size": size,
-        "n_images": len(preds), "skipped": skipped,
+        "n_images": len(preds), "skipped": found.skipped,
         "accuracy": acc["accuracy"], "top_k_accuracy": acc["top_k_accuracy"], "k": k,
         "grid": grid, "mapg": mapg,
         "mapg_note": None if mapg is not None else (
@@ -235,17 +254,15 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
         "images_per_s": (sum(b for b, _ in steady) / model_s) if model_s > 0 else None,
         "seconds": {"first_batch": round(timings[0][1], 3) if timings else None,
                     "model_and_decode": round(model_total, 3),
-                    "reading": round(read_s, 3)},
+                    "reading": round(found.read_s, 3)},
     }
     if pictures_dir is not None and preds:
-        report["pictures"] = write_pictures(source, pictures_dir, acc, items, heatmaps, size,
-                                            n_pictures, class_names)
+        report["pictures"] = write_pictures(source, pictures_dir, acc, items, found.heatmaps,
+                                            size, n_pictures, class_names)
     return report
 
 
 def _record(row) -> dict:
-    from graspformer_jax.evaluation.decode import grasp_records
-
     return grasp_records(np.asarray(row)[None])[0]
 
 
@@ -262,8 +279,6 @@ def write_pictures(source, out_dir, acc: dict, items, heatmaps, size: int, n: in
                    class_names=None) -> dict:
     """PNG panels (detections over the ground truth, heatmap) of the best and worst images, in
     model-input pixels, enlarged to >= 320 px. Returns ``{"best": [...], "worst": [...]}``."""
-    from graspformer_jax import viz
-
     out_dir = Path(out_dir)
     scores = [r[0, 6] if len(r) else -1.0 for _, r in items]
     best, worst = pick_best_and_worst(acc["correct"], scores, n)

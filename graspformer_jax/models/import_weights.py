@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from graspformer_jax.configs import SwinConfig
+from graspformer_jax.errors import GraspformerError
 from graspformer_jax.fileio import atomic_write_bytes, atomic_write_json
 from graspformer_jax.models.swin import SwinEncoder
 
@@ -52,7 +53,7 @@ _WRAPPERS = ("model", "state_dict", "module", "model_state")
 _PREFIXES = ("module.", "backbone.", "encoder.")
 
 
-class WeightImportError(ValueError):
+class WeightImportError(GraspformerError, ValueError):
     """A checkpoint does not fit the encoder config (missing key, shape mismatch, ...)."""
 
 

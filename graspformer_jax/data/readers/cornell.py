@@ -16,12 +16,14 @@ import numpy as np
 
 from graspformer_jax import geometry
 from graspformer_jax.data.readers.sample import (
+    PROBLEMS,
     DataError,
     ReadReport,
     Sample,
     read_depth,
     read_each,
     read_rgb,
+    rectangle_problem,
     reject_rectangle,
 )
 
@@ -70,16 +72,11 @@ def read_rectangles(path, *, report: ReadReport | None = None,
     rects = np.asarray(points, dtype=np.float64).reshape(-1, 4, 2)
     keep = np.ones(len(rects), dtype=bool)
     for i, rect in enumerate(rects):
-        where = f"{path}:{lines[4 * i]}-{lines[4 * i + 3]}"
-        reason = None
-        if not np.isfinite(rect).all():
-            reason, message = "nan_corner", f"{where}: rectangle {i} has a NaN corner"
-        else:
-            g = geometry.rectangles_to_grasps(rect[None])[0]
-            if g[2] <= 0 or g[3] <= 0:
-                reason, message = "degenerate", f"{where}: rectangle {i} has zero size"
+        reason = rectangle_problem(rect)
         if reason is not None:
-            reject_rectangle(report, reason, message, strict=strict)
+            where = f"{path}:{lines[4 * i]}-{lines[4 * i + 3]}"
+            reject_rectangle(report, reason, f"{where}: rectangle {i} has {PROBLEMS[reason]}",
+                             strict=strict)
             keep[i] = False
     return rects[keep]
 

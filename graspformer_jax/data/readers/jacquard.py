@@ -9,22 +9,21 @@ image rows growing downwards, i.e. clockwise on screen, so our counter-clockwise
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
 
 from graspformer_jax import geometry
 from graspformer_jax.data.readers.sample import (
+    PROBLEMS,
     DataError,
     ReadReport,
     Sample,
+    grasp_problem,
     read_depth,
     read_rgb,
     reject_rectangle,
 )
-
-_VIEW = re.compile(r"^(\d+)_(.+)_grasps\.txt$")
 
 
 def find_jacquard_views(root) -> list[Path]:
@@ -89,14 +88,10 @@ def read_jacquard_grasps(path, *, report: ReadReport | None = None,
         except ValueError as err:
             raise DataError(f"{path}:{lineno}: non-numeric value in {raw.strip()!r}",
                             "malformed_label") from err
-        reason = None
-        if not np.isfinite(values).all():
-            reason = "nan_value"
-        elif values[3] <= 0 or values[4] <= 0:
-            reason = "degenerate"
+        reason = grasp_problem(values)
         if reason is not None:
-            reject_rectangle(report, reason, f"{path}:{lineno}: grasp with "
-                             f"{reason.replace('_', ' ')}", strict=strict)
+            reject_rectangle(report, reason, f"{path}:{lineno}: grasp with {PROBLEMS[reason]}",
+                             strict=strict)
             continue
         rows.append(values)
     return jacquard_to_grasps(np.asarray(rows, np.float64).reshape(-1, 5))

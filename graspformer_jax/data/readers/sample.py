@@ -9,8 +9,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from graspformer_jax import geometry
+from graspformer_jax.errors import GraspformerError
 
-class DataError(ValueError):
+
+class DataError(GraspformerError, ValueError):
     """Bad input data; the message names the file (and line where there is one) and the problem.
 
     ``reason`` is a short machine-readable key (e.g. ``"missing_image"``) used in reports.
@@ -126,6 +129,39 @@ class ReadReport:
             "skipped_images": dict(self.skipped_images),
             "messages": list(self.messages),
         }
+
+
+#: Pixel coordinates farther than this from the origin lie outside any real image: such a
+#: rectangle is skipped before any arithmetic on it (which would overflow near 1e308).
+MAX_COORD = 1e6
+
+
+def rectangle_problem(corners) -> str | None:
+    """Why a (4, 2) corner array is not a usable grasp rectangle: ``"nan_corner"`` (a
+    non-finite corner), ``"out_of_range"`` (a coordinate beyond +-``MAX_COORD`` px),
+    ``"degenerate"`` (zero opening or jaw size); None when it is usable."""
+    corners = np.asarray(corners, np.float64)
+    if not np.isfinite(corners).all():
+        return "nan_corner"
+    if np.abs(corners).max() > MAX_COORD:
+        return "out_of_range"
+    g = geometry.rectangles_to_grasps(corners[None])[0]
+    return "degenerate" if g[2] <= 0 or g[3] <= 0 else None
+
+
+def grasp_problem(values) -> str | None:
+    """The same for a grasp given as ``x, y, theta, w, h`` values (Jacquard's lines)."""
+    values = np.asarray(values, np.float64)
+    if not np.isfinite(values).all():
+        return "nan_value"
+    if np.abs(values[[0, 1, 3, 4]]).max() > MAX_COORD:
+        return "out_of_range"
+    return "degenerate" if values[3] <= 0 or values[4] <= 0 else None
+
+
+PROBLEMS = {"nan_corner": "a NaN corner", "nan_value": "a NaN value",
+            "out_of_range": f"a coordinate beyond +-{MAX_COORD:.0e} px",
+            "degenerate": "zero size"}
 
 
 def reject_rectangle(report: ReadReport | None, reason: str, message: str, *,

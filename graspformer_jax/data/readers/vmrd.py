@@ -20,11 +20,13 @@ import numpy as np
 
 from graspformer_jax import geometry
 from graspformer_jax.data.readers.sample import (
+    PROBLEMS,
     DataError,
     ReadReport,
     Sample,
     read_each,
     read_rgb,
+    rectangle_problem,
     reject_rectangle,
 )
 
@@ -138,16 +140,10 @@ def read_grasps(path, *, report: ReadReport | None = None,
         if not index.is_integer():
             raise DataError(f"{path}:{lineno}: object index {fields[8]!r} is not an integer",
                             "malformed_label")
-        reason = None
-        if not np.isfinite(coords).all():
-            reason = "nan_corner"
-        else:
-            g = geometry.rectangles_to_grasps(coords[None])[0]
-            if g[2] <= 0 or g[3] <= 0:
-                reason = "degenerate"
+        reason = rectangle_problem(coords)
         if reason is not None:
             reject_rectangle(report, reason, f"{path}:{lineno}: rectangle with "
-                             f"{reason.replace('_', ' ')}", strict=strict)
+                             f"{PROBLEMS[reason]}", strict=strict)
             continue
         rects.append(coords)
         indices.append(int(index))

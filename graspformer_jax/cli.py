@@ -1,0 +1,50 @@
+"""What every command-line tool (``experiments.*``, ``data_prep.*``) shares.
+
+``@command`` turns the project's expected errors (:class:`~graspformer_jax.errors.GraspformerError`:
+a bad config, data folder, shard set, checkpoint or bundle; and ``OSError``: a file that cannot
+be read or written) into one ``error: ...`` line on stderr and the error's exit code (2, or 3
+for a diverged training run); anything else is a bug and keeps its traceback. ``crop_arg`` is
+the argparse type of every ``--crop`` option.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import logging
+import sys
+from collections.abc import Callable
+
+from graspformer_jax.data.transforms import parse_crop
+from graspformer_jax.errors import EXIT_BAD_INPUT, ConfigError, GraspformerError
+
+
+def command(main: Callable[..., int]) -> Callable[..., int]:
+    """Wrap a CLI's ``main(argv) -> exit code``: expected errors become one ``error:`` line."""
+
+    @functools.wraps(main)
+    def run(*args, **kwargs) -> int:
+        try:
+            return main(*args, **kwargs)
+        except GraspformerError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return err.exit_code
+        except OSError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+
+    return run
+
+
+def crop_arg(text: str):
+    """``--crop`` values: ``centre``, ``pad``, ``full`` or ``x0,y0,side`` (see
+    ``data.transforms.parse_crop``); argparse reports a bad one as a usage error."""
+    try:
+        return parse_crop(text)
+    except ConfigError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def quiet_libraries() -> None:
+    """Hide orbax/absl's informational warnings (e.g. read-only checkpoint managers)."""
+    logging.getLogger("absl").setLevel(logging.ERROR)

@@ -1,0 +1,109 @@
+"""A :class:`~graspformer_jax.inference.predictor.Predictor` over the live model: from
+parameters, or from a training checkpoint (workdir, ``checkpoints/`` or one step's folder).
+
+``open_predictor(path)`` opens either an exported bundle (``predictor.load``) or a checkpoint.
+Unlike the bundle loader this needs the model definition, the configs and the checkpoint code.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from graspformer_jax.data.readers.vmrd import VMRD_CLASSES
+from graspformer_jax.data.shards import MANIFEST
+from graspformer_jax.data.transforms import parse_crop
+from graspformer_jax.evaluation import decode
+from graspformer_jax.inference.predictor import (
+    DecodeSettings,
+    InferenceError,
+    Predictor,
+    is_bundle,
+    load,
+)
+from graspformer_jax.models.detector import GraspDetector
+from graspformer_jax.training.checkpoints import CheckpointError, load_for_inference
+
+
+def device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callable:
+    """``f(params, images) -> decode.device_outputs(...)`` for the live model (not jitted)."""
+    model = GraspDetector(model_cfg)
+    anchor_scale = float(model_cfg.anchor_scale)
+
+    def run(params, images):
+        outputs = model.apply({"params": params}, images, train=False)
+        return decode.device_outputs(outputs, anchor_scale, int(top_k), bool(refine))
+
+    return run
+
+
+def from_params(model_cfg, params, image_size: int, *, top_k: int = 100, refine: bool = True,
+                crop="centre", settings: DecodeSettings = DecodeSettings(),
+                description: str = "") -> Predictor:
+    """A :class:`Predictor` running the live model (jitted) with ``params``."""
+    return Predictor(jax.jit(device_function(model_cfg, top_k, refine)), params,
+                     image_size=image_size, crop=crop, settings=settings,
+                     n_classes=model_cfg.n_classes, class_names=class_names_for(model_cfg),
+                     description=description or "live model")
+
+
+def class_names_for(model_cfg) -> list[str] | None:
+    """VMRD's category names for a 31-class model, else None."""
+    if int(model_cfg.n_classes) <= 1:
+        return None
+    return list(VMRD_CLASSES) if int(model_cfg.n_classes) == len(VMRD_CLASSES) else None
+
+
+def training_crop(train_cfg, checkpoint_dir=None):
+    """The label-free crop spec the training data was prepared with (read from the shard
+    manifest of ``data.shards`` or of ``<workdir>/data``), or None when it cannot be found."""
+    roots = []
+    if train_cfg.data.shards:
+        roots.append(Path(train_cfg.data.shards).expanduser())
+    if checkpoint_dir is not None:
+        p = Path(checkpoint_dir).absolute()
+        for parent in (p, *p.parents[:3]):
+            roots.append(parent / "data")
+    for root in roots:
+        for split in ("val", "train"):
+            path = root / split / MANIFEST
+            if path.is_file():
+                try:
+                    crop = json.loads(path.read_text()).get("config", {}).get("crop")
+                except json.JSONDecodeError:
+                    continue
+                if crop is not None:
+                    return parse_crop(crop)
+    return None
+
+
+def from_checkpoint(checkpoint_dir, *, which: str = "best", top_k: int = 100, crop=None,
+                    settings: DecodeSettings = DecodeSettings()) -> tuple[Predictor, Any]:
+    """``(Predictor, TrainConfig)`` from a training workdir, its ``checkpoints/`` or a step
+    folder (``training.checkpoints.load_for_inference``). ``crop`` None: the training data's
+    crop (:func:`training_crop`), else ``"centre"``."""
+    try:
+        cfg, params = load_for_inference(checkpoint_dir, which=which)
+    except CheckpointError as err:
+        raise InferenceError(str(err)) from err
+    if crop is None:
+        crop = training_crop(cfg, checkpoint_dir) or "centre"
+    pred = from_params(cfg.model, params, cfg.data.image_size, top_k=top_k, crop=crop,
+                       settings=settings, description=f"checkpoint {checkpoint_dir}")
+    return pred, cfg
+
+
+def open_predictor(path, *, crop=None, settings: DecodeSettings | None = None,
+                   which: str = "best", top_k: int = 100) -> Predictor:
+    """A bundle directory (has ``bundle.json``) or a training checkpoint, as a Predictor."""
+    if is_bundle(path):
+        return load(path, crop=crop, settings=settings)
+    if not Path(path).exists():
+        raise InferenceError(f"{path}: no such checkpoint or bundle directory")
+    pred, _ = from_checkpoint(path, which=which, top_k=top_k, crop=crop,
+                              settings=settings or DecodeSettings())
+    return pred

@@ -1,0 +1,233 @@
+"""What a robot loads: an exported bundle -> grasps in the source image's pixels.
+
+    from graspformer_jax.inference import predictor
+    bundle = predictor.load("bundle/")
+    grasps = bundle.predict(image_rgb)          # list of dicts in the image's own pixels
+
+A **bundle** (written by ``inference.export.export_bundle``, CLI ``python -m experiments.export``)
+is a folder::
+
+    bundle.json            format, image size, crop policy, decode settings, I/O description
+    config.json            the training run's TrainConfig (for reference)
+    inference.jaxexport    serialized ``jax.export`` of ``f(params, images) -> device outputs``
+    params.msgpack         the parameters, one portable file (``flax.serialization``)
+    params_orbax/          the same parameters as an orbax checkpoint
+
+The exported function takes ``params`` and ``images`` (B, S, S, 3) uint8 RGB (B symbolic when the
+export allowed it) and returns ``decode.device_outputs``: the top-K candidate grasps per image
+(``grasps`` (B, K, 5), ``classes``, ``scores``) and the graspable-score ``heatmap``
+(B, S/8, S/8). The host then applies the score threshold and rotated NMS
+(``decode.select_grasps``) and maps the grasps back to the source image through the label-free
+crop (``transforms.to_original``).
+
+This module needs only jax, flax.serialization, NumPy, OpenCV and shapely: no orbax, no configs,
+no model definition, no training code. A :class:`Predictor` over a training checkpoint's live
+model is built by ``inference.live``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from flax import serialization
+from jax import export
+
+from graspformer_jax.data import transforms
+from graspformer_jax.errors import GraspformerError
+from graspformer_jax.evaluation import decode
+
+BUNDLE_FORMAT = "graspformer-bundle"
+BUNDLE_VERSION = 1
+BUNDLE_JSON = "bundle.json"
+EXPORTED_FILE = "inference.jaxexport"
+PARAMS_FILE = "params.msgpack"
+ORBAX_DIR = "params_orbax"
+
+
+class InferenceError(GraspformerError, RuntimeError):
+    """A bundle or checkpoint that cannot be used, or an input that does not fit it."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodeSettings:
+    """Host-side decoding: keep scores >= ``score_threshold``, rotated NMS at ``nms_iou``
+    (per class when ``class_aware``), at most ``max_grasps`` per image (None: all)."""
+
+    score_threshold: float = 0.0
+    nms_iou: float = 0.5
+    max_grasps: int | None = 10
+    class_aware: bool = True
+
+
+@dataclasses.dataclass
+class Prediction:
+    """One image's result. ``grasps`` (K, 7) ``[x, y, w, h, theta (rad), class, score]`` in the
+    source image's pixels; ``input_grasps`` the same in model-input pixels; ``heatmap``
+    (S/8, S/8) graspable score; ``input_image`` the (S, S, 3) model input; ``crop_box``
+    ``(x0, y0, side)`` in source pixels."""
+
+    grasps: np.ndarray
+    input_grasps: np.ndarray
+    heatmap: np.ndarray
+    input_image: np.ndarray
+    crop_box: tuple
+
+    def records(self, class_names=None) -> list[dict]:
+        return decode.grasp_records(self.grasps, class_names)
+
+
+class Predictor:
+    """Detector + host decoding over one fixed input size.
+
+    ``run`` is ``f(params, images (B, S, S, 3) uint8) -> device outputs`` (NumPy or jax
+    arrays); ``batch`` is the fixed batch size ``run`` accepts, or None for any.
+    """
+
+    def __init__(self, run: Callable, params: Any, *, image_size: int, crop="centre",
+                 settings: DecodeSettings = DecodeSettings(), batch: int | None = None,
+                 n_classes: int = 1, class_names=None, description: str = ""):
+        self._run = run
+        self.n_classes = int(n_classes)
+        self.params = params
+        self.image_size = int(image_size)
+        self.crop = crop
+        self.settings = settings
+        self.batch = batch
+        self.class_names = class_names
+        self.description = description
+
+    def run_batch(self, images: np.ndarray) -> dict[str, np.ndarray]:
+        """Device outputs for (B, S, S, 3) uint8 images (padded to the fixed batch if any)."""
+        images = np.asarray(images)
+        s = self.image_size
+        if images.ndim != 4 or images.shape[1:] != (s, s, 3):
+            raise InferenceError(f"images must be (B, {s}, {s}, 3) for this model, got "
+                                 f"{images.shape}")
+        images = images.astype(np.uint8, copy=False)
+        if self.batch is None:
+            return {k: np.asarray(v) for k, v in self._run(self.params, images).items()}
+        parts = []
+        for i in range(0, len(images), self.batch):
+            chunk = images[i: i + self.batch]
+            pad = self.batch - len(chunk)
+            if pad:
+                chunk = np.concatenate([chunk, np.zeros((pad, s, s, 3), np.uint8)])
+            out = {k: np.asarray(v) for k, v in self._run(self.params, chunk).items()}
+            parts.append({k: v[: len(chunk) - pad] for k, v in out.items()})
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+    def detect_batch(self, images: np.ndarray, settings: DecodeSettings | None = None):
+        """(B, S, S, 3) model inputs -> (list of (K, 7) rows in input pixels, heatmaps)."""
+        st = settings or self.settings
+        out = self.run_batch(images)
+        rows = decode.select_candidates(out, score_threshold=st.score_threshold,
+                                        nms_iou=st.nms_iou, max_grasps=st.max_grasps,
+                                        class_aware=st.class_aware)
+        return rows, out["heatmap"]
+
+    def prepare(self, image_rgb: np.ndarray, crop=None) -> tuple[np.ndarray, tuple]:
+        """Source image -> (model input (S, S, 3), crop box) with the label-free crop."""
+        image = np.asarray(image_rgb)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise InferenceError(f"expected an (H, W, 3) uint8 RGB image, got {image.shape} "
+                                 f"{image.dtype}")
+        h, w = image.shape[:2]
+        box = transforms.resolve_crop(self.crop if crop is None else crop, w, h)
+        return transforms.crop_and_resize(image, box, self.image_size), box
+
+    def predict_arrays(self, images_rgb, crop=None,
+                       settings: DecodeSettings | None = None) -> list[Prediction]:
+        """Source images (each (H, W, 3) uint8 RGB, any size) -> one :class:`Prediction` each."""
+        prepared = [self.prepare(im, crop) for im in images_rgb]
+        if not prepared:
+            return []
+        inputs = np.stack([p[0] for p in prepared])
+        rows, heatmaps = self.detect_batch(inputs, settings)
+        return [Prediction(grasps=transforms.to_original(r, box, self.image_size),
+                           input_grasps=r, heatmap=hm, input_image=inp, crop_box=box)
+                for r, hm, (inp, box) in zip(rows, heatmaps, prepared, strict=True)]
+
+    def predict(self, image_rgb: np.ndarray, crop=None) -> list[dict]:
+        """Grasp records (source-image pixels, ``theta_deg``, class, score) for one image."""
+        return self.predict_arrays([image_rgb], crop)[0].records(self.class_names)
+
+
+# ----------------------------------------------------------------------------- bundles
+
+
+def _read_bundle_json(directory: Path) -> dict:
+    path = directory / BUNDLE_JSON
+    if not directory.is_dir():
+        raise InferenceError(f"{directory}: no such bundle directory")
+    if not path.is_file():
+        raise InferenceError(f"{directory}: not an inference bundle (no {BUNDLE_JSON}; write one "
+                             "with python -m experiments.export)")
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise InferenceError(f"{path}: not valid JSON ({err})") from err
+    if meta.get("format") != BUNDLE_FORMAT or meta.get("format_version") != BUNDLE_VERSION:
+        raise InferenceError(f"{path}: format {meta.get('format')!r} version "
+                             f"{meta.get('format_version')!r}, expected {BUNDLE_FORMAT!r} "
+                             f"version {BUNDLE_VERSION}")
+    return meta
+
+
+def _check_params_fit(params, exported, where: str) -> None:
+    flat, tree = jax.tree_util.tree_flatten(params)
+    expected_tree = exported.in_tree.children()[0].children()[0]
+    if tree != expected_tree:
+        raise InferenceError(f"{where}: the parameter tree does not fit the exported function")
+    avals = exported.in_avals[: len(flat)]
+    for i, (a, b) in enumerate(zip(flat, avals, strict=True)):
+        if tuple(np.shape(a)) != tuple(b.shape):
+            raise InferenceError(f"{where}: parameter {i} has shape {np.shape(a)}, the exported "
+                                 f"function expects {tuple(b.shape)}")
+
+
+def load(directory, *, crop=None, settings: DecodeSettings | None = None) -> Predictor:
+    """Open an exported bundle as a :class:`Predictor` (needs only jax, flax.serialization,
+    NumPy, OpenCV and shapely). ``crop`` / ``settings`` override the bundle's defaults."""
+    directory = Path(directory)
+    meta = _read_bundle_json(directory)
+    exported_path = directory / meta.get("exported", EXPORTED_FILE)
+    params_path = directory / meta.get("params", PARAMS_FILE)
+    for p in (exported_path, params_path):
+        if not p.is_file():
+            raise InferenceError(f"{p}: missing from the bundle")
+    try:
+        exported = export.deserialize(bytearray(exported_path.read_bytes()))
+    except Exception as err:  # flatbuffers / version errors come in several types
+        raise InferenceError(f"{exported_path}: cannot deserialize the exported function "
+                             f"({type(err).__name__}: {err})") from err
+    try:
+        params = serialization.msgpack_restore(params_path.read_bytes())
+    except Exception as err:
+        raise InferenceError(f"{params_path}: cannot read the parameters ({err})") from err
+    _check_params_fit(params, exported, str(params_path))
+    image_aval = exported.in_avals[-1]
+    s = int(meta["image_size"])
+    if tuple(image_aval.shape[1:]) != (s, s, 3):
+        raise InferenceError(f"{directory}: bundle.json says image size {s}, the exported "
+                             f"function takes {image_aval.shape}")
+    batch = image_aval.shape[0]
+    fixed = None if not isinstance(batch, int) else int(batch)
+    d = meta.get("decode", {})
+    default = DecodeSettings(**{k: d[k] for k in
+                                ("score_threshold", "nms_iou", "max_grasps", "class_aware")
+                                if k in d})
+    return Predictor(exported.call, params, image_size=s,
+                     crop=meta.get("crop", "centre") if crop is None else crop,
+                     settings=settings or default, batch=fixed,
+                     n_classes=int(meta.get("n_classes", 1)), class_names=meta.get("class_names"),
+                     description=f"bundle {directory}")
+
+
+def is_bundle(directory) -> bool:
+    return (Path(directory) / BUNDLE_JSON).is_file()
