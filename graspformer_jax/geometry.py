@@ -23,8 +23,6 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-GRASP_FIELDS = ("x", "y", "w", "h", "theta")
-
 
 def wrap_angle(theta):
     """Wrap angles (radians, any shape) to ``[-pi/2, pi/2)``: the grasp angle is mod pi."""

@@ -29,6 +29,20 @@ def test_recipes_resolve_model_names():
             paper.objective.class_weight) == (0.05, 0.25, 0.5)
 
 
+def test_paper_recipe_is_what_the_paper_states():
+    """224 px, 18 offline rotations and no other augmentation; batch 64; SGD momentum 0.99, lr
+    1e-3 / 10 every 10 epochs, no warm-up; weights 0.05 / 0.25 / 0.5."""
+    paper = C.get_recipe("paper")
+    assert (paper.data.image_size, paper.data.rotations, paper.data.augment) == (224, 18, None)
+    assert paper.data.batch_size == 64 and paper.loop.microbatches == 1
+    optim = paper.optim
+    assert (optim.name, optim.momentum, optim.lr, optim.schedule) == ("sgd", 0.99, 1e-3, "step")
+    assert (optim.decay_every_epochs, optim.decay_factor, optim.warmup_steps) == (10.0, 0.1, 0)
+    assert (optim.weight_decay, optim.clip_norm, optim.nesterov) == (0.0, None, False)
+    weights = [paper.objective.weight(t) for t in C.LOSS_TERMS]
+    assert weights == [0.05, 0.25, 0.5, 1.0]  # box, angle, class; conf 1.0 is ours
+
+
 def test_overrides_are_typed():
     cfg = C.build_config("default", [
         "optim.lr=3e-4",                    # float

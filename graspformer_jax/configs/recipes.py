@@ -49,13 +49,22 @@ def cornell_sample_cpu() -> TrainConfig:
 
 
 def paper() -> TrainConfig:
-    """The paper's setting: Swin-T, batch 64, SGD momentum 0.99, lr 1e-3 / 10 every 10 epochs."""
+    """Exactly what the paper states: images scaled to 224 x 224, 18 offline rotations by 20
+    degrees and no other augmentation, batch 64, SGD with momentum 0.99, lr 1e-3 divided by 10
+    every 10 epochs, loss weights 0.05 (CIoU) / 0.25 (angle) / 0.5 (class). What the paper
+    leaves open is ours and listed in the README's deviations table: the Swin-T variant, the
+    confidence weight 1.0, 30 epochs, no warm-up, no weight decay, no gradient clipping, the
+    label-free crop before the scaling, a 20 % image-wise validation split."""
     return TrainConfig(
         recipe="paper",
         model=detector_config("swin_t"),
-        data=DataConfig(image_size=224, batch_size=64, eval_batch_size=32),
-        objective=ObjectiveConfig(),
-        optim=OptimConfig(),
+        data=DataConfig(image_size=224, rotations=18, augment=None, batch_size=64,
+                        eval_batch_size=32),
+        objective=ObjectiveConfig(box_weight=0.05, angle_weight=0.25, class_weight=0.5,
+                                  conf_weight=1.0),
+        optim=OptimConfig(name="sgd", lr=1e-3, momentum=0.99, weight_decay=0.0,
+                          schedule="step", decay_every_epochs=10.0, decay_factor=0.1,
+                          warmup_steps=0, clip_norm=None),
         loop=LoopConfig(epochs=30, log_every=20, keep_last=3),
     )
 

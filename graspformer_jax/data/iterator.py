@@ -24,7 +24,7 @@ import numpy as np
 
 from graspformer_jax.configs import Augment
 from graspformer_jax.data.augment import augment_sample
-from graspformer_jax.data.shards import ShardSet
+from graspformer_jax.data.shards import BOX_FIELDS, ShardSet
 
 STATE_VERSION = 1
 
@@ -113,8 +113,7 @@ class ShardIterator:
                 value[~valid] = 0
         out = {k: batch[k] for k in ("image", "grasps", "count", "classes", "instances")}
         if self.include_boxes:
-            out.update({k: batch[k] for k in ("boxes", "box_count", "box_classes",
-                                              "box_instances")})
+            out.update({k: batch[k] for k in BOX_FIELDS})
         out["valid"] = valid
         out["index"] = idx
         return out
