@@ -137,14 +137,14 @@ def test_cli_roundtrip_and_merge(fixture, tmp_path, capsys):
     out_dir = tmp_path / "imported"
     rc = import_swin.main(["--src", str(src), "--config", "swin_test", "--out", str(out_dir)])
     assert rc == 2 and "shape mismatch" in capsys.readouterr().err  # C=16 config vs C=12 ckpt
-    from graspformer_jax.models import swin as swin_module
+    from graspformer_jax.configs import model as model_configs
 
-    swin_module._SWIN_CONFIGS["fixture_tiny"] = cfg.encoder
+    model_configs.SWIN_CONFIGS["fixture_tiny"] = cfg.encoder
     try:
         rc = import_swin.main(["--src", str(src), "--config", "fixture_tiny", "--out",
                                str(out_dir)])
     finally:
-        del swin_module._SWIN_CONFIGS["fixture_tiny"]
+        del model_configs.SWIN_CONFIGS["fixture_tiny"]
     printed = capsys.readouterr().out
     assert rc == 0 and "official layout" in printed and "loaded" in printed
     assert "skipped" in printed and "norm0.weight" in printed  # stage 0 output is not used
