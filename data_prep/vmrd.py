@@ -1,6 +1,10 @@
 """VMRD -> shards: ``python -m data_prep.vmrd --src DIR --out DIR [options]``.
 
 ``--split official`` (default): train = ImageSets/Main/trainval.txt, val = test.txt.
+``--split image`` / ``--split scene``: a seeded random split (``--val-fraction``, ``--fold``);
+``scene`` keeps every image of one scene (``--scene-map``: ``<image id> <scene id>`` lines;
+default: one scene per image) on one side. ``--pool trainval`` splits only trainval.txt, so
+test.txt stays untouched for the final number.
 """
 
 from __future__ import annotations
@@ -12,13 +16,17 @@ from data_prep.common import base_parser, common_kwargs, run
 
 def main(argv=None) -> int:
     p = base_parser("VMRD -> train/val shard sets (with object boxes)", default_crop="pad")
-    p.add_argument("--split", choices=("official", "image"), default="official")
+    p.add_argument("--split", choices=("official", "image", "scene"), default="official")
+    p.add_argument("--pool", choices=("all", "trainval"), default="all",
+                   help="images a random split draws from (default: all annotated images)")
+    p.add_argument("--scene-map", default=None, metavar="FILE",
+                   help="--split scene: '<image id> <scene id>' lines")
     p.add_argument("--skip-difficult", action="store_true",
                    help="drop objects marked difficult (and their grasps)")
     args = p.parse_args(argv)
     from graspformer_jax.preparation import prepare_vmrd
 
-    return run(prepare_vmrd, args, split=args.split,
+    return run(prepare_vmrd, args, split=args.split, pool=args.pool, scene_map=args.scene_map,
                include_difficult=not args.skip_difficult, **common_kwargs(args))
 
 

@@ -61,17 +61,24 @@ def _new_stats() -> dict:
 def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str],
                 read: Callable[[object, ReadReport], Sample], crop, size: int, rotations: int,
                 config: dict, strict: bool = False, shard_size: int = 256,
-                with_boxes: bool = False, progress: bool = True, rebuild: bool = False) -> dict:
+                with_boxes: bool = False, progress: bool = True, rebuild: bool = False,
+                source_root=None) -> dict:
     """Write one shard set from ``items`` (source handles, in order) read by ``read``.
 
     Every source gives ``rotations`` samples (angles ``k * 360 / rotations``); a sample with no
-    grasp left after the transform is dropped and counted. Returns the split's report.
+    grasp left after the transform is dropped and counted. The manifest records the data set
+    kind's category set (``categories.dataset_category_names``) and ``source_root`` (where
+    pictures find the source images). Returns the split's report.
     """
+    from graspformer_jax.categories import dataset_category_names
+
     start = time.perf_counter()
     config = {**config, "size": size, "rotations": rotations, "split_name": name,
               "crop": list(crop) if not isinstance(crop, str) else crop}
     writer = shards.ShardWriter(out_dir, config=config, source_ids=list(source_ids), split=name,
-                                shard_size=shard_size, with_boxes=with_boxes, rebuild=rebuild)
+                                shard_size=shard_size, with_boxes=with_boxes, rebuild=rebuild,
+                                category_names=dataset_category_names(config.get("dataset")),
+                                source_root=source_root)
     if writer.complete:
         m = writer.manifest
         return {**m["report"], "dir": str(out_dir), "up_to_date": True,
@@ -159,7 +166,7 @@ def choose_split(n: int, *, method: str, val_fraction: float, seed: int, fold: i
 
 def _write_train_val(out, *, dataset: str, items, source_ids, read, train_idx, val_idx, crop,
                      size, rotations, val_rotations, config, strict, shard_size, with_boxes,
-                     progress, rebuild) -> dict:
+                     progress, rebuild, source_root=None) -> dict:
     out = Path(out)
     start = time.perf_counter()
     result = {"dataset": dataset, "out": str(out), "config": config,
@@ -173,7 +180,8 @@ def _write_train_val(out, *, dataset: str, items, source_ids, read, train_idx, v
             out / name, name=name, items=[items[i] for i in idx],
             source_ids=[source_ids[i] for i in idx], read=read, crop=crop, size=size,
             rotations=rots, config={**config, "dataset": dataset}, strict=strict,
-            shard_size=shard_size, with_boxes=with_boxes, progress=progress, rebuild=rebuild)
+            shard_size=shard_size, with_boxes=with_boxes, progress=progress, rebuild=rebuild,
+            source_root=source_root)
     result["seconds"] = round(time.perf_counter() - start, 3)
     return result
 
@@ -231,7 +239,8 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
                               read=read, train_idx=train_idx, val_idx=val_idx, crop=crop,
                               size=size, rotations=rotations, val_rotations=val_rotations,
                               config=config, strict=strict, shard_size=shard_size,
-                              with_boxes=False, progress=progress, rebuild=rebuild)
+                              with_boxes=False, progress=progress, rebuild=rebuild,
+                              source_root=src)
     result["src"] = str(src)
     return result
 
@@ -240,30 +249,45 @@ def prepare_vmrd(src, out, *, size: int = 224, rotations: int = 18, split: str =
                  val_fraction: float = 0.2, seed: int = 0, fold: int | None = None,
                  folds: int = 5, crop="pad", include_difficult: bool = True,
                  strict: bool = False, shard_size: int = 256, val_rotations: int = 1,
-                 progress: bool = True, rebuild: bool = False) -> dict:
+                 progress: bool = True, rebuild: bool = False, pool: str = "all",
+                 scene_map=None) -> dict:
     """VMRD -> ``out/train`` and ``out/val`` shard sets with object boxes.
 
     ``split="official"``: train = ``ImageSets/Main/trainval.txt``, val = ``test.txt``;
-    ``"image"``: a seeded image-wise split (or ``fold``) of all annotated images.
-    The default crop ``"pad"`` letterboxes the whole image into a square (multi-object scenes
-    fill the frame).
+    ``"image"``: a seeded image-wise split (or ``fold``) of the ``pool``; ``"scene"``: the
+    same over scenes, every image (view) of one scene on one side, scenes from ``scene_map``
+    (``<image id> <scene id>`` lines; without one each image is its own scene, as in
+    jacquard_scenes). ``pool="trainval"`` splits only ``trainval.txt`` (``test.txt`` stays out
+    of both parts); ``"all"`` every annotated image. The default crop ``"pad"`` letterboxes
+    the whole image into a square (multi-object scenes fill the frame).
     """
     root = Path(src)
+    scenes = None
     if split == "official":
         train_ids = vmrd.read_image_set(root, "trainval")
         val_ids = vmrd.read_image_set(root, "test")
         ids = train_ids + val_ids
         train_idx = np.arange(len(train_ids))
         val_idx = np.arange(len(train_ids), len(ids))
+    elif split in ("image", "scene"):
+        if pool not in ("all", "trainval"):
+            raise ValueError(f"unknown VMRD pool {pool!r} (use 'all' or 'trainval')")
+        ids = vmrd.find_vmrd_ids(root) if pool == "all" else vmrd.read_image_set(root, "trainval")
+        groups = None
+        if split == "scene":
+            groups, scenes = splits.scene_groups(ids, scene_map)
+        train_idx, val_idx = choose_split(len(ids), method="object" if groups else "image",
+                                          val_fraction=val_fraction, seed=seed, fold=fold,
+                                          folds=folds, groups=groups)
     else:
-        ids = vmrd.find_vmrd_ids(root)
-        train_idx, val_idx = choose_split(len(ids), method=split, val_fraction=val_fraction,
-                                          seed=seed, fold=fold, folds=folds)
+        raise ValueError(f"unknown VMRD split {split!r} (use 'official', 'image' or 'scene')")
     files = [root / sub / f"{i}{ext}" for i in ids
              for sub, ext in (("Annotations", ".xml"), ("Grasps", ".txt"), ("JPEGImages", ".jpg"))]
     config = {"split": split, "val_fraction": val_fraction, "seed": seed, "fold": fold,
               "folds": folds, "strict": strict, "include_difficult": include_difficult,
               "sources": _fingerprint(files)}
+    if split == "scene" or pool != "all":
+        config.update(pool=pool, scenes=scenes)
 
     def read(image_id, report):
         return vmrd.read_vmrd_sample(root, image_id, report=report, strict=strict,
@@ -274,7 +298,7 @@ def prepare_vmrd(src, out, *, size: int = 224, rotations: int = 18, split: str =
                               train_idx=train_idx, val_idx=val_idx, crop=crop, size=size,
                               rotations=rotations, val_rotations=val_rotations, config=config,
                               strict=strict, shard_size=shard_size, with_boxes=True,
-                              progress=progress, rebuild=rebuild)
+                              progress=progress, rebuild=rebuild, source_root=src)
     result["src"] = str(src)
     return result
 
@@ -305,7 +329,8 @@ def prepare_jacquard(src, out, *, size: int = 224, rotations: int = 18,
                               read=read, train_idx=train_idx, val_idx=val_idx, crop=crop,
                               size=size, rotations=rotations, val_rotations=val_rotations,
                               config=config, strict=strict, shard_size=shard_size,
-                              with_boxes=False, progress=progress, rebuild=rebuild)
+                              with_boxes=False, progress=progress, rebuild=rebuild,
+                              source_root=src)
     result["src"] = str(src)
     return result
 
@@ -317,7 +342,9 @@ def format_report(report: dict) -> str:
         f"{cfg.get('split', '?')}-wise split, seed {cfg.get('seed')}" + (
         f", fold {cfg['fold']} of {cfg.get('folds')}" if cfg.get("fold") is not None else
         f", val fraction {cfg.get('val_fraction')}") + (
-        f", object ids from {cfg['object_ids']}" if cfg.get("object_ids") else ""))
+        f", object ids from {cfg['object_ids']}" if cfg.get("object_ids") else "") + (
+        f", scenes: {cfg['scenes']}" if cfg.get("scenes") else "") + (
+        f", from {cfg['pool']}.txt only" if cfg.get("pool") == "trainval" else ""))
     lines = [f"{report['dataset']}: {report.get('src', '')} -> {report['out']} "
              f"({report['train_images']} train / {report['val_images']} val images, "
              f"{report['seconds']:.1f} s)", f"  {how}"]
@@ -344,3 +371,31 @@ def format_report(report: dict) -> str:
         if len(r["messages"]) > 20:
             lines.append(f"    ... {len(r['messages']) - 20} more messages in the manifest")
     return "\n".join(lines)
+
+
+def folder_layout(src) -> str:
+    """``"vmrd"`` (Annotations/ and Grasps/), ``"jacquard"`` (``*_grasps.txt``) or
+    ``"cornell"`` (``pcdNNNNcpos.txt``): the layout of a raw dataset folder; DataError if none."""
+    root = Path(src)
+    if (root / "Annotations").is_dir() and (root / "Grasps").is_dir():
+        return "vmrd"
+    if cornell.find_cornell_stems(root):
+        return "cornell"
+    if jacquard.find_jacquard_views(root):
+        return "jacquard"
+    raise DataError(f"{root}: not a Cornell (pcdNNNNcpos.txt), VMRD (Annotations/, Grasps/) "
+                    "or Jacquard (*_grasps.txt) folder", "missing_source")
+
+
+def prepare_folder(src, out, *, split: str, **kwargs) -> dict:
+    """Prepare a raw folder of any known layout (:func:`folder_layout`) with its own
+    ``prepare_*``; ``split`` and the other keywords are passed on (VMRD: ``official``,
+    ``image`` or ``scene``; Cornell and Jacquard: ``image`` or ``object``)."""
+    layout = folder_layout(src)
+    prepare = {"vmrd": prepare_vmrd, "cornell": prepare_cornell,
+               "jacquard": prepare_jacquard}[layout]
+    choices = ("official", "image", "scene") if layout == "vmrd" else ("image", "object")
+    if split not in choices:
+        raise ValueError(f"{src}: a {layout} folder takes data.split in {choices}, got "
+                         f"{split!r}")
+    return prepare(src, out, split=split, **kwargs)

@@ -97,7 +97,8 @@ class ShardWriter:
     """
 
     def __init__(self, directory, *, config: dict, source_ids: list[str], split: str,
-                 shard_size: int = 256, with_boxes: bool = False, rebuild: bool = False):
+                 shard_size: int = 256, with_boxes: bool = False, rebuild: bool = False,
+                 category_names=None, source_root=None):
         if shard_size < 1:
             raise ValueError(f"shard_size must be >= 1, got {shard_size}")
         self.dir = Path(directory)
@@ -106,6 +107,8 @@ class ShardWriter:
         self.split = split
         self.shard_size = shard_size
         self.with_boxes = with_boxes
+        self.category_names = None if category_names is None else list(category_names)
+        self.source_root = None if source_root is None else str(Path(source_root).absolute())
         self.hash = config_hash(config, self.source_ids)
         self.shards: list[dict] = []
         self.buffer: list = []
@@ -244,9 +247,19 @@ class ShardWriter:
             "name": name, "count": n, "offset": sum(s["count"] for s in self.shards),
             "max_grasps": g, "files": files, "config_hash": self.hash,
             "cursor": [last[1], last[2] + 1], "state": last[3],
+            "category_ids": sorted({int(c) for s in samples for c in s.classes}),
         }
         atomic_write_json(self.dir / f"{name}.json", record)
         self.shards.append(record)
+
+    def _categories(self) -> dict:
+        """``{"categories": ...}`` (names, count, largest and present ids) when names are set."""
+        if self.category_names is None:
+            return {}
+        from graspformer_jax.categories import category_record
+
+        ids = [i for s in self.shards for i in s.get("category_ids", [])]
+        return {"categories": category_record(self.category_names, ids)}
 
     def finish(self, report: dict | None = None) -> dict:
         """Write the remaining samples and, last, the manifest; returns the manifest."""
@@ -279,6 +292,8 @@ class ShardWriter:
                        for s in self.shards],
             "source_ids": self.source_ids,
             "report": report or {},
+            **self._categories(),
+            **({"source_root": self.source_root} if self.source_root else {}),
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         }
         atomic_write_json(self.dir / MANIFEST, manifest)

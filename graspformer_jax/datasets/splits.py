@@ -6,7 +6,8 @@
   image ids (Cornell photographs each object in consecutive poses), documented in docs/data.md;
 * k-fold: ``kfold_split`` over images or groups with a fixed seed (fold ``f`` is the validation
   part, the other ``k - 1`` folds train);
-* VMRD: its own ``ImageSets/Main/{trainval,test}.txt`` (see ``vmrd.read_image_set``).
+* VMRD: its own ``ImageSets/Main/{trainval,test}.txt`` (see ``vmrd.read_image_set``), or a
+  seeded split over scenes (``scene_groups``: all views of one scene on one side).
 
 All functions return ``(train, val)``: sorted int64 index arrays into the item list.
 """
@@ -110,3 +111,33 @@ def consecutive_groups(image_numbers, max_gap: int = 1, max_run: int = 4) -> lis
         run += 1
         previous = numbers[i]
     return list(labels)
+
+
+def scene_groups(image_ids, scene_map=None) -> tuple[list[str], str]:
+    """One scene id per image id, and where they came from. ``scene_map`` is a file of
+    ``<image id> <scene id>`` lines (``#`` comments); it must cover every image. Without one
+    every image is its own scene (a scene set such as jacquard_scenes, one view per scene)."""
+    from pathlib import Path
+
+    from graspformer_jax.datasets.sample import DataError
+
+    ids = [str(i) for i in image_ids]
+    if scene_map is None:
+        return ids, "one scene per image (no scene map)"
+    path = Path(scene_map)
+    if not path.is_file():
+        raise DataError(f"{path}: scene map file is missing", "bad_map")
+    mapping = {}
+    for lineno, raw in enumerate(path.read_text().splitlines(), start=1):
+        line = raw.split("#", 1)[0].split()
+        if not line:
+            continue
+        if len(line) != 2:
+            raise DataError(f"{path}:{lineno}: expected '<image id> <scene id>', got "
+                            f"{raw.strip()!r}", "bad_map")
+        mapping[line[0]] = line[1]
+    missing = [i for i in ids if i not in mapping]
+    if missing:
+        raise DataError(f"{path}: no scene id for images {missing[:5]}"
+                        f"{' ...' if len(missing) > 5 else ''}", "bad_map")
+    return [mapping[i] for i in ids], f"scene map {path.name}"
