@@ -33,9 +33,11 @@ from typing import Any
 import jax
 import numpy as np
 
+from graspformer_jax import categories
 from graspformer_jax import config as config_lib
 from graspformer_jax.config import TrainConfig
 from graspformer_jax.training import checkpoints as ckpt_lib
+from graspformer_jax.training.divergence import likely_cause
 from graspformer_jax.training.logging import (
     MetricLogger,
     ProgressLine,
@@ -92,8 +94,8 @@ def enable_compilation_cache(path: str | None = None) -> str:
 
 
 def resolve_source(source: str | None) -> Path:
-    """The raw Cornell folder: the embedded sample when None; a relative path is tried from the
-    working directory, then from the repository root."""
+    """The raw dataset folder: the embedded Cornell sample when None; a relative path is tried
+    from the working directory, then from the repository root."""
     from graspformer_jax.datasets.cornell import EMBEDDED_CORNELL
 
     if source is None:
@@ -116,12 +118,12 @@ def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) ->
                     f"{root}: expected shard sets {root / 'train'} and {root / 'val'} "
                     f"(from data_prep), {root / split} is missing")
         return root
-    from graspformer_jax.preparation import format_report, prepare_cornell
+    from graspformer_jax.preparation import format_report, prepare_folder
 
     src = resolve_source(data.source)
     out = workdir / "data"
     t0 = time.perf_counter()
-    report = prepare_cornell(
+    report = prepare_folder(  # Cornell, VMRD or Jacquard, by the folder's layout
         src, out, size=data.image_size, rotations=data.rotations,
         val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
         fold=data.fold, folds=data.folds, val_rotations=data.val_rotations,
@@ -174,28 +176,29 @@ def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
 
 
 def make_evaluator(model, cfg: TrainConfig, val_it) -> Callable[[Any], dict]:
-    """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"} over the whole val split."""
+    """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"[, "mapg", "ap/<name>"]}
+    over the whole val split (``evaluation.validation``: mAPg when the data has categories)."""
     from graspformer_jax.evaluation.decode import decode_grasps
-    from graspformer_jax.evaluation.metrics import rectangle_accuracy
+    from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE, Validation, image_rows
     from graspformer_jax.training.step import make_eval_step
 
     eval_step = make_eval_step(model)
     loop = cfg.loop
+    validation = Validation(val_it.shards.dir, cfg.model.n_classes, k=loop.eval_top_k)
+    keep = MAPG_KEEP_PER_IMAGE if validation.with_categories else None
 
     def evaluate(params) -> dict:
-        preds, gts = [], []
+        images = []
         for position in range(val_it.steps_per_epoch):
             batch = val_it.batch_at(0, position)
             outputs = eval_step(params, batch["image"])
             rows = decode_grasps(outputs, cfg.model, score_threshold=loop.eval_score_threshold,
-                                 top_k=loop.eval_candidates, nms_iou=loop.eval_nms_iou)
-            for i in np.nonzero(batch["valid"])[0]:
-                preds.append(rows[i])
-                gts.append(batch["grasps"][i, : int(batch["count"][i])].astype(np.float64))
-        result = rectangle_accuracy(preds, gts, k=loop.eval_top_k)
-        return {"accuracy": result["accuracy"], "top_k_accuracy": result["top_k_accuracy"],
-                "n_images": result["n_images"]}
+                                 top_k=loop.eval_candidates, nms_iou=loop.eval_nms_iou,
+                                 max_grasps=keep)
+            images.extend(image_rows(batch, rows))
+        return validation.metrics(*(list(column) for column in zip(*images, strict=True)))
 
+    evaluate.mapg_text = validation.mapg_text
     return evaluate
 
 
@@ -367,7 +370,8 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     workdir.mkdir(parents=True, exist_ok=True)
     config_path = workdir / ckpt_lib.CONFIG_FILENAME
     if resume and config_path.exists():
-        check_resume_config(config_lib.load_config(config_path), cfg, config_path)
+        saved = config_lib.load_config(config_path)
+        check_resume_config(saved, categories.resume_view(saved, cfg), config_path)
     result_path = workdir / RESULT_FILENAME
     if lead:
         config_lib.save_config(cfg, config_path)
@@ -382,6 +386,9 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     _barrier("graspformer_prepare_data")  # process 0 prepares the shards, the others wait
     if not lead:
         data_dir = prepare_data(cfg, workdir, say) if cfg.data.shards else workdir / "data"
+    cfg = categories.fit_model_to_data(cfg, data_dir, say)  # n_classes from the manifest
+    if lead:
+        config_lib.save_config(cfg, config_path)
     train_it, val_it = make_iterators(cfg, data_dir, process_index, process_count)
     if dp is not None:
         say(f"data parallel: {device_count} devices in {process_count} process(es), "
@@ -439,7 +446,8 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     saved_step = restored_from
     try:
         while step < total:
-            batch = to_device(_poison_if_asked(next(train_it), step + 1))
+            host_batch = _poison_if_asked(next(train_it), step + 1)
+            batch = to_device(host_batch)
             state, metrics = train_step(state, batch, jax.random.fold_in(step_key, step))
             step += 1
             values = {k: float(v) for k, v in jax.device_get(metrics).items()}
@@ -448,8 +456,8 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
                 terms = ", ".join(f"{k}={values[k]}" for k in bad)
                 raise TrainingDiverged(
                     f"non-finite loss at step {step} (epoch {(step - 1) // steps_per_epoch}): "
-                    f"{terms}; stopping, {last_good(saved_step)}. Lower optim.lr or set "
-                    "optim.clip_norm.")
+                    f"{terms}; stopping, {last_good(saved_step)}. Likely cause: "
+                    f"{likely_cause(bad, host_batch, cfg.model.n_classes, cfg.optim)}.")
             for k, v in values.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
@@ -474,7 +482,8 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
                 logger.write("val", step, record, tensorboard=record)
                 say(f"val step {step}: accuracy {acc:.3f} (top-{cfg.loop.eval_top_k} "
                     f"{val['top_k_accuracy']:.3f}, {val['n_images']} images, "
-                    f"{time.perf_counter() - t0:.1f} s); best {best_acc:.3f} at step {best_step}")
+                    f"{time.perf_counter() - t0:.1f} s){evaluate.mapg_text(val)}; best "
+                    f"{best_acc:.3f} at step {best_step}")
             if _due(step, cfg.loop.checkpoint_every, steps_per_epoch, total):
                 if not bool(_all_finite(state.params)):
                     raise TrainingDiverged(

@@ -1,0 +1,73 @@
+"""What the training loop's periodic validation reports, from decoded rows and ground truth.
+
+Always: top-1 and top-k rectangle accuracy (an image is correct when its top-ranked grasp
+passes the rectangle metric against any of its ground-truth grasps, so on multi-object scenes
+"correct for some object"). When the data has categories (the shard manifest's set has more
+than one) and the model predicts them: grasp-level mAPg (``metrics.mapg``) and the AP of each
+category present in the ground truth, as flat ``ap/<name>`` keys (TensorBoard scalars).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from graspformer_jax.categories import manifest_categories, names_for
+from graspformer_jax.evaluation import metrics
+
+#: Grasps kept per image after NMS when mAPg is computed (validation, eval, predict): the
+#: setting ``--max-grasps`` / ``DecodeSettings.max_grasps``; see docs/evaluation.md for the
+#: measured sensitivity of mAPg to it.
+MAPG_KEEP_PER_IMAGE = 20
+
+
+def category_key(name: str) -> str:
+    """A TensorBoard-friendly key for a category name: ``ap/mobile_phone``."""
+    return "ap/" + "".join(c if c.isalnum() else "_" for c in name.strip().lower())
+
+
+class Validation:
+    """Metrics of one validation pass over a shard set (``shard_dir``) for a model of
+    ``n_classes`` outputs; ``k`` is the top-k of the rectangle accuracy."""
+
+    def __init__(self, shard_dir, n_classes: int, k: int = 5):
+        cats = manifest_categories(shard_dir)
+        self.k = int(k)
+        self.with_categories = int(n_classes) > 1 and (int(cats["count"]) > 1
+                                                      or int(cats["max_id"]) > 0)
+        self.class_names = names_for(max(int(n_classes), cats["count"]), cats) or []
+
+    def name(self, category: int) -> str:
+        names = self.class_names
+        return names[category] if 0 <= category < len(names) else f"class_{category}"
+
+    def metrics(self, preds, gts, classes, instances) -> dict:
+        """Per image: ranked (K, 7) rows, (N, 5) grasps, (N,) classes and instances ->
+        ``{"accuracy", "top_k_accuracy", "n_images"[, "mapg", "ap/<name>"...]}``."""
+        acc = metrics.rectangle_accuracy(preds, gts, k=self.k)
+        out = {"accuracy": acc["accuracy"], "top_k_accuracy": acc["top_k_accuracy"],
+               "n_images": acc["n_images"]}
+        if self.with_categories:
+            m = metrics.mapg(preds, gts, classes, instances)
+            out["mapg"] = m["mapg"]
+            for c, rec in m["per_category"].items():
+                out[category_key(self.name(int(c)))] = rec["ap"]
+        return out
+
+    def mapg_text(self, val: dict) -> str:
+        """``"; mAPg 0.812 (10 categories, lowest pen 0.55)"``, or ``""`` without categories."""
+        if "mapg" not in val:
+            return ""
+        aps = {k[3:]: v for k, v in val.items() if k.startswith("ap/")}
+        worst = min(aps, key=aps.get) if aps else None
+        return f"; mAPg {val['mapg']:.3f}" + (
+            f" ({len(aps)} categories, lowest {worst} {aps[worst]:.2f})" if worst else "")
+
+
+def image_rows(batch: dict, rows: list) -> list[tuple]:
+    """The valid images of a validation batch: ``(rows, grasps, classes, instances)`` each."""
+    out = []
+    for i in np.nonzero(batch["valid"])[0]:
+        n = int(batch["count"][i])
+        out.append((rows[i], batch["grasps"][i, :n].astype(np.float64),
+                    np.asarray(batch["classes"][i, :n]), np.asarray(batch["instances"][i, :n])))
+    return out
