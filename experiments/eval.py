@@ -10,7 +10,10 @@ back to the source image; every image in the folder is evaluated). No test-time 
 
 Prints a summary and writes ``<out>/report.json`` (accuracy, top-k, the angle x Jaccard grid,
 mAPg for VMRD with a multi-class model, per-image results, failures, images/s) and PNGs of the
-most confident correct (``best_*``) and failed (``worst_*``) images. Exit status: 0 done,
+most confident correct (``best_*``) and failed (``worst_*``) images. With categories it also
+prints and writes the per-category AP table (``per_category.json``, ``per_category.md``,
+``per_category_ap.png``) and mAPg against the decoding settings (grasps kept per image, a cap
+per category, per-category or class-agnostic NMS). Exit status: 0 done,
 2 bad arguments, checkpoint, data or config mismatch.
 """
 
@@ -20,6 +23,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,6 +45,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
     p.add_argument("--top-k", type=int, default=100, help="candidates per image before NMS")
+    p.add_argument("--max-grasps", type=_optional_int, default=MAPG_KEEP_PER_IMAGE,
+                   help="grasps kept per image after NMS (default: %(default)s; 'all')")
+    p.add_argument("--max-per-class", type=_optional_int, default=None,
+                   help="grasps kept per category per image (default: no cap)")
+    p.add_argument("--nms", choices=("per-category", "class-agnostic"), default="per-category",
+                   help="NMS among grasps of one predicted category, or among all")
+    p.add_argument("--no-sensitivity", action="store_true",
+                   help="skip the mAPg-against-decoding-settings table")
     p.add_argument("--crop", default=None,
                    help="label-free crop for raw folders: centre, pad, full or x0,y0,side "
                         "(default: the dataset's: Cornell 140,60,360, VMRD pad, Jacquard full)")
@@ -47,6 +60,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pictures", type=int, default=3, help="best and worst PNGs (default: 3)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     return p
+
+
+def _optional_int(text: str):
+    if text.lower() in ("all", "none"):
+        return None
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or 'all', got {text!r}")
+    return value
 
 
 def quiet_libraries() -> None:
@@ -71,13 +93,16 @@ def main(argv: list[str] | None = None) -> int:
     from graspformer_jax import config as config_lib
     from graspformer_jax import inference
     from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.evaluation import category_report
     from graspformer_jax.evaluation import report as report_lib
 
     try:
         crop = parse_crop(args.crop)
         source = report_lib.open_source(args.data, split=args.split, crop=crop)
         settings = inference.DecodeSettings(score_threshold=args.score_threshold,
-                                            nms_iou=args.nms_iou, max_grasps=None)
+                                            nms_iou=args.nms_iou, max_grasps=args.max_grasps,
+                                            class_aware=args.nms == "per-category",
+                                            max_per_class=args.max_per_class)
         predictor = inference.open_predictor(args.checkpoint, settings=settings,
                                              which=args.which, top_k=args.top_k)
         predictor.settings = settings
@@ -88,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         result = report_lib.evaluate(predictor, source, batch_size=args.batch_size, k=args.k,
                                      limit=args.limit, progress=not args.quiet,
                                      n_pictures=args.pictures, pictures_dir=out,
-                                     class_names=predictor.class_names)
+                                     class_names=predictor.class_names,
+                                     sensitivity=not args.no_sensitivity)
     except (inference.InferenceError, report_lib.SourceError, DataError, ValueError,
             config_lib.ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -96,14 +122,21 @@ def main(argv: list[str] | None = None) -> int:
     result = {"checkpoint": str(args.checkpoint), "which": args.which,
               "model": predictor.description,
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
-                           "candidates": args.top_k, "crop": source.crop
+                           "candidates": args.top_k, "max_grasps": args.max_grasps,
+                           "max_per_class": args.max_per_class, "nms": args.nms,
+                           "crop": source.crop
                            if hasattr(source, "crop") else "from the shards"}, **result}
+    result["category_files"] = category_report.write_category_files(
+        result, out, title=f"per-category AP: {Path(args.data).name} ({result['n_images']} "
+                           f"images)")
     config_lib.atomic_write_text(out / "report.json", json.dumps(result, indent=2) + "\n")
     print(report_lib.format_summary(result))
     print(f"report: {out / 'report.json'}")
     for kind in ("best", "worst"):
         for path in result.get("pictures", {}).get(kind, []):
             print(f"{kind}: {path}")
+    for kind, path in result["category_files"].items():
+        print(f"per-category {kind}: {path}")
     return 0
 
 

@@ -53,12 +53,18 @@ class InferenceError(RuntimeError):
 @dataclasses.dataclass(frozen=True)
 class DecodeSettings:
     """Host-side decoding: keep scores >= ``score_threshold``, rotated NMS at ``nms_iou``
-    (per class when ``class_aware``), at most ``max_grasps`` per image (None: all)."""
+    (per class when ``class_aware``), at most ``max_per_class`` of one class (None: no cap)
+    and ``max_grasps`` per image (None: all)."""
 
     score_threshold: float = 0.0
     nms_iou: float = 0.5
     max_grasps: int | None = 10
     class_aware: bool = True
+    max_per_class: int | None = None
+
+    def select_kwargs(self) -> dict:
+        """The keywords of ``decode.select_grasps`` / ``select_candidates``."""
+        return dataclasses.asdict(self)
 
 
 @dataclasses.dataclass
@@ -132,9 +138,7 @@ class Predictor:
         """(B, S, S, 3) model inputs -> (list of (K, 7) rows in input pixels, heatmaps)."""
         st = settings or self.settings
         out = self.run_batch(images)
-        rows = decode.select_candidates(out, score_threshold=st.score_threshold,
-                                        nms_iou=st.nms_iou, max_grasps=st.max_grasps,
-                                        class_aware=st.class_aware)
+        rows = decode.select_candidates(out, **st.select_kwargs())
         return rows, out["heatmap"]
 
     def prepare(self, image_rgb: np.ndarray, crop=None) -> tuple[np.ndarray, tuple]:
@@ -231,7 +235,8 @@ def load(directory, *, crop=None, settings: DecodeSettings | None = None) -> Pre
     fixed = None if not isinstance(batch, int) else int(batch)
     d = meta.get("decode", {})
     default = DecodeSettings(**{k: d[k] for k in
-                                ("score_threshold", "nms_iou", "max_grasps", "class_aware")
+                                ("score_threshold", "nms_iou", "max_grasps", "class_aware",
+                                 "max_per_class")
                                 if k in d})
     return Predictor(exported.call, params, image_size=s,
                      crop=meta.get("crop", "centre") if crop is None else crop,
@@ -273,18 +278,24 @@ def from_params(model_cfg, params, image_size: int, *, top_k: int = 100, refine:
                      description=description or "live model")
 
 
-def class_names_for(model_cfg) -> list[str] | None:
-    """VMRD's category names for a 31-class model, else None."""
+def class_names_for(model_cfg, manifest: dict | None = None) -> list[str] | None:
+    """Category names of a multi-class model: from the training data's shard ``manifest``
+    (its ``categories`` record) when given, else VMRD's for a 31-class model, else None."""
     if int(model_cfg.n_classes) <= 1:
         return None
+    from graspformer_jax.categories import names_for
+
+    recorded = names_for(int(model_cfg.n_classes), (manifest or {}).get("categories"))
+    if recorded is not None:
+        return recorded
     from graspformer_jax.datasets.vmrd import VMRD_CLASSES
 
     return list(VMRD_CLASSES) if int(model_cfg.n_classes) == len(VMRD_CLASSES) else None
 
 
-def training_crop(train_cfg, checkpoint_dir=None):
-    """The label-free crop spec the training data was prepared with (read from the shard
-    manifest of ``data.shards`` or of ``<workdir>/data``), or None when it cannot be found."""
+def training_manifest(train_cfg, checkpoint_dir=None) -> dict | None:
+    """The shard manifest of the training data (``data.shards`` or ``<workdir>/data``; the
+    val split first), or None when it cannot be found."""
     roots = []
     if train_cfg.data.shards:
         roots.append(Path(train_cfg.data.shards).expanduser())
@@ -297,12 +308,19 @@ def training_crop(train_cfg, checkpoint_dir=None):
             path = root / split / "manifest.json"
             if path.is_file():
                 try:
-                    crop = json.loads(path.read_text()).get("config", {}).get("crop")
+                    return json.loads(path.read_text())
                 except json.JSONDecodeError:
                     continue
-                if crop is not None:
-                    return crop if isinstance(crop, str) else tuple(int(v) for v in crop)
     return None
+
+
+def training_crop(train_cfg, checkpoint_dir=None):
+    """The label-free crop spec the training data was prepared with (read from the shard
+    manifest of ``data.shards`` or of ``<workdir>/data``), or None when it cannot be found."""
+    crop = (training_manifest(train_cfg, checkpoint_dir) or {}).get("config", {}).get("crop")
+    if crop is None:
+        return None
+    return crop if isinstance(crop, str) else tuple(int(v) for v in crop)
 
 
 def from_checkpoint(checkpoint_dir, *, which: str = "best", top_k: int = 100, crop=None,
@@ -320,6 +338,7 @@ def from_checkpoint(checkpoint_dir, *, which: str = "best", top_k: int = 100, cr
         crop = training_crop(cfg, checkpoint_dir) or "centre"
     pred = from_params(cfg.model, params, cfg.data.image_size, top_k=top_k, crop=crop,
                        settings=settings, description=f"checkpoint {checkpoint_dir}")
+    pred.class_names = class_names_for(cfg.model, training_manifest(cfg, checkpoint_dir))
     return pred, cfg
 
 
@@ -426,7 +445,8 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
             "anchor_scale": float(model_cfg.anchor_scale), "top_k": int(top_k),
             "refine_angle": bool(refine), "decode": dataclasses.asdict(settings),
             "exported": EXPORTED_FILE, "params": PARAMS_FILE, "params_orbax": ORBAX_DIR,
-            "class_names": class_names_for(model_cfg),
+            "class_names": class_names_for(
+                model_cfg, training_manifest(train_cfg, source or None)),
             "config": CONFIG_FILE, "inputs": "params (pytree), images (B, S, S, 3) uint8 RGB",
             "outputs": {"grasps": "(B, K, 5) x, y, w, h (input px), theta (rad, may be +pi/2)",
                         "classes": "(B, K) int32", "scores": "(B, K) float32, descending",

@@ -169,14 +169,29 @@ def rotated_nms(grasps, scores, iou_threshold: float, classes=None) -> np.ndarra
     return order[np.asarray(keep, np.int64)]
 
 
+def cap_per_class(classes, order, max_per_class: int) -> np.ndarray:
+    """The ranked indices ``order`` without those past the ``max_per_class``-th of their
+    class (rank order kept)."""
+    seen: dict[int, int] = {}
+    keep = []
+    for i in order:
+        c = int(classes[i])
+        seen[c] = seen.get(c, 0) + 1
+        if seen[c] <= max_per_class:
+            keep.append(i)
+    return np.asarray(keep, np.int64)
+
+
 def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
                   nms_iou: float = 0.5, max_grasps: int | None = None,
-                  image_size=None, class_aware: bool = True) -> np.ndarray:
+                  image_size=None, class_aware: bool = True,
+                  max_per_class: int | None = None) -> np.ndarray:
     """Host part for one image: (K, 5), (K,), (K,) candidates -> (K', 7) ranked rows.
 
     Drops scores ``< score_threshold`` and, with ``image_size = (H, W)``, centres outside
     ``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (e.g. padding); wraps theta; runs NMS (per class
-    when ``class_aware``); keeps at most ``max_grasps``.
+    when ``class_aware``); keeps at most ``max_per_class`` of each class (None: no cap), then
+    at most ``max_grasps`` in all.
     """
     g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
     c = np.asarray(classes).reshape(-1).astype(np.float64)
@@ -188,6 +203,8 @@ def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
     g, c, s = g[keep], c[keep], s[keep]
     g[:, 4] = wrap_angle(g[:, 4])
     order = rotated_nms(g, s, nms_iou, c if class_aware else None)
+    if max_per_class is not None:
+        order = cap_per_class(c, order, max_per_class)
     if max_grasps is not None:
         order = order[:max_grasps]
     return np.concatenate([g[order], c[order, None], s[order, None]], axis=1)
@@ -195,7 +212,8 @@ def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
 
 def decode_grasps(outputs, model_cfg, *, score_threshold: float = 0.0, top_k: int = 100,
                   nms_iou: float = 0.5, max_grasps: int | None = None, image_size=None,
-                  refine_angle: bool = True, class_aware: bool = True) -> list[np.ndarray]:
+                  refine_angle: bool = True, class_aware: bool = True,
+                  max_per_class: int | None = None) -> list[np.ndarray]:
     """Head outputs of a batch -> per image a (K', 7) float64 array
     ``[x, y, w, h, theta (rad), class, score]`` ranked by score, in input-image pixels.
 
@@ -206,7 +224,7 @@ def decode_grasps(outputs, model_cfg, *, score_threshold: float = 0.0, top_k: in
                                             bool(refine_angle)))
     return select_candidates(cands, score_threshold=score_threshold, nms_iou=nms_iou,
                              max_grasps=max_grasps, image_size=image_size,
-                             class_aware=class_aware)
+                             class_aware=class_aware, max_per_class=max_per_class)
 
 
 def select_candidates(cands: Mapping, **kwargs) -> list[np.ndarray]:

@@ -65,6 +65,15 @@ class ShardSource:
     def __len__(self) -> int:
         return len(self.ids)
 
+    def source_sample(self, i: int):
+        """The source image's Sample of item ``i`` (through the manifest's ``source_root``),
+        or None when the source folder is not at hand."""
+        root = self.set.manifest.get("source_root")
+        dataset = self.set.manifest.get("config", {}).get("dataset")
+        if not root or not Path(root).is_dir():
+            return None
+        return reread_source(dataset, Path(root), self.ids[i])
+
     def item(self, i: int, size: int) -> EvalItem:
         f = self.set.field
         return EvalItem(self.ids[i], f(i, "image"), tuple(int(v) for v in f(i, "crop")),
@@ -87,6 +96,10 @@ class RawSource:
     def __len__(self) -> int:
         return len(self.items)
 
+    def source_sample(self, i: int):
+        """The source image's Sample of item ``i``."""
+        return self._read(self.items[i])
+
     def item(self, i: int, size: int) -> EvalItem:
         from graspformer_jax.preparation import resolve_crop
 
@@ -95,6 +108,27 @@ class RawSource:
         box = resolve_crop(self.crop, w, h)
         return EvalItem(sample.source_id, transforms.crop_and_resize(sample.image, box, size),
                         box, 0.0, sample.grasps, sample.classes, sample.instances)
+
+
+def reread_source(dataset: str | None, root: Path, source_id: str):
+    """Read the source Sample of ``source_id`` (``vmrd/<id>``, ``cornell/<folder>/pcdNNNN``,
+    ``jacquard/<object>/<view>``) under ``root``; None when the file is not found."""
+    from graspformer_jax.datasets import cornell, jacquard, vmrd
+    from graspformer_jax.datasets.sample import DataError
+
+    parts = source_id.split("/")
+    try:
+        if dataset == "vmrd" and len(parts) == 2:
+            return vmrd.read_vmrd_sample(root, parts[1])
+        if dataset == "cornell" and len(parts) == 3:
+            stem = root / parts[1] / parts[2]
+            stem = stem if stem.with_name(stem.name + "cpos.txt").is_file() else root / parts[2]
+            return cornell.read_cornell_sample(stem)
+        if dataset == "jacquard" and len(parts) == 3:
+            return jacquard.read_jacquard_sample(root / parts[1] / f"{parts[2]}_{parts[1]}")
+    except DataError:
+        return None
+    return None
 
 
 def _raw_source(path: Path, crop, vmrd_set: str = "test") -> RawSource | None:
@@ -159,15 +193,17 @@ def _gt_in_input(item: EvalItem, space: str, size: int) -> np.ndarray:
 
 def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=None,
              limit: int | None = None, progress: bool = True, n_pictures: int = 3,
-             pictures_dir=None, class_names=None) -> dict:
+             pictures_dir=None, class_names=None, sensitivity: bool = True) -> dict:
     """Run ``predictor`` over ``source`` and compute the metrics.
 
     Returns the JSON-able report: ``accuracy`` (top-1 rectangle metric), ``top_k_accuracy``,
-    ``grid``, ``mapg`` (when the data has categories and the model predicts them), ``failures``,
-    ``per_image``, throughput (``images_per_s`` = model + host decoding per image, after the
-    first batch that compiles), skipped images, and the written ``pictures``.
+    ``grid``, ``mapg`` (when the data has categories and the model predicts them) with
+    ``per_category`` rows and (``sensitivity``) mAPg against the decoding settings,
+    ``failures``, ``per_image``, throughput (``images_per_s`` = model + host decoding per
+    image, after the first batch that compiles), skipped images, and the written ``pictures``.
     """
     from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.evaluation import category_report, decode
 
     size = predictor.image_size
     if source.image_size is not None and source.image_size != size:
@@ -175,6 +211,9 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
                           f"{source.image_size} px, the model takes {size} px (config mismatch)")
     n = len(source) if limit is None else min(limit, len(source))
     items, preds, gts, classes, instances, heatmaps, skipped = [], [], [], [], [], [], []
+    candidates, frames = [], []  # device top-K per image; its EvalItem (crop, rotation)
+    st = _settings(settings or predictor.settings)
+    raw = hasattr(predictor, "run_batch")  # else only decoded rows (no sensitivity table)
     bar = Progress(n, f"eval {source.layout}", unit="img", enabled=progress)
     timings, read_s = [], 0.0
     for start in range(0, n, batch_size):
@@ -191,9 +230,16 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
             continue
         inputs = np.stack([it.image for it in batch])
         t1 = time.perf_counter()
-        rows, hms = predictor.detect_batch(inputs, settings)
+        if raw:
+            out = predictor.run_batch(inputs)
+            rows, hms = decode.select_candidates(out, **st.select_kwargs()), out["heatmap"]
+            candidates += [{key: out[key][j] for key in ("grasps", "classes", "scores")}
+                           for j in range(len(batch))]
+        else:
+            rows, hms = predictor.detect_batch(inputs, settings)
         timings.append((len(batch), time.perf_counter() - t1))
         for it, r, hm in zip(batch, rows, hms, strict=True):
+            frames.append(it)
             preds.append(_to_eval_space(r, it, source.space, size))
             gts.append(it.grasps)
             classes.append(it.classes)
@@ -214,6 +260,15 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
     mapg = None
     if source.has_categories and n_classes > 1:
         mapg = metrics.mapg(preds, gts, classes, instances)
+    per_category, sens = None, None
+    if mapg is not None:
+        per_category = category_report.category_rows(mapg, class_names)
+        if sensitivity and raw:
+            sens = category_report.decoding_sensitivity(
+                candidates, gts, classes, instances,
+                lambda i, r: _to_eval_space(r, frames[i], source.space, size),
+                score_threshold=st.score_threshold, nms_iou=st.nms_iou,
+                class_aware=st.class_aware)
     steady = timings[1:]
     model_s = sum(t for _, t in steady)
     report = {
@@ -221,7 +276,8 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
         "layout": source.layout, "space": source.space, "image_size": size,
         "n_images": len(preds), "skipped": skipped,
         "accuracy": acc["accuracy"], "top_k_accuracy": acc["top_k_accuracy"], "k": k,
-        "grid": grid, "mapg": mapg,
+        "grid": grid, "mapg": mapg, "per_category": per_category, "sensitivity": sens,
+        "decode": st.select_kwargs(),
         "mapg_note": None if mapg is not None else (
             "no categories in this data" if not source.has_categories else
             "the model predicts one class: mAPg needs a model with n_classes > 1"),
@@ -242,6 +298,15 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
     return report
 
 
+def _settings(settings):
+    """The decoding settings (``inference.DecodeSettings``), the defaults when None."""
+    if settings is None:
+        from graspformer_jax.inference import DecodeSettings
+
+        return DecodeSettings(max_grasps=None)
+    return settings
+
+
 def _record(row) -> dict:
     from graspformer_jax.evaluation.decode import grasp_records
 
@@ -259,34 +324,69 @@ def pick_best_and_worst(correct, top_scores, n: int) -> tuple[list[int], list[in
 
 def write_pictures(source, out_dir, acc: dict, items, heatmaps, size: int, n: int,
                    class_names=None) -> dict:
-    """PNG panels (detections over the ground truth, heatmap) of the best and worst images, in
-    model-input pixels, enlarged to >= 320 px. Returns ``{"best": [...], "worst": [...]}``."""
+    """PNG figures (``pictures.detection_figure``: detections, heatmap with colour bar,
+    zoomed inset, legend) of the ``n`` most confident correct and failed images, at the source
+    image's resolution (model-input pixels when the source images are not at hand, said in
+    the title). Returns ``{"best": [...], "worst": [...]}``."""
     from graspformer_jax import viz
 
     out_dir = Path(out_dir)
     scores = [r[0, 6] if len(r) else -1.0 for _, r in items]
     best, worst = pick_best_and_worst(acc["correct"], scores, n)
     index = {sid: i for i, sid in enumerate(source.ids)}
+    failures = {f["index"]: f for f in acc["failures"]}
     written = {"best": [], "worst": []}
-    factor = max(1, -(-320 // size))
-    scale = np.array([[factor, 0, (factor - 1) / 2], [0, factor, (factor - 1) / 2]], float)
     for kind, picks in (("best", best), ("worst", worst)):
         for rank, i in enumerate(picks):
             sid, rows = items[i]
-            item = source.item(index[sid], size)
-            gt = _gt_in_input(item, source.space, size)
-            image = np.repeat(np.repeat(item.image, factor, axis=0), factor, axis=1)
-            show = rows[:5].copy()
-            if len(show):
-                show[:, :5] = geometry.transform_grasps(show[:, :5], scale)
-            gt_big = geometry.transform_grasps(gt, scale) if len(gt) else gt
-            status = "correct" if acc["correct"][i] else "failed"
-            panel = viz.detection_panel(image, show, heatmap=heatmaps[i], ground_truth=gt_big,
-                                        title=f"{sid} top-1 {status}")
+            figure = _figure_of(source, index[sid], rows, heatmaps[i], size, class_names,
+                                failures.get(i))
             name = f"{kind}_{rank}_{sid.replace('/', '_')}.png"
-            viz.save_png(out_dir / name, panel)
+            viz.save_png(out_dir / name, figure)
             written[kind].append(str(out_dir / name))
     return written
+
+
+def _status_notes(rows, gt, failure) -> list[str]:
+    """One line on the top-1 grasp: why it failed, or the ground truth it matched."""
+    if failure is not None:
+        text = f"top-1 FAILED: {failure['reason']}"
+        if "best_iou" in failure:
+            text += (f" (most overlapping ground truth: IoU {failure['best_iou']:.2f}, angle "
+                     f"{failure['angle_diff_deg_at_best_iou']:.0f} deg off; needs IoU > 0.25 "
+                     "and < 30 deg on the same rectangle)")
+        return [text]
+    ious, angles = metrics._match_tables(rows[:1, :5], gt)
+    ok = metrics._passes(ious, angles, 30.0, 0.25)[0]
+    j = int(np.argmax(np.where(ok, ious[0], -1.0)))
+    return [f"top-1 correct: IoU {ious[0, j]:.2f} and {angles[0, j]:.0f} deg from a "
+            f"ground-truth grasp (needs > 0.25 and < 30 deg)"]
+
+
+def _figure_of(source, i: int, rows, heatmap, size: int, class_names, failure) -> np.ndarray:
+    """The detection figure of source item ``i`` with its input-pixel ``rows``."""
+    from graspformer_jax.evaluation.pictures import detection_figure
+
+    item = source.item(i, size)
+    sample = source.source_sample(i)
+    title = f"{item.source_id}: top-1 {'failed' if failure is not None else 'correct'}"
+    if sample is not None:
+        image, gt = sample.image, sample.grasps
+        shown = transforms.to_original(rows, item.crop_box, size, item.rotation)
+        crop_box = item.crop_box if item.rotation == 0 else None
+        boxes, box_classes = sample.boxes, sample.box_classes
+        eval_gt = gt if source.space == "source" else _gt_in_input(item, source.space, size)
+    else:
+        image, gt, shown, crop_box = item.image, _gt_in_input(item, source.space, size), rows, None
+        boxes = box_classes = None
+        eval_gt = gt
+        title += " (model-input pixels: the source images are not at hand)"
+    notes = _status_notes(np.asarray(rows if source.space == "input" else shown), eval_gt,
+                          failure) if len(rows) else ["no prediction"]
+    return detection_figure(image, shown, heatmap=heatmap if crop_box is not None or
+                            sample is None else None, crop_box=crop_box, ground_truth=gt,
+                            gt_boxes=boxes, gt_box_classes=box_classes,
+                            class_names=class_names, title=title, notes=notes)
 
 
 def format_summary(report: dict) -> str:
@@ -303,8 +403,16 @@ def format_summary(report: dict) -> str:
     for a, row in zip(g["angles_deg"], g["accuracy"], strict=True):
         lines.append(f"  angle < {a:>4.0f} deg      " + " ".join(f"{100 * v:5.1f}" for v in row))
     if report["mapg"] is not None:
-        lines.append(f"mAPg (grasp-level, {len(report['mapg']['categories'])} categories): "
-                     f"{100 * report['mapg']['mapg']:.1f} %")
+        from graspformer_jax.evaluation import category_report
+
+        d = report.get("decode") or {}
+        lines.append(f"mAPg (grasp-level, {len(report['mapg']['categories'])} categories; "
+                     f"{_decode_text(d)}): {100 * report['mapg']['mapg']:.1f} %")
+        if report.get("per_category"):
+            lines.append(category_report.format_category_table(report["per_category"],
+                                                               report["mapg"]["mapg"]))
+        if report.get("sensitivity"):
+            lines.append(category_report.format_sensitivity(report["sensitivity"]))
     elif report.get("mapg_note"):
         lines.append(f"mAPg: not computed ({report['mapg_note']})")
     reasons = {}
@@ -316,3 +424,13 @@ def format_summary(report: dict) -> str:
     lines.append(f"speed: {ips:.1f} images/s (model + decoding, after the first batch; first "
                  f"batch {report['seconds']['first_batch']} s)" if ips else "speed: n/a")
     return "\n".join(lines)
+
+
+def _decode_text(d: dict) -> str:
+    """``"per-category NMS 0.5, <= 1 per category, 20 kept per image"``."""
+    nms = "per-category" if d.get("class_aware", True) else "class-agnostic"
+    cap = d.get("max_per_class")
+    keep = d.get("max_grasps")
+    return (f"{nms} NMS {d.get('nms_iou', 0.5):g}"
+            + ("" if cap is None else f", <= {cap} per category")
+            + (", all kept" if keep is None else f", {keep} kept per image"))
