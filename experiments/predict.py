@@ -6,9 +6,12 @@
 Prints JSON: per image its path, the label-free crop box ``[x0, y0, side]`` and the grasps
 ranked by score, in the image's own pixels: ``x, y`` centre, ``w`` opening, ``h`` jaw size,
 ``theta_deg`` counter-clockwise on screen in [-90, 90), ``class`` and ``score``. With
-``--viz OUT_DIR`` it writes ``<image stem>_grasps.png``: the grasps drawn on the image (jaw
-plates thick red, opening edges blue, angle and score labels; the crop outlined in white)
-beside the graspable-score heatmap over the crop.
+``--viz OUT_DIR`` it writes ``<image stem>_grasps.png`` at the image's own resolution: the
+ranked grasps (jaw plates thick, opening edges thin; the top-1 orange with a white halo, the
+others blue, or every grasp in its predicted category's colour; labels with rank, category
+and score outside the rectangles; the crop outlined in white), the graspable-score heatmap
+with a colour bar, a zoomed inset around the top-1 grasp and a legend
+(``evaluation.pictures.detection_figure``, as in ``experiments.eval``).
 Exit status: 0 done, 2 bad arguments, checkpoint or image.
 """
 
@@ -31,7 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crop", default=None,
                    help="centre, pad, full or x0,y0,side (default: the bundle's, or the crop "
                         "the training data was prepared with, else centre)")
-    p.add_argument("--max-grasps", type=int, default=5)
+    p.add_argument("--max-grasps", type=int, default=5, help="grasps kept per image (5)")
+    p.add_argument("--max-per-class", type=int, default=None,
+                   help="grasps kept per predicted category (default: no cap)")
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
     p.add_argument("--which", default="best", choices=("best", "latest"))
@@ -45,12 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     quiet_libraries()
     from graspformer_jax import inference, viz
     from graspformer_jax.datasets.sample import DataError, read_rgb
+    from graspformer_jax.evaluation.pictures import detection_figure
 
     try:
         crop = parse_crop(args.crop)
         images = [read_rgb(p) for p in args.images]
         settings = inference.DecodeSettings(score_threshold=args.score_threshold,
-                                            nms_iou=args.nms_iou, max_grasps=args.max_grasps)
+                                            nms_iou=args.nms_iou, max_grasps=args.max_grasps,
+                                            max_per_class=args.max_per_class)
         predictor = inference.open_predictor(args.checkpoint, crop=crop, settings=settings,
                                              which=args.which)
         predictor.settings = settings
@@ -64,9 +71,11 @@ def main(argv: list[str] | None = None) -> int:
                  "grasps": res.records(predictor.class_names)}
         if args.viz:
             png = Path(args.viz) / f"{Path(path).stem}_grasps.png"
-            panel = viz.detection_panel(image, res.grasps, heatmap=res.heatmap,
-                                        crop_box=res.crop_box,
-                                        title=f"{Path(path).name}: {len(res.grasps)} grasps")
+            panel = detection_figure(image, res.grasps, heatmap=res.heatmap,
+                                     crop_box=res.crop_box, class_names=predictor.class_names,
+                                     title=f"{Path(path).name}: {len(res.grasps)} grasps "
+                                           f"(crop {list(res.crop_box)})",
+                                     top_n=len(res.grasps))
             entry["viz"] = str(viz.save_png(png, panel))
         out.append(entry)
     print(format_predictions(out))

@@ -1,0 +1,109 @@
+"""Detection pictures, checked on pixels: grasps in their predicted category's colour, labels
+outside the rectangles, ground-truth object boxes, the legend's colour chips, the colour bar,
+and a figure at the source image's resolution."""
+
+import numpy as np
+import pytest
+
+from graspformer_jax.evaluation import pictures as P
+
+NAMES = [f"cat{i}" for i in range(10)]
+GREY = 90
+
+
+def grey(h=160, w=200):
+    return np.full((h, w, 3), GREY, np.uint8)
+
+
+def close(pixel, colour, tol=40):
+    return bool(np.all(np.abs(np.asarray(pixel, int) - np.asarray(colour, int)) <= tol))
+
+
+# Two axis-aligned grasps (theta 0: the opening w runs along x, the jaw plates are the two
+# vertical edges of length h at x = cx -+ w/2), ranked: class 3 first, class 7 second.
+ROWS = np.array([[50, 50, 40, 16, 0.0, 3, 0.9],
+                 [150, 100, 40, 16, 0.0, 7, 0.6]])
+
+
+def test_grasps_take_their_predicted_category_colour():
+    colours = P.category_colours([3, 7])
+    assert colours[3] != colours[7]
+    out = P.draw_predictions(grey(), ROWS, class_names=NAMES, colours=colours)
+    # jaw plates: x = 30 / 70 for the first grasp, 130 / 170 for the second, at the centre row
+    assert close(out[50, 70], colours[3], tol=10)   # top-1: thick, exact colour at its centre
+    assert close(out[50, 30], colours[3], tol=10)
+    assert close(out[100, 170], colours[7]) and close(out[100, 130], colours[7])
+    assert not close(out[100, 170], colours[3])
+
+
+def test_labels_sit_outside_the_rectangles():
+    out = P.draw_predictions(grey(), ROWS, class_names=NAMES)
+    default = P.category_colours([3, 7])  # without colours: the picture's own mapping
+    assert close(out[50, 70], default[3], tol=10) and close(out[100, 170], default[7])
+    for x, y, w, h in ROWS[:, :4]:
+        # the interior, 5 px in from the edges (the top-1's white halo runs along the inside)
+        inner = out[int(y - h / 2) + 5: int(y + h / 2) - 4, int(x - w / 2) + 6: int(x + w / 2) - 5]
+        assert np.all(inner == GREY), "a label was drawn inside a rectangle"
+    # ... but they were drawn: black label boxes and white text exist in the picture
+    assert (out.sum(axis=2) == 0).any() and (out.min(axis=2) == 255).any()
+
+
+def test_place_label_avoids_occupied_cells():
+    occupied = np.zeros((100, 100), bool)
+    occupied[40:60, 40:60] = True           # the rectangle
+    occupied[20:38, 30:70] = True           # an earlier label right above it
+    x, y = P.place_label(occupied.copy(), (40, 40, 59, 59), 20, 10)
+    assert not occupied[y: y + 10, x: x + 20].any()
+    assert y >= 60 or x >= 60 or x + 20 <= 40  # below, right or left of the rectangle
+
+
+def test_one_class_top1_is_orange_the_others_blue():
+    rows = ROWS.copy()
+    rows[:, 5] = 0
+    out = P.draw_predictions(grey(), rows)
+    assert close(out[50, 70], P.TOP1_COLOUR, tol=10)
+    assert close(out[100, 170], P.JAW_COLOUR)        # jaw plate of the second grasp
+    assert close(out[92, 150], P.OTHER_COLOUR)       # its opening edge (y = 100 - 16 / 2)
+
+
+def test_ground_truth_boxes_are_dashed_in_the_category_colour():
+    colours = P.category_colours([3, 7])
+    out = P.draw_ground_truth(grey(), np.zeros((0, 5)), boxes=np.array([[20, 30, 120, 90]]),
+                              box_classes=np.array([7]), class_names=NAMES, colours=colours)
+    top_edge = out[30, 20:120]
+    on = [close(p, colours[7], tol=30) for p in top_edge]
+    assert 30 < sum(on) < 80  # dashes: about half of the edge
+    assert close(out[60, 70], (GREY, GREY, GREY), tol=0)  # inside untouched
+
+
+def test_colour_bar_runs_from_blue_to_red():
+    bar = P.colour_bar(200, 0.8, "score")
+    top, bottom = bar[32, 15], bar[186, 15]
+    assert top[0] > 100 and top[2] < 80       # JET high: red
+    assert bottom[2] > 100 and bottom[0] < 80  # JET low: blue
+
+
+def test_figure_is_at_source_resolution_with_legend_chips_and_inset():
+    h, w = 300, 400
+    image = grey(h, w)
+    gt = np.array([[50, 50, 40, 16, 0.0], [150, 100, 40, 16, 0.0]])
+    boxes = np.array([[20, 30, 90, 80], [120, 80, 190, 130]], float)
+    fig = P.detection_figure(image, ROWS, heatmap=np.full((8, 8), 0.7), ground_truth=gt,
+                             gt_boxes=boxes, gt_box_classes=np.array([3, 7]),
+                             class_names=NAMES, title="test", notes=["top-1 correct"])
+    # top row: title bar + image, detections | heatmap | colour bar; bottom row: inset | legend
+    assert fig.shape == (28 + h + h, w + w + P.COLOUR_BAR_WIDTH, 3)
+    left = fig[28: 28 + h, :w]
+    colours = P.category_colours([3, 7])
+    assert close(left[50, 70], colours[3], tol=10)  # the drawing at 1:1 source pixels
+    legend = fig[28 + h:, h:]  # right of the h x h inset
+    for c in (3, 7):
+        assert np.all(legend == np.array(colours[c], np.uint8), axis=2).sum() >= 100  # chips
+    inset = fig[28 + h:, :h]
+    assert np.any(np.all(inset == np.array(colours[3], np.uint8), axis=2))  # top-1 enlarged
+
+
+@pytest.mark.parametrize("n", [0, 1])
+def test_figure_without_heatmap_or_predictions(n):
+    fig = P.detection_figure(grey(120, 160), ROWS[:n], class_names=None)
+    assert fig.shape[1] == 160 and fig.shape[0] == 28 + 120 + 120
