@@ -377,6 +377,9 @@ def folder_layout(src) -> str:
     """``"vmrd"`` (Annotations/ and Grasps/), ``"jacquard"`` (``*_grasps.txt``) or
     ``"cornell"`` (``pcdNNNNcpos.txt``): the layout of a raw dataset folder; DataError if none."""
     root = Path(src)
+    if not root.is_dir():
+        raise DataError(f"{root}: no such dataset folder (give --data shards or set "
+                        "data.source to a Cornell, VMRD or Jacquard folder)", "missing_source")
     if (root / "Annotations").is_dir() and (root / "Grasps").is_dir():
         return "vmrd"
     if cornell.find_cornell_stems(root):

@@ -150,7 +150,7 @@ def sensitivity_markdown(rows: list[dict]) -> str:
 def format_sensitivity(rows: list[dict]) -> str:
     """The sensitivity table for the console (mAPg %)."""
     keeps = sorted({r["keep"] for r in rows})
-    lines = ["  mAPg % by grasps kept per image: " + " ".join(f"{k:>6}" for k in keeps)]
+    lines = [f"  {'mAPg % by grasps kept per image:':<38}" + " ".join(f"{k:>6}" for k in keeps)]
     seen = []
     for r in rows:
         v = (r["nms"], r["max_per_class"])
@@ -159,7 +159,7 @@ def format_sensitivity(rows: list[dict]) -> str:
         seen.append(v)
         cells = {x["keep"]: x["mapg"] for x in rows if (x["nms"], x["max_per_class"]) == v}
         label = f"{v[0]} NMS, {'no cap' if v[1] is None else f'<= {v[1]} per category'}"
-        lines.append(f"  {label:<33}" + " ".join(f"{100 * cells[k]:6.1f}" for k in keeps))
+        lines.append(f"  {label:<38}" + " ".join(f"{100 * cells[k]:6.1f}" for k in keeps))
     return "\n".join(lines)
 
 

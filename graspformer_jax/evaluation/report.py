@@ -376,11 +376,17 @@ def _figure_of(source, i: int, rows, heatmap, size: int, class_names, failure) -
         crop_box = item.crop_box if item.rotation == 0 else None
         boxes, box_classes = sample.boxes, sample.box_classes
         eval_gt = gt if source.space == "source" else _gt_in_input(item, source.space, size)
-    else:
-        image, gt, shown, crop_box = item.image, _gt_in_input(item, source.space, size), rows, None
-        boxes = box_classes = None
-        eval_gt = gt
-        title += " (model-input pixels: the source images are not at hand)"
+    else:  # model-input pixels, enlarged by a whole factor to >= 480 px
+        eval_gt = _gt_in_input(item, source.space, size)
+        f = max(1, -(-480 // size))
+        m = np.array([[f, 0, (f - 1) / 2], [0, f, (f - 1) / 2]], float)
+        image = np.repeat(np.repeat(item.image, f, axis=0), f, axis=1)
+        gt = geometry.transform_grasps(eval_gt, m) if len(eval_gt) else eval_gt
+        shown = np.array(rows, np.float64, copy=True)
+        if len(shown):
+            shown[:, :5] = geometry.transform_grasps(shown[:, :5], m)
+        crop_box = boxes = box_classes = None
+        title += f" (model input x{f}: source images not found)"
     notes = _status_notes(np.asarray(rows if source.space == "input" else shown), eval_gt,
                           failure) if len(rows) else ["no prediction"]
     return detection_figure(image, shown, heatmap=heatmap if crop_box is not None or
