@@ -87,6 +87,8 @@ def test_sensitivity_to_grasps_kept_and_nms_by_hand():
         # per category, <= 1 per category: [box .90, pen .60]
         ("per category", 1, 1): 0.5, ("per category", 1, 2): 1.0,
         ("per category", 1, 3): 1.0, ("per category", 1, 4): 1.0,
+        # per category, <= 2 per category: [box .90, box .70, pen .60]
+        ("per category", 2, 2): 0.5, ("per category", 2, 3): 1.0,
         # class-agnostic: the pen is suppressed by the wrong box
         ("class-agnostic", None, 4): 0.5, ("class-agnostic", 1, 4): 0.5,
     }

@@ -91,42 +91,43 @@ def plot_category_ap(rows: list[dict], mapg: float, path, *, title: str = "") ->
 # ----------------------------------------------------------------------------- sensitivity
 
 
-def _settings_grid(class_aware_default: bool) -> list[dict]:
-    """The decoding variants of the sensitivity table (the evaluated setting's NMS first)."""
-    variants = []
-    for aware in (class_aware_default, not class_aware_default):
-        for cap in (None, 1):
-            variants.append({"class_aware": aware, "max_per_class": cap})
-    return variants
+#: Caps on the grasps kept per predicted category in the sensitivity table (None: no cap).
+CAP_VALUES = (None, 1, 2)
 
 
 def decoding_sensitivity(candidates: list[dict], gts, classes, instances,
                          to_eval_space: Callable[[int, np.ndarray], np.ndarray], *,
                          score_threshold: float, nms_iou: float, class_aware: bool = True,
-                         keeps: Sequence[int] = KEEP_VALUES) -> list[dict]:
-    """mAPg (and top-1 accuracy) for each decoding variant and number of grasps kept.
+                         keeps: Sequence[int] = KEEP_VALUES,
+                         caps: Sequence[int | None] = CAP_VALUES) -> list[dict]:
+    """mAPg (and top-1 accuracy) for each NMS kind, per-category cap and number kept.
 
     Args:
       candidates: per image ``{"grasps" (K, 5), "classes" (K,), "scores" (K,)}`` (the device
         top-K, before NMS).
       gts, classes, instances: per image ground truth in the evaluation space.
       to_eval_space: ``(image index, rows in input pixels) -> rows in the evaluation space``.
+      class_aware: the evaluated NMS kind (listed first; the other one follows).
       keeps: grasps kept per image (the first ``k`` ranked rows after NMS and the cap).
+      caps: at most this many grasps per predicted category (None: no cap).
 
     Returns rows ``{"nms", "max_per_class", "keep", "mapg", "accuracy"}``.
     """
     out = []
-    for variant in _settings_grid(class_aware):
+    for aware in (class_aware, not class_aware):
         ranked = [to_eval_space(i, decode.select_grasps(
             c["grasps"], c["classes"], c["scores"], score_threshold=score_threshold,
-            nms_iou=nms_iou, **variant)) for i, c in enumerate(candidates)]
-        for k in keeps:
-            rows = [r[:k] for r in ranked]
-            m = metrics.mapg(rows, gts, classes, instances)
-            acc = metrics.rectangle_accuracy(rows, gts, k=1)["accuracy"]
-            out.append({"nms": "per category" if variant["class_aware"] else "class-agnostic",
-                        "max_per_class": variant["max_per_class"], "keep": int(k),
-                        "mapg": m["mapg"], "accuracy": acc})
+            nms_iou=nms_iou, class_aware=aware)) for i, c in enumerate(candidates)]
+        for cap in caps:  # the cap comes after NMS, as in select_grasps
+            capped = ranked if cap is None else [
+                r[decode.cap_per_class(r[:, 5], np.arange(len(r)), cap)] for r in ranked]
+            for k in keeps:
+                rows = [r[:k] for r in capped]
+                m = metrics.mapg(rows, gts, classes, instances)
+                acc = metrics.rectangle_accuracy(rows, gts, k=1)["accuracy"]
+                out.append({"nms": "per category" if aware else "class-agnostic",
+                            "max_per_class": cap, "keep": int(k), "mapg": m["mapg"],
+                            "accuracy": acc})
     return out
 
 
