@@ -539,8 +539,9 @@ def recipe_jacquard_scenes_cpu() -> TrainConfig:
     """Multi-object scenes on a 2-core CPU in <= 60 minutes: ``../shared/data/jacquard_scenes``
     (240 trainval / 60 test scenes, official split; 10 of VMRD's 31 categories), prepared on
     first use at 224 px with 6 offline rotations and online +-30 deg rotation; ``swin_cpu``;
-    the Cornell CPU recipe's objective (box weight 0.5, box-centre clip) and AdamW with cosine
-    decay. ``model.n_classes`` comes from the shard manifest (31). Values and measurements:
+    the Cornell CPU recipe's objective (box weight 0.5, box-centre clip) with angle weight 1.0
+    (the thin scene grasps fail on the angle first), AdamW with cosine decay, 4000 steps of
+    batch 8. ``model.n_classes`` comes from the shard manifest (31). Values and measurements:
     README, "Multi-object scenes (VMRD layout)"."""
     return TrainConfig(
         recipe="jacquard_scenes_cpu",
@@ -548,11 +549,11 @@ def recipe_jacquard_scenes_cpu() -> TrainConfig:
         data=DataConfig(source="../shared/data/jacquard_scenes", image_size=224, rotations=6,
                         batch_size=8, eval_batch_size=8, split="official",
                         augment=dataclasses.replace(_lazy_namespace()["Augment"](), rotate=30.0)),
-        objective=_objective(box_weight=0.5, clip_box_centre=True),
+        objective=_objective(box_weight=0.5, angle_weight=1.0, clip_box_centre=True),
         optim=_optim(name="adamw", lr=1e-3, weight_decay=0.05, schedule="cosine",
                      warmup_steps=100, clip_norm=1.0, final_lr_ratio=0.0),
-        loop=LoopConfig(epochs=None, steps=3000, log_every=50, eval_every=500,
-                        checkpoint_every=500, keep_last=2, seed=0, eval_candidates=100),
+        loop=LoopConfig(epochs=None, steps=4000, log_every=50, eval_every=500,
+                        checkpoint_every=1000, keep_last=2, seed=0, eval_candidates=100),
     )
 
 

@@ -18,6 +18,11 @@ from graspformer_jax.evaluation import metrics
 #: setting ``--max-grasps`` / ``DecodeSettings.max_grasps``; see docs/evaluation.md for the
 #: measured sensitivity of mAPg to it.
 MAPG_KEEP_PER_IMAGE = 20
+#: Grasps kept per predicted category and image when mAPg is computed: one, the counterpart of
+#: VMRN's one top-1 grasp per detected object (chosen on a held-out part of jacquard_scenes'
+#: trainval, where it beat no cap and a cap of 2 at every keep >= 2; README, "Multi-object
+#: scenes"). One-class data keeps no cap (its top-k accuracy needs k grasps).
+MAPG_MAX_PER_CLASS = 1
 
 
 def category_key(name: str) -> str:
@@ -35,6 +40,13 @@ class Validation:
         self.with_categories = int(n_classes) > 1 and (int(cats["count"]) > 1
                                                       or int(cats["max_id"]) > 0)
         self.class_names = names_for(max(int(n_classes), cats["count"]), cats) or []
+
+    def decoding(self) -> tuple[int | None, int | None]:
+        """(grasps kept per image, per category) for this data: ``MAPG_KEEP_PER_IMAGE`` and
+        ``MAPG_MAX_PER_CLASS`` with categories, else (None, None)."""
+        if self.with_categories:
+            return MAPG_KEEP_PER_IMAGE, MAPG_MAX_PER_CLASS
+        return None, None
 
     def name(self, category: int) -> str:
         names = self.class_names

@@ -178,14 +178,14 @@ def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
 def make_evaluator(model, cfg: TrainConfig, val_it) -> Callable[[Any], dict]:
     """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"[, "mapg", "ap/<name>"]}
     over the whole val split (``evaluation.validation``: mAPg when the data has categories)."""
+    from graspformer_jax.evaluation import validation as val_lib
     from graspformer_jax.evaluation.decode import decode_grasps
-    from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE, Validation, image_rows
     from graspformer_jax.training.step import make_eval_step
 
     eval_step = make_eval_step(model)
     loop = cfg.loop
-    validation = Validation(val_it.shards.dir, cfg.model.n_classes, k=loop.eval_top_k)
-    keep = MAPG_KEEP_PER_IMAGE if validation.with_categories else None
+    validation = val_lib.Validation(val_it.shards.dir, cfg.model.n_classes, k=loop.eval_top_k)
+    keep, cap = validation.decoding()
 
     def evaluate(params) -> dict:
         images = []
@@ -194,8 +194,8 @@ def make_evaluator(model, cfg: TrainConfig, val_it) -> Callable[[Any], dict]:
             outputs = eval_step(params, batch["image"])
             rows = decode_grasps(outputs, cfg.model, score_threshold=loop.eval_score_threshold,
                                  top_k=loop.eval_candidates, nms_iou=loop.eval_nms_iou,
-                                 max_grasps=keep)
-            images.extend(image_rows(batch, rows))
+                                 max_grasps=keep, max_per_class=cap)
+            images.extend(val_lib.image_rows(batch, rows))
         return validation.metrics(*(list(column) for column in zip(*images, strict=True)))
 
     evaluate.mapg_text = validation.mapg_text
