@@ -24,7 +24,7 @@ import json
 import sys
 from pathlib import Path
 
-from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE
+from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE, MAPG_MAX_PER_CLASS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,8 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--top-k", type=int, default=100, help="candidates per image before NMS")
     p.add_argument("--max-grasps", type=_optional_int, default=MAPG_KEEP_PER_IMAGE,
                    help="grasps kept per image after NMS (default: %(default)s; 'all')")
-    p.add_argument("--max-per-class", type=_optional_int, default=None,
-                   help="grasps kept per category per image (default: no cap)")
+    p.add_argument("--max-per-class", type=_cap, default="auto",
+                   help="grasps kept per predicted category per image: N, 'all', or 'auto' "
+                        f"(default: {MAPG_MAX_PER_CLASS} when the data and the model have "
+                        "categories, else no cap)")
     p.add_argument("--nms", choices=("per-category", "class-agnostic"), default="per-category",
                    help="NMS among grasps of one predicted category, or among all")
     p.add_argument("--no-sensitivity", action="store_true",
@@ -69,6 +71,10 @@ def _optional_int(text: str):
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer or 'all', got {text!r}")
     return value
+
+
+def _cap(text: str):
+    return "auto" if text.lower() == "auto" else _optional_int(text)
 
 
 def quiet_libraries() -> None:
@@ -99,12 +105,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         crop = parse_crop(args.crop)
         source = report_lib.open_source(args.data, split=args.split, crop=crop)
+        predictor = inference.open_predictor(args.checkpoint, which=args.which,
+                                             top_k=args.top_k)
+        cap = args.max_per_class
+        if cap == "auto":
+            categories = source.has_categories and predictor.n_classes > 1
+            cap = MAPG_MAX_PER_CLASS if categories else None
         settings = inference.DecodeSettings(score_threshold=args.score_threshold,
                                             nms_iou=args.nms_iou, max_grasps=args.max_grasps,
                                             class_aware=args.nms == "per-category",
-                                            max_per_class=args.max_per_class)
-        predictor = inference.open_predictor(args.checkpoint, settings=settings,
-                                             which=args.which, top_k=args.top_k)
+                                            max_per_class=cap)
         predictor.settings = settings
         out = Path(args.out) if args.out else Path(args.checkpoint) / (
             f"eval-{Path(args.data).resolve().name}")
@@ -123,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
               "model": predictor.description,
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
                            "candidates": args.top_k, "max_grasps": args.max_grasps,
-                           "max_per_class": args.max_per_class, "nms": args.nms,
+                           "max_per_class": settings.max_per_class, "nms": args.nms,
                            "crop": source.crop
                            if hasattr(source, "crop") else "from the shards"}, **result}
     result["category_files"] = category_report.write_category_files(

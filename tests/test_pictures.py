@@ -105,5 +105,7 @@ def test_figure_is_at_source_resolution_with_legend_chips_and_inset():
 
 @pytest.mark.parametrize("n", [0, 1])
 def test_figure_without_heatmap_or_predictions(n):
-    fig = P.detection_figure(grey(120, 160), ROWS[:n], class_names=None)
-    assert fig.shape[1] == 160 and fig.shape[0] == 28 + 120 + 120
+    fig = P.detection_figure(grey(400, 160), ROWS[:n], class_names=None)
+    # the bottom row is as tall as the legend's lines (the inset, when there is one, is at
+    # most half the figure's width: 80 px here), not as tall as the image
+    assert fig.shape[1] == 160 and 28 + 400 + 100 < fig.shape[0] < 28 + 400 + 400

@@ -445,13 +445,18 @@ def detection_figure(image, rows, *, heatmap=None, crop_box=None, ground_truth=N
     top = np.concatenate(top, axis=1)
     h = image.shape[0]
     region = inset_region(shown, gt, gt_boxes, image.shape)
+    needed = 30 + 28 * (6 + len(notes) + (0 if class_names is None else 2))  # legend lines
+    side = min(h, top.shape[1] // 2) if region is not None else 0
+    height = max(side, min(h, needed))
     bottom = []
     if region is not None:
-        bottom.append(inset_panel(image, shown[:1] if scene else shown, region, h,
-                                  gt_grasps=gt, boxes=gt_boxes, box_classes=gt_box_classes,
-                                  class_names=class_names, scene=scene, colours=colours))
+        inset = inset_panel(image, shown[:1] if scene else shown, region, side,
+                            gt_grasps=gt, boxes=gt_boxes, box_classes=gt_box_classes,
+                            class_names=class_names, scene=scene, colours=colours)
+        pad = np.full((height - side, side, 3), 255, np.uint8)
+        bottom.append(np.concatenate([inset, pad], axis=0))
     used = sum(b.shape[1] for b in bottom)
-    bottom.append(legend_panel(max(top.shape[1] - used, 200), h, rows=shown,
+    bottom.append(legend_panel(max(top.shape[1] - used, 200), height, rows=shown,
                                class_names=class_names, gt_boxes=gt_boxes,
                                box_classes=gt_box_classes, scene=scene, notes=notes,
                                colours=colours))
