@@ -158,7 +158,7 @@ def _label_text(rank: int, row, class_names) -> str:
         c = int(row[5])
         text += " " + (class_names[c] if 0 <= c < len(class_names) else f"class {c}")
     if len(row) >= 7:
-        text += f" {row[6]:.2f}"
+        text += f" {row[6]:.2f}" if row[6] >= 0.1 else f" {row[6]:.2g}"
     return text
 
 
@@ -266,7 +266,9 @@ def colour_bar(height: int, top_value: float, label: str) -> np.ndarray:
         frac = k / 4
         y = int(round(y1 - frac * (y1 - y0 - 1))) - 1
         cv2.line(bar, (24, y), (29, y), (0, 0, 0), 1)
-        put_text(bar, f"{frac * top_value:.2f}", (31, y + 4), 0.4, (0, 0, 0), outline=None)
+        value = frac * top_value
+        text = f"{value:.2f}" if top_value >= 0.5 or value == 0 else f"{value:.2g}"
+        put_text(bar, text, (31, y + 4), 0.4, (0, 0, 0), outline=None)
     put_text(bar, label, (2, 15), 0.38, (0, 0, 0), outline=None)
     return bar
 
@@ -276,8 +278,9 @@ def colour_bar(height: int, top_value: float, label: str) -> np.ndarray:
 
 def inset_region(rows, gt_grasps, boxes, image_shape) -> tuple[int, int, int] | None:
     """Square ``(x0, y0, side)`` around the object of the top-1 grasp: the ground-truth box
-    holding (or nearest to) its centre, else the extent of the ground truth and the shown
-    predictions; 25 % margin; None when that is most of the image (nothing to enlarge)."""
+    holding (or nearest to) its centre, else the extent of the ground-truth grasps and the
+    top-1 grasp (of the shown grasps without ground truth); 25 % margin; None when that is
+    most of the image (nothing to enlarge)."""
     h, w = image_shape[:2]
     rows = np.asarray(rows, np.float64).reshape(-1, np.shape(rows)[-1] if np.size(rows) else 7)
     if boxes is not None and len(boxes) and len(rows):
@@ -287,8 +290,9 @@ def inset_region(rows, gt_grasps, boxes, image_shape) -> tuple[int, int, int] | 
         dy = np.maximum(0, np.maximum(b[:, 1] - cy, cy - b[:, 3]))
         x0, y0, x1, y1 = b[int(np.argmin(np.hypot(dx, dy)))]
     else:
+        around = (rows[:1, :5], gt_grasps) if np.size(gt_grasps) else (rows[:, :5],)
         pts = [grasps_to_rectangles(np.asarray(g, np.float64).reshape(-1, 5)[:, :5]).reshape(-1, 2)
-               for g in (rows[:, :5], gt_grasps) if np.size(g)]
+               for g in around if np.size(g)]
         if not pts:
             return None
         p = np.concatenate(pts)
@@ -440,7 +444,8 @@ def detection_figure(image, rows, *, heatmap=None, crop_box=None, ground_truth=N
     top = [left]
     if heatmap is not None:
         panel, bar = heatmap_panel(image, heatmap, crop_box)
-        top += [_titled(panel, "graspable score (confidence x category probability)"),
+        what = "confidence" if class_names is None else "confidence x category probability"
+        top += [_titled(panel, f"graspable score ({what})"),
                 _titled(bar, "")]
     top = np.concatenate(top, axis=1)
     h = image.shape[0]
