@@ -352,9 +352,10 @@ def _legend_rect(panel, centre, colour, jaw, thickness=2, angle=0.0) -> None:
 
 
 def legend_panel(width: int, height: int, *, rows, class_names=None, gt_boxes=None,
-                 box_classes=None, scene: bool = False, notes=(), colours=None) -> np.ndarray:
+                 box_classes=None, scene: bool = False, notes=(), colours=None,
+                 ground_truth: bool = True) -> np.ndarray:
     """White panel explaining the drawing: edge kinds, rank colours or category colours,
-    the ground truth; then ``notes`` (status lines)."""
+    the ground truth (when ``ground_truth``); then ``notes`` (status lines)."""
     panel = np.full((height, width, 3), 255, np.uint8)
     black = (0, 0, 0)
     y = 26
@@ -386,11 +387,12 @@ def legend_panel(width: int, height: int, *, rows, class_names=None, gt_boxes=No
             put_text(panel, name, (x + 22, y), 0.45, black, outline=None)
             x += tw + 44
         y += 28
-    gt_colour = (150, 150, 150) if scene else GT_COLOUR
-    _legend_rect(panel, (40, y - 5), gt_colour, gt_colour, thickness=1)
-    put_text(panel, "ground-truth grasp" + (" (every labelled grasp, faint)" if scene else ""),
-             (70, y), 0.45, black, outline=None)
-    y += 28
+    if ground_truth:
+        gt_colour = (150, 150, 150) if scene else GT_COLOUR
+        _legend_rect(panel, (40, y - 5), gt_colour, gt_colour, thickness=1)
+        put_text(panel, "ground-truth grasp" + (" (every labelled grasp, faint)" if scene
+                                                else ""), (70, y), 0.45, black, outline=None)
+        y += 28
     if gt_boxes is not None and len(gt_boxes):
         draw_dashed_box(panel, (22, y - 14, 58, y + 4), (90, 90, 90), 2, dash=5)
         put_text(panel, "ground-truth object box, dashed in its category's colour",
@@ -464,5 +466,5 @@ def detection_figure(image, rows, *, heatmap=None, crop_box=None, ground_truth=N
     bottom.append(legend_panel(max(top.shape[1] - used, 200), height, rows=shown,
                                class_names=class_names, gt_boxes=gt_boxes,
                                box_classes=gt_box_classes, scene=scene, notes=notes,
-                               colours=colours))
+                               colours=colours, ground_truth=len(gt) > 0))
     return np.concatenate([top, _fit_width(np.concatenate(bottom, axis=1), top.shape[1])], axis=0)
