@@ -10,7 +10,10 @@ back to the source image; every image in the folder is evaluated). No test-time 
 
 Prints a summary and writes ``<out>/report.json`` (accuracy, top-k, the angle x Jaccard grid,
 mAPg for VMRD with a multi-class model, per-image results, failures, images/s) and PNGs of the
-most confident correct (``best_*``) and failed (``worst_*``) images. Exit status: 0 done,
+most confident correct (``best_*``) and failed (``worst_*``) images. With categories it also
+prints and writes the per-category AP table (``per_category.json``, ``per_category.md``,
+``per_category_ap.png``) and mAPg against the decoding settings (grasps kept per image, a cap
+per category, per-category or class-agnostic NMS). Exit status: 0 done,
 2 bad arguments, checkpoint, data or config mismatch (one ``error:`` line).
 """
 
@@ -22,7 +25,9 @@ import sys
 from pathlib import Path
 
 from graspformer_jax.cli import command, crop_arg, quiet_libraries
+from graspformer_jax.evaluation import category_report
 from graspformer_jax.evaluation import report as report_lib
+from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE, MAPG_MAX_PER_CLASS
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.inference.live import open_predictor
 from graspformer_jax.inference.predictor import DecodeSettings
@@ -46,6 +51,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
     p.add_argument("--top-k", type=int, default=100, help="candidates per image before NMS")
+    p.add_argument("--max-grasps", type=_optional_int, default=MAPG_KEEP_PER_IMAGE,
+                   help="grasps kept per image after NMS (default: %(default)s; 'all')")
+    p.add_argument("--max-per-class", type=_cap, default="auto",
+                   help="grasps kept per predicted category per image: N, 'all', or 'auto' "
+                        f"(default: {MAPG_MAX_PER_CLASS} when the data and the model have "
+                        "categories, else no cap)")
+    p.add_argument("--nms", choices=("per-category", "class-agnostic"), default="per-category",
+                   help="NMS among grasps of one predicted category, or among all")
+    p.add_argument("--no-sensitivity", action="store_true",
+                   help="skip the mAPg-against-decoding-settings table")
     p.add_argument("--crop", type=crop_arg, default=None,
                    help="label-free crop for raw folders: centre, pad, full or x0,y0,side "
                         "(default: the dataset's: Cornell 140,60,360, VMRD pad, Jacquard full)")
@@ -55,16 +70,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _optional_int(text: str):
+    if text.lower() in ("all", "none"):
+        return None
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or 'all', got {text!r}")
+    return value
+
+
+def _cap(text: str):
+    return "auto" if text.lower() == "auto" else _optional_int(text)
+
+
+def decode_settings(args, source, predictor) -> DecodeSettings:
+    """The decoding settings of the command line; ``--max-per-class auto``: one grasp per
+    category when both the data and the model have categories, else no cap."""
+    cap = args.max_per_class
+    if cap == "auto":
+        cap = MAPG_MAX_PER_CLASS if source.has_categories and predictor.n_classes > 1 else None
+    return DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
+                          max_grasps=args.max_grasps, class_aware=args.nms == "per-category",
+                          max_per_class=cap)
+
+
 @command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     quiet_libraries()
     source = report_lib.open_source(args.data, split=args.split, crop=args.crop)
-    settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
-                              max_grasps=None)
-    predictor = open_predictor(args.checkpoint, settings=settings, which=args.which,
-                               top_k=args.top_k)
-    predictor.settings = settings
+    predictor = open_predictor(args.checkpoint, which=args.which, top_k=args.top_k)
+    settings = predictor.settings = decode_settings(args, source, predictor)
     out = Path(args.out) if args.out else Path(args.checkpoint) / (
         f"eval-{Path(args.data).resolve().name}")
     print(f"evaluating {predictor.description} on {source.layout} {args.data} "
@@ -72,18 +108,26 @@ def main(argv: list[str] | None = None) -> int:
     result = report_lib.evaluate(predictor, source, batch_size=args.batch_size, k=args.k,
                                  limit=args.limit, progress=not args.quiet,
                                  n_pictures=args.pictures, pictures_dir=out,
-                                 class_names=predictor.class_names)
+                                 class_names=predictor.class_names,
+                                 sensitivity=not args.no_sensitivity)
     result = {"checkpoint": str(args.checkpoint), "which": args.which,
               "model": predictor.description,
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
-                           "candidates": args.top_k, "crop": source.crop
+                           "candidates": args.top_k, "max_grasps": args.max_grasps,
+                           "max_per_class": settings.max_per_class, "nms": args.nms,
+                           "crop": source.crop
                            if hasattr(source, "crop") else "from the shards"}, **result}
+    result["category_files"] = category_report.write_category_files(
+        result, out, title=f"per-category AP: {Path(args.data).name} ({result['n_images']} "
+                           f"images)")
     atomic_write_text(out / "report.json", json.dumps(result, indent=2) + "\n")
     print(report_lib.format_summary(result))
     print(f"report: {out / 'report.json'}")
     for kind in ("best", "worst"):
         for path in result.get("pictures", {}).get(kind, []):
             print(f"{kind}: {path}")
+    for kind, path in result["category_files"].items():
+        print(f"per-category {kind}: {path}")
     return 0
 
 

@@ -20,7 +20,7 @@ from flax import serialization
 from jax import export
 
 from graspformer_jax.configs import save_config, to_dict
-from graspformer_jax.inference.live import class_names_for, device_function
+from graspformer_jax.inference.live import class_names_for, device_function, training_manifest
 from graspformer_jax.inference.predictor import (
     BUNDLE_FORMAT,
     BUNDLE_JSON,
@@ -110,7 +110,8 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
             "anchor_scale": float(model_cfg.anchor_scale), "top_k": int(top_k),
             "refine_angle": bool(refine), "decode": dataclasses.asdict(settings),
             "exported": EXPORTED_FILE, "params": PARAMS_FILE, "params_orbax": ORBAX_DIR,
-            "class_names": class_names_for(model_cfg),
+            "class_names": class_names_for(
+                model_cfg, training_manifest(train_cfg, source or None)),
             "config": CONFIG_FILE, "inputs": "params (pytree), images (B, S, S, 3) uint8 RGB",
             "outputs": {"grasps": "(B, K, 5) x, y, w, h (input px), theta (rad, may be +pi/2)",
                         "classes": "(B, K) int32", "scores": "(B, K) float32, descending",

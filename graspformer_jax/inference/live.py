@@ -14,6 +14,7 @@ from typing import Any
 
 import jax
 
+from graspformer_jax.categories import names_for
 from graspformer_jax.data.readers.vmrd import VMRD_CLASSES
 from graspformer_jax.data.shards import MANIFEST
 from graspformer_jax.data.transforms import parse_crop
@@ -51,16 +52,20 @@ def from_params(model_cfg, params, image_size: int, *, top_k: int = 100, refine:
                      description=description or "live model")
 
 
-def class_names_for(model_cfg) -> list[str] | None:
-    """VMRD's category names for a 31-class model, else None."""
+def class_names_for(model_cfg, manifest: dict | None = None) -> list[str] | None:
+    """Category names of a multi-class model: from the training data's shard ``manifest``
+    (its ``categories`` record) when given, else VMRD's for a 31-class model, else None."""
     if int(model_cfg.n_classes) <= 1:
         return None
+    recorded = names_for(int(model_cfg.n_classes), (manifest or {}).get("categories"))
+    if recorded is not None:
+        return recorded
     return list(VMRD_CLASSES) if int(model_cfg.n_classes) == len(VMRD_CLASSES) else None
 
 
-def training_crop(train_cfg, checkpoint_dir=None):
-    """The label-free crop spec the training data was prepared with (read from the shard
-    manifest of ``data.shards`` or of ``<workdir>/data``), or None when it cannot be found."""
+def training_manifest(train_cfg, checkpoint_dir=None) -> dict | None:
+    """The shard manifest of the training data (``data.shards`` or ``<workdir>/data``; the
+    val split first), or None when it cannot be found."""
     roots = []
     if train_cfg.data.shards:
         roots.append(Path(train_cfg.data.shards).expanduser())
@@ -73,12 +78,17 @@ def training_crop(train_cfg, checkpoint_dir=None):
             path = root / split / MANIFEST
             if path.is_file():
                 try:
-                    crop = json.loads(path.read_text()).get("config", {}).get("crop")
+                    return json.loads(path.read_text())
                 except json.JSONDecodeError:
                     continue
-                if crop is not None:
-                    return parse_crop(crop)
     return None
+
+
+def training_crop(train_cfg, checkpoint_dir=None):
+    """The label-free crop spec the training data was prepared with (read from the shard
+    manifest of ``data.shards`` or of ``<workdir>/data``), or None when it cannot be found."""
+    crop = (training_manifest(train_cfg, checkpoint_dir) or {}).get("config", {}).get("crop")
+    return None if crop is None else parse_crop(crop)
 
 
 def from_checkpoint(checkpoint_dir, *, which: str = "best", top_k: int = 100, crop=None,
@@ -94,6 +104,7 @@ def from_checkpoint(checkpoint_dir, *, which: str = "best", top_k: int = 100, cr
         crop = training_crop(cfg, checkpoint_dir) or "centre"
     pred = from_params(cfg.model, params, cfg.data.image_size, top_k=top_k, crop=crop,
                        settings=settings, description=f"checkpoint {checkpoint_dir}")
+    pred.class_names = class_names_for(cfg.model, training_manifest(cfg, checkpoint_dir))
     return pred, cfg
 
 

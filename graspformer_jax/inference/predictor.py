@@ -57,12 +57,18 @@ class InferenceError(GraspformerError, RuntimeError):
 @dataclasses.dataclass(frozen=True)
 class DecodeSettings:
     """Host-side decoding: keep scores >= ``score_threshold``, rotated NMS at ``nms_iou``
-    (per class when ``class_aware``), at most ``max_grasps`` per image (None: all)."""
+    (per class when ``class_aware``), at most ``max_per_class`` of one class (None: no cap)
+    and ``max_grasps`` per image (None: all)."""
 
     score_threshold: float = 0.0
     nms_iou: float = 0.5
     max_grasps: int | None = 10
     class_aware: bool = True
+    max_per_class: int | None = None
+
+    def select_kwargs(self) -> dict:
+        """The keywords of ``decode.select_grasps`` / ``select_candidates``."""
+        return dataclasses.asdict(self)
 
 
 @dataclasses.dataclass
@@ -126,9 +132,7 @@ class Predictor:
         """(B, S, S, 3) model inputs -> (list of (K, 7) rows in input pixels, heatmaps)."""
         st = settings or self.settings
         out = self.run_batch(images)
-        rows = decode.select_candidates(out, score_threshold=st.score_threshold,
-                                        nms_iou=st.nms_iou, max_grasps=st.max_grasps,
-                                        class_aware=st.class_aware)
+        rows = decode.select_candidates(out, **st.select_kwargs())
         return rows, out["heatmap"]
 
     def prepare(self, image_rgb: np.ndarray, crop=None) -> tuple[np.ndarray, tuple]:
@@ -220,7 +224,8 @@ def load(directory, *, crop=None, settings: DecodeSettings | None = None) -> Pre
     fixed = None if not isinstance(batch, int) else int(batch)
     d = meta.get("decode", {})
     default = DecodeSettings(**{k: d[k] for k in
-                                ("score_threshold", "nms_iou", "max_grasps", "class_aware")
+                                ("score_threshold", "nms_iou", "max_grasps", "class_aware",
+                                 "max_per_class")
                                 if k in d})
     return Predictor(exported.call, params, image_size=s,
                      crop=meta.get("crop", "centre") if crop is None else crop,

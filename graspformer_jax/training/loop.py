@@ -32,19 +32,19 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.experimental import multihost_utils
 
+from graspformer_jax import categories
 from graspformer_jax import configs as config_lib
 from graspformer_jax.configs import ConfigError, TrainConfig
 from graspformer_jax.data.iterator import ShardIterator
-from graspformer_jax.data.prepare import format_report, prepare_cornell
+from graspformer_jax.data.prepare import format_report, prepare_folder
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.data.readers.sample import DataError
 from graspformer_jax.data.shards import ShardError
 from graspformer_jax.errors import EXIT_DIVERGED, GraspformerError
+from graspformer_jax.evaluation import validation as val_lib
 from graspformer_jax.evaluation.decode import decode_grasps
-from graspformer_jax.evaluation.metrics import rectangle_accuracy
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.models import import_weights
 from graspformer_jax.models.detector import GraspDetector, count_params
@@ -52,6 +52,7 @@ from graspformer_jax.progress import format_duration
 from graspformer_jax.training import sharding
 from graspformer_jax.training.checkpoints import Checkpointer, CheckpointError
 from graspformer_jax.training.curves import plot_run
+from graspformer_jax.training.divergence import likely_cause
 from graspformer_jax.training.logging import MetricLogger, ProgressLine, read_jsonl
 from graspformer_jax.training.optim import make_optimizer
 from graspformer_jax.training.rundir import RunDir
@@ -115,8 +116,8 @@ def enable_compilation_cache(path: str | None = None) -> str:
 
 
 def resolve_source(source: str | None) -> Path:
-    """The raw Cornell folder: the embedded sample when None; a relative path is tried from the
-    working directory, then from the repository root."""
+    """The raw dataset folder: the embedded Cornell sample when None; a relative path is tried
+    from the working directory, then from the repository root."""
     if source is None:
         return EMBEDDED_CORNELL
     path = Path(source).expanduser()
@@ -139,7 +140,7 @@ def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) ->
         return root
     src, out = resolve_source(data.source), RunDir(workdir).data
     t0 = time.perf_counter()
-    report = prepare_cornell(
+    report = prepare_folder(  # Cornell, VMRD or Jacquard, by the folder's layout
         src, out, size=data.image_size, rotations=data.rotations,
         val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
         fold=data.fold, folds=data.folds, val_rotations=data.val_rotations, progress=False)
@@ -188,24 +189,25 @@ def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
 
 
 def make_evaluator(model, cfg: TrainConfig, val_it) -> Callable[[Any], dict]:
-    """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"} over the whole val split."""
+    """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"[, "mapg", "ap/<name>"]}
+    over the whole val split (``evaluation.validation``: mAPg when the data has categories)."""
     eval_step = make_eval_step(model)
     loop = cfg.loop
+    validation = val_lib.Validation(val_it.shards.dir, cfg.model.n_classes, k=loop.eval_top_k)
+    keep, cap = validation.decoding()
 
     def evaluate(params) -> dict:
-        preds, gts = [], []
+        images = []
         for position in range(val_it.steps_per_epoch):
             batch = val_it.batch_at(0, position)
             outputs = eval_step(params, batch["image"])
             rows = decode_grasps(outputs, cfg.model, score_threshold=loop.eval_score_threshold,
-                                 top_k=loop.eval_candidates, nms_iou=loop.eval_nms_iou)
-            for i in np.nonzero(batch["valid"])[0]:
-                preds.append(rows[i])
-                gts.append(batch["grasps"][i, : int(batch["count"][i])].astype(np.float64))
-        result = rectangle_accuracy(preds, gts, k=loop.eval_top_k)
-        return {"accuracy": result["accuracy"], "top_k_accuracy": result["top_k_accuracy"],
-                "n_images": result["n_images"]}
+                                 top_k=loop.eval_candidates, nms_iou=loop.eval_nms_iou,
+                                 max_grasps=keep, max_per_class=cap)
+            images.extend(val_lib.image_rows(batch, rows))
+        return validation.metrics(*(list(column) for column in zip(*images, strict=True)))
 
+    evaluate.mapg_text = validation.mapg_text
     return evaluate
 
 
@@ -327,7 +329,8 @@ def _open_run_dir(cfg: TrainConfig, workdir, resume: bool) -> RunDir:
     files = RunDir(Path(workdir).absolute())
     files.root.mkdir(parents=True, exist_ok=True)
     if resume and files.config.exists():
-        check_resume_config(config_lib.load_config(files.config), cfg, files.config)
+        saved = config_lib.load_config(files.config)
+        check_resume_config(saved, categories.resume_view(saved, cfg), files.config)
     if jax.process_index() == 0:
         config_lib.save_config(cfg, files.config)
         files.result.unlink(missing_ok=True)
@@ -379,8 +382,11 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     files = _open_run_dir(cfg, workdir, resume)
     mesh = sharding.make_mesh(cfg.loop.fsdp)
     check_batch_layout(cfg, mesh)
-    train_it, val_it = make_iterators(cfg, shared_data(cfg, files.root, say),
-                                      jax.process_index(), jax.process_count())
+    data_dir = shared_data(cfg, files.root, say)
+    cfg = categories.fit_model_to_data(cfg, data_dir, say)  # n_classes from the manifest
+    if lead:
+        config_lib.save_config(cfg, files.config)
+    train_it, val_it = make_iterators(cfg, data_dir, jax.process_index(), jax.process_count())
     total = total_steps_of(cfg, train_it.steps_per_epoch)
     model = GraspDetector(cfg.model)
     tx = make_optimizer(cfg.optim, steps_per_epoch=train_it.steps_per_epoch, total_steps=total)
@@ -434,9 +440,10 @@ def train_one_step(run: Run) -> dict[str, float]:
     bad = [k for k, v in values.items() if not math.isfinite(v)]
     if bad:
         terms = ", ".join(f"{k}={values[k]}" for k in bad)
+        cause = likely_cause(bad, batch, run.cfg.model.n_classes, run.cfg.optim)
         raise TrainingDiverged(
             f"non-finite loss at step {run.step} (epoch {(run.step - 1) // run.steps_per_epoch}"
-            f"): {terms}; stopping, {run.last_good()}. Lower optim.lr or set optim.clip_norm.")
+            f"): {terms}; stopping, {run.last_good()}. Likely cause: {cause}.")
     return values
 
 
@@ -468,7 +475,8 @@ def validate(run: Run) -> float:
     run.logger.write("val", run.step, record, tensorboard=record)
     run.say(f"val step {run.step}: accuracy {acc:.3f} (top-{run.cfg.loop.eval_top_k} "
             f"{val['top_k_accuracy']:.3f}, {val['n_images']} images, "
-            f"{time.perf_counter() - t0:.1f} s); best {run.best_acc:.3f} at step {run.best_step}")
+            f"{time.perf_counter() - t0:.1f} s){run.evaluate.mapg_text(val)}; best "
+            f"{run.best_acc:.3f} at step {run.best_step}")
     return acc
 
 
