@@ -86,7 +86,9 @@ class DataConfig:
     ``image_size`` pixels, ``rotations`` rotated copies of each training image,
     ``val_rotations`` of each validation image, an image-wise (``split="image"``) or
     object-wise split holding out ``val_fraction`` (or k-fold ``fold`` of ``folds``) drawn
-    with ``split_seed``. ``augment`` is the iterator's online augmentation (None: off).
+    with ``split_seed``; ``object_map`` is the object-id file of an object-wise split (None: the
+    packaged map, which covers the shared 70 samples). ``augment`` is the iterator's online
+    augmentation (None: off).
     """
 
     shards: str | None = None
@@ -99,6 +101,7 @@ class DataConfig:
     split_seed: int = 0
     fold: int | None = None
     folds: int = 5
+    object_map: str | None = None
     batch_size: int = 8
     eval_batch_size: int = 8
     augment: Augment | None = field(default_factory=lambda: _lazy_namespace()["Augment"]())

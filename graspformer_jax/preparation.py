@@ -190,7 +190,12 @@ def _cornell_object_ids(stems, object_map) -> tuple[list, str]:
         if object_map is not None:
             raise DataError(f"{candidate}: no object id for images {missing[:5]}"
                             f"{' ...' if len(missing) > 5 else ''}", "bad_map")
-    return splits.consecutive_groups([int(n) for n in numbers]), "consecutive-id approximation"
+    raise DataError(f"{stems[0].parent}: split 'object' needs an object id for every image, and "
+                    f"the packaged map {cornell.EMBEDDED_CORNELL_OBJECTS.name} lacks "
+                    f"{len(missing)} of them (e.g. {missing[:3]}); pass an object map (a file of "
+                    "'<image id> <object id>' lines) or use split 'image'. Object ids are not "
+                    "guessed from image numbers: a wrong guess leaks poses of one object into "
+                    "both sides", "bad_map")
 
 
 def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
@@ -204,7 +209,7 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
 
     ``split`` ``"image"`` or ``"object"``; object ids come from ``object_map`` (a file of
     ``<image id> <object id>`` lines), else the embedded hand-made map when it covers every
-    image, else runs of consecutive image ids (an approximation, named in the report).
+    image; otherwise ``split="object"`` raises ``DataError`` (no guessing from image ids).
     ``fold`` (0..folds-1) picks a seeded k-fold split instead of ``val_fraction``.
     ``crop`` is the label-free crop box ``(x0, y0, side)`` or ``"centre"``/``"pad"``.
     """

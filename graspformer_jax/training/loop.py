@@ -125,7 +125,7 @@ def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) ->
         src, out, size=data.image_size, rotations=data.rotations,
         val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
         fold=data.fold, folds=data.folds, val_rotations=data.val_rotations,
-        progress=False,
+        object_map=data.object_map, progress=False,
     )
     fresh = not all((s or {}).get("up_to_date") for s in report["splits"].values())
     if fresh:
