@@ -1,0 +1,167 @@
+"""K-fold cross-validation of a recipe: each fold trained from scratch, scored with its final
+parameters on its held-out images.
+
+    python -m experiments.cv --recipe cornell_sample_cpu --workdir runs/cv_cpu
+    python -m experiments.cv --recipe cornell_sample_cpu --workdir runs/cv_cpu --jobs 2
+    python -m experiments.cv --recipe cornell_sample_cpu --workdir runs/cv_cpu --fold 3
+    python -m experiments.cv --workdir runs/cv_cpu --collect
+
+Default data: the 70 shared Cornell samples (``../shared/data/cornell_sample``), object-wise
+folds (the packaged object map; ``--object-map`` for another folder; without a map
+``--split object`` is refused). Re-running the same command skips finished folds and resumes an
+interrupted one. ``--fold i`` runs one fold (run several such processes side by side, then
+``--collect``); ``--jobs N`` starts N such processes itself. Writes ``<workdir>/cv.json``,
+``cv.md`` and ``cv.png`` (per-fold top-1 / top-k / grid, mean +- std over folds). Exit status:
+0 done, 2 bad arguments or data, 1 a fold failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.cv",
+                                description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--recipe", default="cornell_sample_cpu",
+                   help="recipe to cross-validate (default: cornell_sample_cpu)")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="config override for every fold (repeatable)")
+    p.add_argument("--folds", type=int, default=5, help="number of folds (default: 5)")
+    p.add_argument("--split", choices=("object", "image"), default="object",
+                   help="object-wise (default: no object in train and test) or image-wise")
+    p.add_argument("--seed", type=int, default=0, help="fold-assignment seed (default: 0)")
+    p.add_argument("--src", default=None, metavar="DIR",
+                   help="Cornell-layout folder (default: ../shared/data/cornell_sample)")
+    p.add_argument("--object-map", default=None, metavar="FILE",
+                   help="'<image id> <object id>' lines (default: the packaged map)")
+    p.add_argument("--workdir", required=True, metavar="DIR", help="where folds and results go")
+    p.add_argument("--fold", type=int, action="append", default=None, metavar="I",
+                   help="run only this fold (repeatable); others are left alone")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="folds run at once, each in its own process (default: 1)")
+    p.add_argument("--collect", action="store_true",
+                   help="only aggregate the finished folds of --workdir's plan")
+    p.add_argument("--k", type=int, default=5, help="top-k accuracy (default: 5)")
+    p.add_argument("--tta", default=None, metavar="SPEC",
+                   help="test-time augmentation for the held-out scoring (see experiments.eval "
+                        "--tta); reported instead of single-pass accuracy, so use its own workdir")
+    return p
+
+
+def _plan_from_args(args):
+    from graspformer_jax.training import cv
+
+    opts = cv.EvalOptions(k=args.k, tta=args.tta)
+    return cv.make_plan(args.recipe, args.overrides, src=args.src or cv.DEFAULT_SOURCE,
+                        split=args.split, n_folds=args.folds, seed=args.seed,
+                        object_map=args.object_map, eval_options=opts)
+
+
+def _child_argv(argv: list[str], fold: int) -> list[str]:
+    """This command for one fold: without --jobs/--fold, with --fold I."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        if a in ("--jobs", "--fold"):
+            skip = True
+            continue
+        if a.startswith(("--jobs=", "--fold=")):
+            continue
+        out.append(a)
+    return [sys.executable, "-m", "experiments.cv", *out, "--fold", str(fold)]
+
+
+def run_parallel(plan, workdir: Path, argv: list[str], jobs: int, folds) -> int:
+    """Run the pending folds as child processes, ``jobs`` at a time (logs in
+    ``<workdir>/fold<i>/log.txt``); returns the number of failed folds."""
+    from graspformer_jax.training import cv
+
+    cv.save_or_check_plan(plan, workdir)
+    pending = [f for f in folds if cv.fold_status(plan, f, workdir) not in ("done", "running")]
+    running: dict[int, subprocess.Popen] = {}
+    failed, t0, spent = 0, time.perf_counter(), []
+    while pending or running:
+        while pending and len(running) < jobs:
+            f = pending.pop(0)
+            (workdir / f"fold{f}").mkdir(parents=True, exist_ok=True)
+            with open(workdir / f"fold{f}" / "log.txt", "a") as log:
+                running[f] = subprocess.Popen(_child_argv(argv, f), stdout=log,
+                                              stderr=subprocess.STDOUT)
+            running[f].started = time.perf_counter()
+            print(f"fold {f}: started (pid {running[f].pid}, log {workdir}/fold{f}/log.txt)",
+                  flush=True)
+        time.sleep(5)
+        for f, proc in list(running.items()):
+            if proc.poll() is None:
+                continue
+            del running[f]
+            spent.append(time.perf_counter() - proc.started)
+            failed += proc.returncode != 0
+            summary = cv.collect(plan, workdir)
+            print(f"fold {f}: exit {proc.returncode}; "
+                  + cv.progress_line(summary["folds_done"], plan.n_folds,
+                                     time.perf_counter() - t0, spent, jobs), flush=True)
+    return failed
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    from graspformer_jax import config as config_lib
+    from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.training import cv
+
+    workdir = Path(args.workdir)
+    try:
+        if args.collect:
+            summary = cv.collect(cv.load_plan(workdir), workdir)
+            print(cv.format_markdown(summary))
+            return 0
+        plan = _plan_from_args(args)
+        folds = args.fold if args.fold is not None else list(range(plan.n_folds))
+        bad = [f for f in folds if not 0 <= f < plan.n_folds]
+        if bad or args.jobs < 1:
+            raise cv.CVError(f"--fold must be in 0..{plan.n_folds - 1} and --jobs >= 1")
+    except (cv.CVError, config_lib.ConfigError, DataError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"cv: {plan.n_folds}-fold {plan.split}-wise on {plan.src}, recipe {plan.recipe}, "
+          f"workdir {workdir}", flush=True)
+    for f in plan.folds:
+        print(f"  fold {f.index}: {len(f.test_ids)} test images, objects "
+              f"{', '.join(f.test_objects)}", flush=True)
+    if args.jobs > 1:
+        failed = run_parallel(plan, workdir, argv, args.jobs, folds)
+        summary = cv.collect(plan, workdir)
+    else:
+        logging.getLogger("absl").setLevel(logging.ERROR)
+        from graspformer_jax.training import loop
+
+        loop.enable_compilation_cache()
+        try:
+            summary = cv.run_cv(plan, workdir, folds=folds,
+                                log=lambda t: print(t, flush=True))
+        except (cv.CVError, config_lib.ConfigError, DataError, FileExistsError,
+                FileNotFoundError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        except loop.TrainingDiverged as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 1
+        failed = 0
+    print(cv.format_markdown(summary), flush=True)
+    print(f"results: {workdir / cv.CV_JSON} (also {cv.CV_MD}, {cv.CV_PNG})")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
