@@ -88,7 +88,9 @@ class DataConfig:
     object-wise split holding out ``val_fraction`` (or k-fold ``fold`` of ``folds``) drawn
     with ``split_seed``; ``object_map`` is the object-id file of an object-wise split (None: the
     packaged map, which covers the shared 70 samples). ``augment`` is the iterator's online
-    augmentation (None: off).
+    augmentation (None: off). ``extra_train`` lists raw Jacquard folders added to the training
+    split only (``training/extra_data.py``), with ``extra_rotations`` rotated copies (None: as
+    ``rotations``) and the label-free crop ``extra_crop`` ``(x0, y0, side)``.
     """
 
     shards: str | None = None
@@ -102,6 +104,9 @@ class DataConfig:
     fold: int | None = None
     folds: int = 5
     object_map: str | None = None
+    extra_train: tuple[str, ...] = ()
+    extra_rotations: int | None = None
+    extra_crop: tuple[int, int, int] = (192, 192, 640)
     batch_size: int = 8
     eval_batch_size: int = 8
     augment: Augment | None = field(default_factory=lambda: _lazy_namespace()["Augment"]())

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import os
 import queue
 import threading
 
@@ -137,7 +138,10 @@ class ShardIterator:
         if not 0 <= process_index < process_count:
             raise ValueError(f"need 0 <= process_index < process_count, got {process_index}, "
                              f"{process_count}")
-        self.shards = path if isinstance(path, ShardSet) else ShardSet(path, verify=verify)
+        # a directory, or an opened set (a ShardSet or anything that reads like one, such as
+        # training.extra_data.MixedShardSet)
+        self.shards = ShardSet(path, verify=verify) if isinstance(path, (str, os.PathLike)) \
+            else path
         self.batch_size = batch_size
         self.shuffle = shuffle
         self.seed = int(seed)

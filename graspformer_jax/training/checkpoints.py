@@ -292,9 +292,11 @@ def abstract_params(model_cfg: Any, image_size: int) -> Any:
 
 
 def load_for_inference(
-    checkpoint_dir: str | Path, *, which: str = "latest", expected_model: Any = None
+    checkpoint_dir: str | Path, *, which: str = "latest", expected_model: Any = None,
+    ema: bool = True,
 ) -> tuple[Any, Any]:
     """``(TrainConfig, params)`` from a training workdir, its ``checkpoints/`` or a step dir.
+    A run trained with ``optim.ema_decay > 0`` gives its EMA parameters unless ``ema=False``.
 
     ``expected_model`` (a DetectorConfig or name), when given, must equal the checkpoint's model
     config, otherwise CheckpointError lists the differing keys.
@@ -325,6 +327,10 @@ def load_for_inference(
         target = abstract_params(cfg.model, cfg.data.image_size)
         check_params_match(ckpt.params_metadata(step), target, where)
         params = ckpt.restore_params(step, target)
+        if ema and getattr(cfg.optim, "ema_decay", 0.0) > 0:
+            from graspformer_jax.training.ema import restore_ema_params
+
+            params = restore_ema_params(ckpt, step, cfg)
     finally:
         ckpt.close()
     return cfg, params

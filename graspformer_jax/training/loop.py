@@ -36,6 +36,7 @@ import numpy as np
 from graspformer_jax import config as config_lib
 from graspformer_jax.config import TrainConfig
 from graspformer_jax.training import checkpoints as ckpt_lib
+from graspformer_jax.training.ema import ema_params
 from graspformer_jax.training.logging import (
     MetricLogger,
     ProgressLine,
@@ -151,14 +152,20 @@ def process_batch_size(global_batch: int, device_count: int, process_count: int)
 
 
 def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
-                   process_count: int = 1):
-    """Train iterator (this process's share: ``batch_size / process_count`` rows) and the
-    whole validation split (every process evaluates all of it)."""
+                   process_count: int = 1, extra: list[Path] = ()):
+    """Train iterator (this process's share: ``batch_size / process_count`` rows; ``extra``
+    training shard sets mixed in) and the whole validation split (every process evaluates
+    all of it)."""
     from graspformer_jax.iterator import ShardIterator
 
     local_batch = cfg.data.batch_size // process_count
+    train_source = data_dir / "train"
+    if extra:
+        from graspformer_jax.training.extra_data import MixedShardSet
+
+        train_source = MixedShardSet([train_source, *extra])
     train_it = ShardIterator(
-        data_dir / "train", local_batch, shuffle=True, seed=cfg.loop.seed,
+        train_source, local_batch, shuffle=True, seed=cfg.loop.seed,
         drop_remainder=True, process_index=process_index, process_count=process_count,
         prefetch=cfg.data.prefetch,
         augment=None if cfg.data.augment is None else cfg.data.augment,
@@ -377,12 +384,16 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     device_count = jax.device_count()
     dp = sharding.DataParallel(fsdp_size=1) if device_count > 1 else None
     process_batch_size(cfg.data.batch_size, device_count, process_count)
+    from graspformer_jax.training.extra_data import prepare_extra
+
     if lead:
         data_dir = prepare_data(cfg, workdir, say)
+        extra = prepare_extra(cfg, workdir, say)
     _barrier("graspformer_prepare_data")  # process 0 prepares the shards, the others wait
     if not lead:
         data_dir = prepare_data(cfg, workdir, say) if cfg.data.shards else workdir / "data"
-    train_it, val_it = make_iterators(cfg, data_dir, process_index, process_count)
+        extra = prepare_extra(cfg, workdir, say)  # complete by now: only checked
+    train_it, val_it = make_iterators(cfg, data_dir, process_index, process_count, extra)
     if dp is not None:
         say(f"data parallel: {device_count} devices in {process_count} process(es), "
             f"{cfg.data.batch_size // device_count} rows per device")
@@ -466,7 +477,7 @@ def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
             t_side = time.perf_counter()
             if _due(step, cfg.loop.eval_every, steps_per_epoch, total):
                 t0 = time.perf_counter()
-                val = evaluate(state.params)
+                val = evaluate(ema_params(state))  # the raw params when no EMA is kept
                 acc = last_acc = val["accuracy"]
                 if best_acc is None or acc >= best_acc:  # ties: the later step (as orbax BestN)
                     best_acc, best_step = acc, step

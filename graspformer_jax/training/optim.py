@@ -27,7 +27,9 @@ class OptimConfig:
     name: "sgd" (momentum, PyTorch-style coupled weight decay) or "adamw" (decoupled decay).
     lr: peak learning rate. schedule: "step" (lr * decay_factor every decay_every_epochs),
     "cosine" (to lr * final_lr_ratio at total_steps) or "constant"; each after a linear warm-up
-    of warmup_steps from 0. clip_norm: global gradient-norm clip, None = off.
+    of warmup_steps from 0. clip_norm: global gradient-norm clip, None = off. ema_decay: keep
+    an exponential moving average of the parameters in the optimiser state (``training.ema``;
+    validation, evaluation and export then use it), 0 = off.
     """
 
     name: str = "sgd"
@@ -45,6 +47,7 @@ class OptimConfig:
     final_lr_ratio: float = 0.0
     clip_norm: float | None = None
     no_decay_patterns: tuple[str, ...] = NO_DECAY_PATTERNS
+    ema_decay: float = 0.0
 
     def __post_init__(self):
         if self.name not in OPTIMIZERS:
@@ -57,6 +60,8 @@ class OptimConfig:
             raise ValueError(f"OptimConfig.warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.clip_norm is not None and self.clip_norm <= 0:
             raise ValueError(f"OptimConfig.clip_norm must be > 0 or None, got {self.clip_norm}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"OptimConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
 
 
 # The paper's recipe: SGD, momentum 0.99, lr 1e-3 divided by 10 every 10 epochs (batch 64).
@@ -114,7 +119,8 @@ def weight_decay_mask(params, patterns=NO_DECAY_PATTERNS):
 def make_optimizer(
     cfg: OptimConfig, params, *, steps_per_epoch: int, total_steps: int
 ) -> optax.GradientTransformation:
-    """Build the optax transformation: [clip] -> [masked decay] -> SGD or AdamW with schedule.
+    """Build the optax transformation: [clip] -> [masked decay] -> SGD or AdamW with schedule
+    [-> an EMA of the parameters when ``cfg.ema_decay > 0``].
 
     ``params`` (may be None) is only checked: the decay mask is computed from the parameter
     tree the transformation is initialised with, so the tx can be built before the model.
@@ -140,4 +146,9 @@ def make_optimizer(
                 mask=mask,
             )
         )
-    return optax.chain(*parts)
+    tx = optax.chain(*parts)
+    if cfg.ema_decay > 0:
+        from graspformer_jax.training.ema import with_ema
+
+        tx = with_ema(tx, cfg.ema_decay)
+    return tx
