@@ -6,7 +6,10 @@
 
 ``--data`` is a shard set (``manifest.json``), a folder of shard sets (``--split`` picks one,
 default ``val``), or a raw Cornell / VMRD / Jacquard folder (label-free crop, predictions mapped
-back to the source image; every image in the folder is evaluated). No test-time augmentation.
+back to the source image; every image in the folder is evaluated). No test-time augmentation
+unless ``--tta`` asks for it (e.g. ``--tta flip,rot90``: 8 views fused by voting, see
+``graspformer_jax.evaluation.tta``); the report then says so, and its accuracy is a TTA accuracy,
+not a single-pass one.
 
 Prints a summary and writes ``<out>/report.json`` (accuracy, top-k, the angle x Jaccard grid,
 mAPg for VMRD with a multi-class model, per-image results, failures, images/s) and PNGs of the
@@ -43,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crop", default=None,
                    help="label-free crop for raw folders: centre, pad, full or x0,y0,side "
                         "(default: the dataset's: Cornell 140,60,360, VMRD pad, Jacquard full)")
+    p.add_argument("--tta", default=None, metavar="SPEC",
+                   help="test-time augmentation: view groups flip, vflip, rot90, rotN (comma: "
+                        "their product) and options +max, +mean (default: none, single pass)")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N images")
     p.add_argument("--pictures", type=int, default=3, help="best and worst PNGs (default: 3)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -81,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
         predictor = inference.open_predictor(args.checkpoint, settings=settings,
                                              which=args.which, top_k=args.top_k)
         predictor.settings = settings
+        if args.tta:
+            from graspformer_jax.evaluation.tta import with_tta
+
+            predictor = with_tta(predictor, args.tta)
         out = Path(args.out) if args.out else Path(args.checkpoint) / (
             f"eval-{Path(args.data).resolve().name}")
         print(f"evaluating {predictor.description} on {source.layout} {args.data} "
@@ -94,12 +104,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     result = {"checkpoint": str(args.checkpoint), "which": args.which,
-              "model": predictor.description,
+              "model": predictor.description, "tta": args.tta,
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
                            "candidates": args.top_k, "crop": source.crop
                            if hasattr(source, "crop") else "from the shards"}, **result}
     config_lib.atomic_write_text(out / "report.json", json.dumps(result, indent=2) + "\n")
     print(report_lib.format_summary(result))
+    if args.tta:
+        print(f"(these accuracies use test-time augmentation {args.tta}: not single-pass)")
     print(f"report: {out / 'report.json'}")
     for kind in ("best", "worst"):
         for path in result.get("pictures", {}).get(kind, []):
