@@ -63,7 +63,8 @@ def test_loss_decreases_on_a_tiny_batch(setup):
     assert np.all(np.isfinite(losses))
     assert np.mean(losses[-3:]) < 0.85 * np.mean(losses[:3]), losses
     assert np.all(np.diff(losses[:10]) < 0), losses  # steady descent at the start
-    assert set(metrics) == {"loss", "box", "angle", "class", "conf", "grad_norm", "n_pos"}
+    assert set(metrics) == {"loss", "box", "angle", "class", "conf", "size", "grad_norm",
+                            "n_pos"}
     assert float(metrics["n_pos"]) > 0 and float(metrics["grad_norm"]) > 0
 
 

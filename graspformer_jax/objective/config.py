@@ -6,6 +6,8 @@ import dataclasses
 
 LEVEL_ASSIGNMENTS = ("size", "all")
 CONF_LOSSES = ("bce", "focal")
+CONF_TARGETS = ("binary", "iou", "iou_angle")
+BOX_FRAMES = ("image", "grasp")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +38,15 @@ class ObjectiveConfig:
         ``box_centre_margin`` cells, so a neighbouring positive cell regresses a centre its
         ``sigmoid`` offsets can reach; its w and h stay the grasp's. Off: the raw grasp centre,
         whose unreachable offset makes CIoU favour too-large boxes on neighbouring cells.
+      conf_target: the confidence target of a positive cell: "binary" (1), "iou" (the
+        grasp-frame IoU of its decoded box with its assigned grasp, stop-gradient: the score
+        then ranks candidates by box quality) or "iou_angle" (that IoU times the angle head's
+        probability of an angle within 30 deg). Negatives stay 0 (``objective/quality.py``).
+      box_frame: "image" (CIoU on image-axis boxes, theta ignored: the paper's) or "grasp"
+        (CIoU after rotating the centre offset into the assigned grasp's frame, so an offset
+        along the jaws costs what it costs the rectangle metric).
+      size_weight: weight of ``|log(w / w_gt)| + |log(h / h_gt)|`` on positive cells (the
+        "size" term; 0 = off), a scale-free size error beside CIoU.
     """
 
     box_weight: float = 0.05
@@ -53,6 +64,9 @@ class ObjectiveConfig:
     angle_label_smoothing: float = 0.0
     clip_box_centre: bool = False
     box_centre_margin: float = 0.05
+    conf_target: str = "binary"
+    box_frame: str = "image"
+    size_weight: float = 0.0
 
     def __post_init__(self):
         if self.level_assignment not in LEVEL_ASSIGNMENTS:
@@ -69,9 +83,18 @@ class ObjectiveConfig:
                 f"ObjectiveConfig.conf_normalizer: {self.conf_normalizer!r} is not 'cells' or "
                 "'positives'"
             )
+        if self.conf_target not in CONF_TARGETS:
+            raise ValueError(
+                f"ObjectiveConfig.conf_target: {self.conf_target!r} is not one of {CONF_TARGETS}"
+            )
+        if self.box_frame not in BOX_FRAMES:
+            raise ValueError(
+                f"ObjectiveConfig.box_frame: {self.box_frame!r} is not one of {BOX_FRAMES}"
+            )
         if self.pos_radius <= 0:
             raise ValueError(f"ObjectiveConfig.pos_radius must be > 0, got {self.pos_radius}")
-        for name in ("box_weight", "angle_weight", "class_weight", "conf_weight"):
+        for name in ("box_weight", "angle_weight", "class_weight", "conf_weight",
+                     "size_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ObjectiveConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.box_centre_margin < 0.5:

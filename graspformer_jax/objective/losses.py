@@ -54,15 +54,43 @@ def softmax_ce(logits, labels, label_smoothing: float = 0.0):
     return optax.softmax_cross_entropy(logits, soft)
 
 
-def confidence_loss(logits, positive, cfg: ObjectiveConfig):
-    """Per-cell confidence loss, (...) logits and (...) {0, 1} targets -> (...)."""
+def confidence_loss(logits, target, cfg: ObjectiveConfig, positive=None):
+    """Per-cell confidence loss, (...) logits and (...) targets in [0, 1] -> (...).
+    ``positive`` (default: ``target``) marks the cells weighted by ``pos_conf_weight``."""
+    positive = target if positive is None else positive
     if cfg.conf_loss == "focal":
         per_cell = optax.sigmoid_focal_loss(
-            logits, positive, alpha=cfg.focal_alpha, gamma=cfg.focal_gamma
+            logits, target, alpha=cfg.focal_alpha, gamma=cfg.focal_gamma
         )
     else:
-        per_cell = optax.sigmoid_binary_cross_entropy(logits, positive)
+        per_cell = optax.sigmoid_binary_cross_entropy(logits, target)
     return per_cell * jnp.where(positive > 0, cfg.pos_conf_weight, 1.0)
+
+
+def level_box_terms(pred_xywh, tgt, angle_logits, cfg: ObjectiveConfig):
+    """Per-cell ``(CIoU, size, confidence target)`` of one level (see ObjectiveConfig's
+    ``box_frame``, ``size_weight``, ``conf_target``); negative cells get harmless dummy
+    boxes so that no NaN leaks through the masks."""
+    from graspformer_jax.objective import quality
+
+    pos = tgt.positive
+    is_pos = pos[..., None] > 0
+    gt_xywh = jnp.where(is_pos, tgt.box, jnp.asarray([0.0, 0.0, 1.0, 1.0]))
+    grasp = tgt.grasp if tgt.grasp is not None else jnp.concatenate(
+        [tgt.box, jnp.zeros_like(tgt.box[..., :1])], axis=-1)
+    grasp = jnp.where(is_pos, grasp, jnp.asarray([0.0, 0.0, 1.0, 1.0, 0.0]))
+    if cfg.box_frame == "grasp":
+        frame = jnp.concatenate([gt_xywh, grasp[..., 4:]], axis=-1)
+        box = ciou_loss(*quality.grasp_frame(pred_xywh, frame))
+    else:
+        box = ciou_loss(pred_xywh, gt_xywh)
+    size = quality.log_size_l1(pred_xywh, gt_xywh)
+    if cfg.conf_target == "binary":
+        target = pos
+    else:
+        target = pos * quality.quality_target(pred_xywh, grasp, angle_logits, tgt.angle_bin,
+                                              cfg.conf_target)
+    return box, size, target
 
 
 def _default_decode_box(raw, stride, anchor):
@@ -78,8 +106,9 @@ def total_loss(outputs, targets, cfg: ObjectiveConfig, *, anchor_scale: float, d
     angle (B, h, w, n_bins), category (B, h, w, n_classes) logits).
     targets: {"s8": LevelTargets, ...} from ``assign_targets`` with the same keys.
     decode_fn(raw, stride, anchor) -> (B, h, w, 4) pixel xywh; default ``models.head.decode_box``.
-    Returns (loss, terms) where terms has "box", "angle", "class", "conf" (each normalised:
-    box/angle/class by the number of positive cells, conf by ``cfg.conf_normalizer``),
+    Returns (loss, terms) where terms has "box", "angle", "class", "conf", "size" (each
+    normalised: box/angle/class/size by the number of positive cells, conf by
+    ``cfg.conf_normalizer``),
     "total" (= loss) and "n_pos".
     """
     decode_fn = decode_fn or _default_decode_box
@@ -87,20 +116,21 @@ def total_loss(outputs, targets, cfg: ObjectiveConfig, *, anchor_scale: float, d
         raise ValueError(
             f"total_loss: output levels {sorted(outputs)} != target levels {sorted(targets)}"
         )
-    box_sum = angle_sum = class_sum = conf_sum = 0.0
+    box_sum = angle_sum = class_sum = conf_sum = size_sum = 0.0
     n_pos = conf_cells = 0.0
     for name in sorted(outputs):
         out, tgt = outputs[name], targets[name]
         stride = int(name.lstrip("s"))
         pos = tgt.positive
         pred_xywh = decode_fn(out.box, stride, anchor_scale * stride)
-        # Negative cells get a harmless dummy target so no NaN leaks through the mask.
-        gt_xywh = jnp.where(pos[..., None] > 0, tgt.box, jnp.asarray([0.0, 0.0, 1.0, 1.0]))
-        box_sum = box_sum + jnp.sum(ciou_loss(pred_xywh, gt_xywh) * pos)
+        box, size, conf_target = level_box_terms(pred_xywh, tgt, out.angle, cfg)
+        box_sum = box_sum + jnp.sum(box * pos)
+        size_sum = size_sum + jnp.sum(size * pos)
         angle_ce = softmax_ce(out.angle, tgt.angle_bin, cfg.angle_label_smoothing)
         angle_sum = angle_sum + jnp.sum(angle_ce * pos)
         class_sum = class_sum + jnp.sum(softmax_ce(out.category, tgt.category) * pos)
-        conf_sum = conf_sum + jnp.sum(confidence_loss(out.confidence, pos, cfg) * tgt.cell_weight)
+        conf = confidence_loss(out.confidence, conf_target, cfg, positive=pos)
+        conf_sum = conf_sum + jnp.sum(conf * tgt.cell_weight)
         n_pos = n_pos + jnp.sum(pos)
         conf_cells = conf_cells + jnp.sum(tgt.cell_weight)
     pos_norm = jnp.maximum(n_pos, 1.0)
@@ -110,12 +140,14 @@ def total_loss(outputs, targets, cfg: ObjectiveConfig, *, anchor_scale: float, d
         "angle": angle_sum / pos_norm,
         "class": class_sum / pos_norm,
         "conf": conf_sum / conf_norm,
+        "size": size_sum / pos_norm,
     }
     loss = (
         cfg.box_weight * terms["box"]
         + cfg.angle_weight * terms["angle"]
         + cfg.class_weight * terms["class"]
         + cfg.conf_weight * terms["conf"]
+        + cfg.size_weight * terms["size"]
     )
     terms["total"] = loss
     terms["n_pos"] = n_pos

@@ -36,6 +36,9 @@ class LevelTargets:
     angle_bin: (B, h, w) int32 angle bin of the assigned grasp (0 where negative).
     category: (B, h, w) int32 class of the assigned grasp (0 where negative).
     grasp_index: (B, h, w) int32 index of the assigned grasp in the batch row, -1 where negative.
+    grasp: (B, h, w, 5) float32 the assigned grasp ``(x, y, w, h, theta)`` as labelled (its
+        centre never clipped; 0 where negative), for the grasp-frame box terms; None when a
+        caller builds targets by hand without it.
     """
 
     positive: jnp.ndarray
@@ -44,6 +47,7 @@ class LevelTargets:
     angle_bin: jnp.ndarray
     category: jnp.ndarray
     grasp_index: jnp.ndarray
+    grasp: jnp.ndarray | None = None
 
 
 def level_name(stride: int) -> str:
@@ -115,6 +119,7 @@ def _level_targets(grasps, classes, usable, valid, image_hw, stride, n_angle_bin
         angle_bin=angle_bin.astype(jnp.int32),
         category=category,
         grasp_index=grasp_index.astype(jnp.int32),
+        grasp=chosen * pos_f[..., None],
     )
 
 

@@ -13,7 +13,7 @@ from graspformer_jax.training.state import TrainState
 
 # Iterator batch keys the train step reads (others, e.g. "index", stay outside jit).
 BATCH_KEYS = ("image", "grasps", "count", "classes", "valid")
-METRIC_KEYS = ("loss", "box", "angle", "class", "conf", "grad_norm", "n_pos")
+METRIC_KEYS = ("loss", "box", "angle", "class", "conf", "size", "grad_norm", "n_pos")
 
 
 def _strides_of(outputs) -> tuple[int, ...]:
@@ -52,7 +52,8 @@ def make_train_step(model, tx: optax.GradientTransformation, objective_cfg: Obje
     batch: the iterator's dict (uint8 ``image`` (B, S, S, 3), ``grasps`` (B, G, 5), ``count``,
     ``classes``, ``valid``; other keys are ignored). rng: PRNG key for drop-path (the loop passes
     ``fold_in(base, step)``). The state's buffers are donated: do not reuse the old state.
-    metrics: float32 scalars ``loss, box, angle, class, conf, grad_norm, n_pos``.
+    metrics: float32 scalars ``loss, box, angle, class, conf, size, grad_norm, n_pos``
+    (``size`` is logged even when its weight is 0).
     """
     loss_fn = make_loss_fn(model, objective_cfg)
 
@@ -68,6 +69,7 @@ def make_train_step(model, tx: optax.GradientTransformation, objective_cfg: Obje
             "angle": terms["angle"],
             "class": terms["class"],
             "conf": terms["conf"],
+            "size": terms["size"],
             "grad_norm": optax.tree.norm(grads),
             "n_pos": terms["n_pos"],
         }

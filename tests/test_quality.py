@@ -1,0 +1,121 @@
+"""Grasp-frame box quality: the IoU against shapely's rotated-rectangle IoU, the angle-hit mass,
+the size term, and the IoU-aware confidence target and grasp-frame CIoU inside total_loss."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from graspformer_jax import config as C
+from graspformer_jax import geometry
+from graspformer_jax.objective import quality
+from graspformer_jax.objective.config import ObjectiveConfig
+from graspformer_jax.objective.losses import ciou_loss, total_loss
+from graspformer_jax.objective.targets import LevelTargets
+
+
+def test_grasp_frame_iou_is_the_rotated_iou_at_equal_angles():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        g = np.array([rng.uniform(20, 40), rng.uniform(20, 40), rng.uniform(5, 30),
+                      rng.uniform(3, 15), rng.uniform(-np.pi / 2, np.pi / 2)])
+        p = g.copy()
+        p[:2] += rng.normal(0, 5, 2)
+        p[2:4] *= rng.uniform(0.5, 1.6, 2)
+        expected = geometry.iou(p, g)  # exact polygon IoU (shapely), float64
+        pred, gt = quality.grasp_frame(jnp.asarray(p[:4], jnp.float32), jnp.asarray(g, jnp.float32))
+        assert float(quality.aligned_iou(pred, gt)) == pytest.approx(expected, abs=1e-4)
+
+
+def test_angle_hit_probability_and_size_by_hand():
+    logits = jnp.zeros((18,))
+    # 10 deg bins, tolerance 30 deg: the target bin and two either side (circularly)
+    assert float(quality.angle_hit_probability(logits, jnp.asarray(0))) == pytest.approx(5 / 18)
+    peaked = jnp.zeros((18,)).at[17].set(10.0)  # bin 17 is next to bin 0 across the wrap
+    assert float(quality.angle_hit_probability(peaked, jnp.asarray(0))) > 0.99
+    assert float(quality.angle_hit_probability(peaked, jnp.asarray(5))) < 0.01
+    got = quality.log_size_l1(jnp.asarray([0.0, 0.0, 20.0, 5.0]),
+                              jnp.asarray([1.0, 1.0, 10.0, 5.0]))
+    assert float(got) == pytest.approx(math.log(2.0), rel=1e-5)
+
+
+def _decode(raw, stride, anchor):
+    return raw  # the test gives pixel boxes directly
+
+
+class _Head:
+    def __init__(self, confidence, box, angle, category):
+        self.confidence, self.box, self.angle, self.category = confidence, box, angle, category
+
+
+def _case(pred_box, grasp):
+    """One level of 1 x 2 cells; cell 0 positive with the given grasp; cell 1 negative."""
+    box = jnp.asarray([[[pred_box, [0.0, 0.0, 1.0, 1.0]]]], jnp.float32)
+    outputs = {"s8": _Head(jnp.zeros((1, 1, 2)), box, jnp.zeros((1, 1, 2, 18)),
+                           jnp.zeros((1, 1, 2, 1)))}
+    g = jnp.asarray([[[grasp, [0.0] * 5]]], jnp.float32)
+    targets = {"s8": LevelTargets(
+        positive=jnp.asarray([[[1.0, 0.0]]]), cell_weight=jnp.ones((1, 1, 2)),
+        box=g[..., :4], angle_bin=jnp.zeros((1, 1, 2), jnp.int32),
+        category=jnp.zeros((1, 1, 2), jnp.int32), grasp_index=jnp.asarray([[[0, -1]]]),
+        grasp=g)}
+    return outputs, targets
+
+
+def test_iou_confidence_target_in_the_loss():
+    grasp = [10.0, 10.0, 8.0, 4.0, 0.0]
+    half = [10.0, 10.0, 4.0, 4.0]  # IoU 0.5 with the grasp
+    outputs, targets = _case(half, grasp)
+    binary = total_loss(outputs, targets, ObjectiveConfig(), anchor_scale=1.0,
+                        decode_fn=_decode)[1]
+    soft = total_loss(outputs, targets, ObjectiveConfig(conf_target="iou"), anchor_scale=1.0,
+                      decode_fn=_decode)[1]
+    log2 = math.log(2.0)  # BCE at logit 0 is log 2 for any target in [0, 1]
+    assert float(binary["conf"]) == pytest.approx(log2, rel=1e-5)
+    assert float(soft["conf"]) == pytest.approx(log2, rel=1e-5)
+    outputs["s8"].confidence = jnp.asarray([[[2.0, -2.0]]])  # now the target matters
+    binary = total_loss(outputs, targets, ObjectiveConfig(), anchor_scale=1.0,
+                        decode_fn=_decode)[1]
+    soft = total_loss(outputs, targets, ObjectiveConfig(conf_target="iou"), anchor_scale=1.0,
+                      decode_fn=_decode)[1]
+
+    def bce(x, t):
+        return math.log1p(math.exp(-x)) * t + math.log1p(math.exp(x)) * (1 - t)
+
+    assert float(binary["conf"]) == pytest.approx((bce(2, 1) + bce(-2, 0)) / 2, rel=1e-5)
+    assert float(soft["conf"]) == pytest.approx((bce(2, 0.5) + bce(-2, 0)) / 2, rel=1e-5)
+    angle = total_loss(outputs, targets, ObjectiveConfig(conf_target="iou_angle"),
+                       anchor_scale=1.0, decode_fn=_decode)[1]
+    q = 0.5 * 5 / 18  # uniform angle logits: 5 of 18 bins within 30 deg
+    assert float(angle["conf"]) == pytest.approx((bce(2, q) + bce(-2, 0)) / 2, rel=1e-5)
+    assert float(soft["size"]) == pytest.approx(math.log(2.0), rel=1e-5)
+    sized = total_loss(outputs, targets, ObjectiveConfig(size_weight=2.0), anchor_scale=1.0,
+                       decode_fn=_decode)
+    assert float(sized[0] - binary["total"]) == pytest.approx(2 * math.log(2.0), rel=1e-5)
+
+
+def test_grasp_frame_ciou():
+    # A grasp at 90 deg: its opening w runs along the image's y axis. A prediction shifted by 2
+    # px along image x is shifted along the jaws (h) in the grasp's frame.
+    grasp = [10.0, 10.0, 8.0, 4.0, math.pi / 2]
+    pred = [12.0, 10.0, 8.0, 4.0]
+    outputs, targets = _case(pred, grasp)
+    image = total_loss(outputs, targets, ObjectiveConfig(), anchor_scale=1.0,
+                       decode_fn=_decode)[1]
+    frame = total_loss(outputs, targets, ObjectiveConfig(box_frame="grasp"), anchor_scale=1.0,
+                       decode_fn=_decode)[1]
+    along_x = ciou_loss(jnp.asarray([2.0, 0.0, 8.0, 4.0]), jnp.asarray([0.0, 0.0, 8.0, 4.0]))
+    along_y = ciou_loss(jnp.asarray([0.0, 2.0, 8.0, 4.0]), jnp.asarray([0.0, 0.0, 8.0, 4.0]))
+    assert float(image["box"]) == pytest.approx(float(along_x), rel=1e-5)
+    assert float(frame["box"]) == pytest.approx(float(along_y), rel=1e-4)
+    assert float(along_y) > float(along_x)  # the jaw direction is the tighter one
+
+
+def test_objective_keys_reach_the_config():
+    cfg = C.build_config("default", ["objective.conf_target=iou_angle",
+                                     "objective.box_frame=grasp", "objective.size_weight=0.5"])
+    assert (cfg.objective.conf_target, cfg.objective.box_frame, cfg.objective.size_weight) == (
+        "iou_angle", "grasp", 0.5)
+    with pytest.raises(C.ConfigError, match="conf_target"):
+        C.build_config("default", ["objective.conf_target=quality"])
