@@ -49,6 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--collect", action="store_true",
                    help="only aggregate the finished folds of --workdir's plan")
     p.add_argument("--k", type=int, default=5, help="top-k accuracy (default: 5)")
+    p.add_argument("--variant", action="append", default=[], metavar="V",
+                   help="also score the same final checkpoints as: raw (raw parameters of a "
+                        "run with an EMA), tta:SPEC, raw/tta:SPEC; reported beside the "
+                        "headline (repeatable; added to finished folds without retraining)")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help="test-time augmentation for the held-out scoring (see experiments.eval "
                         "--tta); reported instead of single-pass accuracy, so use its own workdir")
@@ -148,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
 
         loop.enable_compilation_cache()
         try:
-            summary = cv.run_cv(plan, workdir, folds=folds,
+            summary = cv.run_cv(plan, workdir, folds=folds, variants=args.variant,
                                 log=lambda t: print(t, flush=True))
         except (cv.CVError, config_lib.ConfigError, DataError, FileExistsError,
                 FileNotFoundError, ValueError) as err:

@@ -309,47 +309,89 @@ def check_fold_data(plan: CVPlan, fold: int, data_dir: Path) -> None:
                       f"the plan {want[:4]}... (or test images in train)")
 
 
-def final_parameters(train_dir: Path):
+def final_parameters(train_dir: Path, *, ema: bool = True):
     """``(step, predictor config, params)`` of the run's **latest** checkpoint (the final
-    parameters; EMA parameters when the run keeps them)."""
+    parameters; its EMA parameters when the run keeps them, unless ``ema=False``)."""
     from graspformer_jax.training.checkpoints import load_for_inference, resolve_checkpoint
 
     _, step = resolve_checkpoint(train_dir, "latest")
-    cfg, params = load_for_inference(train_dir, which="latest")
+    cfg, params = load_for_inference(train_dir, which="latest", ema=ema)
     return step, cfg, params
 
 
-def evaluate_fold(plan: CVPlan, fold: int, train_dir: Path, out_dir: Path) -> dict:
-    """Score the final parameters of ``train_dir`` on the fold's held-out images."""
+def parse_variant(text: str) -> tuple[bool, str | None]:
+    """An extra evaluation of the same final checkpoint: ``raw`` (the raw parameters of a run
+    that keeps an EMA), ``tta:SPEC`` (test-time augmentation) or ``raw/tta:SPEC`` ->
+    ``(raw, tta spec)``."""
+    raw, tta = False, None
+    for part in text.split("/"):
+        if part == "raw":
+            raw = True
+        elif part.startswith("tta:") and len(part) > 4:
+            from graspformer_jax.evaluation.tta import parse_spec
+
+            tta = parse_spec(part[4:]).text
+        else:
+            raise CVError(f"variant {text!r}: use raw, tta:SPEC or raw/tta:SPEC")
+    return raw, tta
+
+
+def evaluate_fold(plan: CVPlan, fold: int, train_dir: Path, out_dir: Path | None,
+                  variant: str | None = None) -> dict:
+    """Score the final parameters of ``train_dir`` on the fold's held-out images (the plan's
+    evaluation, or a ``variant`` of it: see :func:`parse_variant`)."""
     from graspformer_jax import inference
     from graspformer_jax.evaluation import report as report_lib
     from graspformer_jax.training.checkpoints import CHECKPOINTS_SUBDIR
 
     opts = plan.eval
-    step, cfg, params = final_parameters(train_dir)
+    raw, tta = parse_variant(variant) if variant else (False, opts.tta)
+    step, cfg, params = final_parameters(train_dir, ema=not raw)
     settings = inference.DecodeSettings(score_threshold=opts.score_threshold,
                                         nms_iou=opts.nms_iou, max_grasps=None)
     predictor = inference.from_params(cfg.model, params, cfg.data.image_size,
                                       top_k=opts.candidates, settings=settings,
                                       description=f"{train_dir / CHECKPOINTS_SUBDIR} step {step}")
-    if opts.tta:
+    if tta:
         from graspformer_jax.evaluation.tta import with_tta
 
-        predictor = with_tta(predictor, opts.tta)
+        predictor = with_tta(predictor, tta)
     result = report_lib.evaluate(predictor, held_out_source(plan, fold), k=opts.k,
-                                 progress=False, n_pictures=opts.pictures, pictures_dir=out_dir)
-    return {"evaluated_step": step, "which": "latest", **result}
+                                 progress=False, n_pictures=opts.pictures if out_dir else 0,
+                                 pictures_dir=out_dir)
+    ema = getattr(cfg.optim, "ema_decay", 0.0) > 0 and not raw
+    return {"evaluated_step": step, "which": "latest", "params": "ema" if ema else "raw",
+            "tta": tta, **result}
 
 
-def run_fold(plan: CVPlan, fold: int, workdir: Path, log: Callable[[str], None] = print) -> dict:
+def add_variants(record: dict, plan: CVPlan, fold: int, train_dir: Path,
+                 variants: Sequence[str]) -> bool:
+    """Evaluate the ``variants`` a fold record lacks (in place); True when any was added."""
+    have = record.setdefault("variants", {})
+    added = False
+    for v in variants:
+        if v not in have:
+            r = evaluate_fold(plan, fold, train_dir, None, v)
+            have[v] = {k: r[k] for k in ("accuracy", "top_k_accuracy", "grid", "params", "tta",
+                                         "evaluated_step", "n_images")}
+            added = True
+    return added
+
+
+def run_fold(plan: CVPlan, fold: int, workdir: Path, log: Callable[[str], None] = print,
+             variants: Sequence[str] = ()) -> dict:
     """Train (or resume) and evaluate one fold; returns its ``fold.json`` record. A finished
-    fold is read back, not redone."""
+    fold is read back, not redone (only ``variants`` it lacks are evaluated and added)."""
     from graspformer_jax.training import loop
 
     fold_dir = workdir / f"fold{fold}"
     done = fold_dir / FOLD_FILENAME
     if done.is_file():
-        return json.loads(done.read_text())
+        record = json.loads(done.read_text())
+        if add_variants(record, plan, fold, fold_dir / "train", variants):
+            atomic_write_text(done, json.dumps(record, indent=2) + "\n")
+            log(f"fold {fold}: variants added: {', '.join(variants)}")
+        return record
     if not acquire_lock(fold_dir):
         raise CVError(f"{fold_dir}: another live process is running this fold")
     try:
@@ -377,6 +419,7 @@ def run_fold(plan: CVPlan, fold: int, workdir: Path, log: Callable[[str], None] 
                   "load_average": monitor.stop(), "cpu_count": os.cpu_count(),
                   "train_steps": trained["steps"], "final_losses": trained["final_losses"],
                   "monitor_val_accuracy": trained["val_accuracy"], **result}
+        add_variants(record, plan, fold, train_dir, variants)
         atomic_write_text(done, json.dumps(record, indent=2) + "\n")
         log(f"fold {fold}: top-1 {record['accuracy']:.3f}, top-{record['k']} "
             f"{record['top_k_accuracy']:.3f} on {record['n_images']} images (final parameters, "
@@ -425,6 +468,23 @@ def summarise(plan: CVPlan, records: Sequence[dict]) -> dict:
     out["train_seconds"] = {"mean": m, "std": s, "max": max(r["train_seconds"] for r in records)}
     out["load_average_mean"] = statistics.fmean(r["load_average"]["mean"] for r in records)
     out["failures"] = [{"fold": r["fold"], **f} for r in records for f in r["failures"]]
+    out["variants"] = summarise_variants(records)
+    return out
+
+
+def summarise_variants(records: Sequence[dict]) -> dict:
+    """Per variant present in every record: mean +- std of top-1 / top-k over folds and the
+    paired difference to the headline evaluation (variant minus headline, per fold)."""
+    names = set.intersection(*(set(r.get("variants", {})) for r in records)) if records else set()
+    out = {}
+    for name in sorted(names):
+        vs = [r["variants"][name] for r in records]
+        entry = {"params": vs[0]["params"], "tta": vs[0]["tta"]}
+        for key in ("accuracy", "top_k_accuracy"):
+            m, s = mean_std([v[key] for v in vs])
+            dm, ds = mean_std([v[key] - r[key] for v, r in zip(vs, records, strict=True)])
+            entry[key] = {"mean": m, "std": s, "diff_mean": dm, "diff_std": ds}
+        out[name] = entry
     return out
 
 
@@ -447,6 +507,19 @@ def format_markdown(summary: dict) -> str:
                   f"Training per fold: {summary['train_seconds']['mean'] / 60:.1f} min mean, "
                   f"{summary['train_seconds']['max'] / 60:.1f} max (mean 1-min load average "
                   f"{summary['load_average_mean']:.1f}).", ""]
+    if summary.get("variants"):
+        lines += ["Other evaluations of the same final checkpoints (difference: variant minus "
+                  "headline, per fold):", "",
+                  f"| variant | params | TTA | top-1 | top-{k} | top-1 diff | top-{k} diff |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, v in summary["variants"].items():
+            a, t = v["accuracy"], v["top_k_accuracy"]
+            lines.append(f"| {name} | {v['params']} | {v['tta'] or '-'} | "
+                         f"{100 * a['mean']:.1f} ± {100 * a['std']:.1f} | "
+                         f"{100 * t['mean']:.1f} ± {100 * t['std']:.1f} | "
+                         f"{100 * a['diff_mean']:+.1f} ± {100 * a['diff_std']:.1f} | "
+                         f"{100 * t['diff_mean']:+.1f} ± {100 * t['diff_std']:.1f} |")
+        lines.append("")
     lines += [f"| fold | images | test objects | top-1 | top-{k} | step | train min | load |",
               "|---|---|---|---|---|---|---|---|"]
     for r in summary["folds"]:
@@ -528,20 +601,26 @@ def progress_line(done: int, total: int, elapsed: float, spent: Sequence[float],
 
 
 def run_cv(plan: CVPlan, workdir: Path, *, folds: Sequence[int] | None = None,
-           log: Callable[[str], None] = print) -> dict:
+           variants: Sequence[str] = (), log: Callable[[str], None] = print) -> dict:
     """Run the given folds (default: all) one after the other in this process, skipping the
-    finished ones and those another process is running; collect after each fold."""
+    finished ones (adding the ``variants`` they lack) and those another process is running;
+    collect after each fold."""
+    for v in variants:
+        parse_variant(v)  # bad variants fail before any work
     save_or_check_plan(plan, workdir)
     wanted = list(range(plan.n_folds)) if folds is None else list(folds)
     t0, spent = time.perf_counter(), []
     for f in wanted:
         status = fold_status(plan, f, workdir)
-        if status in ("done", "running"):
-            log(f"fold {f}: {'finished earlier' if status == 'done' else 'run by another process'}"
-                ", skipped")
+        if status == "running":
+            log(f"fold {f}: run by another process, skipped")
+            continue
+        if status == "done":
+            log(f"fold {f}: finished earlier, skipped")
+            run_fold(plan, f, workdir, log, variants)  # only adds missing variants
             continue
         t_fold = time.perf_counter()
-        run_fold(plan, f, workdir, log)
+        run_fold(plan, f, workdir, log, variants)
         spent.append(time.perf_counter() - t_fold)
         summary = collect(plan, workdir)
         log(progress_line(summary["folds_done"], plan.n_folds, time.perf_counter() - t0, spent))

@@ -1,0 +1,155 @@
+"""Cross-validation protocol: folds disjoint by object and covering every image once, refusal
+without an object map, the final (not the best) parameters scored, and on a tiny config the
+resumable fold bookkeeping of experiments.cv."""
+
+import json
+import shutil
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import cv as cli
+from graspformer_jax import config as C
+from graspformer_jax.datasets import cornell
+from graspformer_jax.datasets.sample import DataError
+from graspformer_jax.preparation import prepare_cornell
+from graspformer_jax.training import checkpoints as ck
+from graspformer_jax.training import cv
+from graspformer_jax.training.optim import make_optimizer
+from graspformer_jax.training.state import TrainState
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "cornell_sample"
+TINY = ["model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
+        "data.rotations=1", "loop.steps=6", "loop.log_every=2", "loop.checkpoint_every=4",
+        "loop.keep_last=3", "loop.eval_candidates=20", "optim.warmup_steps=2",
+        "loop.tensorboard=false"]
+
+
+def _objects():
+    return cornell.load_object_map(cornell.EMBEDDED_CORNELL_OBJECTS)
+
+
+@pytest.mark.parametrize("k,seed", [(2, 0), (3, 1), (5, 0)])
+def test_object_folds_are_disjoint_and_test_every_image_once(k, seed):
+    roots = [cornell.EMBEDDED_CORNELL] + ([SHARED] if SHARED.is_dir() else [])
+    objects = _objects()
+    for root in roots:
+        stems = [s.name for s in cornell.find_cornell_stems(root)]
+        folds = cv.plan_folds(root, k, "object", seed)
+        tested = [i for f in folds for i in f.test_ids]
+        assert sorted(tested) == sorted(stems)  # every image exactly once
+        test_objects = [{objects[i[3:]] for i in f.test_ids} for f in folds]
+        for f, objs in zip(folds, test_objects, strict=True):
+            train_objs = {objects[i[3:]] for i in stems if i not in f.test_ids}
+            assert not objs & train_objs
+            assert set(f.test_objects) == objs and set(f.train_objects) == train_objs
+        for a in range(k):  # no object tested in two folds either
+            for b in range(a + 1, k):
+                assert not test_objects[a] & test_objects[b]
+
+
+def test_plan_matches_the_prepared_fold(tmp_path):
+    plan = cv.make_plan("default", TINY, src=str(cornell.EMBEDDED_CORNELL), n_folds=3)
+    prepare_cornell(cornell.EMBEDDED_CORNELL, tmp_path, size=32, rotations=1, split="object",
+                    fold=2, folds=3, seed=0, progress=False)
+    cv.check_fold_data(plan, 2, tmp_path)  # the shards hold exactly the planned test images
+    with pytest.raises(cv.CVError, match="prepared fold 1"):
+        cv.check_fold_data(plan, 1, tmp_path)
+
+
+def test_check_plan_rejects_leaks_and_gaps():
+    good = cv.FoldPlan(0, ("pcd0001",), ("a",), ("b",))
+    other = cv.FoldPlan(1, ("pcd0002",), ("b",), ("a",))
+    cv.check_plan([good, other], ["pcd0001", "pcd0002"])
+    with pytest.raises(cv.CVError, match="exactly once"):
+        cv.check_plan([good, good], ["pcd0001", "pcd0002"])
+    leak = cv.FoldPlan(1, ("pcd0002",), ("b",), ("a", "b"))
+    with pytest.raises(cv.CVError, match="in train and test"):
+        cv.check_plan([good, leak], ["pcd0001", "pcd0002"])
+
+
+def test_object_split_without_a_map_is_refused(tmp_path, capsys):
+    src = tmp_path / "cornell" / "01"
+    src.mkdir(parents=True)
+    for i, new in (("0103", "0103"), ("0105", "0105"), ("0110", "0998"), ("0111", "0999")):
+        for suffix in ("r.png", "cpos.txt"):
+            shutil.copy(cornell.EMBEDDED_CORNELL / "01" / f"pcd{i}{suffix}",
+                        src / f"pcd{new}{suffix}")
+    with pytest.raises(cv.CVError, match="no object id for 2 of the 4 images"):
+        cv.plan_folds(src.parent, 2, "object", 0)
+    with pytest.raises(DataError, match="needs an object id for every image"):
+        prepare_cornell(src.parent, tmp_path / "out", size=32, rotations=1, split="object",
+                        progress=False)
+    assert len(cv.plan_folds(src.parent, 2, "image", 0)) == 2  # image-wise needs no map
+    mapping = tmp_path / "map.txt"
+    mapping.write_text("0103 a\n0105 a\n0998 b\n0999 b\n")
+    folds = cv.plan_folds(src.parent, 2, "object", 0, object_map=str(mapping))
+    assert sorted(f.test_objects for f in folds) == [("a",), ("b",)]
+    assert cli.main(["--src", str(src.parent), "--workdir", str(tmp_path / "w"),
+                     "--folds", "2"]) == 2
+    assert "error:" in capsys.readouterr().err
+
+
+def test_final_parameters_not_the_best(tmp_path):
+    """The best-on-validation checkpoint (step 1) differs from the final one (step 2): the
+    cross-validation must score step 2's parameters."""
+    cfg = C.build_config("default", ["model=swin_test", "data.image_size=64"])
+    shapes = ck.abstract_params(cfg.model, 64)
+    rng = np.random.default_rng(0)
+    tx = make_optimizer(cfg.optim, None, steps_per_epoch=2, total_steps=100)
+    states = {}
+    for step in (1, 2):
+        params = jax.tree.map(lambda s: rng.normal(size=s.shape).astype(s.dtype), shapes)
+        states[step] = TrainState(step=np.array(step, np.int32), params=params,
+                                  opt_state=tx.init(params))
+    ckpt = ck.Checkpointer(tmp_path / "checkpoints", keep_last=1, keep_best=1,
+                           async_save=False)
+    for step, acc in ((1, 1.0), (2, 0.0)):
+        ckpt.save(step, states[step], iterator_state={}, meta={"config": C.to_dict(cfg)},
+                  val_accuracy=acc)
+    ckpt.close()
+    assert ck.resolve_checkpoint(tmp_path, "best")[1] == 1
+    step, got_cfg, params = cv.final_parameters(tmp_path)
+    assert step == 2 and got_cfg == cfg
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(states[2].params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_cv_runs_resumes_and_aggregates(tmp_path, capsys):
+    from graspformer_jax.training.loop import enable_compilation_cache
+
+    enable_compilation_cache()
+    work = tmp_path / "cv"
+    argv = ["--recipe", "default", "--src", str(cornell.EMBEDDED_CORNELL), "--folds", "2",
+            "--workdir", str(work)] + [a for s in TINY for a in ("--set", s)]
+    assert cli.main(argv) == 0
+    summary = json.loads((work / cv.CV_JSON).read_text())
+    assert summary["complete"] and summary["folds_done"] == 2
+    records = [json.loads((work / f"fold{f}" / cv.FOLD_FILENAME).read_text()) for f in (0, 1)]
+    for r in records:
+        assert r["evaluated_step"] == 6 and r["which"] == "latest" and r["n_images"] == 10
+    accs = [r["accuracy"] for r in records]
+    assert summary["accuracy"]["mean"] == pytest.approx(np.mean(accs))
+    assert summary["accuracy"]["std"] == pytest.approx(np.std(accs, ddof=1))
+    assert (work / cv.CV_PNG).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "Cross-validation of `default`" in (work / cv.CV_MD).read_text()
+
+    capsys.readouterr()
+    assert cli.main(argv) == 0  # finished folds are not redone
+    out = capsys.readouterr().out
+    assert "fold 0: finished earlier, skipped" in out and "fold 1: finished earlier" in out
+
+    # Fold 1 killed after its last checkpoint, before its result: resumed, same score.
+    (work / "fold1" / cv.FOLD_FILENAME).unlink()
+    (work / "fold1" / "train" / "result.json").unlink()
+    assert cli.main(argv + ["--fold", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "fold 1: resuming" in out and "resume: step 6" in out
+    again = json.loads((work / "fold1" / cv.FOLD_FILENAME).read_text())
+    assert again["accuracy"] == records[1]["accuracy"] and again["resumed"]
+
+    assert cli.main(["--workdir", str(work), "--collect"]) == 0
+    assert cli.main(argv + ["--set", "loop.steps=7"]) == 2  # another plan, same workdir
+    assert "another --workdir" in capsys.readouterr().err
