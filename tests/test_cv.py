@@ -141,6 +141,18 @@ def test_cv_runs_resumes_and_aggregates(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "fold 0: finished earlier, skipped" in out and "fold 1: finished earlier" in out
 
+    # Another evaluation of the same final checkpoints, added without retraining.
+    assert cli.main(argv + ["--variant", "tta:flip", "--variant", "raw"]) == 0
+    out = capsys.readouterr().out
+    assert "fold 0: variants added: tta:flip, raw" in out and "fold 0: training" not in out
+    variants = json.loads((work / cv.CV_JSON).read_text())["variants"]
+    assert variants["tta:flip"]["tta"] == "flip" and variants["raw"]["params"] == "raw"
+    raw = [json.loads((work / f"fold{f}" / cv.FOLD_FILENAME).read_text())["variants"]["raw"]
+           for f in (0, 1)]
+    assert [r["accuracy"] for r in raw] == accs  # no EMA here: raw is the headline
+    assert variants["raw"]["accuracy"]["diff_mean"] == 0.0
+    assert cli.main(argv + ["--variant", "best"]) == 2  # not a variant: never best-on-val
+
     # Fold 1 killed after its last checkpoint, before its result: resumed, same score.
     (work / "fold1" / cv.FOLD_FILENAME).unlink()
     (work / "fold1" / "train" / "result.json").unlink()
