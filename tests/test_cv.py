@@ -130,6 +130,7 @@ def test_cv_runs_resumes_and_aggregates(tmp_path, capsys):
     records = [json.loads((work / f"fold{f}" / cv.FOLD_FILENAME).read_text()) for f in (0, 1)]
     for r in records:
         assert r["evaluated_step"] == 6 and r["which"] == "latest" and r["n_images"] == 10
+        assert r["cpu_seconds"] > 0 and r["load_average"]["samples"] >= 2
     accs = [r["accuracy"] for r in records]
     assert summary["accuracy"]["mean"] == pytest.approx(np.mean(accs))
     assert summary["accuracy"]["std"] == pytest.approx(np.std(accs, ddof=1))

@@ -231,6 +231,16 @@ class LoadMonitor:
                 "max": round(max(self.samples), 2), "samples": len(self.samples)}
 
 
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process so far. On a machine shared with other jobs
+    the wall time of a fold says little; its CPU time over the core count estimates the wall
+    time it would take on the same machine when quiet."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -398,7 +408,7 @@ def run_fold(plan: CVPlan, fold: int, workdir: Path, log: Callable[[str], None] 
         cfg = fold_config(plan, fold)
         train_dir = fold_dir / "train"
         resume = (train_dir / "config.json").exists()
-        monitor, t0 = LoadMonitor(), time.perf_counter()
+        monitor, t0, cpu0 = LoadMonitor(), time.perf_counter(), cpu_seconds()
         if (train_dir / loop.RESULT_FILENAME).exists():
             log(f"fold {fold}: trained earlier, evaluating")
             trained = json.loads((train_dir / loop.RESULT_FILENAME).read_text())
@@ -417,6 +427,7 @@ def run_fold(plan: CVPlan, fold: int, workdir: Path, log: Callable[[str], None] 
                   round(time.perf_counter() - t1, 2), "wall_seconds":
                   round(time.perf_counter() - t0, 2), "resumed": resume,
                   "load_average": monitor.stop(), "cpu_count": os.cpu_count(),
+                  "cpu_seconds": round(cpu_seconds() - cpu0, 1),
                   "train_steps": trained["steps"], "final_losses": trained["final_losses"],
                   "monitor_val_accuracy": trained["val_accuracy"], **result}
         add_variants(record, plan, fold, train_dir, variants)
@@ -467,6 +478,9 @@ def summarise(plan: CVPlan, records: Sequence[dict]) -> dict:
     m, s = mean_std([r["train_seconds"] for r in records])
     out["train_seconds"] = {"mean": m, "std": s, "max": max(r["train_seconds"] for r in records)}
     out["load_average_mean"] = statistics.fmean(r["load_average"]["mean"] for r in records)
+    cpu = [r["cpu_seconds"] for r in records if r.get("cpu_seconds")]
+    if cpu:  # wall time on the same machine when quiet, estimated as CPU time / cores
+        out["quiet_fold_minutes_estimate"] = max(cpu) / (records[0]["cpu_count"] or 1) / 60
     out["failures"] = [{"fold": r["fold"], **f} for r in records for f in r["failures"]]
     out["variants"] = summarise_variants(records)
     return out
@@ -506,7 +520,10 @@ def format_markdown(summary: dict) -> str:
                   f"{100 * summary['pooled']['top_k_accuracy']:.1f} %.", "",
                   f"Training per fold: {summary['train_seconds']['mean'] / 60:.1f} min mean, "
                   f"{summary['train_seconds']['max'] / 60:.1f} max (mean 1-min load average "
-                  f"{summary['load_average_mean']:.1f}).", ""]
+                  f"{summary['load_average_mean']:.1f})"
+                  + (f"; CPU time / cores, the wall time when quiet, at most "
+                     f"{summary['quiet_fold_minutes_estimate']:.1f} min a fold"
+                     if "quiet_fold_minutes_estimate" in summary else "") + ".", ""]
     if summary.get("variants"):
         lines += ["Other evaluations of the same final checkpoints (difference: variant minus "
                   "headline, per fold):", "",
