@@ -502,6 +502,12 @@ def summarise_variants(records: Sequence[dict]) -> dict:
     return out
 
 
+def _signed(fraction: float) -> str:
+    """A difference in points with its sign (``+4.3``; ``0.0`` rather than ``-0.0``)."""
+    points = round(100 * fraction, 1) + 0.0
+    return f"{points:+.1f}" if points else "0.0"
+
+
 def format_markdown(summary: dict) -> str:
     """cv.md: the headline, the command's settings and the per-fold table."""
     k = summary["eval"]["k"]
@@ -534,8 +540,8 @@ def format_markdown(summary: dict) -> str:
             lines.append(f"| {name} | {v['params']} | {v['tta'] or '-'} | "
                          f"{100 * a['mean']:.1f} ± {100 * a['std']:.1f} | "
                          f"{100 * t['mean']:.1f} ± {100 * t['std']:.1f} | "
-                         f"{100 * a['diff_mean']:+.1f} ± {100 * a['diff_std']:.1f} | "
-                         f"{100 * t['diff_mean']:+.1f} ± {100 * t['diff_std']:.1f} |")
+                         f"{_signed(a['diff_mean'])} ± {100 * a['diff_std']:.1f} | "
+                         f"{_signed(t['diff_mean'])} ± {100 * t['diff_std']:.1f} |")
         lines.append("")
     lines += [f"| fold | images | test objects | top-1 | top-{k} | step | train min | load |",
               "|---|---|---|---|---|---|---|---|"]
