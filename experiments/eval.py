@@ -6,7 +6,10 @@
 
 ``--data`` is a shard set (``manifest.json``), a folder of shard sets (``--split`` picks one,
 default ``val``), or a raw Cornell / VMRD / Jacquard folder (label-free crop, predictions mapped
-back to the source image; every image in the folder is evaluated). No test-time augmentation.
+back to the source image; every image in the folder is evaluated). No test-time augmentation
+unless ``--tta`` asks for it (e.g. ``--tta flip,rot90``: 8 views fused by voting, see
+``graspformer_jax.evaluation.tta``); the report then says so, and its accuracy is a TTA accuracy,
+not a single-pass one.
 
 Prints a summary and writes ``<out>/report.json`` (accuracy, top-k, the angle x Jaccard grid,
 mAPg for VMRD with a multi-class model, per-image results, failures, images/s) and PNGs of the
@@ -27,6 +30,7 @@ from pathlib import Path
 from graspformer_jax.cli import command, crop_arg, quiet_libraries
 from graspformer_jax.evaluation import category_report
 from graspformer_jax.evaluation import report as report_lib
+from graspformer_jax.evaluation.tta import with_tta
 from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE, MAPG_MAX_PER_CLASS
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.inference.live import open_predictor
@@ -64,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crop", type=crop_arg, default=None,
                    help="label-free crop for raw folders: centre, pad, full or x0,y0,side "
                         "(default: the dataset's: Cornell 140,60,360, VMRD pad, Jacquard full)")
+    p.add_argument("--tta", default=None, metavar="SPEC",
+                   help="test-time augmentation: view groups flip, vflip, rot90, rotN (comma: "
+                        "their product) and options +max, +mean (default: none, single pass)")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N images")
     p.add_argument("--pictures", type=int, default=3, help="best and worst PNGs (default: 3)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -101,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     source = report_lib.open_source(args.data, split=args.split, crop=args.crop)
     predictor = open_predictor(args.checkpoint, which=args.which, top_k=args.top_k)
     settings = predictor.settings = decode_settings(args, source, predictor)
+    if args.tta:
+        predictor = with_tta(predictor, args.tta)
     out = Path(args.out) if args.out else Path(args.checkpoint) / (
         f"eval-{Path(args.data).resolve().name}")
     print(f"evaluating {predictor.description} on {source.layout} {args.data} "
@@ -111,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                                  class_names=predictor.class_names,
                                  sensitivity=not args.no_sensitivity)
     result = {"checkpoint": str(args.checkpoint), "which": args.which,
-              "model": predictor.description,
+              "model": predictor.description, "tta": args.tta,
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
                            "candidates": args.top_k, "max_grasps": args.max_grasps,
                            "max_per_class": settings.max_per_class, "nms": args.nms,
@@ -122,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
                            f"images)")
     atomic_write_text(out / "report.json", json.dumps(result, indent=2) + "\n")
     print(report_lib.format_summary(result))
+    if args.tta:
+        print(f"(these accuracies use test-time augmentation {args.tta}: not single-pass)")
     print(f"report: {out / 'report.json'}")
     for kind in ("best", "worst"):
         for path in result.get("pictures", {}).get(kind, []):

@@ -55,8 +55,14 @@ class DataConfig:
     ``image_size`` pixels, ``rotations`` rotated copies of each training image,
     ``val_rotations`` of each validation image, an image-wise (``split="image"``) or
     object-wise split holding out ``val_fraction`` (or k-fold ``fold`` of ``folds``) drawn
-    with ``split_seed``. ``augment`` is the iterator's online augmentation (None: off).
-    ``batch_size`` is the global batch (over all devices and processes).
+    with ``split_seed`` (VMRD-layout folders: ``"official"``, ImageSets' trainval / test, or
+    ``"scene"``, a seeded split keeping a scene's views together); ``object_map`` is the
+    object-id file of an object-wise split (None: the packaged map, which covers the shared 70
+    samples). ``augment`` is the iterator's online augmentation (None: off). ``extra_train``
+    lists raw Jacquard folders added to the training split only (``training/extra_data.py``),
+    with ``extra_rotations`` rotated copies (None: as ``rotations``) and the label-free crop
+    ``extra_crop`` ``(x0, y0, side)``. ``batch_size`` is the global batch (over all devices
+    and processes).
     """
 
     shards: str | None = None
@@ -65,10 +71,14 @@ class DataConfig:
     rotations: int = 18
     val_rotations: int = 1
     val_fraction: float = 0.2
-    split: Literal["image", "object"] = "image"
+    split: Literal["image", "object", "official", "scene"] = "image"
     split_seed: int = 0
     fold: int | None = None
     folds: int = 5
+    object_map: str | None = None
+    extra_train: tuple[str, ...] = ()
+    extra_rotations: int | None = None
+    extra_crop: tuple[int, int, int] = (192, 192, 640)
     batch_size: int = 8
     eval_batch_size: int = 8
     augment: Augment | None = field(default_factory=Augment)

@@ -8,7 +8,7 @@ from typing import Literal
 from graspformer_jax.configs.base import check_choices, require
 
 #: The loss terms, in the order they are summed; each has a weight ``<term>_weight``.
-LOSS_TERMS = ("box", "angle", "class", "conf")
+LOSS_TERMS = ("box", "angle", "class", "conf", "size")
 
 
 @dataclass(frozen=True)
@@ -39,6 +39,15 @@ class ObjectiveConfig:
         ``box_centre_margin`` cells, so a neighbouring positive cell regresses a centre its
         ``sigmoid`` offsets can reach; its w and h stay the grasp's. Off: the raw grasp centre,
         whose unreachable offset makes CIoU favour too-large boxes on neighbouring cells.
+      conf_target: the confidence target of a positive cell: "binary" (1), "iou" (the
+        grasp-frame IoU of its decoded box with its assigned grasp, stop-gradient: the score
+        then ranks candidates by box quality) or "iou_angle" (that IoU times the angle head's
+        probability of an angle within 30 deg). Negatives stay 0 (``objective/quality.py``).
+      box_frame: "image" (CIoU on image-axis boxes, theta ignored: the paper's) or "grasp"
+        (CIoU after rotating the centre offset into the assigned grasp's frame, so an offset
+        along the jaws costs what it costs the rectangle metric).
+      size_weight: weight of ``|log(w / w_gt)| + |log(h / h_gt)|`` on positive cells (the
+        "size" term; 0 = off), a scale-free size error beside CIoU.
     """
 
     box_weight: float = 0.05
@@ -56,6 +65,9 @@ class ObjectiveConfig:
     angle_label_smoothing: float = 0.0
     clip_box_centre: bool = False
     box_centre_margin: float = 0.05
+    conf_target: Literal["binary", "iou", "iou_angle"] = "binary"
+    box_frame: Literal["image", "grasp"] = "image"
+    size_weight: float = 0.0
 
     def __post_init__(self):
         check_choices(self)

@@ -25,7 +25,9 @@ class OptimConfig:
     name: "sgd" (momentum, PyTorch-style coupled weight decay) or "adamw" (decoupled decay).
     lr: peak learning rate. schedule: "step" (lr * decay_factor every decay_every_epochs),
     "cosine" (to lr * final_lr_ratio at total_steps) or "constant"; each after a linear warm-up
-    of warmup_steps from 0. clip_norm: global gradient-norm clip, None = off.
+    of warmup_steps from 0. clip_norm: global gradient-norm clip, None = off. ema_decay: keep
+    an exponential moving average of the parameters in the optimiser state (``training.ema``;
+    validation, evaluation and export then use it), 0 = off.
     """
 
     name: Literal["sgd", "adamw"] = "sgd"
@@ -43,6 +45,7 @@ class OptimConfig:
     final_lr_ratio: float = 0.0
     clip_norm: float | None = None
     no_decay_patterns: tuple[str, ...] = NO_DECAY_PATTERNS
+    ema_decay: float = 0.0
 
     def __post_init__(self):
         check_choices(self)
@@ -51,3 +54,5 @@ class OptimConfig:
                 f"OptimConfig.warmup_steps must be >= 0, got {self.warmup_steps}")
         require(self.clip_norm is None or self.clip_norm > 0,
                 f"OptimConfig.clip_norm must be > 0 or None, got {self.clip_norm}")
+        require(0.0 <= self.ema_decay < 1.0,
+                f"OptimConfig.ema_decay must be in [0, 1), got {self.ema_decay}")

@@ -16,6 +16,7 @@ import optax
 from graspformer_jax.configs import LOSS_TERMS, ObjectiveConfig
 from graspformer_jax.models.head import decode_box
 from graspformer_jax.models.levels import level_stride
+from graspformer_jax.objective import quality
 
 EPS = 1e-7
 
@@ -58,15 +59,41 @@ def softmax_ce(logits, labels, label_smoothing: float = 0.0):
     return optax.softmax_cross_entropy(logits, soft)
 
 
-def confidence_loss(logits, positive, cfg: ObjectiveConfig):
-    """Per-cell confidence loss, (...) logits and (...) {0, 1} targets -> (...)."""
+def confidence_loss(logits, target, cfg: ObjectiveConfig, positive=None):
+    """Per-cell confidence loss, (...) logits and (...) targets in [0, 1] -> (...).
+    ``positive`` (default: ``target``) marks the cells weighted by ``pos_conf_weight``."""
+    positive = target if positive is None else positive
     if cfg.conf_loss == "focal":
         per_cell = optax.sigmoid_focal_loss(
-            logits, positive, alpha=cfg.focal_alpha, gamma=cfg.focal_gamma
+            logits, target, alpha=cfg.focal_alpha, gamma=cfg.focal_gamma
         )
     else:
-        per_cell = optax.sigmoid_binary_cross_entropy(logits, positive)
+        per_cell = optax.sigmoid_binary_cross_entropy(logits, target)
     return per_cell * jnp.where(positive > 0, cfg.pos_conf_weight, 1.0)
+
+
+def level_box_terms(pred_xywh, tgt, angle_logits, cfg: ObjectiveConfig):
+    """Per-cell ``(CIoU, size, confidence target)`` of one level (see ObjectiveConfig's
+    ``box_frame``, ``size_weight``, ``conf_target``); negative cells get harmless dummy
+    boxes so that no NaN leaks through the masks."""
+    pos = tgt.positive
+    is_pos = pos[..., None] > 0
+    gt_xywh = jnp.where(is_pos, tgt.box, jnp.asarray([0.0, 0.0, 1.0, 1.0]))
+    grasp = tgt.grasp if tgt.grasp is not None else jnp.concatenate(
+        [tgt.box, jnp.zeros_like(tgt.box[..., :1])], axis=-1)
+    grasp = jnp.where(is_pos, grasp, jnp.asarray([0.0, 0.0, 1.0, 1.0, 0.0]))
+    if cfg.box_frame == "grasp":
+        frame = jnp.concatenate([gt_xywh, grasp[..., 4:]], axis=-1)
+        box = ciou_loss(*quality.grasp_frame(pred_xywh, frame))
+    else:
+        box = ciou_loss(pred_xywh, gt_xywh)
+    size = quality.log_size_l1(pred_xywh, gt_xywh)
+    if cfg.conf_target == "binary":
+        target = pos
+    else:
+        target = pos * quality.quality_target(pred_xywh, grasp, angle_logits, tgt.angle_bin,
+                                              cfg.conf_target)
+    return box, size, target
 
 
 def level_losses(out, tgt, stride: int, cfg: ObjectiveConfig, anchor_scale: float,
@@ -75,25 +102,27 @@ def level_losses(out, tgt, stride: int, cfg: ObjectiveConfig, anchor_scale: floa
     and ``conf_cells`` (cells counted by the confidence loss)."""
     pos = tgt.positive
     pred_xywh = decode_fn(out.box, stride, anchor_scale * stride)
-    # Negative cells get a harmless dummy target so no NaN leaks through the mask.
-    gt_xywh = jnp.where(pos[..., None] > 0, tgt.box, jnp.asarray([0.0, 0.0, 1.0, 1.0]))
+    box, size, conf_target = level_box_terms(pred_xywh, tgt, out.angle, cfg)
     angle_ce = softmax_ce(out.angle, tgt.angle_bin, cfg.angle_label_smoothing)
+    conf = confidence_loss(out.confidence, conf_target, cfg, positive=pos)
     return {
-        "box": jnp.sum(ciou_loss(pred_xywh, gt_xywh) * pos),
+        "box": jnp.sum(box * pos),
         "angle": jnp.sum(angle_ce * pos),
         "class": jnp.sum(softmax_ce(out.category, tgt.category) * pos),
-        "conf": jnp.sum(confidence_loss(out.confidence, pos, cfg) * tgt.cell_weight),
+        "conf": jnp.sum(conf * tgt.cell_weight),
+        "size": jnp.sum(size * pos),
         "n_pos": jnp.sum(pos),
         "conf_cells": jnp.sum(tgt.cell_weight),
     }
 
 
 def loss_normalizers(n_pos, conf_cells, cfg: ObjectiveConfig) -> dict[str, jax.Array]:
-    """Each term's denominator: box, angle and class divide by the positive cells, conf by the
+    """Each term's denominator: box, angle, class and size divide by the positive cells, conf by the
     counted cells (``conf_normalizer="cells"``) or the positive cells; never by less than 1."""
     pos_norm = jnp.maximum(n_pos, 1.0)
     conf_norm = pos_norm if cfg.conf_normalizer == "positives" else jnp.maximum(conf_cells, 1.0)
-    return {"box": pos_norm, "angle": pos_norm, "class": pos_norm, "conf": conf_norm}
+    return {"box": pos_norm, "angle": pos_norm, "class": pos_norm, "conf": conf_norm,
+            "size": pos_norm}
 
 
 def total_loss(outputs, targets, cfg: ObjectiveConfig, *, anchor_scale: float,
@@ -106,8 +135,8 @@ def total_loss(outputs, targets, cfg: ObjectiveConfig, *, anchor_scale: float,
     decode_fn(raw, stride, anchor) -> (B, h, w, 4) pixel xywh (``models.head.decode_box``).
     normalizers: the terms' denominators (:func:`loss_normalizers`); None: this batch's. A
     micro-batch passes the whole batch's, so that its gradients add up to the batch's.
-    Returns (loss, terms) where terms has the ``LOSS_TERMS`` "box", "angle", "class", "conf"
-    (each normalised), "total" (= loss = the weighted sum of the terms) and "n_pos".
+    Returns (loss, terms) where terms has the ``LOSS_TERMS`` "box", "angle", "class", "conf",
+    "size" (each normalised), "total" (= loss = the weighted sum of the terms) and "n_pos".
     """
     if set(outputs) != set(targets):
         raise ValueError(

@@ -53,6 +53,8 @@ from graspformer_jax.training import sharding
 from graspformer_jax.training.checkpoints import Checkpointer, CheckpointError
 from graspformer_jax.training.curves import plot_run
 from graspformer_jax.training.divergence import likely_cause
+from graspformer_jax.training.ema import ema_params
+from graspformer_jax.training.extra_data import MixedShardSet, prepare_extra
 from graspformer_jax.training.logging import MetricLogger, ProgressLine, read_jsonl
 from graspformer_jax.training.optim import make_optimizer
 from graspformer_jax.training.rundir import RunDir
@@ -143,7 +145,8 @@ def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) ->
     report = prepare_folder(  # Cornell, VMRD or Jacquard, by the folder's layout
         src, out, size=data.image_size, rotations=data.rotations,
         val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
-        fold=data.fold, folds=data.folds, val_rotations=data.val_rotations, progress=False)
+        fold=data.fold, folds=data.folds, val_rotations=data.val_rotations,
+        object_map=data.object_map, progress=False)
     if not all((s or {}).get("up_to_date") for s in report["splits"].values()):
         log(format_report(report))
     else:
@@ -165,6 +168,16 @@ def shared_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> 
                         else RunDir(workdir).data)
 
 
+def shared_extra(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> list[Path]:
+    """``data.extra_train``'s training shard sets (``extra_data.prepare_extra``): prepared by
+    process 0 while the others wait, then only checked by them."""
+    lead = jax.process_index() == 0
+    dirs = prepare_extra(cfg, workdir, log) if lead else None
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices("graspformer_prepare_extra")
+    return dirs if dirs is not None else prepare_extra(cfg, workdir, log)
+
+
 def check_batch_layout(cfg: TrainConfig, mesh) -> None:
     """The global batch must split evenly over the devices, and so must each micro-batch."""
     devices, k, batch = mesh.devices.size, cfg.loop.microbatches, cfg.data.batch_size
@@ -176,11 +189,13 @@ def check_batch_layout(cfg: TrainConfig, mesh) -> None:
 
 
 def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
-                   process_count: int = 1):
-    """Train iterator (this process's share: ``batch_size / process_count`` rows) and the
-    whole validation split (every process evaluates all of it)."""
+                   process_count: int = 1, extra: list[Path] = ()):
+    """Train iterator (this process's share: ``batch_size / process_count`` rows; ``extra``
+    training shard sets mixed in) and the whole validation split (every process evaluates
+    all of it)."""
+    train_source = MixedShardSet([data_dir / "train", *extra]) if extra else data_dir / "train"
     train_it = ShardIterator(
-        data_dir / "train", cfg.data.batch_size // process_count, shuffle=True,
+        train_source, cfg.data.batch_size // process_count, shuffle=True,
         seed=cfg.loop.seed, drop_remainder=True, process_index=process_index,
         process_count=process_count, prefetch=cfg.data.prefetch, augment=cfg.data.augment)
     val_it = ShardIterator(data_dir / "val", cfg.data.eval_batch_size, shuffle=False,
@@ -386,7 +401,9 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     cfg = categories.fit_model_to_data(cfg, data_dir, say)  # n_classes from the manifest
     if lead:
         config_lib.save_config(cfg, files.config)
-    train_it, val_it = make_iterators(cfg, data_dir, jax.process_index(), jax.process_count())
+    extra = shared_extra(cfg, files.root, say)
+    train_it, val_it = make_iterators(cfg, data_dir, jax.process_index(), jax.process_count(),
+                                      extra)
     total = total_steps_of(cfg, train_it.steps_per_epoch)
     model = GraspDetector(cfg.model)
     tx = make_optimizer(cfg.optim, steps_per_epoch=train_it.steps_per_epoch, total_steps=total)
@@ -467,7 +484,7 @@ def log_step(run: Run, values: dict[str, float]) -> None:
 def validate(run: Run) -> float:
     """Validation accuracy of the current parameters (logged; tracks the best)."""
     t0 = time.perf_counter()
-    val = run.evaluate(run.state.params)
+    val = run.evaluate(ema_params(run.state))  # the raw params when no EMA is kept
     acc = run.last_acc = val["accuracy"]
     if run.best_acc is None or acc >= run.best_acc:  # ties: the later step (as orbax BestN)
         run.best_acc, run.best_step = acc, run.step

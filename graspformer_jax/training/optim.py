@@ -56,7 +56,8 @@ def weight_decay_mask(params, patterns=NO_DECAY_PATTERNS):
 
 def make_optimizer(cfg: OptimConfig, *, steps_per_epoch: int,
                    total_steps: int) -> optax.GradientTransformation:
-    """Build the optax transformation: [clip] -> [masked decay] -> SGD or AdamW with schedule.
+    """Build the optax transformation: [clip] -> [masked decay] -> SGD or AdamW with schedule
+    [-> an EMA of the parameters when ``cfg.ema_decay > 0``].
 
     The decay mask is computed from the parameter tree the transformation is initialised with,
     so the transformation can be built before the model.
@@ -80,4 +81,9 @@ def make_optimizer(cfg: OptimConfig, *, steps_per_epoch: int,
                 mask=mask,
             )
         )
-    return optax.chain(*parts)
+    tx = optax.chain(*parts)
+    if cfg.ema_decay > 0:
+        from graspformer_jax.training.ema import with_ema
+
+        tx = with_ema(tx, cfg.ema_decay)
+    return tx
