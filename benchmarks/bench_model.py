@@ -1,19 +1,30 @@
-"""Model throughput against the machine's matmul limit: swin_t detector at 224 x 224.
+"""Swin-T in JAX against timm in the same run, alternately; compile time; peak memory.
 
-Run (one command; about 10 minutes on the 2-core CPU)::
+One command (about 12 minutes on the shared 2-core CPU)::
 
     JAX_PLATFORMS=cpu nice -n 5 /work/venv/bin/python benchmarks/bench_model.py
 
-Measures, in one run: the float32 matmul rate (2048^2, jitted; before and after), the detector's
-inference at batch 1 and 8 and its full train step (targets + loss + backward + SGD) at batch 8,
-the Swin-T encoder alone (forward, and a train step on a toy loss) for the PyTorch comparison,
-images/s as the median of repeated calls after warm-up, FLOPs from XLA's cost analysis of each
-compiled function and the fraction of the matmul limit they reach; the train step's compile
-time cold and warm through the persistent compilation cache (fresh processes); peak memory
-(max RSS of a fresh process, and XLA's own buffer estimate) with and without rematerialisation
-and for batch 64 by gradient accumulation; and the PyTorch reference (bench_torch.py) when a
-torch interpreter is found (``--torch-python``, default /tmp/torchbench/bin/python).
-Writes ``benchmarks/results/model.json`` and ``model.md``.
+Parts (``--parts``, default all three):
+
+* ``alternate``: starts one JAX worker (``jax_cases.py``) and the timm workers
+  (``bench_torch.py`` in the torch venv ``--torch-python``: eager, and ``torch.compile`` unless
+  ``--no-compile``) as separate processes, sets every case up (compile + warm-up), then takes
+  ``--rounds`` rounds: in each round every case is timed once on every worker that has it, the
+  workers' order rotating from round to round, so that both frameworks see the same load.
+  Cases: the 2048^2 float32 matmul (the limit, timed in every round), the Swin-T encoder forward
+  at batch 1 and 8 and its train step at batch 8 (toy loss, SGD momentum; the cases timm also
+  runs), the whole swin_t detector forward and train step at batch 8, and the CPU recipe's
+  train step (swin_cpu, window 5, 160 px). Per row: median seconds, images/s, model GFLOP/s
+  (dot/conv FLOPs of the JAX jaxpr, see ``jax_cases.py``), the fraction of the matmul rate of
+  the same rounds, and the speedup against timm (median over rounds of the per-round ratio).
+  ``--variant LABEL,TREE,XLA_FLAGS`` adds JAX workers running another tree (e.g. an older
+  commit unpacked with ``git archive``) or other XLA flags, for A/B measurements in one run.
+* ``compile``: the swin_t train step's trace + lower and compile time in fresh processes, cold
+  (empty persistent cache) and warm (the cache that the cold run filled).
+* ``memory``: max RSS of a fresh process running one swin_t train step, and XLA's buffer
+  estimate, with and without remat and for batch 64 by gradient accumulation.
+
+Writes ``benchmarks/results/<--name>.json`` and ``.md`` (default ``model``) after each part.
 """
 
 from __future__ import annotations
@@ -22,6 +33,7 @@ import argparse
 import dataclasses
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -29,20 +41,29 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path[:0] = [str(HERE), str(HERE.parent)]
+sys.path[:0] = [str(HERE), os.environ.get("BENCH_TREE", str(HERE.parent))]
 
+from alternate import Worker, thread_env  # noqa: E402
 from common import (  # noqa: E402
-    compiled_flops,
     load_average,
     machine_info,
     markdown_table,
-    measure_matmul_limit,
     peak_rss_of,
-    time_interleaved,
     write_results,
 )
 
-TORCH_PYTHON = "/tmp/torchbench/bin/python"
+TORCH_PYTHON = "/work/venv-torch/bin/python"
+REFERENCE = "timm"
+# case -> (batch, which workers run it, calls per turn)
+CASES = {
+    "matmul_2048": (None, ("jax",), 3),
+    "encoder_forward_b1": (1, ("jax", "timm"), 3),
+    "encoder_forward_b8": (8, ("jax", "timm"), 1),
+    "encoder_train_b8": (8, ("jax", "timm"), 1),
+    "detector_forward_b8": (8, ("jax",), 1),
+    "detector_train_b8": (8, ("jax",), 1),
+    "cpu_train_b8": (8, ("jax",), 2),
+}
 
 
 # ------------------------------------------------------------------------------ builders
@@ -102,105 +123,6 @@ def detector_train(name: str, size: int, batch: int, micro: int = 1, remat: bool
     state = jax.jit(lambda: create_train_state(model, tx, jax.random.PRNGKey(0), size))()
     jitted = jax.jit(step, donate_argnums=(0,))
     return jitted, state, synthetic_batch(batch, size), jax.random.PRNGKey(1)
-
-
-# ------------------------------------------------------------------------------ measurements
-
-
-def measure(what: str, batch: int, jitted, args: tuple, limit: float, repeats: int,
-            warmup: int, carry_state: bool = False) -> dict:
-    """Compile ``jitted(*args)``, read its FLOPs, time it; ``carry_state`` feeds the returned
-    state back in (train steps donate their input state)."""
-
-    start = time.perf_counter()
-    compiled = jitted.lower(*args).compile()
-    compile_s = time.perf_counter() - start
-    flops = compiled_flops(compiled)
-    memory = compiled.memory_analysis()
-    holder = {"args": args}
-
-    def call():
-        out = compiled(*holder["args"])
-        if carry_state:
-            holder["args"] = (out[0], *holder["args"][1:])
-        return out
-
-    load = load_average()
-    timing = time_interleaved(call, warmup=warmup, repeats=repeats)
-    rate = flops / timing["median_s"] / 1e9
-    row = {
-        "what": what, "batch": batch, "median_s": timing["median_s"], "min_s": timing["min_s"],
-        "images_per_s": batch / timing["median_s"], "gflop_per_call": flops / 1e9,
-        "gflops": rate, "matmul_gflops": timing["matmul_gflops"],
-        "fraction_of_matmul": rate / timing["matmul_gflops"],
-        "fraction_of_best_matmul": rate / limit, "compile_s": compile_s,
-        "xla_temp_mib": getattr(memory, "temp_size_in_bytes", 0) / 2**20,
-        "load_average": load, "times_s": timing["times_s"],
-    }
-    print(f"{what:34s} b={batch:2d}  {row['images_per_s']:6.2f} img/s  {rate:6.1f} GFLOP/s "
-          f"({100 * row['fraction_of_matmul']:.0f} % of the interleaved matmul's "
-          f"{timing['matmul_gflops']:.0f})  load {load[0]}", flush=True)
-    return row
-
-
-def throughput_rows(args, limit: float) -> list[dict]:
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-    import optax
-
-    from graspformer_jax.models.detector import GraspDetector
-    from graspformer_jax.models.swin import SwinEncoder
-    from graspformer_jax.training.state import init_params
-
-    rows = []
-    size = args.size
-    model = GraspDetector(model_config(args.model))
-    params = jax.jit(lambda: init_params(model, jax.random.PRNGKey(0), size))()
-    forward = jax.jit(lambda p, x: model.apply({"params": p}, x))
-    for batch in (1, 8):
-        images = jnp.asarray(synthetic_batch(batch, size)["image"])
-        rows.append(measure("detector forward", batch, forward, (params, images), limit,
-                            args.repeats, args.warmup))
-    step, state, batch, rng = detector_train(args.model, size, 8)
-    rows.append(measure("detector train step (SGD)", 8, step, (state, batch, rng), limit,
-                        args.repeats, args.warmup, carry_state=True))
-    del state
-
-    # The encoder alone, as the PyTorch reference computes it.
-    encoder = SwinEncoder(model.config.encoder)
-    images = jnp.asarray(np.random.default_rng(0).normal(size=(8, size, size, 3)), jnp.float32)
-    enc_params = jax.jit(lambda: encoder.init(jax.random.PRNGKey(0), images[:1])["params"])()
-    enc_forward = jax.jit(lambda p, x: encoder.apply({"params": p}, x))
-    for b in (1, 8):
-        rows.append(measure("encoder forward", b, enc_forward, (enc_params, images[:b]), limit,
-                            args.repeats, args.warmup))
-    tx = optax.sgd(1e-3, momentum=0.9)
-
-    def enc_step(carry, x):
-        p, opt = carry
-
-        def loss_fn(p):
-            return sum(jnp.mean(jnp.square(o)) for o in encoder.apply({"params": p}, x).values())
-
-        grads = jax.grad(loss_fn)(p)
-        updates, opt = tx.update(grads, opt, p)
-        return (optax.apply_updates(p, updates), opt), None
-
-    rows.append(measure("encoder train step (toy loss, SGD)", 8,
-                        jax.jit(enc_step, donate_argnums=(0,)),
-                        ((enc_params, tx.init(enc_params)), images), limit, args.repeats,
-                        args.warmup, carry_state=True))
-    if args.bf16:
-        bf16_params = params
-        from graspformer_jax.training.precision import mixed_precision_apply
-
-        apply16 = mixed_precision_apply(model.apply, "bfloat16")
-        fwd16 = jax.jit(lambda p, x: apply16({"params": p}, x))
-        rows.append(measure("detector forward bf16", 8, fwd16,
-                            (bf16_params, jnp.asarray(synthetic_batch(8, size)["image"])),
-                            limit, args.repeats, args.warmup))
-    return rows
 
 
 # ------------------------------------------------------------------------------ subprocesses
@@ -301,32 +223,133 @@ def memory_rows(args) -> list[dict]:
     return rows
 
 
-def torch_rows(args, jax_rows: list[dict]) -> list[dict]:
-    python = args.torch_python
-    if not python or not Path(python).exists():
-        print(f"PyTorch reference skipped: no interpreter at {python}", flush=True)
-        return []
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "torch.json"
-        subprocess.run([python, str(HERE / "bench_torch.py"), "--threads", str(os.cpu_count()),
-                        "--size", str(args.size), "--repeats", str(args.repeats),
-                        "--warmup", str(args.warmup), "--out", str(out)],
-                       check=True, timeout=1800, capture_output=True)
-        ref = json.loads(out.read_text())
-    ours = {(r["what"].split(" (")[0], r["batch"]): r for r in jax_rows}
+# ------------------------------------------------------------------------------ alternating
+
+
+def start_workers(args) -> list[tuple[str, str, Worker]]:
+    """(label, kind, worker) for the JAX side, its variants and the timm side(s)."""
+    env = {**thread_env(args.threads), "JAX_PLATFORMS": "cpu"}
+    logs = Path(args.log_dir)
+    logs.mkdir(parents=True, exist_ok=True)
+    jax_cmd = [sys.executable, str(HERE / "jax_cases.py"), "--serve"]
+    workers = [("jax", "jax", Worker("jax", jax_cmd, env, str(logs / "jax.log")))]
+    for label, tree, flags, *more in args.variant or []:
+        extra = {"BENCH_TREE": str(Path(tree).resolve()), "XLA_FLAGS": flags,
+                 **dict(item.split("=", 1) for item in more)}
+        workers.append((label, "jax", Worker(label, jax_cmd, {**env, **extra},
+                                             str(logs / f"{label}.log"))))
+    if args.torch_python and Path(args.torch_python).exists():
+        torch_cmd = [args.torch_python, str(HERE / "bench_torch.py"), "--serve",
+                     "--threads", str(args.threads)]
+        workers.append(("timm", "timm", Worker("timm", torch_cmd, env, str(logs / "timm.log"))))
+        for label, assignments in args.timm_variant or []:
+            extra = dict(item.split("=", 1) for item in assignments.split(";") if item)
+            workers.append((label, "timm", Worker(label, torch_cmd, {**env, **extra},
+                                                  str(logs / f"{label}.log"))))
+        if not args.no_compile:
+            workers.append(("timm+compile", "timm",
+                            Worker("timm+compile", torch_cmd + ["--compile"], env,
+                                   str(logs / "timm_compile.log"))))
+    else:
+        print(f"timm skipped: no torch interpreter at {args.torch_python}", flush=True)
+    return workers
+
+
+def setup_cases(workers, cases: list[str]) -> dict:
+    """Set every case up on every worker that runs it; ``{(label, case): meta or error}``."""
+    ready = {}
+    for case in cases:
+        for label, kind, worker in workers:
+            if kind not in CASES[case][1]:
+                continue
+            reply = worker.ask(cmd="setup", case=case)
+            ready[(label, case)] = reply
+            status = (f"compile {reply.get('compile_s', 0):.1f} s, setup {reply['setup_s']:.1f} s"
+                      if reply["ok"] else f"FAILED: {reply['error'][:200]}")
+            print(f"setup {label:14s} {case:20s} {status}", flush=True)
+    return ready
+
+
+def alternate_rounds(workers, ready: dict, cases: list[str], rounds: int, gap_s: float) -> dict:
+    """``{(label, case): [per-round seconds]}``; a turn's time is the median of its calls
+    (the best of them for the matmul). Also returns per-round load averages."""
+    times = {key: [] for key, meta in ready.items() if meta["ok"]}
+    cpu = {key: [] for key in times}
+    loads = []
+    for r in range(rounds):
+        loads.append(load_average())
+        for case in cases:
+            turn = [(label, w) for label, _, w in workers if (label, case) in times]
+            shift = r % len(turn) if turn else 0
+            for label, worker in turn[shift:] + turn[:shift]:
+                time.sleep(gap_s)
+                reply = worker.ask(cmd="time", case=case, calls=CASES[case][2])
+                calls = reply["times_s"]
+                pick = min if case.startswith("matmul") else statistics.median
+                times[(label, case)].append(pick(calls))
+                cpu[(label, case)].append(pick(reply["cpu_s"]))
+        print(f"round {r + 1}/{rounds} done, load {loads[-1]}", flush=True)
+    return {"times": times, "cpu": cpu, "loads": loads}
+
+
+def summarise(ready: dict, timed: dict, baseline_label: str = "jax") -> list[dict]:
+    """Rows per (label, case): median s, images/s, GFLOP/s, fraction of the same rounds' matmul
+    rate, the speedup against timm as the median of the per-round ratios, and for JAX variants
+    the wall and CPU-time speedups against the main JAX worker."""
+    times = timed["times"]
+    matmul = times.get(("jax", "matmul_2048"))
+    mm_flops = ready[("jax", "matmul_2048")]["model_gflop"] if matmul else None
+    mm_rate = statistics.median(mm_flops / t for t in matmul) if matmul else None
     rows = []
-    for r in ref["rows"]:
-        key = {"backbone forward": "encoder forward",
-               "backbone train step": "encoder train step"}[r["what"]]
-        mine = ours.get((key, r["batch"]))
-        rows.append({"what": f"PyTorch {ref['torch']} {r['what']}", "batch": r["batch"],
-                     "median_s": r["median_s"], "images_per_s": r["images_per_s"],
-                     "threads": ref["threads"], "load_average": ref["load_average"],
-                     "jax_speedup": None if mine is None
-                     else mine["images_per_s"] / r["images_per_s"]})
-        print(f"{rows[-1]['what']:34s} b={r['batch']:2d}  {r['images_per_s']:6.2f} img/s  "
-              f"JAX/PyTorch {rows[-1]['jax_speedup']:.2f}x", flush=True)
+    for (label, case), ts in times.items():
+        batch = CASES[case][0]
+        flops = (ready.get(("jax", case)) or {}).get("model_gflop")
+        med = statistics.median(ts)
+        row = {"case": case, "label": label, "batch": batch, "median_s": med, "min_s": min(ts),
+               "images_per_s": batch / med if batch else None, "model_gflop": flops,
+               "gflops": flops / med if flops else None,
+               "compile_s": ready[(label, case)].get("compile_s"),
+               "setup_s": ready[(label, case)].get("setup_s"), "times_s": ts,
+               "cpu_s": timed["cpu"][(label, case)],
+               "median_cpu_s": statistics.median(timed["cpu"][(label, case)])}
+        row["fraction_of_matmul"] = row["gflops"] / mm_rate if flops and mm_rate else None
+        ref = times.get((REFERENCE, case))
+        if ref and label != REFERENCE:
+            row["speedup_vs_timm"] = statistics.median(
+                a / b for a, b in zip(ref, ts, strict=False))
+        first = times.get((baseline_label, case))
+        if first and label != baseline_label:  # JAX variants against the main JAX worker
+            row["speedup_vs_jax"] = statistics.median(a / b for a, b in zip(first, ts,
+                                                                             strict=False))
+            row["cpu_speedup_vs_jax"] = statistics.median(
+                a / b for a, b in zip(timed["cpu"][(baseline_label, case)],
+                                      timed["cpu"][(label, case)], strict=False))
+        rows.append(row)
     return rows
+
+
+def alternate_part(args) -> dict:
+    cases = [c for c in CASES if c in args.cases]
+    if "matmul_2048" not in cases:
+        cases.insert(0, "matmul_2048")
+    workers = start_workers(args)
+    try:
+        infos = {label: w.ask(cmd="info") for label, _, w in workers}
+        ready = setup_cases(workers, cases)
+        timed = alternate_rounds(workers, ready, cases, args.rounds, args.gap)
+    finally:
+        for _, _, w in workers:
+            w.close()
+    rows = summarise(ready, timed)
+    for row in rows:
+        speed = row.get("speedup_vs_timm")
+        print(f"{row['label']:14s} {row['case']:20s} {row['median_s']:8.3f} s  "
+              + (f"{row['images_per_s']:6.2f} img/s  " if row["images_per_s"] else "")
+              + (f"{row['fraction_of_matmul']:.2f} of matmul  " if row["fraction_of_matmul"]
+                 else "") + (f"{speed:.2f}x timm" if speed else ""), flush=True)
+    failed = {f"{k[0]}/{k[1]}": v["error"] for k, v in ready.items() if not v["ok"]}
+    return {"workers": infos, "rounds": args.rounds, "gap_s": args.gap, "rows": rows,
+            "round_loads": timed["loads"], "failed": failed}
 
 
 # ------------------------------------------------------------------------------ main
@@ -334,14 +357,26 @@ def torch_rows(args, jax_rows: list[dict]) -> list[dict]:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--parts", nargs="+", default=["alternate", "compile", "memory"],
+                        choices=["alternate", "compile", "memory"])
+    parser.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--gap", type=float, default=0.3,
+                        help="seconds of pause before each turn (spinning threads settle)")
+    parser.add_argument("--threads", type=int, default=os.cpu_count())
+    parser.add_argument("--torch-python", default=os.environ.get("TORCH_PYTHON", TORCH_PYTHON))
+    parser.add_argument("--no-compile", action="store_true", help="no torch.compile row")
+    parser.add_argument("--variant", action="append", metavar="LABEL,TREE,XLA_FLAGS",
+                        type=lambda text: tuple(text.split(",", 2)[:2] + text.split(",", 2)[2]
+                                                .split(";")),
+                        help="another JAX worker: its label, project tree and XLA_FLAGS, then "
+                        "optional ;VAR=VALUE environment settings")
+    parser.add_argument("--timm-variant", action="append", metavar="LABEL,VAR=VALUE;...",
+                        type=lambda text: tuple(text.split(",", 1)),
+                        help="another timm worker with extra environment settings")
+    parser.add_argument("--log-dir", default=str(HERE.parent / "runs" / "bench_logs"))
     parser.add_argument("--model", default="swin_t")
     parser.add_argument("--size", type=int, default=224)
-    parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--parts", nargs="+", default=["throughput", "compile", "memory", "torch"],
-                        choices=["throughput", "compile", "memory", "torch"])
-    parser.add_argument("--bf16", action="store_true", help="also time a bf16 forward")
-    parser.add_argument("--torch-python", default=os.environ.get("TORCH_PYTHON", TORCH_PYTHON))
     parser.add_argument("--name", default="model", help="results file name")
     # internal: the fresh-process probes
     parser.add_argument("--probe", choices=["compile", "memory"], help=argparse.SUPPRESS)
@@ -358,19 +393,9 @@ def main(argv=None) -> None:
 
     payload = {"machine": machine_info(), "model": args.model, "size": args.size,
                "load_average_start": load_average()}
-    limit_before = measure_matmul_limit()
-    print(f"matmul limit {limit_before['gflops']:.1f} GFLOP/s (float32 2048^2)", flush=True)
-    rows: list[dict] = []
-    if "throughput" in args.parts:
-        rows += throughput_rows(args, limit_before["best_gflops"])
-    limit_after = measure_matmul_limit()
-    print(f"matmul limit after: {limit_after['gflops']:.1f} GFLOP/s", flush=True)
-    payload["matmul_before"], payload["matmul_after"] = limit_before, limit_after
-    payload["throughput"] = rows
-    save(args, payload)  # after each part, so that an interrupted run keeps what it measured
-    if "torch" in args.parts:
-        payload["torch"] = torch_rows(args, rows)
-        save(args, payload)
+    if "alternate" in args.parts:
+        payload["alternate"] = alternate_part(args)
+        save(args, payload)  # after each part, so that an interrupted run keeps what it measured
     if "compile" in args.parts:
         payload["compile"] = compile_rows(args)
         save(args, payload)
@@ -381,16 +406,23 @@ def main(argv=None) -> None:
 
 
 def save(args, payload: dict) -> str:
-    """Write the results so far (JSON + Markdown table); returns the table."""
-    machine, before, after = payload["machine"], payload["matmul_before"], payload["matmul_after"]
-    table = (f"Machine: {machine.get('cpu_model', '?')}, {machine['cpu_count']} cores; "
-             f"float32 matmul limit {before['gflops']:.0f} GFLOP/s before, "
-             f"{after['gflops']:.0f} after; load average {payload['load_average_start']} at "
-             "start. fraction_of_matmul is against the 2048^2 matmul timed alternately with "
-             "the model (same load).\n\n")
-    table += markdown_table(payload["throughput"] + payload.get("torch", []),
-                            ["what", "batch", "images_per_s", "median_s", "gflop_per_call",
-                             "gflops", "matmul_gflops", "fraction_of_matmul", "jax_speedup"])
+    """Write the results so far (JSON + Markdown tables); returns the tables."""
+    machine = payload["machine"]
+    table = (f"Machine: {machine.get('cpu_model', '?')}, {machine['cpu_count']} cores; load "
+             f"average {payload['load_average_start']} at start.\n\n")
+    alt = payload.get("alternate")
+    if alt:
+        loads = [x[0] for x in alt["round_loads"]]
+        table += (f"Alternating rounds: {alt['rounds']} (1-min load {min(loads)}-{max(loads)}); "
+                  "fraction_of_matmul is against the 2048^2 float32 matmul timed in the same "
+                  "rounds; speedup_vs_timm is the median of per-round ratios.\n\n")
+        table += markdown_table(alt["rows"], ["case", "label", "batch", "images_per_s",
+                                              "median_s", "model_gflop", "gflops",
+                                              "fraction_of_matmul", "speedup_vs_timm",
+                                              "median_cpu_s", "cpu_speedup_vs_jax",
+                                              "compile_s"])
+        for what, error in alt["failed"].items():
+            table += f"\n{what} failed: {error[:300]}\n"
     if payload.get("compile"):
         table += "\n" + markdown_table(payload["compile"],
                                        ["what", "lower_s", "compile_s", "process_wall_s"])

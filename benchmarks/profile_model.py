@@ -1,17 +1,23 @@
-"""Where the time goes: an XLA profile of a compiled function, grouped by kind of operation.
+"""Where the time goes: XLA's per-op profile of a compiled case, beside timm's torch.profiler.
 
 Run::
 
     XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true JAX_PLATFORMS=cpu nice -n 5 \\
-        /work/venv/bin/python benchmarks/profile_model.py --what train
+        /work/venv/bin/python benchmarks/profile_model.py --what encoder_train_b8
 
-Traces a few calls with ``jax.profiler``, reads the per-thunk events back
+Compiles a case of ``jax_cases.py`` (default: the Swin-T encoder train step at batch 8, the
+case timm also runs), traces a few calls with ``jax.profiler``, reads the per-thunk events back
 (``jax.profiler.ProfileData``), maps each event to its instruction in the optimised HLO
-(``compiled.as_text()``) and groups the time into: dot (matmuls and convolutions, with their
-fused prologue/epilogue), GELU (erf), softmax-like (exp + reduce), other reductions (LayerNorm),
-transposes/copies, gathers/scatters, other elementwise. For each dot fusion it also computes the
-FLOPs from the HLO shapes and so its own GFLOP/s. Writes ``benchmarks/results/profile_<what>.json``
-and ``.md``. Event durations are summed over the worker threads (CPU time, not wall time).
+(``compiled.as_text()``) and groups the time two ways: by what it computes in Swin terms and
+direction (forward / backward / optimiser update: attention dots, dense layers, the
+relative-position-bias gather and its scatter-add, window partition copies, the cyclic shift,
+LayerNorm, GELU, softmax, drop path; from the JAX source path in each op's metadata), and by
+kind of op. Every dot fusion also gets its FLOPs from the HLO shapes and its own GFLOP/s. For
+``encoder_train_b8`` it then runs timm's eager train step of the same case under
+``torch.profiler`` (``bench_torch.py --profile``) and groups its aten ops the same way.
+Writes ``benchmarks/results/profile_<what>.json`` and ``.md``. XLA event durations are summed
+over the worker threads (CPU time); torch's self times are the calling thread's (wall-like):
+compare the shares, and each side's wall time per call.
 """
 
 from __future__ import annotations
@@ -19,8 +25,10 @@ from __future__ import annotations
 import argparse
 import collections
 import glob
+import json
 import math
 import re
+import subprocess
 import sys
 import tempfile
 import time
@@ -105,6 +113,7 @@ def dot_flops(lines: list[str], instrs: dict) -> tuple[float, str]:
 
 
 def classify(ops: set[str]) -> str:
+    """Coarse kind of a fused op from its opcodes."""
     if ops & {"dot", "convolution"}:
         return "dot (+ fused prologue/epilogue)"
     if "erf" in ops:
@@ -122,106 +131,212 @@ def classify(ops: set[str]) -> str:
     return "other elementwise"
 
 
-def build(what: str, model_name: str, size: int, batch: int):
+def op_names(lines: list[str]) -> list[str]:
+    return re.findall(r'op_name="([^"]+)"', "\n".join(lines))
+
+
+def direction_of(names: list[str]) -> str:
+    """forward / backward (JAX's transpose of the forward) / update (outside the model)."""
+    inside = [n for n in names if re.search(r"(Encoder|Detector|Swin|Fusion|Head)", n)]
+    if not inside:
+        return "update"
+    return "backward" if any("transpose(" in n for n in inside) else "forward"
+
+
+def part_of(ops: set[str], names: list[str]) -> str:
+    """What a fused op computes, from its opcodes and the JAX module path of its source ops
+    (``layers_i/blocks_j/attn/...``), in the terms of Swin: attention dots, dense layers,
+    bias gather/scatter, window partition transposes, cyclic shift, LayerNorm, GELU, ..."""
+    text = " ".join(names)
+    if not re.search(r"(Encoder|Detector|Swin|Fusion|Head)", text):
+        return "optimiser update, loss and targets"
+    if ops & {"dot", "convolution"}:
+        if re.search(r"attn/(qkv|proj)", text):
+            return "dense: qkv + proj"
+        if "/attn/" in text:
+            return "attention dots (QK^T, AV)"
+        if "/mlp/" in text:
+            return "dense: MLP fc1 + fc2"
+        if re.search(r"downsample|patch_embed", text):
+            return "patch embed / merging"
+        return "decoder / head convolutions and dots"
+    if ops & {"gather", "scatter"}:
+        return "bias gather / scatter-add" if "/attn/" in text else "other gather/scatter"
+    if "_roll_static" in text or "roll" in text:
+        return "cyclic shift (roll)"
+    if "DropPath" in text:
+        return "drop path (RNG, mask)"
+    if "/mlp/" in text:
+        return "GELU"
+    if "/attn/" in text:
+        if "exponential" in ops:
+            return "softmax (+ bias, mask)"
+        if ops & {"transpose", "copy"}:
+            return "attention head split / merge copies"
+        return "attention other (bias, mask, scale)"
+    if re.search(r"norm\d?/|norm/", text):
+        return "LayerNorm"
+    if ops & {"transpose", "copy"}:
+        return "window partition / reverse copies"
+    if ops & {"concatenate", "slice", "pad"}:
+        return "pad / slice / concatenate"
+    return "other elementwise (residual adds, ...)"
+
+
+TORCH_PARTS = (  # (regex on the aten op name, part); first match wins
+    (r"scaled_dot_product|_flash_attention|bmm|baddbmm|softmax", "attention dots (QK^T, AV)"),
+    (r"addmm|^aten::mm$|^aten::linear$|matmul", "dense: qkv + proj + MLP"),
+    (r"convolution|conv2d", "patch embed / merging"),
+    (r"layer_norm", "LayerNorm"),
+    (r"gelu", "GELU"),
+    (r"index_put|^aten::index$|index_select|gather|scatter", "bias gather / scatter-add"),
+    (r"roll", "cyclic shift (roll)"),
+    (r"copy_|clone|contiguous|permute|cat$|_to_copy", "copies (window partition, heads, cat)"),
+    (r"_foreach|sgd|zero_", "optimiser update"),
+    (r"bernoulli|div_|drop", "drop path"),
+    (r"^aten::(add|mul|add_|mul_|sum|mean|pow|square|fill_|empty|ones_like)", "elementwise, "
+     "residuals, loss"),
+)
+
+
+def torch_part(op: str) -> str:
+    for pattern, part in TORCH_PARTS:
+        if re.search(pattern, op):
+            return part
+    return "other"
+
+
+def torch_profile(python: str, calls: int) -> dict | None:
+    """timm's eager train step under torch.profiler (bench_torch.py --profile), grouped."""
+    if not python or not Path(python).exists():
+        print(f"timm profile skipped: no torch interpreter at {python}", flush=True)
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "torch_profile.json"
+        subprocess.run([python, str(HERE / "bench_torch.py"), "--profile", str(out),
+                        "--calls", str(calls)], check=True, timeout=1800)
+        result = json.loads(out.read_text())
+    # Only leaf-ish time counts: self CPU time of every aten op (Python-level autograd nodes
+    # such as "autograd::engine::evaluate_function: ..." carry no self time of their own).
+    parts = collections.Counter()
+    for row in result["ops"]:
+        if row["op"].startswith("aten::"):
+            parts[torch_part(row["op"])] += row["self_cpu_ms"]
+    total = sum(parts.values())
+    result["parts"] = [{"part": k, "self_cpu_ms": v, "share": v / total}
+                       for k, v in parts.most_common()]
+    result["ops"] = result["ops"][:40]
+    return result
+
+
+def profile_jax(what: str, calls: int):
+    """Compile the case, trace ``calls`` calls; per-thunk CPU ms, the HLO, wall ms/call."""
     import jax
-    import jax.numpy as jnp
-    from bench_model import detector_train, model_config, synthetic_batch
+    from jax_cases import FUNCTIONS, blocking_call, compile_fn
 
-    from graspformer_jax.models.detector import GraspDetector
-    from graspformer_jax.models.swin import SwinEncoder
-    from graspformer_jax.training.state import init_params
-
-    if what == "train":
-        step, state, data, rng = detector_train(model_name, size, batch)
-        return step, (state, data, rng), True
-    if what == "encoder":
-        encoder = SwinEncoder(model_config(model_name).encoder)
-        x = jnp.zeros((batch, size, size, 3))
-        params = jax.jit(lambda: encoder.init(jax.random.PRNGKey(0), x[:1]))()
-        return jax.jit(lambda p, x: encoder.apply(p, x)), (params, x), False
-    model = GraspDetector(model_config(model_name))
-    params = jax.jit(lambda: init_params(model, jax.random.PRNGKey(0), size))()
-    images = jnp.asarray(synthetic_batch(batch, size)["image"])
-    return jax.jit(lambda p, x: model.apply({"params": p}, x)), (params, images), False
-
-
-def main(argv=None) -> None:
-    import jax
-
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--what", choices=["forward", "encoder", "train"], default="forward")
-    parser.add_argument("--model", default="swin_t")
-    parser.add_argument("--size", type=int, default=224)
-    parser.add_argument("--batch", type=int, default=8)
-    parser.add_argument("--calls", type=int, default=3)
-    parser.add_argument("--top", type=int, default=15)
-    args = parser.parse_args(argv)
-
-    fn, call_args, carry = build(args.what, args.model, args.size, args.batch)
-    compiled = fn.lower(*call_args).compile()
+    fn, args, carry = FUNCTIONS[what]()
+    compiled = compile_fn(fn, args, carry)
     comps, instrs = parse_hlo(compiled.as_text())
-    holder = {"args": call_args}
-
-    def call():
-        out = compiled(*holder["args"])
-        if carry:
-            holder["args"] = (out[0], *holder["args"][1:])
-        return jax.block_until_ready(out)
-
+    call = blocking_call(compiled, args, carry)
     for _ in range(2):
         call()
     load = load_average()
+    per_event = collections.Counter()
     with tempfile.TemporaryDirectory() as trace_dir:
         start = time.perf_counter()
         with jax.profiler.trace(trace_dir):
-            for _ in range(args.calls):
+            for _ in range(calls):
                 call()
-        wall = (time.perf_counter() - start) / args.calls
+        wall = (time.perf_counter() - start) / calls
         files = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
         profile = jax.profiler.ProfileData.from_file(files[0])
-        per_event = collections.Counter()
         for plane in profile.planes:
             for line in plane.lines:
                 for event in line.events:
                     if event.name in instrs:
-                        per_event[event.name] += event.duration_ns / args.calls / 1e6
+                        per_event[event.name] += event.duration_ns / calls / 1e6
     if not per_event:
         raise SystemExit("no XLA op events in the trace: set "
                          "XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true")
-    groups = collections.Counter()
-    dots = []
+    return per_event, comps, instrs, wall, load
+
+
+def group_jax(per_event, comps, instrs):
+    """(kind rows, (direction, part) rows, dot rows) from the per-thunk CPU time."""
+    kinds, parts, dots, others = collections.Counter(), collections.Counter(), [], []
     for name, ms in per_event.items():
         lines = body_lines(comps, instrs[name][2])
         ops = {m.group(3) for m in map(INSTR.match, lines) if m}
+        names = op_names(lines)
         kind = classify(ops)
-        groups[kind] += ms
+        kinds[kind] += ms
+        part = part_of(ops, names)
+        parts[(direction_of(names), part)] += ms
+        if not kind.startswith("dot"):
+            others.append({"fusion": name, "part": part, "direction": direction_of(names),
+                           "shape": instrs[name][1].split("{")[0], "cpu_ms": ms,
+                           "ops": ",".join(sorted(ops - {"parameter", "fusion", "bitcast",
+                                                         "constant", "broadcast"}))[:80]})
         if kind.startswith("dot"):
             flops, where = dot_flops(lines, instrs)
-            dots.append({"fusion": name, "op": where, "shape": instrs[name][1].split("{")[0],
-                         "cpu_ms": ms,
+            dots.append({"fusion": name, "op": where, "direction": direction_of(names),
+                         "shape": instrs[name][1].split("{")[0], "cpu_ms": ms,
                          "gflop": flops / 1e9, "gflops_per_cpu_s": flops / ms / 1e6,
                          "fused_ops": ",".join(sorted(ops - {"parameter", "fusion", "dot",
                                                               "bitcast", "constant"}))[:80]})
-    total = sum(groups.values())
-    group_rows = [{"kind": k, "cpu_ms": v, "share": v / total} for k, v in groups.most_common()]
+    total = sum(kinds.values())
+    kind_rows = [{"kind": k, "cpu_ms": v, "share": v / total} for k, v in kinds.most_common()]
+    part_rows = [{"direction": d, "part": p, "cpu_ms": v, "share": v / total}
+                 for (d, p), v in parts.most_common()]
     dots.sort(key=lambda d: -d["cpu_ms"])
-    dot_total = sum(d["gflop"] for d in dots)
+    others.sort(key=lambda d: -d["cpu_ms"])
+    return kind_rows, part_rows, dots, others
+
+
+def main(argv=None) -> None:
+    from jax_cases import FUNCTIONS
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--what", choices=sorted(FUNCTIONS), default="encoder_train_b8")
+    parser.add_argument("--calls", type=int, default=3)
+    parser.add_argument("--top", type=int, default=20)
+    parser.add_argument("--torch-python", default="/work/venv-torch/bin/python",
+                        help="interpreter with timm, for the timm profile of encoder_train_b8")
+    parser.add_argument("--name", default=None, help="results name (default profile_<what>)")
+    args = parser.parse_args(argv)
+
+    per_event, comps, instrs, wall, load = profile_jax(args.what, args.calls)
+    kind_rows, part_rows, dots, others = group_jax(per_event, comps, instrs)
+    total = sum(r["cpu_ms"] for r in kind_rows)
+    dot_gflop = sum(d["gflop"] for d in dots)
     dot_ms = sum(d["cpu_ms"] for d in dots)
     summary = {"wall_ms_per_call": wall * 1e3, "op_cpu_ms_per_call": total,
-               "dot_gflop": dot_total, "dot_gflops_per_cpu_s": dot_total / dot_ms * 1e3,
+               "dot_gflop": dot_gflop, "dot_gflops_per_cpu_s": dot_gflop / dot_ms * 1e3,
                "load_average": load}
-    print(summary)
-    table = (f"{args.what}, {args.model} {args.size}px batch {args.batch}: wall "
-             f"{wall * 1e3:.0f} ms/call, op CPU time {total:.0f} ms/call, dots "
-             f"{dot_total:.1f} GFLOP at {summary['dot_gflops_per_cpu_s']:.0f} GFLOP/s per "
-             f"CPU-second (load {load[0]}).\n\n")
-    table += markdown_table(group_rows, ["kind", "cpu_ms", "share"]) + "\n"
-    table += markdown_table(dots[:args.top], ["fusion", "op", "shape", "cpu_ms", "gflop",
-                                              "gflops_per_cpu_s", "fused_ops"])
+    table = (f"JAX {args.what}: wall {wall * 1e3:.0f} ms/call, op CPU time (summed over "
+             f"threads) {total:.0f} ms/call, dots {dot_gflop:.1f} GFLOP at "
+             f"{summary['dot_gflops_per_cpu_s']:.0f} GFLOP/s per CPU-second (load {load[0]}).\n\n")
+    table += markdown_table(part_rows, ["direction", "part", "cpu_ms", "share"]) + "\n"
+    table += markdown_table(kind_rows, ["kind", "cpu_ms", "share"]) + "\n"
+    table += markdown_table(dots[:args.top], ["fusion", "op", "direction", "shape", "cpu_ms",
+                                              "gflop", "gflops_per_cpu_s", "fused_ops"])
+    table += "\n" + markdown_table(others[:args.top], ["fusion", "part", "direction", "shape",
+                                                       "cpu_ms", "ops"])
+    payload = {"machine": machine_info(), "args": vars(args), "summary": summary,
+               "parts": part_rows, "groups": kind_rows, "dots": dots, "others": others}
+    if args.what == "encoder_train_b8":
+        ref = torch_profile(args.torch_python, args.calls)
+        if ref:
+            payload["timm"] = ref
+            table += (f"\n\ntimm {ref['timm']} (torch {ref['torch']}, {ref['threads']} threads) "
+                      f"eager train step, same case: wall {ref['wall_ms_per_call']:.0f} ms/call; "
+                      "torch.profiler self CPU time of the calling thread per aten op (intra-op "
+                      f"parallel work included; load {ref['load_average'][0]}).\n\n")
+            table += markdown_table(ref["parts"], ["part", "self_cpu_ms", "share"]) + "\n"
+            table += markdown_table(ref["ops"][:args.top], ["op", "calls", "self_cpu_ms",
+                                                            "cpu_total_ms"])
     print(table)
-    write_results(f"profile_{args.what}", {"machine": machine_info(), "args": vars(args),
-                                           "summary": summary, "groups": group_rows,
-                                           "dots": dots}, table)
+    write_results(args.name or f"profile_{args.what}", payload, table)
 
 
 if __name__ == "__main__":
