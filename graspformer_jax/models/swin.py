@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from graspformer_jax.models import initializers
+from graspformer_jax.models.swin_ops import gelu, layer_norm
 
 LN_EPS = 1e-5  # PyTorch's LayerNorm default (Flax's is 1e-6)
 STAGE_STRIDES = (4, 8, 16, 32)
@@ -155,8 +156,24 @@ def window_geometry(h: int, w: int, window: int, shift: int):
 # ---------------------------------------------------------------------------------------------
 
 
-def _layer_norm(name: str) -> nn.LayerNorm:
-    return nn.LayerNorm(epsilon=LN_EPS, name=name)
+class LayerNorm(nn.Module):
+    """LayerNorm over channels with PyTorch's eps and Flax's parameter names (``scale``,
+    ``bias``), through :func:`swin_ops.layer_norm` (two-pass variance, one-pass gradient)."""
+
+    epsilon: float = LN_EPS
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (c,))
+        bias = self.param("bias", nn.initializers.zeros, (c,))
+        return layer_norm(x, scale.astype(x.dtype), bias.astype(x.dtype), self.epsilon)
+
+
+def _layer_norm(name: str) -> LayerNorm:
+    return LayerNorm(LN_EPS, name=name)
+
+
 
 
 def _dense(features: int, name: str, use_bias: bool = True) -> nn.Dense:
@@ -216,8 +233,9 @@ class WindowAttention(nn.Module):
                            ((2 * t - 1) ** 2, self.num_heads))
         qkv = _dense(3 * c, "qkv", self.qkv_bias)(x)
         qkv = qkv.reshape(bw, n, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
-        q, k, v = qkv[0], qkv[1], qkv[2]  # (BW, heads, N, hd)
-        attn = jnp.einsum("bhnd,bhmd->bhnm", q * (hd**-0.5), k)
+        # split (not indexing): its gradient is one concatenate, not three zero-pads and adds
+        q, k, v = (a.reshape(bw, self.num_heads, n, hd) for a in jnp.split(qkv, 3, axis=0))
+        attn = jnp.einsum("bhnd,bhmd->bhnm", q, k) * (hd**-0.5)
         index = relative_position_index(tuple(window), t)
         bias = table[index.reshape(-1)].reshape(n, n, self.num_heads).transpose(2, 0, 1)
         attn = attn + bias[None].astype(attn.dtype)
@@ -272,7 +290,7 @@ class Mlp(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c = x.shape[-1]
-        x = jax.nn.gelu(_dense(self.hidden, "fc1")(x), approximate=False)
+        x = gelu(_dense(self.hidden, "fc1")(x))
         return _dense(c, "fc2")(x)
 
 
