@@ -1,6 +1,7 @@
 """Swin encoder: bias index and shifted-window mask against brute force, mask by perturbation,
 shapes (square and non-square), stage selection and the Swin-T parameter count."""
 
+import dataclasses
 import itertools
 
 import jax
@@ -133,3 +134,57 @@ def test_swin_t_parameter_count():
     assert abs(n - 27.5e6) / 27.5e6 < 0.005, n
     # exact: official 28,288,354 - head 769,000 - final norm 1,536 + output norms 1..3 2,688
     assert n == 28_288_354 - 769_000 - 1_536 + 2 * (192 + 384 + 768)
+
+
+def test_official_window_rule_geometry():
+    # the smaller side decides, for both axes; timm decides per axis
+    assert window_geometry(7, 14, 7, 3, "official") == ((7, 7), (0, 0), (7, 14))
+    assert window_geometry(7, 14, 7, 3, "timm") == ((7, 7), (0, 3), (7, 14))
+    assert window_geometry(5, 12, 7, 3, "official") == ((5, 5), (0, 0), (5, 15))
+    assert window_geometry(5, 12, 7, 3, "timm") == ((5, 7), (0, 3), (5, 14))
+    assert window_geometry(14, 28, 7, 3, "official") == window_geometry(14, 28, 7, 3, "timm")
+    with pytest.raises(ValueError, match="window_rule"):
+        SwinConfig(window_rule="detection")
+
+
+def _one_block(rule: str):
+    from graspformer_jax.models.swin import SwinBlock
+
+    block = SwinBlock(dim=16, num_heads=2, window_size=7, shift=3, window_rule=rule)
+    x = jax.random.normal(jax.random.key(0), (1, 7, 14, 16))
+    params = block.init(jax.random.key(1), x)
+    params = jax.tree_util.tree_map(lambda p: p * 20.0 if p.shape == (169, 2) else p, params)
+    return jax.jit(lambda x: block.apply(params, x)), x
+
+
+@pytest.mark.parametrize("rule", ["official", "timm"])
+def test_window_rule_on_a_7x14_map(rule):
+    """Official rule: 7x14 map, window 7 -> two unshifted 7x7 windows, so the left window's
+    output cannot depend on the right half. timm's rule shifts the columns: it does."""
+    run, x = _one_block(rule)
+    base = np.asarray(run(x))
+    noise = jax.random.normal(jax.random.key(2), (1, 7, 7, 16))  # not a per-token constant,
+    moved = np.asarray(run(x.at[:, :, 7:].add(noise)))  # which LayerNorm would remove
+    left_change = np.abs(moved[:, :, :7] - base[:, :, :7]).max()
+    if rule == "official":
+        assert left_change == 0.0
+    else:
+        assert left_change > 1e-3
+
+
+def test_window_rules_differ_only_in_the_last_stage_at_224x448():
+    cfg = swin_config("swin_test", out_indices=(0, 1, 2, 3))
+    x = jax.random.normal(jax.random.key(3), (1, 224, 448, 3))
+    params = SwinEncoder(cfg).init(jax.random.key(4), x[:, :64, :64])  # size-independent
+    params = jax.tree_util.tree_map(lambda p: p * 20.0 if p.shape[:1] == (169,) else p, params)
+
+    def run(rule):
+        model = SwinEncoder(dataclasses.replace(cfg, window_rule=rule))
+        return jax.jit(model.apply)(params, x)
+
+    timm, official = run("timm"), run("official")
+    for key in ("s4", "s8", "s16"):  # maps 56x112, 28x56, 14x28: larger than the window
+        np.testing.assert_array_equal(np.asarray(timm[key]), np.asarray(official[key]))
+    a, b = np.asarray(timm["s32"]), np.asarray(official["s32"])  # 7x14: the rules differ
+    assert a.shape == b.shape == (1, 7, 14, 128)
+    assert np.abs(a - b).max() / np.abs(a).max() > 1e-3

@@ -5,8 +5,16 @@ a window multiple, cyclic shift by ``-shift`` (odd blocks), window attention wit
 relative position bias and the shifted-window mask, reverse shift, crop, residual; then
 LayerNorm + MLP (exact erf GELU) + residual. Stochastic depth uses the ``"drop_path"`` rng.
 
-Per axis, when a stage's map is no larger than the window, the window shrinks to the map and the
-shift on that axis is 0 (the classification models' rule, applied per axis as timm does). The
+When a stage's map is no larger than the window, the window shrinks and the shift goes, by one
+of two rules (``SwinConfig.window_rule``): ``"timm"`` (the default) applies the classification
+models' rule per axis as timm does: on each axis whose side is no larger than the window, the
+window becomes that side and that axis is not shifted; ``"official"`` is the rule of the
+official classification code: when the SMALLER side of the map is no larger than the window,
+the window becomes that side on both axes and no axis is shifted. The two agree on square maps
+(every size where the reference weights were trained) and differ on non-square ones, e.g. the
+7 x 14 last stage of a 224 x 448 input. The default is timm's because timm is the reference
+the importer's parity tests check against and the implementation users' fine-tuned weights
+come from; the official rule is there to reproduce the official code at non-square sizes. The
 relative position bias table always has the full ``((2w - 1)**2, heads)`` shape so that weights
 trained at any size import; a shrunk window reads the centre part of it (the offsets it can see).
 
@@ -20,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Literal
 
 import flax.linen as nn
 import jax
@@ -31,6 +40,7 @@ from graspformer_jax.models.swin_ops import gelu, layer_norm
 
 LN_EPS = 1e-5  # PyTorch's LayerNorm default (Flax's is 1e-6)
 STAGE_STRIDES = (4, 8, 16, 32)
+WINDOW_RULES = ("timm", "official")  # see the module docstring and window_geometry
 # The official init is timm's trunc_normal_(std=0.02), whose bounds are +-2 in absolute units
 # (+-100 std): in effect a plain normal, drawn here with the fast-compiling initialiser.
 TRUNC_NORMAL_002 = initializers.normal(0.02)
@@ -54,8 +64,13 @@ class SwinConfig:
     drop_path_rate: float = 0.2
     out_indices: tuple[int, ...] = (1, 2, 3)
     remat: bool = False  # recompute each block's activations in the backward pass (saves memory)
+    # maps no larger than the window: timm's per-axis rule or the official one (module docstring)
+    window_rule: Literal["timm", "official"] = "timm"
 
     def __post_init__(self):
+        if self.window_rule not in WINDOW_RULES:
+            raise ValueError(f"SwinConfig: window_rule {self.window_rule!r} is not one of "
+                             f"{WINDOW_RULES}")
         if len(self.depths) != len(self.num_heads):
             raise ValueError(
                 f"SwinConfig: depths {self.depths} and num_heads {self.num_heads} differ in length")
@@ -143,10 +158,21 @@ def window_partition_np(x: np.ndarray, window: tuple[int, int]) -> np.ndarray:
     return x.reshape(h // wh, wh, w // ww, ww).transpose(0, 2, 1, 3).reshape(-1, wh * ww)
 
 
-def window_geometry(h: int, w: int, window: int, shift: int):
-    """Effective (window, shift) per axis for an (h, w) map, and the padded size (Hp, Wp)."""
-    win = (min(window, h), min(window, w))
-    sh = (0 if h <= window else shift, 0 if w <= window else shift)
+def window_geometry(h: int, w: int, window: int, shift: int, rule: str = "timm"):
+    """Effective (window, shift) per axis for an (h, w) map, and the padded size (Hp, Wp).
+
+    ``rule="timm"``: per axis, a side no larger than the window becomes the window on that axis,
+    unshifted. ``rule="official"``: if ``min(h, w) <= window``, the window is ``min(h, w)`` on
+    both axes and nothing shifts. Sides that are not window multiples are padded up.
+    """
+    if rule == "official":
+        side = min(h, w)
+        win, sh = ((side, side), (0, 0)) if side <= window else ((window, window), (shift, shift))
+    elif rule == "timm":
+        win = (min(window, h), min(window, w))
+        sh = (0 if h <= window else shift, 0 if w <= window else shift)
+    else:
+        raise ValueError(f"window_geometry: unknown rule {rule!r}; known: {WINDOW_RULES}")
     padded = (-(-h // win[0]) * win[0], -(-w // win[1]) * win[1])
     return win, sh, padded
 
@@ -172,8 +198,6 @@ class LayerNorm(nn.Module):
 
 def _layer_norm(name: str) -> LayerNorm:
     return LayerNorm(LN_EPS, name=name)
-
-
 
 
 def _dense(features: int, name: str, use_bias: bool = True) -> nn.Dense:
@@ -259,11 +283,12 @@ class SwinBlock(nn.Module):
     mlp_ratio: float = 4.0
     qkv_bias: bool = True
     drop_path: float = 0.0
+    window_rule: str = "timm"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         b, h, w, c = x.shape
-        win, sh, (hp, wp) = window_geometry(h, w, self.window_size, self.shift)
+        win, sh, (hp, wp) = window_geometry(h, w, self.window_size, self.shift, self.window_rule)
         y = _layer_norm("norm1")(x)
         y = jnp.pad(y, ((0, 0), (0, hp - h), (0, wp - w), (0, 0)))
         if sh != (0, 0):
@@ -336,6 +361,7 @@ class SwinStage(nn.Module):
     drop_paths: tuple[float, ...]
     downsample: bool
     remat: bool = False
+    window_rule: str = "timm"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False):
@@ -344,7 +370,8 @@ class SwinStage(nn.Module):
         for j in range(self.depth):
             shift = 0 if j % 2 == 0 else self.window_size // 2
             x = block(self.dim, self.num_heads, self.window_size, shift, self.mlp_ratio,
-                          self.qkv_bias, self.drop_paths[j], name=f"blocks_{j}")(x, train)
+                      self.qkv_bias, self.drop_paths[j], self.window_rule,
+                      name=f"blocks_{j}")(x, train)
         merged = PatchMerging(name="downsample")(x) if self.downsample else None
         return x, merged
 
@@ -371,7 +398,8 @@ class SwinEncoder(nn.Module):
             d = cfg.depths[i]
             stage = SwinStage(cfg.stage_dim(i), d, cfg.num_heads[i], cfg.window_size,
                               cfg.mlp_ratio, cfg.qkv_bias, tuple(rates[start:start + d]),
-                              downsample=i < last, remat=cfg.remat, name=f"layers_{i}")
+                              downsample=i < last, remat=cfg.remat,
+                              window_rule=cfg.window_rule, name=f"layers_{i}")
             start += d
             out, x = stage(x, train)
             if i in cfg.out_indices:
