@@ -77,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.print_config:
         print(config_lib.config_to_json(cfg))
         return 0
+    from graspformer_jax.host_memory import retain_freed_memory
+
+    retain_freed_memory()  # before JAX starts its threads: steps reuse freed memory, no faults
     import jax
 
     from graspformer_jax.datasets.sample import DataError
