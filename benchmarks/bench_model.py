@@ -1,10 +1,12 @@
 """Swin-T in JAX against timm in the same run, alternately; compile time; peak memory.
 
-One command (about 12 minutes on the shared 2-core CPU)::
+One command (about 12 minutes on a quiet 2-core CPU; benchmarks/README.md gives the exact one
+behind the reported numbers)::
 
     JAX_PLATFORMS=cpu nice -n 5 /work/venv/bin/python benchmarks/bench_model.py
 
-Parts (``--parts``, default all three):
+Parts (``--parts``, default ``alternate compile``; ``memory`` on request, it starts six more
+processes):
 
 * ``alternate``: starts one JAX worker (``jax_cases.py``) and the timm workers
   (``bench_torch.py`` in the torch venv ``--torch-python``: eager, and ``torch.compile`` unless
@@ -255,12 +257,17 @@ def start_workers(args) -> list[tuple[str, str, Worker]]:
     return workers
 
 
-def setup_cases(workers, cases: list[str]) -> dict:
-    """Set every case up on every worker that runs it; ``{(label, case): meta or error}``."""
+def setup_cases(workers, cases: list[str], variant_cases: list[str] | None = None) -> dict:
+    """Set every case up on every worker that runs it (variants: only ``variant_cases`` if
+    given, plus the matmul); ``{(label, case): meta or error}``."""
     ready = {}
+    main_labels = {"jax", REFERENCE, "timm+compile"}
     for case in cases:
         for label, kind, worker in workers:
             if kind not in CASES[case][1]:
+                continue
+            if (variant_cases and label not in main_labels and case not in variant_cases
+                    and not case.startswith("matmul")):
                 continue
             reply = worker.ask(cmd="setup", case=case)
             ready[(label, case)] = reply
@@ -335,7 +342,7 @@ def alternate_part(args) -> dict:
     workers = start_workers(args)
     try:
         infos = {label: w.ask(cmd="info") for label, _, w in workers}
-        ready = setup_cases(workers, cases)
+        ready = setup_cases(workers, cases, args.variant_cases)
         timed = alternate_rounds(workers, ready, cases, args.rounds, args.gap)
     finally:
         for _, _, w in workers:
@@ -357,7 +364,7 @@ def alternate_part(args) -> dict:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--parts", nargs="+", default=["alternate", "compile", "memory"],
+    parser.add_argument("--parts", nargs="+", default=["alternate", "compile"],
                         choices=["alternate", "compile", "memory"])
     parser.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     parser.add_argument("--rounds", type=int, default=7)
@@ -374,6 +381,8 @@ def main(argv=None) -> None:
     parser.add_argument("--timm-variant", action="append", metavar="LABEL,VAR=VALUE;...",
                         type=lambda text: tuple(text.split(",", 1)),
                         help="another timm worker with extra environment settings")
+    parser.add_argument("--variant-cases", nargs="+", choices=list(CASES),
+                        help="the cases the --variant / --timm-variant workers run (default all)")
     parser.add_argument("--log-dir", default=str(HERE.parent / "runs" / "bench_logs"))
     parser.add_argument("--model", default="swin_t")
     parser.add_argument("--size", type=int, default=224)

@@ -95,23 +95,47 @@ def info(compile_model: bool) -> dict:
 
 
 def profile(out: str, calls: int) -> None:
-    """torch.profiler table (self CPU time by operator) of ``calls`` eager train steps."""
-    from torch.profiler import ProfilerActivity
+    """torch.profiler table of ``calls`` eager train steps: self CPU time per (phase, aten op),
+    phase = forward / backward / update (the optimiser step), from record_function ranges."""
+    from torch.profiler import ProfilerActivity, record_function
     from torch.profiler import profile as torch_profile
 
-    case = train_case(8, False)
+    model, plain = build_model(False)
+    plain.train()
+    opt = torch.optim.SGD(plain.parameters(), lr=1e-3, momentum=0.9)
+    x = images(8)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        with record_function("phase::forward"):
+            loss = sum(o.square().mean() for o in model(x))
+        with record_function("phase::backward"):
+            loss.backward()
+        with record_function("phase::update"):
+            opt.step()
+
     for _ in range(2):
-        case.call()
+        step()
     start = time.perf_counter()
     with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(calls):
-            case.call()
+            step()
     wall = (time.perf_counter() - start) / calls
-    rows = []
-    for e in prof.key_averages():
-        rows.append({"op": e.key, "calls": e.count // calls,
-                     "self_cpu_ms": e.self_cpu_time_total / 1e3 / calls,
-                     "cpu_total_ms": e.cpu_time_total / 1e3 / calls})
+    totals: dict[tuple[str, str], list] = {}
+    for event in prof.events():
+        if not event.name.startswith("aten::"):
+            continue
+        parent, phase = event.cpu_parent, "other"
+        while parent is not None:
+            if parent.name.startswith("phase::"):
+                phase = parent.name.split("::", 1)[1]
+                break
+            parent = parent.cpu_parent
+        entry = totals.setdefault((phase, event.name), [0, 0.0])
+        entry[0] += 1
+        entry[1] += event.self_cpu_time_total
+    rows = [{"direction": phase, "op": op, "calls": n // calls,
+             "self_cpu_ms": us / 1e3 / calls} for (phase, op), (n, us) in totals.items()]
     rows.sort(key=lambda r: -r["self_cpu_ms"])
     result = {"wall_ms_per_call": wall * 1e3, "calls": calls, **info(False),
               "load_average": [round(x, 2) for x in os.getloadavg()], "ops": rows}

@@ -192,7 +192,6 @@ TORCH_PARTS = (  # (regex on the aten op name, part); first match wins
     (r"index_put|^aten::index$|index_select|gather|scatter", "bias gather / scatter-add"),
     (r"roll", "cyclic shift (roll)"),
     (r"copy_|clone|contiguous|permute|cat$|_to_copy", "copies (window partition, heads, cat)"),
-    (r"_foreach|sgd|zero_", "optimiser update"),
     (r"bernoulli|div_|drop", "drop path"),
     (r"^aten::(add|mul|add_|mul_|sum|mean|pow|square|fill_|empty|ones_like)", "elementwise, "
      "residuals, loss"),
@@ -216,15 +215,14 @@ def torch_profile(python: str, calls: int) -> dict | None:
         subprocess.run([python, str(HERE / "bench_torch.py"), "--profile", str(out),
                         "--calls", str(calls)], check=True, timeout=1800)
         result = json.loads(out.read_text())
-    # Only leaf-ish time counts: self CPU time of every aten op (Python-level autograd nodes
-    # such as "autograd::engine::evaluate_function: ..." carry no self time of their own).
+    # self CPU time of every aten op, by phase (forward / backward / update) and Swin part
     parts = collections.Counter()
     for row in result["ops"]:
-        if row["op"].startswith("aten::"):
-            parts[torch_part(row["op"])] += row["self_cpu_ms"]
+        part = ("optimiser update" if row["direction"] == "update" else torch_part(row["op"]))
+        parts[(row["direction"], part)] += row["self_cpu_ms"]
     total = sum(parts.values())
-    result["parts"] = [{"part": k, "self_cpu_ms": v, "share": v / total}
-                       for k, v in parts.most_common()]
+    result["parts"] = [{"direction": d, "part": p, "self_cpu_ms": v, "share": v / total}
+                       for (d, p), v in parts.most_common()]
     result["ops"] = result["ops"][:40]
     return result
 
@@ -332,9 +330,10 @@ def main(argv=None) -> None:
                       f"eager train step, same case: wall {ref['wall_ms_per_call']:.0f} ms/call; "
                       "torch.profiler self CPU time of the calling thread per aten op (intra-op "
                       f"parallel work included; load {ref['load_average'][0]}).\n\n")
-            table += markdown_table(ref["parts"], ["part", "self_cpu_ms", "share"]) + "\n"
-            table += markdown_table(ref["ops"][:args.top], ["op", "calls", "self_cpu_ms",
-                                                            "cpu_total_ms"])
+            table += markdown_table(ref["parts"], ["direction", "part", "self_cpu_ms",
+                                                   "share"]) + "\n"
+            table += markdown_table(ref["ops"][:args.top], ["direction", "op", "calls",
+                                                            "self_cpu_ms"])
     print(table)
     write_results(args.name or f"profile_{args.what}", payload, table)
 

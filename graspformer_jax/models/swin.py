@@ -184,7 +184,8 @@ def window_geometry(h: int, w: int, window: int, shift: int, rule: str = "timm")
 
 class LayerNorm(nn.Module):
     """LayerNorm over channels with PyTorch's eps and Flax's parameter names (``scale``,
-    ``bias``), through :func:`swin_ops.layer_norm` (two-pass variance, one-pass gradient)."""
+    ``bias``), through :func:`swin_ops.layer_norm` (two-pass variance, one-pass gradient).
+    As Flax's: statistics in at least float32, result in the dtype of ``x`` and the params."""
 
     epsilon: float = LN_EPS
 
@@ -193,7 +194,11 @@ class LayerNorm(nn.Module):
         c = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,))
         bias = self.param("bias", nn.initializers.zeros, (c,))
-        return layer_norm(x, scale.astype(x.dtype), bias.astype(x.dtype), self.epsilon)
+        out_dtype = jnp.result_type(x, scale)
+        compute = jnp.promote_types(out_dtype, jnp.float32)
+        y = layer_norm(x.astype(compute), scale.astype(compute), bias.astype(compute),
+                       self.epsilon)
+        return y.astype(out_dtype)
 
 
 def _layer_norm(name: str) -> LayerNorm:
