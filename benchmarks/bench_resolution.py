@@ -40,7 +40,7 @@ def make_step(size: int, overrides: list[str]):
 
     cfg = C.build_config("cornell_sample_cpu", SETTINGS[size] + overrides)
     model = GraspDetector(cfg.model)
-    tx = make_optimizer(cfg.optim, None, steps_per_epoch=126, total_steps=cfg.loop.steps)
+    tx = make_optimizer(cfg.optim, steps_per_epoch=126, total_steps=cfg.loop.steps)
     state = jax.jit(lambda k: create_train_state(model, tx, k, size))(jax.random.key(0))
     rng = np.random.default_rng(0)
     b, g = cfg.data.batch_size, 30
@@ -51,7 +51,7 @@ def make_step(size: int, overrides: list[str]):
     batch = {"image": rng.integers(0, 255, (b, size, size, 3), dtype=np.uint8),
              "grasps": grasps, "count": np.full((b,), g, np.int32),
              "classes": np.zeros((b, g), np.int32), "valid": np.ones((b,), bool)}
-    return make_train_step(model, tx, cfg.objective), state, batch
+    return jax.jit(make_train_step(model, tx, cfg.objective), donate_argnums=(0,)), state, batch
 
 
 def main(argv=None) -> int:

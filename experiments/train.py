@@ -24,6 +24,7 @@ import jax
 
 from graspformer_jax import configs as config_lib
 from graspformer_jax.cli import command, quiet_libraries
+from graspformer_jax.host_memory import retain_freed_memory
 from graspformer_jax.training import loop, sharding
 from graspformer_jax.training.rundir import RunDir
 
@@ -80,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.print_config:
         print(config_lib.config_to_json(cfg))
         return 0
+    retain_freed_memory()  # before JAX's first computation: steps reuse freed memory
     quiet_libraries()  # orbax's info/warning chatter
     sharding.initialize_distributed()  # no-op for one process; must precede any computation
     cache = loop.enable_compilation_cache()

@@ -98,7 +98,7 @@ def test_final_parameters_not_the_best(tmp_path):
     cfg = C.build_config("default", ["model=swin_test", "data.image_size=64"])
     shapes = ck.abstract_params(cfg.model, 64)
     rng = np.random.default_rng(0)
-    tx = make_optimizer(cfg.optim, None, steps_per_epoch=2, total_steps=100)
+    tx = make_optimizer(cfg.optim, steps_per_epoch=2, total_steps=100)
     states = {}
     for step in (1, 2):
         params = jax.tree.map(lambda s: rng.normal(size=s.shape).astype(s.dtype), shapes)

@@ -40,7 +40,7 @@ def test_recurrence_matches_float64():
 def test_config_reaches_the_optimiser_and_params_are_picked():
     cfg = C.build_config("default", ["optim.ema_decay=0.99"])
     params = {"dense": {"kernel": jnp.ones((2, 2)), "bias": jnp.zeros(2)}}
-    opt_state = make_optimizer(cfg.optim, None, steps_per_epoch=2, total_steps=100).init(params)
+    opt_state = make_optimizer(cfg.optim, steps_per_epoch=2, total_steps=100).init(params)
     found = find_ema(opt_state)
     assert isinstance(found, EmaState)
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params,
@@ -48,7 +48,7 @@ def test_config_reaches_the_optimiser_and_params_are_picked():
                            lambda x: x + 5.0, params))))
     assert float(ema_params(state)["dense"]["bias"][0]) == 5.0
     plain = C.build_config("default", [])
-    no_ema = make_optimizer(plain.optim, None, steps_per_epoch=2, total_steps=100).init(params)
+    no_ema = make_optimizer(plain.optim, steps_per_epoch=2, total_steps=100).init(params)
     assert find_ema(no_ema) is None
     assert ema_params(TrainState(state.step, params, no_ema)) is params
     with pytest.raises(C.ConfigError, match="ema_decay"):
@@ -61,7 +61,7 @@ def test_load_for_inference_gives_the_ema(tmp_path):
     shapes = ck.abstract_params(cfg.model, 64)
     rng = np.random.default_rng(0)
     params = jax.tree.map(lambda s: rng.normal(size=s.shape).astype(s.dtype), shapes)
-    tx = make_optimizer(cfg.optim, None, steps_per_epoch=2, total_steps=100)
+    tx = make_optimizer(cfg.optim, steps_per_epoch=2, total_steps=100)
     inner, ema = tx.init(params)
     ema = ema._replace(ema=jax.tree.map(lambda p: p * 0.5, params))
     state = TrainState(step=np.array(3, np.int32), params=params, opt_state=(inner, ema))

@@ -35,6 +35,8 @@ class SwinConfig:
     drop_path_rate: float = 0.2
     out_indices: tuple[int, ...] = (1, 2, 3)
     remat: bool = False  # recompute each block's activations in the backward pass (saves memory)
+    # maps no larger than the window: timm's per-axis rule or the official one (models/swin.py)
+    window_rule: Literal["timm", "official"] = "timm"
 
     def __post_init__(self):
         require(len(self.depths) == len(self.num_heads),
