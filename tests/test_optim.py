@@ -9,7 +9,14 @@ import optax
 import pytest
 
 from graspformer_jax.configs import OptimConfig, get_recipe
-from graspformer_jax.training.optim import make_optimizer, make_schedule, weight_decay_mask
+from graspformer_jax.training.optim import (
+    SHORT_RUN_WARMUP_FRACTION,
+    fitted_warmup,
+    make_optimizer,
+    make_schedule,
+    warmup_note,
+    weight_decay_mask,
+)
 
 
 def _tree():
@@ -122,6 +129,25 @@ def test_bad_configs_raise():
         OptimConfig(schedule="poly")
     with pytest.raises(ValueError, match="clip_norm"):
         OptimConfig(clip_norm=0.0)
-    with pytest.raises(ValueError, match="warmup_steps"):
-        make_schedule(OptimConfig(schedule="cosine", warmup_steps=10), steps_per_epoch=1,
-                      total_steps=10)
+
+
+def test_a_warmup_longer_than_the_run_is_cut_to_a_quarter_of_it():
+    """The default recipe (warm-up 30) tried for 24 steps: the cosine warms up for 6 steps,
+    peaks, then decays to its end value at step 24, and the run is told so."""
+    cfg = get_recipe("default").optim
+    assert (cfg.schedule, cfg.warmup_steps, SHORT_RUN_WARMUP_FRACTION) == ("cosine", 30, 0.25)
+    assert fitted_warmup(cfg, 24) == 6
+    lr = make_schedule(cfg, steps_per_epoch=36, total_steps=24)
+    assert float(lr(0)) == 0.0
+    assert float(lr(3)) == pytest.approx(cfg.lr / 2)
+    assert float(lr(6)) == pytest.approx(cfg.lr)
+    assert float(lr(24)) == pytest.approx(cfg.lr * cfg.final_lr_ratio, abs=1e-12)
+    assert warmup_note(cfg, 24) == (
+        "warm-up: optim.warmup_steps=30 does not fit a run of 24 steps; warming up for 6 "
+        "steps (25% of the run) instead")
+    # A warm-up that fits is the user's choice: untouched, no note; a one-step run: none.
+    assert fitted_warmup(cfg, 31) == 30 and warmup_note(cfg, 31) is None
+    assert fitted_warmup(cfg, 1) == 0
+    step = dataclasses.replace(cfg, schedule="step", warmup_steps=10)
+    assert float(make_schedule(step, steps_per_epoch=5, total_steps=8)(2)) == pytest.approx(
+        cfg.lr)  # warm-up cut to 2 steps

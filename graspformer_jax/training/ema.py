@@ -83,8 +83,7 @@ def restore_ema_params(checkpointer, step: int, cfg) -> Any:
 
     model = GraspDetector(cfg.model)
     total = int(cfg.loop.steps or 1)
-    tx = make_optimizer(cfg.optim, steps_per_epoch=1,
-                        total_steps=max(total, cfg.optim.warmup_steps + 1))
+    tx = make_optimizer(cfg.optim, steps_per_epoch=1, total_steps=total)
     abstract = jax.eval_shape(
         lambda key: create_train_state(model, tx, key, cfg.data.image_size), jax.random.key(0))
     state, _, _ = checkpointer.restore(step, abstract)

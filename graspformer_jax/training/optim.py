@@ -6,21 +6,40 @@ import jax
 import optax
 
 from graspformer_jax.configs.optim import NO_DECAY_PATTERNS, OptimConfig
-from graspformer_jax.errors import ConfigError
+
+#: A warm-up that does not fit the run (``warmup_steps >= total_steps``, e.g. a 24-step try of
+#: a recipe that warms up for 100) is cut to this fraction of the run.
+SHORT_RUN_WARMUP_FRACTION = 0.25
+
+
+def fitted_warmup(cfg: OptimConfig, total_steps: int) -> int:
+    """The warm-up steps the schedule uses: ``cfg.warmup_steps``, or, when that is not below
+    ``total_steps``, ``SHORT_RUN_WARMUP_FRACTION`` of the run (rounded down)."""
+    if cfg.warmup_steps < total_steps:
+        return cfg.warmup_steps
+    return int(total_steps * SHORT_RUN_WARMUP_FRACTION)
+
+
+def warmup_note(cfg: OptimConfig, total_steps: int) -> str | None:
+    """The line a run prints when :func:`fitted_warmup` cut its warm-up, else None."""
+    warm = fitted_warmup(cfg, total_steps)
+    if warm == cfg.warmup_steps:
+        return None
+    return (f"warm-up: optim.warmup_steps={cfg.warmup_steps} does not fit a run of "
+            f"{total_steps} steps; warming up for {warm} steps "
+            f"({SHORT_RUN_WARMUP_FRACTION:.0%} of the run) instead")
 
 
 def make_schedule(cfg: OptimConfig, *, steps_per_epoch: int, total_steps: int) -> optax.Schedule:
-    """Learning rate as a function of the optimiser step count."""
+    """Learning rate as a function of the optimiser step count (the warm-up of
+    :func:`fitted_warmup`)."""
     if steps_per_epoch <= 0 or total_steps <= 0:
         raise ValueError(
             f"make_schedule: steps_per_epoch ({steps_per_epoch}) and total_steps ({total_steps}) "
             "must be > 0"
         )
-    warm = cfg.warmup_steps
+    warm = fitted_warmup(cfg, total_steps)
     if cfg.schedule == "cosine":
-        if warm >= total_steps:
-            raise ConfigError(f"optim.warmup_steps={warm} must be below the run's {total_steps} "
-                              "steps (a cosine schedule warms up, then decays)")
         return optax.warmup_cosine_decay_schedule(
             init_value=0.0,
             peak_value=cfg.lr,
