@@ -5,6 +5,8 @@
     python -m experiments.train --recipe paper --data shards/cornell --init-from weights/swin_t
     python -m experiments.train --set optim.lr=3e-4 --set loop.epochs=20 --workdir runs/x
     python -m experiments.train --workdir runs/x --resume   # continue an interrupted run
+    python -m experiments.train --workdir runs/x --resume --extend --set loop.steps=600
+    python -m experiments.train --set loop.steps=24 --workdir runs/try   # a one-minute try
 
 Prints the resolved config, writes it to ``<workdir>/config.json``, then trains with periodic
 progress lines, validation, checkpoints (``<workdir>/checkpoints``), ``metrics.jsonl``,
@@ -12,6 +14,12 @@ TensorBoard events and ``curves.png``. This entry point also starts JAX's distri
 when it is one of several processes (``GRASPFORMER_*`` variables; docs/scaling.md). Exit status:
 0 done, 2 bad arguments, config, data, shards, checkpoint or workdir (one ``error:`` line),
 3 non-finite loss (the last good checkpoint is kept).
+
+``--resume`` takes the saved config, with any ``--set`` values applied on top of it; they must
+leave it unchanged, except that ``--extend`` lets ``loop.steps`` / ``loop.epochs`` grow (a
+cosine schedule is then re-planned over the new length; step and constant schedules go on).
+A warm-up longer than the run (a short try of a recipe) is cut to a quarter of the run, and
+the run says so.
 """
 
 from __future__ import annotations
@@ -50,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="imported Swin encoder weights (experiments.import_swin output)")
     parser.add_argument("--resume", action="store_true",
                         help="continue from the workdir's latest checkpoint")
+    parser.add_argument("--extend", action="store_true",
+                        help="with --resume: train a (finished) run for longer, e.g. --set "
+                        "loop.steps=N; a cosine schedule is re-planned over the new length")
     parser.add_argument("--list-keys", action="store_true", help="print the --set keys and exit")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved config and exit")
@@ -57,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def resolve_config(args) -> tuple[config_lib.TrainConfig, Path]:
-    """The run's config and workdir from the CLI arguments."""
+    """The run's config and workdir from the CLI arguments (on ``--resume`` without a
+    recipe: the saved config with the ``--set`` values on top)."""
     recipe = args.recipe or "default"
     workdir = Path(args.workdir or (DEFAULT_WORKDIR if recipe == "default" else f"runs/{recipe}"))
     overrides = list(args.overrides)
@@ -66,14 +78,17 @@ def resolve_config(args) -> tuple[config_lib.TrainConfig, Path]:
     if args.init_from is not None:
         overrides.append(f"init_from={args.init_from}")
     saved = RunDir(workdir).config
-    if args.resume and args.recipe is None and not overrides and saved.exists():
-        return config_lib.load_config(saved), workdir
+    if args.resume and args.recipe is None and saved.exists():
+        return config_lib.apply_overrides(config_lib.load_config(saved), overrides), workdir
     return config_lib.build_config(recipe, overrides), workdir
 
 
 @command
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.extend and not args.resume:
+        parser.error("--extend continues a run: pass it with --resume")
     if args.list_keys:
         print("\n".join(config_lib.valid_keys(config_lib.TrainConfig)))
         return 0
@@ -90,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
               f"saved as {RunDir(workdir).config}):")
         print(config_lib.format_config(cfg), flush=True)
         print(f"compilation cache: {cache}", flush=True)
-    loop.train(cfg, workdir, resume=args.resume)
+    loop.train(cfg, workdir, resume=args.resume, extend=args.extend)
     return 0
 
 

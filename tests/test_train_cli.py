@@ -107,7 +107,15 @@ def test_resume_without_arguments_uses_the_saved_config(tmp_path):
     assert got == cfg and workdir == tmp_path
     args = T.build_parser().parse_args(["--workdir", str(tmp_path), "--resume", "--set",
                                         "loop.steps=6"])
-    assert T.resolve_config(args)[0].loop.steps == 6  # then loop.train refuses the mismatch
+    got = T.resolve_config(args)[0]  # the --set values go on top of the saved config
+    assert got.loop.steps == 6 and got.optim.lr == 0.01  # (loop.train then needs --extend)
+
+
+def test_extend_needs_resume(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        T.main(["--extend", "--set", "loop.steps=10"])
+    assert exit_.value.code == 2
+    assert "--extend continues a run: pass it with --resume" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -56,12 +56,14 @@ from graspformer_jax.training.divergence import likely_cause
 from graspformer_jax.training.ema import ema_params
 from graspformer_jax.training.extra_data import MixedShardSet, prepare_extra
 from graspformer_jax.training.logging import MetricLogger, ProgressLine, read_jsonl
-from graspformer_jax.training.optim import make_optimizer
+from graspformer_jax.training.optim import make_optimizer, make_schedule, warmup_note
 from graspformer_jax.training.rundir import RunDir
 from graspformer_jax.training.state import create_train_state
 from graspformer_jax.training.step import make_eval_step, make_train_step, step_inputs
 
 CACHE_ENV = "GRASPFORMER_JAX_CACHE"
+#: The config keys that set a run's length: the only ones ``extend`` lets a resume change.
+LENGTH_KEYS = ("loop.steps", "loop.epochs")
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -242,13 +244,44 @@ def _due(step: int, every: int, steps_per_epoch: int, total: int) -> bool:
     return step % interval == 0 or step == total
 
 
-def check_resume_config(saved: TrainConfig, cfg: TrainConfig, where: Path) -> None:
-    diff = config_lib.config_diff(saved, cfg)
-    if diff:
+def check_resume_config(saved: TrainConfig, cfg: TrainConfig, where: Path,
+                        extend: bool = False) -> None:
+    """A resumed run must keep its saved config; ``extend`` lets only its length change."""
+    diff = [k for k in config_lib.config_diff(saved, cfg) if not (extend and k in LENGTH_KEYS)]
+    if not diff:
+        return
+    if all(k in LENGTH_KEYS for k in diff):
         raise ConfigError(
-            f"{where}: --resume with a config that differs from the run's saved config at "
-            f"{', '.join(diff)}; resume with the same recipe and --set values (or none: the "
-            "saved config is used), or start a new --workdir")
+            f"{where}: --resume with another run length ({', '.join(diff)}) than the saved "
+            f"run's (loop.steps={saved.loop.steps}, loop.epochs={saved.loop.epochs}); to train "
+            "it for longer add --extend (python -m experiments.train --workdir "
+            f"{where.parent} --resume --extend --set loop.steps=N)")
+    raise ConfigError(
+        f"{where}: --resume with a config that differs from the run's saved config at "
+        f"{', '.join(diff)}; resume with the same recipe and --set values (or none: the "
+        "saved config is used), or start a new --workdir")
+
+
+def check_extension(cfg: TrainConfig, meta: dict | None, total: int, steps_per_epoch: int,
+                    say: Callable[[str], None]) -> None:
+    """An extended run (``--extend``) must end after its checkpoint's step; says how the
+    learning-rate schedule goes on: a cosine is re-planned over the new total (the rate at the
+    resumed step jumps to the longer schedule's), step and constant schedules depend on the
+    step alone and continue."""
+    if meta is None:
+        return
+    start, planned = int(meta["step"]), int(meta.get("total_steps") or total)
+    if total <= start:
+        raise ConfigError(f"--extend: the run is at step {start} and would end at step {total}; "
+                          f"set loop.steps above {start} (or loop.epochs to more epochs)")
+    if total == planned:
+        return
+    old, new = (float(make_schedule(cfg.optim, steps_per_epoch=steps_per_epoch,
+                                    total_steps=n)(start)) for n in (planned, total))
+    how = (f"re-planned over {total} steps: the learning rate at step {start} goes from "
+           f"{old:.3g} to {new:.3g}" if cfg.optim.schedule == "cosine"
+           else f"a function of the step alone, continues ({new:.3g} at step {start})")
+    say(f"extend: {planned} -> {total} steps; the {cfg.optim.schedule} schedule is {how}")
 
 
 def final_losses(records: list[dict], window: int) -> dict:
@@ -338,14 +371,14 @@ class Run:
             self.checkpointer.close()
 
 
-def _open_run_dir(cfg: TrainConfig, workdir, resume: bool) -> RunDir:
+def _open_run_dir(cfg: TrainConfig, workdir, resume: bool, extend: bool = False) -> RunDir:
     """The run directory, created; ``config.json`` written (checked against on resume) and an
     old ``result.json`` removed (process 0)."""
     files = RunDir(Path(workdir).absolute())
     files.root.mkdir(parents=True, exist_ok=True)
     if resume and files.config.exists():
         saved = config_lib.load_config(files.config)
-        check_resume_config(saved, categories.resume_view(saved, cfg), files.config)
+        check_resume_config(saved, categories.resume_view(saved, cfg), files.config, extend)
     if jax.process_index() == 0:
         config_lib.save_config(cfg, files.config)
         files.result.unlink(missing_ok=True)
@@ -383,10 +416,11 @@ def _starting_state(cfg, checkpointer, train_it, init_state, init_key, shardings
     return state, None
 
 
-def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
+def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend: bool = False,
           log: Callable[[str], None] | None = None, hooks: TrainHooks | None = None) -> Run:
     """Everything a run needs before its first step: the run directory, the mesh, the data,
-    the model and optimiser, the (fresh or restored) state, the jitted step and the logs."""
+    the model and optimiser, the (fresh or restored) state, the jitted step and the logs.
+    ``extend`` (with ``resume``): the run may be longer than its checkpoint's plan."""
     lead = jax.process_index() == 0
 
     def say(text: str) -> None:
@@ -394,7 +428,7 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
             (log or (lambda t: print(t, flush=True)))(text)
 
     t_start = time.perf_counter()
-    files = _open_run_dir(cfg, workdir, resume)
+    files = _open_run_dir(cfg, workdir, resume, extend)
     mesh = sharding.make_mesh(cfg.loop.fsdp)
     check_batch_layout(cfg, mesh)
     data_dir = shared_data(cfg, files.root, say)
@@ -405,6 +439,8 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     train_it, val_it = make_iterators(cfg, data_dir, jax.process_index(), jax.process_count(),
                                       extra)
     total = total_steps_of(cfg, train_it.steps_per_epoch)
+    if warmup_note(cfg.optim, total):
+        say(warmup_note(cfg.optim, total))
     model = GraspDetector(cfg.model)
     tx = make_optimizer(cfg.optim, steps_per_epoch=train_it.steps_per_epoch, total_steps=total)
     init_key, step_key = jax.random.split(jax.random.key(cfg.loop.seed))
@@ -418,6 +454,8 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
                                 async_save=cfg.loop.async_checkpoints)
     state, meta = _starting_state(cfg, checkpointer, train_it, init_state, init_key, shardings,
                                   resume, say)
+    if extend:
+        check_extension(cfg, meta, total, train_it.steps_per_epoch, say)
     start = 0 if meta is None else int(meta["step"])
     say(f"model: {count_params(state.params):,} parameters; data: {train_it.shards.num_samples} "
         f"train / {val_it.shards.num_samples} val samples, {train_it.steps_per_epoch} "
@@ -568,14 +606,15 @@ def summary_line(result: TrainResult, n_val_images: int) -> str:
             f"images; best {best}); checkpoint {result.checkpoint}")
 
 
-def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
+def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend: bool = False,
           log: Callable[[str], None] | None = None,
           hooks: TrainHooks | None = None) -> TrainResult:
-    """Train ``cfg`` in ``workdir`` (created); ``resume`` continues from its latest checkpoint.
+    """Train ``cfg`` in ``workdir`` (created); ``resume`` continues from its latest checkpoint,
+    ``extend`` also lets it run longer than planned (:func:`check_extension`).
 
     Raises TrainingDiverged on a non-finite loss (the last good checkpoint stays).
     """
-    run = setup(cfg, workdir, resume=resume, log=log, hooks=hooks)
+    run = setup(cfg, workdir, resume=resume, extend=extend, log=log, hooks=hooks)
     try:
         run_steps(run)
     finally:
