@@ -6,8 +6,11 @@
   so that the file reads like one uninterrupted run.
 * ``<workdir>/tensorboard/``: event files written with tensorboardX (a small, maintained writer
   of the TensorBoard format with no TensorFlow dependency; ``purge_step`` on resume makes
-  TensorBoard hide the events a killed run wrote after its last checkpoint).
-* The progress line (stdout): step, loss terms, images/s over the last interval, elapsed, ETA.
+  TensorBoard hide the events a killed run wrote after its last checkpoint). Without
+  tensorboardX the run says so once and writes the JSON lines only. Viewing the events needs
+  TensorBoard itself: ``pip install -e '.[tensorboard]'``.
+* The progress line (stdout): step, the weighted total loss, the unweighted terms, images/s
+  over the last interval, elapsed, ETA.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -89,11 +92,12 @@ def _plain(value: Any) -> Any:
 class MetricLogger:
     """JSONL + TensorBoard sink for a run's scalars.
 
-    ``resume_step``: when resuming, records after this step are dropped first.
+    ``resume_step``: when resuming, records after this step are dropped first. ``log`` gets
+    the one line saying that event files are off because tensorboardX is missing.
     """
 
     def __init__(self, workdir: str | Path, *, tensorboard: bool = True,
-                 resume_step: int | None = None):
+                 resume_step: int | None = None, log: Callable[[str], None] = print):
         self.workdir = Path(workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.path = RunDir(self.workdir).metrics
@@ -104,8 +108,12 @@ class MetricLogger:
         self._file = open(self.path, "a")  # noqa: SIM115  (closed in close())
         self._tb = None
         if tensorboard:
-            from tensorboardX import SummaryWriter
-
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                log("tensorboard: no event files (tensorboardX is not installed: pip install "
+                    "tensorboardX); metrics.jsonl and curves.png are written as usual")
+                return
             self._tb = SummaryWriter(
                 str(RunDir(self.workdir).tensorboard),
                 purge_step=None if resume_step is None else resume_step + 1,
@@ -142,10 +150,12 @@ class MetricLogger:
 class ProgressLine:
     """Formats and prints the periodic training line, e.g.
 
-    ``step 120/600 (20%) ep 2 | loss 1.234 box 0.812 angle 2.101 class 0.000 conf 0.120 |
-    48.1 img/s | 0:41 elapsed, ETA 2:45``
+    ``step 120/600 (20%) ep 2 | loss(weighted) 1.2340 | terms(unweighted) box 0.8120 angle
+    2.1010 class 0.0000 conf 0.1200 size 0.3100 | 48.1 img/s | 0:41 elapsed, ETA 2:45``
 
-    Rates are over the last interval; the interval that holds the compile is marked.
+    ``loss`` is the weighted sum that is optimised; the terms beside it are before their
+    weights (``objective.<term>_weight``). Rates are over the last interval; the interval that
+    holds the compile is marked.
     """
 
     def __init__(self, total_steps: int, *, start_step: int = 0, stream: TextIO | None = None,
@@ -180,8 +190,10 @@ class ProgressLine:
         self._first = False
         self._last_time, self._last_step = now, step
         pct = 100.0 * step / max(self.total_steps, 1)
-        terms = " ".join(f"{k} {means[k]:.4f}" for k in self.terms if k in means)
-        return (f"step {step}/{self.total_steps} ({pct:.0f}%) ep {epoch} | {terms} | "
+        total = f"loss(weighted) {means['loss']:.4f} | " if "loss" in means else ""
+        terms = " ".join(f"{k} {means[k]:.4f}" for k in self.terms if k in means and k != "loss")
+        return (f"step {step}/{self.total_steps} ({pct:.0f}%) ep {epoch} | {total}"
+                f"terms(unweighted) {terms} | "
                 f"{rate:.1f} img/s{note} | {format_duration(now - self.start_time)} elapsed, "
                 f"ETA {format_duration(eta)}")
 

@@ -464,7 +464,7 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
     step = make_train_step(model, tx, cfg.objective, microbatches=cfg.loop.microbatches,
                            mesh=mesh)
     logger = (MetricLogger(files.root, tensorboard=cfg.loop.tensorboard,
-                           resume_step=None if meta is None else start)
+                           resume_step=None if meta is None else start, log=say)
               if lead else _NullLogger())
     meta = meta or {}
     return Run(
@@ -576,7 +576,8 @@ def finish(run: Run) -> TrainResult:
     curves = None
     if lead:
         try:
-            curves = str(plot_run(run.logger.path, run.files.curves,
+            weights = {t: run.cfg.objective.weight(t) for t in config_lib.LOSS_TERMS}
+            curves = str(plot_run(run.logger.path, run.files.curves, weights=weights,
                                   title=f"{run.cfg.recipe}: {run.files.root.name}"))
         except ValueError as err:  # no points to plot
             run.say(f"curves: not written ({err})")
