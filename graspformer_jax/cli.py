@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 from graspformer_jax.data.transforms import parse_crop
 from graspformer_jax.errors import EXIT_BAD_INPUT, ConfigError, GraspformerError
+from graspformer_jax.library_logs import drop_library_noise
 
 
 def command(main: Callable[..., int]) -> Callable[..., int]:
@@ -46,5 +47,7 @@ def crop_arg(text: str):
 
 
 def quiet_libraries() -> None:
-    """Hide orbax/absl's informational warnings (e.g. read-only checkpoint managers)."""
+    """Hide orbax/absl's informational warnings in a CLI (library use drops only the known
+    noise: ``library_logs.drop_library_noise``)."""
+    drop_library_noise()
     logging.getLogger("absl").setLevel(logging.ERROR)

@@ -146,3 +146,18 @@ def test_best_on_ties_is_the_later_step(tmp_path, fresh_state):
         ckpt.save(step, fresh_state, iterator_state={}, meta={}, val_accuracy=acc)
     assert ckpt.all_steps() == [2, 3] and ckpt.best_step() == 2
     ckpt.close()
+
+
+def test_reading_a_checkpoint_is_quiet_but_real_warnings_pass(tmp_path, cfg, fresh_state,
+                                                              caplog):
+    """Library use (load_for_inference, hence inference.live.from_checkpoint) drops orbax's
+    "Given directory is read only" chatter and nothing else logged through absl."""
+    import logging
+
+    _save(tmp_path / "checkpoints", fresh_state, 1, 0.5, cfg).close()
+    with caplog.at_level(logging.WARNING):
+        ck.load_for_inference(tmp_path)
+        logging.getLogger("absl").warning("Given directory is missing: a real problem")
+        logging.getLogger("absl").error("a real error")
+    messages = [r.getMessage() for r in caplog.records]
+    assert messages == ["Given directory is missing: a real problem", "a real error"]

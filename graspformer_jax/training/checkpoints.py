@@ -31,6 +31,7 @@ from orbax.checkpoint import checkpoint_managers as ocm
 
 from graspformer_jax import configs as config_lib
 from graspformer_jax.errors import GraspformerError
+from graspformer_jax.library_logs import drop_library_noise
 from graspformer_jax.models.detector import GraspDetector
 from graspformer_jax.training.rundir import CHECKPOINTS_DIR
 
@@ -93,6 +94,8 @@ class Checkpointer:
         read_only: bool = False,
     ):
         self.directory = Path(directory).absolute()
+        if read_only:
+            drop_library_noise()  # orbax's warnings on every read-only open
         if keep_last < 1:
             raise ValueError(f"keep_last must be >= 1, got {keep_last}")
         if not read_only and self.directory.is_dir():
