@@ -1,4 +1,4 @@
-"""The package's shape: no function over 80 lines (the brief's rule for small, pure functions)."""
+"""The package's shape: no function over 80 lines (the project's rule: small, pure functions)."""
 
 from __future__ import annotations
 

@@ -123,7 +123,8 @@ def test_no_argument_default_run_in_a_fresh_directory(tmp_path):
     run = _cli([], cwd=tmp_path)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     out = run.stdout
-    assert re.search(r"^step \d+/\d+ \(\d+%\) ep \d+ \| loss [0-9.]+ box .* img/s", out, re.M)
+    assert re.search(r"^step \d+/\d+ \(\d+%\) ep \d+ \| loss\(weighted\) [0-9.]+ \| "
+                     r"terms\(unweighted\) box .* img/s", out, re.M)
     assert re.search(r"^val step \d+: accuracy [0-9.]+ ", out, re.M)
     done = re.search(r"^done: (\d+) steps .* val accuracy ([0-9.]+) \(top-1, 4 images; "
                      r"best .*\); checkpoint (\S+)$", out, re.M)

@@ -119,7 +119,7 @@ def scene_groups(image_ids, scene_map=None) -> tuple[list[str], str]:
     every image is its own scene (a scene set such as jacquard_scenes, one view per scene)."""
     from pathlib import Path
 
-    from graspformer_jax.datasets.sample import DataError
+    from graspformer_jax.data.readers.sample import DataError
 
     ids = [str(i) for i in image_ids]
     if scene_map is None:

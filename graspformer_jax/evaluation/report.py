@@ -10,7 +10,8 @@ Sources (``open_source``):
   VMRD reads ``ImageSets/Main/test.txt`` when present (``vmrd_set``), else every annotated
   image.
 
-No test-time augmentation. A raw folder is evaluated whole: point it at held-out images only.
+No test-time augmentation. A raw Cornell or Jacquard folder is evaluated whole (and a VMRD one
+without ``test.txt``): point it at held-out images only.
 """
 
 from __future__ import annotations
