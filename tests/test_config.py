@@ -40,7 +40,7 @@ def test_paper_recipe_is_what_the_paper_states():
     assert (optim.decay_every_epochs, optim.decay_factor, optim.warmup_steps) == (10.0, 0.1, 0)
     assert (optim.weight_decay, optim.clip_norm, optim.nesterov) == (0.0, None, False)
     weights = [paper.objective.weight(t) for t in C.LOSS_TERMS]
-    assert weights == [0.05, 0.25, 0.5, 1.0]  # box, angle, class; conf 1.0 is ours
+    assert weights == [0.05, 0.25, 0.5, 1.0, 0.0]  # box, angle, class; conf 1.0 and size 0 are ours
 
 
 def test_overrides_are_typed():
