@@ -6,7 +6,7 @@
     python -m experiments.train --set optim.lr=3e-4 --set loop.epochs=20 --workdir runs/x
     python -m experiments.train --workdir runs/x --resume   # continue an interrupted run
     python -m experiments.train --workdir runs/x --resume --extend --set loop.steps=600
-    python -m experiments.train --set loop.steps=24 --workdir runs/try   # a one-minute try
+    python -m experiments.train --set loop.steps=24 --workdir runs/try   # a short try
 
 Prints the resolved config, writes it to ``<workdir>/config.json``, then trains with periodic
 progress lines, validation, checkpoints (``<workdir>/checkpoints``), ``metrics.jsonl``,

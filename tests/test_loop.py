@@ -204,8 +204,11 @@ def test_short_run_then_extend_the_finished_run(tmp_path, shards):
     assert lr and float(lr.group(1)) < float(lr.group(2)), note  # the finished cosine was ~0
     assert [r["step"] for r in _records(work, "train")] == list(range(1, 13))
     assert C.load_config(work / "config.json").loop.steps == 12
-    with pytest.raises(C.ConfigError, match="the run is at step 12 and would end at step 12"):
-        loop.train(longer, work, resume=True, extend=True, log=lines.append)
+    shorter = C.apply_override(cfg, "loop.steps=10")
+    with pytest.raises(C.ConfigError, match="the run is at step 12 and would end at step 10"):
+        loop.train(shorter, work, resume=True, extend=True, log=lines.append)
+    assert C.load_config(work / "config.json").loop.steps == 12  # the refusal changed nothing
+    assert json.loads((work / "result.json").read_text())["steps"] == 12
 
 
 def test_init_from_merges_the_imported_encoder(tmp_path):

@@ -373,13 +373,14 @@ class Run:
 
 def _open_run_dir(cfg: TrainConfig, workdir, resume: bool, extend: bool = False) -> RunDir:
     """The run directory, created; ``config.json`` written (checked against on resume) and an
-    old ``result.json`` removed (process 0)."""
+    old ``result.json`` removed (process 0; with ``extend`` only once the extension is checked,
+    see ``setup``)."""
     files = RunDir(Path(workdir).absolute())
     files.root.mkdir(parents=True, exist_ok=True)
     if resume and files.config.exists():
         saved = config_lib.load_config(files.config)
         check_resume_config(saved, categories.resume_view(saved, cfg), files.config, extend)
-    if jax.process_index() == 0:
+    if jax.process_index() == 0 and not extend:
         config_lib.save_config(cfg, files.config)
         files.result.unlink(missing_ok=True)
     return files
@@ -433,7 +434,7 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
     check_batch_layout(cfg, mesh)
     data_dir = shared_data(cfg, files.root, say)
     cfg = categories.fit_model_to_data(cfg, data_dir, say)  # n_classes from the manifest
-    if lead:
+    if lead and not extend:
         config_lib.save_config(cfg, files.config)
     extra = shared_extra(cfg, files.root, say)
     train_it, val_it = make_iterators(cfg, data_dir, jax.process_index(), jax.process_count(),
@@ -454,8 +455,11 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
                                 async_save=cfg.loop.async_checkpoints)
     state, meta = _starting_state(cfg, checkpointer, train_it, init_state, init_key, shardings,
                                   resume, say)
-    if extend:
+    if extend:  # the config is written only now: a refused extension leaves the run as it was
         check_extension(cfg, meta, total, train_it.steps_per_epoch, say)
+        if lead:
+            config_lib.save_config(cfg, files.config)
+            files.result.unlink(missing_ok=True)
     start = 0 if meta is None else int(meta["step"])
     say(f"model: {count_params(state.params):,} parameters; data: {train_it.shards.num_samples} "
         f"train / {val_it.shards.num_samples} val samples, {train_it.steps_per_epoch} "
