@@ -38,7 +38,8 @@ def _fingerprint(paths: Sequence[Path]) -> str:
 
 def _new_stats() -> dict:
     return {"reader": ReadReport().as_dict(), "grasps_dropped_outside": 0,
-            "samples_dropped_no_grasp": 0, "samples_written": 0, "grasps_written": 0}
+            "samples_dropped_no_grasp": 0, "samples_written": 0, "grasps_written": 0,
+            "source_sizes": {}}
 
 
 def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str],
@@ -106,6 +107,8 @@ def _write_sources(writer: shards.ShardWriter, *, items, read, crop, size: int,
             report.grasps_kept += len(sample.grasps)
             report.negatives_kept += 0 if sample.negatives is None else len(sample.negatives)
             h, w = sample.image.shape[:2]
+            sizes = stats.setdefault("source_sizes", {})  # {"WxH": source images}
+            sizes[transforms.size_key(w, h)] = sizes.get(transforms.size_key(w, h), 0) + 1
             box = transforms.resolve_crop(crop, w, h)
             resized = transforms.crop_and_resize(sample.image, box, size)
             outputs = []

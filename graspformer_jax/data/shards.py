@@ -304,6 +304,18 @@ class ShardWriter:
         return manifest
 
 
+def source_record(shard_sets) -> dict:
+    """What a model trained on ``shard_sets`` (ShardSets) records about its images:
+    ``source_ids`` (sorted, each source image once) and ``source_sizes`` ``{"WxH": source
+    images}`` (from the manifests' reports; empty for sets written before they were counted)."""
+    ids = sorted({sid for s in shard_sets for sid in s.all_source_ids()})
+    sizes: dict[str, int] = {}
+    for s in shard_sets:
+        for key, count in s.manifest.get("report", {}).get("source_sizes", {}).items():
+            sizes[key] = sizes.get(key, 0) + int(count)
+    return {"source_ids": ids, "source_sizes": sizes}
+
+
 class ShardSet:
     """A complete shard set opened for reading, its arrays memory-mapped.
 

@@ -29,6 +29,12 @@ def centre_crop_box(width: int, height: int, side: int | None = None) -> tuple[i
     return ((width - side) // 2, (height - side) // 2, side)
 
 
+def size_key(width: int, height: int) -> str:
+    """``"640x480"``: how an image size is written in shard manifests and bundles
+    (``report["source_sizes"]``, ``train_data["source_sizes"]``)."""
+    return f"{int(width)}x{int(height)}"
+
+
 def as_crop_box(crop_box) -> tuple[int, int, int]:
     """Validate a crop box ``(x0, y0, side)``: three integers, ``side > 0``."""
     try:

@@ -16,6 +16,7 @@ Restores always use an abstract target, so containers come back with their own k
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -291,12 +292,53 @@ def abstract_params(model_cfg: Any, image_size: int) -> Any:
     return variables["params"]
 
 
+@dataclasses.dataclass(frozen=True)
+class InferenceCheckpoint:
+    """What :func:`open_for_inference` read: the config, the parameters, and where they came
+    from (``origin``: ``step``, ``which`` = best / latest / "step folder", ``params`` = ema /
+    raw; ``train_data``: the training images' ``source_ids`` and ``source_sizes``, empty for
+    checkpoints written before they were recorded)."""
+
+    cfg: Any
+    params: Any
+    origin: dict
+    train_data: dict
+
+
 def load_for_inference(
     checkpoint_dir: str | Path, *, which: str = "latest", expected_model: Any = None,
     ema: bool = True,
 ) -> tuple[Any, Any]:
-    """``(TrainConfig, params)`` from a training workdir, its ``checkpoints/`` or a step dir.
-    A run trained with ``optim.ema_decay > 0`` gives its EMA parameters unless ``ema=False``.
+    """``(TrainConfig, params)`` of :func:`open_for_inference`."""
+    found = open_for_inference(checkpoint_dir, which=which, expected_model=expected_model,
+                               ema=ema)
+    return found.cfg, found.params
+
+
+def _stored_config(meta: dict, where: str, expected_model: Any):
+    """The TrainConfig of a checkpoint's meta item (checked against ``expected_model``)."""
+    if "config" not in meta:
+        raise CheckpointError(f"{where}: the meta item holds no config")
+    try:
+        cfg = config_lib.config_from_json(meta["config"])
+    except (config_lib.ConfigError, TypeError) as err:
+        raise CheckpointError(f"{where}: stored config does not fit this code: {err}") from err
+    if expected_model is not None:
+        expected = config_lib.resolve_model(expected_model)
+        diff = config_lib.config_diff(cfg.model, expected, "model.")
+        if diff:
+            raise CheckpointError(
+                f"{where}: model config mismatch with the checkpoint at {', '.join(diff)}")
+    return cfg
+
+
+def open_for_inference(
+    checkpoint_dir: str | Path, *, which: str = "latest", expected_model: Any = None,
+    ema: bool = True,
+) -> InferenceCheckpoint:
+    """The parameters of a training workdir, its ``checkpoints/`` or a step dir, with their
+    origin. ``which`` picks the step (latest: the final parameters, the default). A run
+    trained with ``optim.ema_decay > 0`` gives its EMA parameters unless ``ema=False``.
 
     ``expected_model`` (a DetectorConfig or name), when given, must equal the checkpoint's model
     config, otherwise CheckpointError lists the differing keys.
@@ -309,26 +351,18 @@ def load_for_inference(
             meta = ckpt.restore_meta(step)
         except Exception as err:  # orbax raises several types for unreadable items
             raise CheckpointError(f"{where}: cannot read the meta item: {err}") from err
-        if "config" not in meta:
-            raise CheckpointError(f"{where}: the meta item holds no config")
-        try:
-            cfg = config_lib.config_from_json(meta["config"])
-        except (config_lib.ConfigError, TypeError) as err:
-            raise CheckpointError(f"{where}: stored config does not fit this code: {err}") from err
-        if expected_model is not None:
-            expected = config_lib.resolve_model(expected_model)
-            diff = config_lib.config_diff(cfg.model, expected, "model.")
-            if diff:
-                raise CheckpointError(
-                    f"{where}: model config mismatch with the checkpoint at {', '.join(diff)}"
-                )
+        cfg = _stored_config(meta, where, expected_model)
         target = abstract_params(cfg.model, cfg.data.image_size)
         check_params_match(ckpt.params_metadata(step), target, where)
         params = ckpt.restore_params(step, target)
-        if ema and getattr(cfg.optim, "ema_decay", 0.0) > 0:
+        use_ema = bool(ema and getattr(cfg.optim, "ema_decay", 0.0) > 0)
+        if use_ema:
             from graspformer_jax.training.ema import restore_ema_params
 
             params = restore_ema_params(ckpt, step, cfg)
     finally:
         ckpt.close()
-    return cfg, params
+    picked = "step folder" if _is_step_dir(Path(checkpoint_dir)) else which
+    origin = {"step": int(step), "which": picked, "params": "ema" if use_ema else "raw",
+              "checkpoint": where}
+    return InferenceCheckpoint(cfg, params, origin, dict(meta.get("train_data") or {}))

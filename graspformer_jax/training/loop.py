@@ -41,7 +41,7 @@ from graspformer_jax.data.iterator import ShardIterator
 from graspformer_jax.data.prepare import format_report, prepare_folder
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.data.readers.sample import DataError
-from graspformer_jax.data.shards import ShardError
+from graspformer_jax.data.shards import ShardError, ShardSet, source_record
 from graspformer_jax.errors import EXIT_DIVERGED, GraspformerError
 from graspformer_jax.evaluation import validation as val_lib
 from graspformer_jax.evaluation.decode import decode_grasps
@@ -156,6 +156,35 @@ def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) ->
         raise DataError(f"{src}: the split left no validation images (val_fraction "
                         f"{data.val_fraction})", "no_validation_images")
     return out
+
+
+def fit_image_size(cfg: TrainConfig, data_dir: Path,
+                   log: Callable[[str], None]) -> TrainConfig:
+    """``cfg`` with ``data.image_size`` taken from the shard sets in ``data_dir`` (their
+    manifests record it), said in one line when it differs from the config's; ConfigError
+    when the train and val sets disagree."""
+    sizes = {split: ShardSet(data_dir / split, verify=False).image_size
+             for split in ("train", "val")}
+    if sizes["train"] != sizes["val"]:
+        raise ConfigError(f"{data_dir}: train images are {sizes['train']} px, val images "
+                          f"{sizes['val']} px; prepare both at one --size")
+    size = sizes["train"]
+    if size != cfg.data.image_size:
+        log(f"data: the shards in {data_dir} hold {size} px images: training at {size} px "
+            f"(data.image_size was {cfg.data.image_size}; config.json records {size})")
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, image_size=size))
+    return cfg
+
+
+def resume_view(saved: TrainConfig, cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` as setup will fit it to the data ``saved`` was fitted to (for the resume
+    check): an unset ``model.n_classes`` and, over shards, ``data.image_size`` take the
+    saved values."""
+    cfg = categories.resume_view(saved, cfg)
+    if cfg.data.shards is None or cfg.data.shards != saved.data.shards:
+        return cfg
+    return dataclasses.replace(cfg, data=dataclasses.replace(
+        cfg.data, image_size=saved.data.image_size))
 
 
 def shared_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> Path:
@@ -312,6 +341,7 @@ class Run:
     state: Any
     step: int
     saved_step: int | None
+    train_data: dict  # shards.source_record of the training sets (saved in every checkpoint)
     best_acc: float | None = None
     best_step: int | None = None
     last_acc: float | None = None
@@ -345,7 +375,7 @@ def _open_run_dir(cfg: TrainConfig, workdir, resume: bool) -> RunDir:
     files.root.mkdir(parents=True, exist_ok=True)
     if resume and files.config.exists():
         saved = config_lib.load_config(files.config)
-        check_resume_config(saved, categories.resume_view(saved, cfg), files.config)
+        check_resume_config(saved, resume_view(saved, cfg), files.config)
     if jax.process_index() == 0:
         config_lib.save_config(cfg, files.config)
         files.result.unlink(missing_ok=True)
@@ -398,6 +428,7 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
     mesh = sharding.make_mesh(cfg.loop.fsdp)
     check_batch_layout(cfg, mesh)
     data_dir = shared_data(cfg, files.root, say)
+    cfg = fit_image_size(cfg, data_dir, say)  # the image size of the shards
     cfg = categories.fit_model_to_data(cfg, data_dir, say)  # n_classes from the manifest
     if lead:
         config_lib.save_config(cfg, files.config)
@@ -437,7 +468,9 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False,
         step_key=step_key, evaluate=make_evaluator(model, cfg, val_it),
         checkpointer=checkpointer, logger=logger,
         progress=ProgressLine(total, start_step=start), state=state, step=start,
-        saved_step=None if not meta else start, best_acc=meta.get("best_val_accuracy"),
+        saved_step=None if not meta else start,
+        train_data=source_record(getattr(train_it.shards, "parts", [train_it.shards])),
+        best_acc=meta.get("best_val_accuracy"),
         best_step=meta.get("best_step"), last_acc=meta.get("val_accuracy"), t_start=t_start)
 
 
@@ -505,7 +538,7 @@ def save_checkpoint(run: Run, acc: float | None) -> None:
             f"{run.last_good()}. Lower optim.lr or set optim.clip_norm.")
     meta = {"config": config_lib.to_dict(run.cfg), "epoch": run.step / run.steps_per_epoch,
             "val_accuracy": acc, "best_val_accuracy": run.best_acc, "best_step": run.best_step,
-            "total_steps": run.total}
+            "total_steps": run.total, "train_data": run.train_data}
     run.checkpointer.save(run.step, run.state, iterator_state=run.train_it.get_state(),
                           meta=meta, val_accuracy=acc)
     run.saved_step = run.step
