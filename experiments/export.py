@@ -2,6 +2,10 @@
 
     python -m experiments.export --checkpoint runs/default --out bundles/default
 
+Exports the latest (final) parameters unless ``--which best``; prints and records in
+``bundle.json`` which step it holds (``origin``: step, best/latest, EMA or raw) and the
+training images (``train_data``: source ids and sizes, for ``experiments.eval``'s overlap
+check and ``predict``'s crop check).
 Writes ``OUT/bundle.json`` (image size, crop, decode defaults, I/O), ``config.json``,
 ``params.msgpack`` (one portable file), ``params_orbax/`` and ``inference.jaxexport``: a
 serialized ``jax.export`` of ``f(params, images (B, S, S, 3) uint8) -> top-K candidate grasps and
@@ -22,8 +26,8 @@ from graspformer_jax.cli import command, crop_arg, quiet_libraries
 from graspformer_jax.errors import EXIT_NOT_REPRODUCED
 from graspformer_jax.inference.export import export_bundle
 from graspformer_jax.inference.live import training_crop
-from graspformer_jax.inference.predictor import DecodeSettings
-from graspformer_jax.training.checkpoints import load_for_inference, resolve_checkpoint
+from graspformer_jax.inference.predictor import DecodeSettings, describe_origin
+from graspformer_jax.training.checkpoints import open_for_inference
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,7 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True, metavar="DIR",
                    help="training workdir, its checkpoints/ or a step folder")
     p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--which", default="best", choices=("best", "latest"))
+    p.add_argument("--which", default="latest", choices=("best", "latest"),
+                   help="checkpoint step of a workdir (default: latest, the final parameters; "
+                        "'best' was chosen on the validation split)")
     p.add_argument("--top-k", type=int, default=100, help="candidates per image (default: 100)")
     p.add_argument("--crop", type=crop_arg, default=None,
                    help="crop policy stored in the bundle (default: the training data's, else "
@@ -50,16 +56,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     quiet_libraries()
-    _, step = resolve_checkpoint(args.checkpoint, args.which)
-    cfg, params = load_for_inference(args.checkpoint, which=args.which)
+    found = open_for_inference(args.checkpoint, which=args.which)
+    print(f"exporting {describe_origin(found.origin)} of {args.checkpoint}", file=sys.stderr)
+    cfg = found.cfg
     crop = args.crop or training_crop(cfg, args.checkpoint) or "centre"
     settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
                               max_grasps=args.max_grasps)
-    meta = export_bundle(cfg, params, args.out, top_k=args.top_k, crop=crop, settings=settings,
-                         symbolic_batch=not args.fixed_batch, source=str(args.checkpoint),
-                         step=step, overwrite=args.force)
+    meta = export_bundle(cfg, found.params, args.out, top_k=args.top_k, crop=crop,
+                         settings=settings, symbolic_batch=not args.fixed_batch,
+                         source=str(args.checkpoint), origin=found.origin,
+                         train_data=found.train_data, overwrite=args.force)
     diff = meta["verification"]["max_abs_diff"]
-    print(json.dumps({"out": args.out, "step": step, "image_size": meta["image_size"],
+    print(json.dumps({"out": args.out, "step": meta["step"], "origin": found.origin,
+                      "image_size": meta["image_size"],
                       "crop": meta["crop"], "symbolic_batch": meta["symbolic_batch"],
                       "platforms": meta["platforms"], "max_abs_diff_vs_live": diff}, indent=1))
     if max(diff.values()) > 1e-4:

@@ -16,6 +16,9 @@ from graspformer_jax.inference.live import device_function
 from graspformer_jax.training.rundir import CONFIG_FILE
 
 SIZE = 64
+ORIGIN = {"step": 7, "which": "latest", "params": "ema", "checkpoint": "run/checkpoints/7"}
+TRAIN_DATA = {"source_ids": ["cornell/01/pcd0100", "cornell/01/pcd0101"],
+              "source_sizes": {"640x480": 2}}
 
 
 @pytest.fixture(scope="module")
@@ -25,8 +28,8 @@ def run(tmp_path_factory, random_params):
     out = tmp_path_factory.mktemp("export") / "bundle"
     # The built-in check against the live model (verify=True) is asserted in the end-to-end
     # test; here the comparison is done once, below, at a batch size the export never saw.
-    meta = export_bundle(cfg, params, out, top_k=30, crop=(10, 0, 100), step=7,
-                                   verify=False)
+    meta = export_bundle(cfg, params, out, top_k=30, crop=(10, 0, 100), origin=ORIGIN,
+                         train_data=TRAIN_DATA, verify=False)
     return cfg, params, out, meta
 
 
@@ -51,6 +54,10 @@ def test_bundle_files(run):
     assert on_disk == json.loads(json.dumps(meta))
     assert on_disk["image_size"] == SIZE and on_disk["crop"] == [10, 0, 100]
     assert on_disk["step"] == 7 and "cpu" in on_disk["platforms"]
+    assert on_disk["origin"] == ORIGIN and on_disk["train_data"] == TRAIN_DATA
+    loaded = inference.load(out)
+    assert loaded.origin == ORIGIN and loaded.train_data == TRAIN_DATA
+    assert predictor.describe_origin(loaded.origin) == "step 7 (latest, EMA parameters)"
     assert on_disk["verification"] is None
     assert config_lib.load_config(out / CONFIG_FILE) == cfg
     portable = serialization.msgpack_restore((out / predictor.PARAMS_FILE).read_bytes())

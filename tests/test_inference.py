@@ -55,7 +55,7 @@ def test_predict_maps_back_to_the_source_image(bundle_dir):
 
 def test_bad_inputs_are_clear_errors(bundle_dir):
     bundle = inference.load(bundle_dir)
-    with pytest.raises(inference.InferenceError, match="uint8 RGB image"):
+    with pytest.raises(inference.InferenceError, match="uint8 RGB array"):
         bundle.predict(np.zeros((50, 50, 3), np.float32))
     with pytest.raises(inference.InferenceError, match=r"\(B, 64, 64, 3\)"):
         bundle.run_batch(np.zeros((1, 32, 32, 3), np.uint8))
@@ -134,10 +134,10 @@ def test_light_predictor_loads_a_bundle_without_heavy_modules(bundle_dir, tmp_pa
     image = tmp_path / "img.png"
     cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 256, (50, 70, 3), np.uint8))
     script = (
-        "import sys, cv2\n"
+        "import sys\n"
         "from graspformer_jax.inference import predictor\n"
         f"b = predictor.load({str(bundle_dir)!r})\n"
-        f"rec = b.predict(cv2.imread({str(image)!r})[:, :, ::-1].copy())\n"
+        f"rec = b.predict({str(image)!r})\n"  # a path, read as RGB by the light reader
         "assert rec and 'theta_deg' in rec[0]\n"
         f"print(sorted(m for m in sys.modules if m.startswith({HEAVY!r})))\n")
     root = Path(__file__).resolve().parents[1]
@@ -146,3 +146,57 @@ def test_light_predictor_loads_a_bundle_without_heavy_modules(bundle_dir, tmp_pa
                           env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(root)})
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_predict_reads_a_file_path_as_rgb(bundle_dir, tmp_path):
+    """A path is read through the one reader (read_rgb): the same grasps as its RGB array."""
+    import cv2
+
+    from graspformer_jax.data.readers.sample import read_rgb
+
+    path = tmp_path / "scene.png"
+    rgb = np.random.default_rng(3).integers(0, 256, (90, 120, 3), np.uint8)
+    cv2.imwrite(str(path), rgb[:, :, ::-1])  # cv2 writes BGR: the file holds `rgb`
+    bundle = inference.load(bundle_dir)
+    assert np.array_equal(read_rgb(path), rgb)
+    assert bundle.predict(path) == bundle.predict(rgb)
+    assert bundle.predict(str(path)) == bundle.predict(rgb)
+    pred = bundle.predict_arrays([path])[0]
+    assert np.array_equal(pred.input_image, bundle.predict_arrays([rgb])[0].input_image)
+    with pytest.raises(inference.InferenceError, match="file path or an"):
+        bundle.predict(rgb[:, :, 0])
+
+
+CORNELL_BOX = (140, 60, 360)
+
+
+def test_fixed_crop_on_a_foreign_image_falls_back_to_the_centre_and_says_so(bundle_dir,
+                                                                             capsys):
+    bundle = inference.load(bundle_dir, crop=CORNELL_BOX)
+    bundle.train_data = {"source_sizes": {"640x480": 56}}
+    cornell = np.zeros((480, 640, 3), np.uint8)
+    pred = bundle.predict_arrays([cornell])[0]
+    assert pred.crop_box == CORNELL_BOX and pred.crop_note is None
+    jacquard = np.zeros((1024, 1024, 3), np.uint8)  # the box fits, the size is foreign
+    first, second = bundle.predict_arrays([jacquard, jacquard])
+    assert first.crop_box == second.crop_box == (0, 0, 1024)
+    assert "chosen for the training images (640x480), this image is 1024x1024" in \
+        first.crop_note
+    err = capsys.readouterr().err
+    assert err.count("note: the fixed crop [140, 60, 360]") == 1  # printed once
+    # an unknown training size: only a box that does not fit the image is replaced
+    bundle.train_data = {}
+    assert bundle.predict_arrays([jacquard])[0].crop_box == CORNELL_BOX
+    small = bundle.predict_arrays([np.zeros((300, 400, 3), np.uint8)])[0]
+    assert small.crop_box == (50, 0, 300) and "does not fit a 400x300 image" in small.crop_note
+    # a box given at call time is used as given when it fits
+    bundle.train_data = {"source_sizes": {"640x480": 56}}
+    assert bundle.predict_arrays([jacquard], crop="0,0,500")[0].crop_box == (0, 0, 500)
+
+
+def test_fixed_crop_on_a_foreign_image_can_be_an_error(bundle_dir):
+    bundle = inference.load(bundle_dir, crop=CORNELL_BOX, foreign_crop="error")
+    with pytest.raises(inference.InferenceError, match="does not fit a 400x300 image"):
+        bundle.predict(np.zeros((300, 400, 3), np.uint8))
+    with pytest.raises(inference.InferenceError, match="foreign_crop must be one of"):
+        inference.load(bundle_dir, foreign_crop="ignore")

@@ -67,8 +67,14 @@ def _max_abs_diff(a: dict, b: dict) -> dict:
 def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre",
                   settings: DecodeSettings = DecodeSettings(), refine: bool = True,
                   symbolic_batch: bool = True, source: str = "", step: int | None = None,
+                  origin: dict | None = None, train_data: dict | None = None,
                   verify: bool = True, overwrite: bool = False) -> dict:
     """Write an inference bundle for ``train_cfg.model`` at ``train_cfg.data.image_size``.
+
+    ``origin`` (``step``, ``which``, ``params``: ema / raw) and ``train_data`` (the training
+    images' ``source_ids`` and ``source_sizes``) are recorded in ``bundle.json``
+    (``training.checkpoints.open_for_inference`` gives both); ``step`` alone is the older
+    form of ``origin``.
 
     The folder is assembled under a temporary name beside ``out_dir`` and renamed at the end
     (an existing ``out_dir`` is replaced only with ``overwrite``). With ``verify`` the
@@ -117,8 +123,9 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
                         "classes": "(B, K) int32", "scores": "(B, K) float32, descending",
                         "heatmap": "(B, S/8, S/8) graspable score in [0, 1]"},
             **info, "export_seconds": round(export_s, 2), "verification": verification,
-            "model": to_dict(model_cfg), "source": str(source), "step": step,
-            "jax_version": jax.__version__,
+            "model": to_dict(model_cfg), "source": str(source),
+            "step": step if origin is None else origin["step"], "origin": origin or {},
+            "train_data": train_data or {}, "jax_version": jax.__version__,
         }
         (tmp / BUNDLE_JSON).write_text(json.dumps(meta, indent=2) + "\n")
         if out_dir.exists():

@@ -27,7 +27,7 @@ from graspformer_jax.inference.predictor import (
     load,
 )
 from graspformer_jax.models.detector import GraspDetector
-from graspformer_jax.training.checkpoints import CheckpointError, load_for_inference
+from graspformer_jax.training.checkpoints import CheckpointError, open_for_inference
 
 
 def device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callable:
@@ -44,12 +44,13 @@ def device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callabl
 
 def from_params(model_cfg, params, image_size: int, *, top_k: int = 100, refine: bool = True,
                 crop="centre", settings: DecodeSettings = DecodeSettings(),
-                description: str = "") -> Predictor:
-    """A :class:`Predictor` running the live model (jitted) with ``params``."""
+                description: str = "", **predictor_kwargs) -> Predictor:
+    """A :class:`Predictor` running the live model (jitted) with ``params``
+    (``predictor_kwargs``: its ``origin``, ``train_data``, ``foreign_crop``)."""
     return Predictor(jax.jit(device_function(model_cfg, top_k, refine)), params,
                      image_size=image_size, crop=crop, settings=settings,
                      n_classes=model_cfg.n_classes, class_names=class_names_for(model_cfg),
-                     description=description or "live model")
+                     description=description or "live model", **predictor_kwargs)
 
 
 def class_names_for(model_cfg, manifest: dict | None = None) -> list[str] | None:
@@ -91,30 +92,38 @@ def training_crop(train_cfg, checkpoint_dir=None):
     return None if crop is None else parse_crop(crop)
 
 
-def from_checkpoint(checkpoint_dir, *, which: str = "best", top_k: int = 100, crop=None,
-                    settings: DecodeSettings = DecodeSettings()) -> tuple[Predictor, Any]:
+def from_checkpoint(checkpoint_dir, *, which: str = "latest", top_k: int = 100, crop=None,
+                    settings: DecodeSettings = DecodeSettings(),
+                    foreign_crop: str = "centre") -> tuple[Predictor, Any]:
     """``(Predictor, TrainConfig)`` from a training workdir, its ``checkpoints/`` or a step
-    folder (``training.checkpoints.load_for_inference``). ``crop`` None: the training data's
-    crop (:func:`training_crop`), else ``"centre"``."""
+    folder (``training.checkpoints.open_for_inference``). ``which``: ``"latest"`` (the final
+    parameters, default) or ``"best"`` (chosen on the validation split: report it only on
+    other data); the Predictor's ``origin`` says which step and EMA or raw. ``crop`` None:
+    the training data's crop (:func:`training_crop`), else ``"centre"``."""
     try:
-        cfg, params = load_for_inference(checkpoint_dir, which=which)
+        found = open_for_inference(checkpoint_dir, which=which)
     except CheckpointError as err:
         raise InferenceError(str(err)) from err
+    cfg = found.cfg
     if crop is None:
         crop = training_crop(cfg, checkpoint_dir) or "centre"
-    pred = from_params(cfg.model, params, cfg.data.image_size, top_k=top_k, crop=crop,
-                       settings=settings, description=f"checkpoint {checkpoint_dir}")
+    pred = from_params(cfg.model, found.params, cfg.data.image_size, top_k=top_k, crop=crop,
+                       settings=settings, description=f"checkpoint {checkpoint_dir}",
+                       origin=found.origin, train_data=found.train_data,
+                       foreign_crop=foreign_crop)
     pred.class_names = class_names_for(cfg.model, training_manifest(cfg, checkpoint_dir))
     return pred, cfg
 
 
 def open_predictor(path, *, crop=None, settings: DecodeSettings | None = None,
-                   which: str = "best", top_k: int = 100) -> Predictor:
-    """A bundle directory (has ``bundle.json``) or a training checkpoint, as a Predictor."""
+                   which: str = "latest", top_k: int = 100,
+                   foreign_crop: str = "centre") -> Predictor:
+    """A bundle directory (has ``bundle.json``) or a training checkpoint (``which`` step:
+    latest by default), as a Predictor; its ``origin`` records the step it holds."""
     if is_bundle(path):
-        return load(path, crop=crop, settings=settings)
+        return load(path, crop=crop, settings=settings, foreign_crop=foreign_crop)
     if not Path(path).exists():
         raise InferenceError(f"{path}: no such checkpoint or bundle directory")
     pred, _ = from_checkpoint(path, which=which, top_k=top_k, crop=crop,
-                              settings=settings or DecodeSettings())
+                              settings=settings or DecodeSettings(), foreign_crop=foreign_crop)
     return pred

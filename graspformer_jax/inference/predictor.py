@@ -2,12 +2,20 @@
 
     from graspformer_jax.inference import predictor
     bundle = predictor.load("bundle/")
-    grasps = bundle.predict(image_rgb)          # list of dicts in the image's own pixels
+    grasps = bundle.predict("scene.png")        # a file path: read as RGB (read_rgb)
+    grasps = bundle.predict(image_rgb)          # or an (H, W, 3) uint8 array in RGB order
+
+**Colour order: RGB.** Arrays must be RGB, as the model was trained on. ``cv2.imread`` gives
+BGR: pass the file path instead (read by ``data.readers.sample.read_rgb``, the one image
+reader of the CLIs and this API), or convert with ``cv2.cvtColor(im, cv2.COLOR_BGR2RGB)``. A
+BGR array runs without an error and gives worse grasps.
 
 A **bundle** (written by ``inference.export.export_bundle``, CLI ``python -m experiments.export``)
 is a folder::
 
-    bundle.json            format, image size, crop policy, decode settings, I/O description
+    bundle.json            format, image size, crop policy, decode settings, I/O description,
+                           the checkpoint it holds (``origin``: step, best/latest, EMA or raw)
+                           and the training images (``train_data``: source ids and sizes)
     config.json            the training run's TrainConfig (for reference)
     inference.jaxexport    serialized ``jax.export`` of ``f(params, images) -> device outputs``
     params.msgpack         the parameters, one portable file (``flax.serialization``)
@@ -29,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -54,6 +63,50 @@ class InferenceError(GraspformerError, RuntimeError):
     """A bundle or checkpoint that cannot be used, or an input that does not fit it."""
 
 
+#: What ``Predictor.prepare`` does with a fixed crop box that does not suit an image (see
+#: :func:`foreign_crop_reason`): ``"centre"`` falls back to the centre crop and says so on
+#: stderr (and in ``Prediction.crop_note``); ``"error"`` raises InferenceError.
+FOREIGN_CROP_POLICIES = ("centre", "error")
+
+
+def foreign_crop_reason(crop, width: int, height: int, train_sizes=None) -> str | None:
+    """Why the fixed crop box ``crop`` does not suit a ``width x height`` image: the box
+    reaches outside the image, or the image's size is not one of ``train_sizes`` (the
+    training images' ``"WxH"`` sizes; None: unknown) for which the box was chosen. None when
+    it suits, or when ``crop`` is a named, size-relative policy (centre, pad, full)."""
+    spec = transforms.parse_crop(crop)
+    if isinstance(spec, str):
+        return None
+    x0, y0, side = spec
+    if x0 < 0 or y0 < 0 or x0 + side > width or y0 + side > height:
+        return (f"the fixed crop {list(spec)} does not fit a {width}x{height} image")
+    if train_sizes and transforms.size_key(width, height) not in train_sizes:
+        return (f"the fixed crop {list(spec)} was chosen for the training images "
+                f"({', '.join(sorted(train_sizes))}), this image is {width}x{height}")
+    return None
+
+
+def describe_origin(origin: dict) -> str:
+    """``"step 300 (latest, EMA parameters)"`` for an ``origin`` record (empty: unknown)."""
+    if not origin:
+        return "unknown step (not recorded)"
+    kind = "EMA" if origin.get("params") == "ema" else "raw"
+    return f"step {origin['step']} ({origin['which']}, {kind} parameters)"
+
+
+def as_rgb_image(image) -> np.ndarray:
+    """An (H, W, 3) uint8 RGB array from a file path (``read_rgb``) or an RGB array."""
+    if isinstance(image, (str, Path)):
+        from graspformer_jax.data.readers.sample import read_rgb
+
+        return read_rgb(image)
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise InferenceError(f"expected an image file path or an (H, W, 3) uint8 RGB array, "
+                             f"got {image.shape} {image.dtype}")
+    return image
+
+
 @dataclasses.dataclass(frozen=True)
 class DecodeSettings:
     """Host-side decoding: keep scores >= ``score_threshold``, rotated NMS at ``nms_iou``
@@ -76,13 +129,15 @@ class Prediction:
     """One image's result. ``grasps`` (K, 7) ``[x, y, w, h, theta (rad), class, score]`` in the
     source image's pixels; ``input_grasps`` the same in model-input pixels; ``heatmap``
     (S/8, S/8) graspable score; ``input_image`` the (S, S, 3) model input; ``crop_box``
-    ``(x0, y0, side)`` in source pixels."""
+    ``(x0, y0, side)`` in source pixels; ``crop_note`` set when a fixed crop did not suit
+    the image and the centre crop was used instead."""
 
     grasps: np.ndarray
     input_grasps: np.ndarray
     heatmap: np.ndarray
     input_image: np.ndarray
     crop_box: tuple
+    crop_note: str | None = None  # why the centre crop replaced the fixed one, if it did
 
     def records(self, class_names=None) -> list[dict]:
         return decode.grasp_records(self.grasps, class_names)
@@ -91,13 +146,22 @@ class Prediction:
 class Predictor:
     """Detector + host decoding over one fixed input size.
 
-    ``run`` is ``f(params, images (B, S, S, 3) uint8) -> device outputs`` (NumPy or jax
-    arrays); ``batch`` is the fixed batch size ``run`` accepts, or None for any.
+    ``run`` is ``f(params, images (B, S, S, 3) uint8 RGB) -> device outputs`` (NumPy or jax
+    arrays); ``batch`` is the fixed batch size ``run`` accepts, or None for any. ``origin``
+    says which parameters these are (``step``, ``which``: best / latest / a step folder,
+    ``params``: ema / raw); ``train_data`` the training images (``source_ids``,
+    ``source_sizes`` ``{"WxH": count}``; empty when unknown). ``foreign_crop`` (one of
+    ``FOREIGN_CROP_POLICIES``) is what a fixed crop that does not suit an image gives.
     """
 
     def __init__(self, run: Callable, params: Any, *, image_size: int, crop="centre",
                  settings: DecodeSettings = DecodeSettings(), batch: int | None = None,
-                 n_classes: int = 1, class_names=None, description: str = ""):
+                 n_classes: int = 1, class_names=None, description: str = "",
+                 origin: dict | None = None, train_data: dict | None = None,
+                 foreign_crop: str = "centre"):
+        if foreign_crop not in FOREIGN_CROP_POLICIES:
+            raise InferenceError(f"foreign_crop must be one of {FOREIGN_CROP_POLICIES}, got "
+                                 f"{foreign_crop!r}")
         self._run = run
         self.n_classes = int(n_classes)
         self.params = params
@@ -107,6 +171,10 @@ class Predictor:
         self.batch = batch
         self.class_names = class_names
         self.description = description
+        self.origin = dict(origin or {})
+        self.train_data = dict(train_data or {})
+        self.foreign_crop = foreign_crop
+        self._noted: set = set()  # crop fallbacks already printed (once each)
 
     def run_batch(self, images: np.ndarray) -> dict[str, np.ndarray]:
         """Device outputs for (B, S, S, 3) uint8 images (padded to the fixed batch if any)."""
@@ -135,30 +203,46 @@ class Predictor:
         rows = decode.select_candidates(out, **st.select_kwargs())
         return rows, out["heatmap"]
 
-    def prepare(self, image_rgb: np.ndarray, crop=None) -> tuple[np.ndarray, tuple]:
-        """Source image -> (model input (S, S, 3), crop box) with the label-free crop."""
-        image = np.asarray(image_rgb)
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise InferenceError(f"expected an (H, W, 3) uint8 RGB image, got {image.shape} "
-                                 f"{image.dtype}")
+    def prepare(self, image_rgb, crop=None) -> tuple[np.ndarray, tuple, str | None]:
+        """Source image (path or (H, W, 3) uint8 RGB) -> (model input (S, S, 3), crop box,
+        crop note). The crop is ``crop`` (None: this predictor's); a fixed box that does not
+        suit the image (:func:`foreign_crop_reason`; the training sizes count only for the
+        predictor's own crop) gives the centre crop, printed once on stderr, or an
+        InferenceError (``foreign_crop="error"``)."""
+        image = as_rgb_image(image_rgb)
         h, w = image.shape[:2]
-        box = transforms.resolve_crop(self.crop if crop is None else crop, w, h)
-        return transforms.crop_and_resize(image, box, self.image_size), box
+        spec = self.crop if crop is None else crop
+        sizes = self.train_data.get("source_sizes") if crop is None else None
+        note = foreign_crop_reason(spec, w, h, sizes)
+        if note is not None:
+            if self.foreign_crop == "error":
+                raise InferenceError(f"{note}; pass crop='centre' (--crop centre) or a box that "
+                                     "suits the image")
+            note += "; used the centre crop instead"
+            if note not in self._noted:
+                self._noted.add(note)
+                print(f"note: {note}", file=sys.stderr)
+            spec = "centre"
+        box = transforms.resolve_crop(spec, w, h)
+        return transforms.crop_and_resize(image, box, self.image_size), box, note
 
     def predict_arrays(self, images_rgb, crop=None,
                        settings: DecodeSettings | None = None) -> list[Prediction]:
-        """Source images (each (H, W, 3) uint8 RGB, any size) -> one :class:`Prediction` each."""
+        """Source images (file paths, read as RGB, or (H, W, 3) uint8 **RGB** arrays, any
+        size) -> one :class:`Prediction` each."""
         prepared = [self.prepare(im, crop) for im in images_rgb]
         if not prepared:
             return []
         inputs = np.stack([p[0] for p in prepared])
         rows, heatmaps = self.detect_batch(inputs, settings)
         return [Prediction(grasps=transforms.to_original(r, box, self.image_size),
-                           input_grasps=r, heatmap=hm, input_image=inp, crop_box=box)
-                for r, hm, (inp, box) in zip(rows, heatmaps, prepared, strict=True)]
+                           input_grasps=r, heatmap=hm, input_image=inp, crop_box=box,
+                           crop_note=note)
+                for r, hm, (inp, box, note) in zip(rows, heatmaps, prepared, strict=True)]
 
-    def predict(self, image_rgb: np.ndarray, crop=None) -> list[dict]:
-        """Grasp records (source-image pixels, ``theta_deg``, class, score) for one image."""
+    def predict(self, image_rgb, crop=None) -> list[dict]:
+        """Grasp records (source-image pixels, ``theta_deg``, class, score) for one image: a
+        file path (read as RGB) or an (H, W, 3) uint8 **RGB** array (not cv2.imread's BGR)."""
         return self.predict_arrays([image_rgb], crop)[0].records(self.class_names)
 
 
@@ -195,9 +279,11 @@ def _check_params_fit(params, exported, where: str) -> None:
                                  f"function expects {tuple(b.shape)}")
 
 
-def load(directory, *, crop=None, settings: DecodeSettings | None = None) -> Predictor:
+def load(directory, *, crop=None, settings: DecodeSettings | None = None,
+         foreign_crop: str = "centre") -> Predictor:
     """Open an exported bundle as a :class:`Predictor` (needs only jax, flax.serialization,
-    NumPy, OpenCV and shapely). ``crop`` / ``settings`` override the bundle's defaults."""
+    NumPy, OpenCV and shapely). ``crop`` / ``settings`` override the bundle's defaults;
+    ``foreign_crop`` is the Predictor's policy for a fixed crop that does not suit an image."""
     directory = Path(directory)
     meta = _read_bundle_json(directory)
     exported_path = directory / meta.get("exported", EXPORTED_FILE)
@@ -231,7 +317,8 @@ def load(directory, *, crop=None, settings: DecodeSettings | None = None) -> Pre
                      crop=meta.get("crop", "centre") if crop is None else crop,
                      settings=settings or default, batch=fixed,
                      n_classes=int(meta.get("n_classes", 1)), class_names=meta.get("class_names"),
-                     description=f"bundle {directory}")
+                     description=f"bundle {directory}", origin=meta.get("origin"),
+                     train_data=meta.get("train_data"), foreign_crop=foreign_crop)
 
 
 def is_bundle(directory) -> bool:
