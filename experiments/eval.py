@@ -11,6 +11,11 @@ unless ``--tta`` asks for it (e.g. ``--tta flip,rot90``: 8 views fused by voting
 ``graspformer_jax.evaluation.tta``); the report then says so, and its accuracy is a TTA accuracy,
 not a single-pass one.
 
+The checkpoint or bundle records its training images' source ids: eval counts the images of
+``--data`` among them, warns (an accuracy on training images is not a held-out result) and,
+with ``--exclude-train``, drops them; ``report.json`` records the overlap (``train_overlap``)
+and the step evaluated (``origin``: step, best/latest, EMA or raw).
+
 Prints a summary and writes ``<out>/report.json`` (accuracy, top-k, the angle x Jaccard grid,
 mAPg for VMRD with a multi-class model, per-image results, failures, images/s) and PNGs of the
 most confident correct (``best_*``) and failed (``worst_*``) images. With categories it also
@@ -34,7 +39,7 @@ from graspformer_jax.evaluation.tta import with_tta
 from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE, MAPG_MAX_PER_CLASS
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.inference.live import open_predictor
-from graspformer_jax.inference.predictor import DecodeSettings
+from graspformer_jax.inference.predictor import DecodeSettings, describe_origin
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -71,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help="test-time augmentation: view groups flip, vflip, rot90, rotN (comma: "
                         "their product) and options +max, +mean (default: none, single pass)")
+    p.add_argument("--exclude-train", action="store_true",
+                   help="drop the images that trained the model (by source id, as recorded in "
+                        "the checkpoint or bundle)")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N images")
     p.add_argument("--pictures", type=int, default=3, help="best and worst PNGs (default: 3)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -101,12 +109,34 @@ def decode_settings(args, source, predictor) -> DecodeSettings:
                           max_per_class=cap)
 
 
+def check_overlap(source, predictor, args):
+    """``(source, overlap record)``: warns on stderr about images of ``source`` that trained
+    the model and drops them with ``--exclude-train``."""
+    overlap = report_lib.training_overlap(source, predictor.train_data.get("source_ids"))
+    overlap["excluded"] = False
+    if not overlap["checked"]:
+        print(f"note: {args.checkpoint} does not record its training images; overlap with "
+              f"{args.data} not checked", file=sys.stderr)
+    elif overlap["n_images"] and args.exclude_train:
+        source = report_lib.without_ids(source, overlap["ids"])
+        overlap["excluded"] = True
+        print(f"excluded {overlap['n_images']} of {overlap['n_eval_images']} images that "
+              f"trained the model; evaluating the other {len(source)}", file=sys.stderr)
+    elif overlap["n_images"]:
+        print(f"warning: {overlap['n_images']} of {overlap['n_eval_images']} images in "
+              f"{args.data} trained this model (e.g. {overlap['ids'][0]}): an accuracy on them "
+              "is not a held-out result; --exclude-train drops them", file=sys.stderr)
+    return source, overlap
+
+
 @command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     quiet_libraries()
     source = report_lib.open_source(args.data, split=args.split, crop=args.crop)
     predictor = open_predictor(args.checkpoint, which=args.which, top_k=args.top_k)
+    print(f"model: {describe_origin(predictor.origin)} of {args.checkpoint}", file=sys.stderr)
+    source, overlap = check_overlap(source, predictor, args)
     settings = predictor.settings = decode_settings(args, source, predictor)
     if args.tta:
         predictor = with_tta(predictor, args.tta)
@@ -120,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
                                  class_names=predictor.class_names,
                                  sensitivity=not args.no_sensitivity)
     result = {"checkpoint": str(args.checkpoint), "which": args.which,
+              "origin": predictor.origin, "train_overlap": overlap,
               "model": predictor.description, "tta": args.tta,
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
                            "candidates": args.top_k, "max_grasps": args.max_grasps,

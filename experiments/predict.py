@@ -3,6 +3,13 @@
     python -m experiments.predict --checkpoint runs/default pcd0100r.png
     python -m experiments.predict --checkpoint bundle/ a.png b.jpg --viz out/ --max-grasps 5
 
+Images are read as RGB (``data.readers.sample.read_rgb``, as ``Predictor.predict`` reads a
+path). The latest (final) parameters of a workdir are used unless ``--which best``; the step
+is printed on stderr and recorded per image (``checkpoint``: step, best/latest, EMA or raw). A
+fixed crop box that does not fit an image, or that was chosen for training images of another
+size (e.g. Cornell's 640x480 box on a 1024x1024 Jacquard view), is replaced by the centre crop
+with a printed note (recorded as ``crop_note``), or refused with ``--foreign-crop error``.
+
 Prints JSON: per image its path, the label-free crop box ``[x0, y0, side]`` and the grasps
 ranked by score, in the image's own pixels: ``x, y`` centre, ``w`` opening, ``h`` jaw size,
 ``theta_deg`` counter-clockwise on screen in [-90, 90), ``class`` and ``score``. With
@@ -27,7 +34,11 @@ from graspformer_jax.cli import command, crop_arg, quiet_libraries
 from graspformer_jax.data.readers.sample import read_rgb
 from graspformer_jax.evaluation.pictures import detection_figure
 from graspformer_jax.inference.live import open_predictor
-from graspformer_jax.inference.predictor import DecodeSettings
+from graspformer_jax.inference.predictor import (
+    FOREIGN_CROP_POLICIES,
+    DecodeSettings,
+    describe_origin,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,7 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="grasps kept per predicted category (default: no cap)")
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
-    p.add_argument("--which", default="best", choices=("best", "latest"))
+    p.add_argument("--which", default="latest", choices=("best", "latest"),
+                   help="checkpoint step of a workdir (default: latest, the final parameters)")
+    p.add_argument("--foreign-crop", default="centre", choices=FOREIGN_CROP_POLICIES,
+                   help="a fixed crop that does not suit an image: use the centre crop and "
+                        "say so (default), or stop with an error")
     return p
 
 
@@ -58,13 +73,16 @@ def main(argv: list[str] | None = None) -> int:
     settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
                               max_grasps=args.max_grasps,
                               max_per_class=args.max_per_class)
-    predictor = open_predictor(args.checkpoint, crop=args.crop, settings=settings,
-                               which=args.which)
+    predictor = open_predictor(args.checkpoint, settings=settings, which=args.which,
+                               foreign_crop=args.foreign_crop)
+    print(f"model: {describe_origin(predictor.origin)} of {args.checkpoint}", file=sys.stderr)
     predictor.settings = settings
-    results = predictor.predict_arrays(images)
+    results = predictor.predict_arrays(images, crop=args.crop)  # a given --crop: as it is
     out = []
     for path, image, res in zip(args.images, images, results, strict=True):
         entry = {"image": str(path), "crop_box": list(res.crop_box),
+                 **({"crop_note": res.crop_note} if res.crop_note else {}),
+                 "checkpoint": predictor.origin,
                  "grasps": res.records(predictor.class_names)}
         if args.viz:
             png = Path(args.viz) / f"{Path(path).stem}_grasps.png"

@@ -118,3 +118,68 @@ def test_vmrd_mapg_with_a_perfect_multiclass_oracle():
 def test_pick_best_and_worst():
     best, worst = rep.pick_best_and_worst([True, False, True, False], [0.2, 0.9, 0.8, -1.0], 1)
     assert best == [2] and worst == [1]
+
+
+class ShapeSpy(Oracle):
+    """An oracle that records the batch shapes it is run on (a jitted model compiles once per
+    shape)."""
+
+    def __init__(self, answers):
+        super().__init__(answers)
+        self.shapes = []
+
+    def detect_batch(self, images, settings=None):
+        self.shapes.append(images.shape[0])
+        return super().detect_batch(images, settings)
+
+
+def test_the_last_smaller_batch_is_padded_and_its_padding_not_scored(shard_dir):
+    source = rep.open_source(shard_dir / "train")  # 16 images: batches 6, 6, 4 (+2 padded)
+    spy = ShapeSpy(oracle_for(source).answers)
+    res = rep.evaluate(spy, source, batch_size=6, progress=False)
+    assert spy.shapes == [6, 6, 6]
+    assert res["n_images"] == 16 and len(res["per_image"]) == 16 and res["accuracy"] == 1.0
+
+
+def test_tta_is_what_eval_runs(shard_dir):
+    """A TTA wrapper's run_batch is its base's single view: eval must call its detect_batch."""
+    from graspformer_jax.evaluation.tta import with_tta
+    from graspformer_jax.inference import DecodeSettings
+
+    class Base(Oracle):
+        seen = []
+
+        def run_batch(self, images):
+            Base.seen += [im.tobytes() for im in images]
+            b = len(images)
+            return {"grasps": np.tile([[[30.0, 30, 10, 5, 0]]], (b, 1, 1)),
+                    "classes": np.zeros((b, 1), np.int32), "scores": np.ones((b, 1)),
+                    "heatmap": np.zeros((b, SIZE // 8, SIZE // 8))}
+
+    base = Base({})
+    base.settings = DecodeSettings()
+    source = rep.open_source(shard_dir)  # 4 images: two batches, no extra warm timing run
+    rep.evaluate(with_tta(base, "flip"), source, batch_size=2, progress=False,
+                 sensitivity=False)
+    flipped = source.item(0, SIZE).image[:, ::-1].tobytes()
+    assert flipped in Base.seen
+
+
+def test_training_overlap_is_counted_and_can_be_excluded(shard_dir):
+    from graspformer_jax.data.shards import ShardSet
+
+    source = rep.open_source(EMBEDDED_CORNELL)  # the raw folder: train and val images
+    train_ids = sorted(set(ShardSet(shard_dir / "train", verify=False).all_source_ids()))
+    overlap = rep.training_overlap(source, train_ids)
+    assert overlap == {"checked": True, "n_images": 16, "n_eval_images": 20, "n_items": 16,
+                       "ids": train_ids}
+    held_out = rep.without_ids(source, train_ids)
+    assert len(held_out) == 4 and not set(held_out.ids) & set(train_ids)
+    assert held_out.crop == source.crop and held_out.layout == "cornell"
+    res = rep.evaluate(oracle_for(held_out), held_out, progress=False)
+    assert res["n_images"] == 4 and res["accuracy"] == 1.0
+    assert rep.training_overlap(source, [])["checked"] is False
+    res["train_overlap"] = overlap
+    assert "16 of 20 images trained the model" in rep.format_summary(res)
+    with pytest.raises(rep.SourceError, match="every image in it trained the model"):
+        rep.without_ids(source, source.ids)

@@ -11,6 +11,10 @@ Sources (``open_source``):
   image.
 
 No test-time augmentation. A raw folder is evaluated whole: point it at held-out images only.
+``training_overlap`` counts the images that also trained the model (their source ids are in
+the checkpoint or bundle) and ``without_ids`` drops them (``experiments.eval --exclude-train``).
+Batches are padded to one shape (padded rows are not scored), so the steady-state speed
+excludes compilation.
 """
 
 from __future__ import annotations
@@ -174,6 +178,49 @@ def open_source(path, *, split: str = "val", crop=None, vmrd_set: str = "test"):
     return source
 
 
+class SubsetSource:
+    """The items of ``source`` at ``indices`` (``without_ids``), with the same interface."""
+
+    def __init__(self, source, indices: list[int]):
+        self.base, self.indices = source, [int(i) for i in indices]
+        self.ids = [source.ids[i] for i in self.indices]
+        for name in ("layout", "space", "has_categories", "image_size", "path"):
+            setattr(self, name, getattr(source, name))
+        if hasattr(source, "crop"):
+            self.crop = source.crop
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def source_sample(self, i: int):
+        return self.base.source_sample(self.indices[i])
+
+    def item(self, i: int, size: int) -> EvalItem:
+        return self.base.item(self.indices[i], size)
+
+
+def training_overlap(source, train_ids) -> dict:
+    """How many of ``source``'s images trained the model (``train_ids``: the training source
+    ids; empty or None: unknown): ``{"checked", "n_images", "n_eval_images", "n_items", "ids"}``
+    (images counted once however many rotated copies the source holds)."""
+    eval_ids = set(source.ids)
+    train = set(train_ids or ())
+    shared = sorted(eval_ids & train)
+    return {"checked": bool(train), "n_images": len(shared), "n_eval_images": len(eval_ids),
+            "n_items": sum(sid in train for sid in source.ids), "ids": shared}
+
+
+def without_ids(source, ids) -> SubsetSource:
+    """``source`` without the items whose source id is in ``ids``; SourceError if none is
+    left."""
+    drop = set(ids)
+    keep = [i for i, sid in enumerate(source.ids) if sid not in drop]
+    if not keep:
+        raise SourceError(f"{source.path}: every image in it trained the model; nothing is "
+                          "left to evaluate on")
+    return SubsetSource(source, keep)
+
+
 def _to_eval_space(rows: np.ndarray, item: EvalItem, space: str, size: int) -> np.ndarray:
     if space == "input":
         return rows
@@ -209,6 +256,7 @@ def _predict_all(predictor, source, n: int, batch_size: int, settings,
                  progress: bool) -> _Predictions:
     """Predict the first ``n`` images of ``source`` in batches (unreadable images skipped)."""
     size, out = predictor.image_size, _Predictions()
+    shape = min(batch_size, n)  # every batch runs at this size (the last one padded)
     bar = Progress(n, f"eval {source.layout}", unit="img", enabled=progress)
     for start in range(0, n, batch_size):
         t0 = time.perf_counter()
@@ -224,7 +272,7 @@ def _predict_all(predictor, source, n: int, batch_size: int, settings,
             continue
         out.last_inputs = np.stack([it.image for it in batch])
         t1 = time.perf_counter()
-        rows, hms = _detect(predictor, out, len(batch), settings)
+        rows, hms = _detect(predictor, out, shape, settings)
         out.timings.append((len(batch), time.perf_counter() - t1))
         for it, r, hm in zip(batch, rows, hms, strict=True):
             out.frames.append(it)
@@ -239,12 +287,25 @@ def _predict_all(predictor, source, n: int, batch_size: int, settings,
     return out
 
 
-def _detect(predictor, out: _Predictions, n: int, settings):
-    """Decoded rows and heatmaps of ``out.last_inputs``; a predictor with ``run_batch`` also
-    leaves its device top-K candidates in ``out.candidates`` (for the sensitivity table)."""
-    if not hasattr(predictor, "run_batch"):
-        return predictor.detect_batch(out.last_inputs, settings)
-    raw = predictor.run_batch(out.last_inputs)
+def pad_batch(images: np.ndarray, rows: int) -> np.ndarray:
+    """(B, S, S, 3) images padded with black images to ``rows`` >= B (one compiled shape)."""
+    missing = rows - len(images)
+    if missing <= 0:
+        return images
+    return np.concatenate([images, np.zeros((missing, *images.shape[1:]), images.dtype)])
+
+
+def _detect(predictor, out: _Predictions, shape: int, settings):
+    """Decoded rows and heatmaps of ``out.last_inputs``, run padded to ``shape`` images (the
+    padded rows are dropped, never scored); a predictor whose ``run_batch`` gives what it
+    predicts (not a TTA wrapper: ``device_candidates``) also leaves its device top-K
+    candidates in ``out.candidates`` (for the sensitivity table)."""
+    n = len(out.last_inputs)
+    padded = pad_batch(out.last_inputs, shape)
+    if not (hasattr(predictor, "run_batch") and getattr(predictor, "device_candidates", True)):
+        rows, heatmaps = predictor.detect_batch(padded, settings)
+        return list(rows)[:n], np.asarray(heatmaps)[:n]
+    raw = {k: np.asarray(v)[:n] for k, v in predictor.run_batch(padded).items()}
     out.candidates += [{key: raw[key][j] for key in ("grasps", "classes", "scores")}
                        for j in range(n)]
     return decode.select_candidates(raw, **settings.select_kwargs()), raw["heatmap"]
@@ -259,7 +320,8 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
     ``grid``, ``mapg`` (when the data has categories and the model predicts them) with
     ``per_category`` rows and (``sensitivity``) mAPg against the decoding settings,
     ``failures``, ``per_image``, throughput (``images_per_s`` = model + host decoding per
-    image, after the first batch that compiles), skipped images, and the written ``pictures``.
+    image, after the first batch that compiles; every batch padded to one shape), skipped
+    images, and the written ``pictures``.
     """
     size = predictor.image_size
     if source.image_size is not None and source.image_size != size:
@@ -441,6 +503,10 @@ def format_summary(report: dict) -> str:
         reasons[f["reason"]] = reasons.get(f["reason"], 0) + 1
     if reasons:
         lines.append("failures: " + ", ".join(f"{v} {k}" for k, v in sorted(reasons.items())))
+    overlap = report.get("train_overlap") or {}
+    if overlap.get("n_images") and not overlap.get("excluded"):
+        lines.append(f"warning: {overlap['n_images']} of {overlap['n_eval_images']} images "
+                     "trained the model: this is not a held-out accuracy (--exclude-train)")
     ips = report["images_per_s"]
     lines.append(f"speed: {ips:.1f} images/s (model + decoding, after the first batch; first "
                  f"batch {report['seconds']['first_batch']} s)" if ips else "speed: n/a")

@@ -150,7 +150,11 @@ def _mean_grasp(g: np.ndarray, members: np.ndarray, weights: np.ndarray) -> np.n
 
 class TTAPredictor:
     """Wraps a ``Predictor`` (live model or bundle): same ``detect_batch`` / ``predict``
-    interface, each batch run once per view. ``per_view`` candidates per view are fused."""
+    interface, each batch run once per view. ``per_view`` candidates per view are fused.
+    ``run_batch`` is the base's single view, not what this predicts (``device_candidates``
+    False: evaluation must call ``detect_batch``)."""
+
+    device_candidates = False
 
     def __init__(self, base, spec: str | TTASpec, *, per_view: int = 20, match_iou: float = 0.5):
         self.base = base
