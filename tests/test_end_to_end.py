@@ -45,6 +45,8 @@ def test_eval_predict_export_reload(workdir, tmp_path, capsys):
     assert report["n_images"] == 4 and 0.0 <= report["accuracy"] <= report["top_k_accuracy"]
     assert np.asarray(report["grid"]["accuracy"]).shape == (5, 4)
     assert report["images_per_s"] > 0 and report["which"] == "latest"
+    assert report["origin"]["step"] == 3 and report["origin"]["params"] == "raw"
+    assert report["train_overlap"]["checked"] and report["train_overlap"]["n_images"] == 0
     pictures = report["pictures"]["best"] + report["pictures"]["worst"]
     assert pictures and all(Path(p).is_file() for p in pictures)
 
@@ -52,17 +54,22 @@ def test_eval_predict_export_reload(workdir, tmp_path, capsys):
     viz_dir = tmp_path / "viz"
     assert predict_cli.main(["--checkpoint", str(workdir), str(IMAGE), "--viz", str(viz_dir),
                              "--max-grasps", "3"]) == 0
-    live = json.loads(capsys.readouterr().out)
+    captured = capsys.readouterr()
+    live = json.loads(captured.out)
     assert live[0]["crop_box"] == [140, 60, 360]  # the training data's label-free crop
     assert 1 <= len(live[0]["grasps"]) <= 3 and Path(live[0]["viz"]).is_file()
     assert set(live[0]["grasps"][0]) == {"x", "y", "w", "h", "theta_deg", "class", "score"}
+    assert live[0]["checkpoint"]["step"] == 3 and live[0]["checkpoint"]["which"] == "latest"
+    assert "model: step 3 (latest, raw parameters)" in captured.err
 
     # export, reload without the training code, predict again: the same grasps
     bundle_dir = tmp_path / "bundle"
     assert export_cli.main(["--checkpoint", str(workdir), "--out", str(bundle_dir)]) == 0
     exported = json.loads(capsys.readouterr().out)
     assert max(exported["max_abs_diff_vs_live"].values()) == 0.0
+    assert exported["origin"]["which"] == "latest" and exported["step"] == 3
     bundle = inference.load(bundle_dir)
+    assert bundle.origin == exported["origin"] and len(bundle.train_data["source_ids"]) == 16
     bundle.settings = inference.DecodeSettings(max_grasps=3)
     assert bundle.predict(read_rgb(IMAGE)) == live[0]["grasps"]
 
@@ -80,3 +87,39 @@ def test_clear_errors(workdir, tmp_path, capsys):
     prepare_cornell(EMBEDDED_CORNELL, small, size=64, rotations=1, progress=False)
     assert eval_cli.main(["--checkpoint", str(workdir), "--data", str(small)]) == 2
     assert "config mismatch" in capsys.readouterr().err
+
+
+def test_eval_on_training_images_warns_and_excludes(workdir, tmp_path, capsys):
+    """The raw folder the run was trained from: 16 of its 20 images trained the model."""
+    out = tmp_path / "eval"
+    args = ["--checkpoint", str(workdir), "--data", str(EMBEDDED_CORNELL), "--out", str(out),
+            "--quiet", "--pictures", "0"]
+    assert eval_cli.main(args) == 0
+    captured = capsys.readouterr()
+    assert "warning: 16 of 20 images in" in captured.err and "--exclude-train" in captured.err
+    assert "16 of 20 images trained the model" in captured.out
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_images"] == 20 and report["train_overlap"]["n_images"] == 16
+    assert eval_cli.main([*args, "--exclude-train"]) == 0
+    assert "excluded 16 of 20 images" in capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_images"] == 4 and report["train_overlap"]["excluded"] is True
+
+
+def test_predict_on_a_foreign_image_size(workdir, tmp_path, capsys):
+    """Cornell's fixed crop on a 1024x1024 image: the centre crop, said and recorded; an
+    error with --foreign-crop error."""
+    import cv2
+
+    big = tmp_path / "big.png"
+    cv2.imwrite(str(big), cv2.resize(cv2.imread(str(IMAGE)), (1024, 1024)))
+    assert predict_cli.main(["--checkpoint", str(workdir), str(big)]) == 0
+    captured = capsys.readouterr()
+    entry = json.loads(captured.out)[0]
+    assert entry["crop_box"] == [0, 0, 1024] and "1024x1024" in entry["crop_note"]
+    assert "note: the fixed crop [140, 60, 360] was chosen for the training images" \
+        in captured.err
+    assert predict_cli.main(["--checkpoint", str(workdir), str(big), "--foreign-crop",
+                             "error"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: the fixed crop [140, 60, 360]") and len(err) == 2
