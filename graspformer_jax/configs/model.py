@@ -39,6 +39,7 @@ class SwinConfig:
     window_rule: Literal["timm", "official"] = "timm"
 
     def __post_init__(self):
+        check_choices(self)
         require(len(self.depths) == len(self.num_heads),
                 f"SwinConfig: depths {self.depths} and num_heads {self.num_heads} differ in "
                 "length")
