@@ -69,8 +69,9 @@ def test_validation_reports_mapg_and_per_category_ap(shards, tmp_path, capsys):
     assert chart is not None and chart.shape[1] >= 700
     picture = cv2.imread(report["pictures"]["worst"][0] if report["pictures"]["worst"]
                          else report["pictures"]["best"][0])
-    # source resolution: the fixture image is 504 x 377, the figure holds it at 1:1 twice
-    assert picture.shape[1] >= 2 * 504 and picture.shape[0] >= 2 * 377
+    # source resolution: the fixture image is 504 x 377; the figure holds it at 1:1 twice, side
+    # by side (detections, heatmap), above a bottom row only as tall as it needs
+    assert picture.shape[1] >= 2 * 504 and picture.shape[0] > 377
 
 
 def test_one_class_data_reports_no_mapg(tmp_path):
