@@ -34,7 +34,7 @@ def cornell_sample_cpu() -> TrainConfig:
     split), <= 60 minutes on 2 CPU cores. Values and their reasons: docs/objective.md,
     "cornell_sample_cpu recipe" (swin_cpu with window 5 at 160 px, box weight 0.5 with the
     box-centre clip, AdamW with warm-up and cosine decay, 1800 steps of batch 8, online +-10 deg
-    rotation). Measured there (run r4, the same config): 0.929 top-1 on the 14 val images."""
+    rotation). Its accuracy on unseen objects: docs/accuracy.md (``experiments.cv``)."""
     return TrainConfig(
         recipe="cornell_sample_cpu",
         model=detector_config("swin_cpu", encoder=swin_config("swin_cpu", window_size=5)),
