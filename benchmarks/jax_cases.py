@@ -105,15 +105,25 @@ def matmul_fn():
     return jnp.matmul, (a, b), False
 
 
+def _swin_config(name: str):
+    """The named SwinConfig of the benchmarked tree: ``graspformer_jax.configs`` since the
+    package restructure, ``graspformer_jax.models.swin`` in older trees (such as the pre-speed
+    tree used as ``--variant base,TREE,``; only the encoder cases run there)."""
+    try:
+        from graspformer_jax.configs import swin_config
+    except ImportError:
+        from graspformer_jax.models.swin import swin_config
+    return swin_config(name)
+
+
 def _encoder_and_images(batch: int):
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from graspformer_jax.configs import swin_config
     from graspformer_jax.models.swin import SwinEncoder
 
-    encoder = SwinEncoder(swin_config("swin_t"))
+    encoder = SwinEncoder(_swin_config("swin_t"))
     x = np.random.default_rng(0).normal(size=(batch, SIZE, SIZE, 3)).astype(np.float32)
     params = jax.jit(lambda: encoder.init(jax.random.PRNGKey(0), jnp.zeros((1, SIZE, SIZE, 3))))()
     return encoder, params["params"], jnp.asarray(x)
