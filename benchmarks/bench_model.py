@@ -330,6 +330,42 @@ def summarise(ready: dict, timed: dict, baseline_label: str = "jax") -> list[dic
     return rows
 
 
+def per_round_ratio(slow: dict | None, fast: dict | None) -> float | None:
+    """How many times faster ``fast`` is than ``slow`` (two summarised rows of one case): the
+    median over rounds of the per-round ratio of their seconds."""
+    if not slow or not fast:
+        return None
+    return statistics.median(a / b for a, b in zip(slow["times_s"], fast["times_s"],
+                                                     strict=False))
+
+
+def headline(rows: list[dict]) -> tuple[list[dict], list[str]]:
+    """The JAX/timm table: per case, JAX's images/s and fraction of the matmul, each timm
+    worker's images/s and fraction, JAX's speedup against each timm worker and against each
+    JAX variant (medians of per-round ratios). Returns (rows, columns)."""
+    by = {(r["label"], r["case"]): r for r in rows}
+    labels = list(dict.fromkeys(r["label"] for r in rows))
+    refs = [label for label in labels if label.startswith(REFERENCE)]
+    variants = [label for label in labels if label != "jax" and label not in refs]
+    table, columns = [], ["case", "batch", "jax images/s", "jax fraction of matmul"]
+    for case in CASES:
+        mine = by.get(("jax", case))
+        if case.startswith("matmul") or not mine:
+            continue
+        row = {"case": case, "batch": CASES[case][0], "jax images/s": mine["images_per_s"],
+               "jax fraction of matmul": mine["fraction_of_matmul"]}
+        for ref in refs:
+            other = by.get((ref, case))
+            row[f"{ref} images/s"] = other and other["images_per_s"]
+            row[f"{ref} fraction of matmul"] = other and other["fraction_of_matmul"]
+            row[f"jax / {ref}"] = per_round_ratio(other, mine)
+        for label in variants:
+            row[f"jax / {label}"] = per_round_ratio(by.get((label, case)), mine)
+        table.append(row)
+        columns += [key for key in row if key not in columns]
+    return table, columns
+
+
 def alternate_part(args) -> dict:
     cases = [c for c in CASES if c in args.cases]
     if "matmul_2048" not in cases:
@@ -420,6 +456,9 @@ def save(args, payload: dict) -> str:
         table += (f"Alternating rounds: {alt['rounds']} (1-min load {min(loads)}-{max(loads)}); "
                   "fraction_of_matmul is against the 2048^2 float32 matmul timed in the same "
                   "rounds; speedup_vs_timm is the median of per-round ratios.\n\n")
+        table += ("JAX against timm (eager and torch.compile) and the JAX variants; a ratio > 1 "
+                  "means JAX is faster:\n\n" + markdown_table(*headline(alt["rows"])) + "\n"
+                  "Every worker's rows:\n\n")
         table += markdown_table(alt["rows"], ["case", "label", "batch", "images_per_s",
                                               "median_s", "model_gflop", "gflops",
                                               "fraction_of_matmul", "speedup_vs_timm",
