@@ -110,10 +110,20 @@ def _swin_config(name: str):
     package restructure, ``graspformer_jax.models.swin`` in older trees (such as the pre-speed
     tree used as ``--variant base,TREE,``; only the encoder cases run there)."""
     try:
-        from graspformer_jax.configs import swin_config
-    except ImportError:
         from graspformer_jax.models.swin import swin_config
+    except ImportError:
+        from graspformer_jax.configs import swin_config
     return swin_config(name)
+
+
+def in_benchmarked_tree(module) -> bool:
+    """Whether ``module`` comes from the benchmarked tree's package. An editable install of the
+    project resolves a submodule that an older tree lacks from the installed checkout instead
+    (an older tree would silently get a newer ``host_memory``)."""
+    import graspformer_jax
+
+    package = Path(graspformer_jax.__file__).resolve().parent
+    return Path(module.__file__).resolve().is_relative_to(package)
 
 
 def _encoder_and_images(batch: int):
@@ -236,10 +246,10 @@ def retain_memory_as_the_cli_does() -> bool:
     if os.environ.get("BENCH_RETAIN_MEMORY", "1") == "0":
         return False
     try:
-        from graspformer_jax.host_memory import retain_freed_memory
+        from graspformer_jax import host_memory
     except ImportError:
         return False
-    return retain_freed_memory()
+    return in_benchmarked_tree(host_memory) and host_memory.retain_freed_memory()
 
 
 def main() -> None:
