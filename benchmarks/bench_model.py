@@ -1,7 +1,7 @@
 """Swin-T in JAX against timm in the same run, alternately; compile time; peak memory.
 
-One command (about 12 minutes on a quiet 2-core CPU; benchmarks/README.md gives the exact one
-behind the reported numbers)::
+One command (9 minutes on the quiet 2-core CPU with one ``--variant``; benchmarks/README.md
+gives the exact one behind the reported numbers)::
 
     JAX_PLATFORMS=cpu nice -n 5 /work/venv/bin/python benchmarks/bench_model.py
 
