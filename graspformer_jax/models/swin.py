@@ -35,7 +35,6 @@ import numpy as np
 from graspformer_jax.configs.model import SwinConfig
 from graspformer_jax.models import initializers
 from graspformer_jax.models.levels import level_name
-from graspformer_jax.models.swin_ops import gelu, layer_norm
 
 LN_EPS = 1e-5  # PyTorch's LayerNorm default (Flax's is 1e-6)
 WINDOW_RULES = ("timm", "official")  # see the module docstring and window_geometry
@@ -123,27 +122,8 @@ def window_geometry(h: int, w: int, window: int, shift: int, rule: str = "timm")
 # ---------------------------------------------------------------------------------------------
 
 
-class LayerNorm(nn.Module):
-    """LayerNorm over channels with PyTorch's eps and Flax's parameter names (``scale``,
-    ``bias``), through :func:`swin_ops.layer_norm` (two-pass variance, one-pass gradient).
-    As Flax's: statistics in at least float32, result in the dtype of ``x`` and the params."""
-
-    epsilon: float = LN_EPS
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        c = x.shape[-1]
-        scale = self.param("scale", nn.initializers.ones, (c,))
-        bias = self.param("bias", nn.initializers.zeros, (c,))
-        out_dtype = jnp.result_type(x, scale)
-        compute = jnp.promote_types(out_dtype, jnp.float32)
-        y = layer_norm(x.astype(compute), scale.astype(compute), bias.astype(compute),
-                       self.epsilon)
-        return y.astype(out_dtype)
-
-
-def _layer_norm(name: str) -> LayerNorm:
-    return LayerNorm(LN_EPS, name=name)
+def _layer_norm(name: str) -> nn.LayerNorm:
+    return nn.LayerNorm(epsilon=LN_EPS, name=name)
 
 
 def _dense(features: int, name: str, use_bias: bool = True) -> nn.Dense:
@@ -203,9 +183,8 @@ class WindowAttention(nn.Module):
                            ((2 * t - 1) ** 2, self.num_heads))
         qkv = _dense(3 * c, "qkv", self.qkv_bias)(x)
         qkv = qkv.reshape(bw, n, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
-        # split (not indexing): its gradient is one concatenate, not three zero-pads and adds
-        q, k, v = (a.reshape(bw, self.num_heads, n, hd) for a in jnp.split(qkv, 3, axis=0))
-        attn = jnp.einsum("bhnd,bhmd->bhnm", q, k) * (hd**-0.5)
+        q, k, v = qkv[0], qkv[1], qkv[2]  # (BW, heads, N, hd)
+        attn = jnp.einsum("bhnd,bhmd->bhnm", q * (hd**-0.5), k)
         index = relative_position_index(tuple(window), t)
         bias = table[index.reshape(-1)].reshape(n, n, self.num_heads).transpose(2, 0, 1)
         attn = attn + bias[None].astype(attn.dtype)
@@ -261,7 +240,7 @@ class Mlp(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c = x.shape[-1]
-        x = gelu(_dense(self.hidden, "fc1")(x))
+        x = jax.nn.gelu(_dense(self.hidden, "fc1")(x), approximate=False)
         return _dense(c, "fc2")(x)
 
 
