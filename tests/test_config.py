@@ -164,13 +164,14 @@ def test_cornell_sample_cpu_recipe_follows_docs_objective():
     assert (cfg.data.val_fraction, cfg.data.split, cfg.data.split_seed) == (0.2, "image", 0)
     assert cfg.data.augment.rotate == 10.0 and cfg.data.augment.flip
     assert cfg.objective.box_weight == 0.5 and cfg.objective.angle_weight == 0.25
-    assert cfg.objective.clip_box_centre is True
+    assert cfg.objective.clip_box_centre is True and cfg.objective.conf_target == "iou"
     assert (cfg.optim.name, cfg.optim.lr, cfg.optim.schedule, cfg.optim.warmup_steps) == (
         "adamw", 1e-3, "cosine", 100)
     assert cfg.loop.steps == 1800 and cfg.loop.eval_candidates == 20
-    # docs/objective.md's command (run r4) gives this very config: the recipe alone reproduces it.
+    # docs/objective.md's command gives this very config: the recipe alone reproduces it.
     sets = ["model.encoder.window_size=5", "data.image_size=160", "data.batch_size=8",
             "data.augment.rotate=10", "objective.box_weight=0.5", "objective.clip_box_centre=true",
+            "objective.conf_target=iou",
             "optim.name=adamw", "optim.lr=1e-3", "optim.weight_decay=0.05",
             "optim.schedule=cosine", "optim.warmup_steps=100", "optim.clip_norm=1.0",
             "loop.steps=1800", "loop.eval_every=300", "loop.checkpoint_every=600"]

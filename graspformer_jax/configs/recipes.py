@@ -33,15 +33,16 @@ def cornell_sample_cpu() -> TrainConfig:
     """The learning recipe on the 70-image Cornell sample (56 train / 14 val images, image-wise
     split), <= 60 minutes on 2 CPU cores. Values and their reasons: docs/objective.md,
     "cornell_sample_cpu recipe" (swin_cpu with window 5 at 160 px, box weight 0.5 with the
-    box-centre clip, AdamW with warm-up and cosine decay, 1800 steps of batch 8, online +-10 deg
-    rotation). Its accuracy on unseen objects: docs/accuracy.md (``experiments.cv``)."""
+    box-centre clip, IoU-aware confidence target, AdamW with warm-up and cosine decay, 1800 steps
+    of batch 8, online +-10 deg rotation). Its accuracy on unseen objects: docs/accuracy.md
+    (``experiments.cv``)."""
     return TrainConfig(
         recipe="cornell_sample_cpu",
         model=detector_config("swin_cpu", encoder=swin_config("swin_cpu", window_size=5)),
         data=DataConfig(source="../shared/data/cornell_sample", image_size=160, rotations=18,
                         batch_size=8, eval_batch_size=7, val_fraction=0.2, split="image",
                         split_seed=0, augment=Augment(rotate=10.0)),
-        objective=ObjectiveConfig(box_weight=0.5, clip_box_centre=True),
+        objective=ObjectiveConfig(box_weight=0.5, clip_box_centre=True, conf_target="iou"),
         optim=OptimConfig(name="adamw", lr=1e-3, weight_decay=0.05, schedule="cosine",
                           warmup_steps=100, clip_norm=1.0, final_lr_ratio=0.0),
         loop=LoopConfig(epochs=None, steps=1800, log_every=50, eval_every=300,
