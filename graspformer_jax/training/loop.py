@@ -189,24 +189,26 @@ def resume_view(saved: TrainConfig, cfg: TrainConfig) -> TrainConfig:
         cfg.data, image_size=saved.data.image_size))
 
 
+def lead_first(barrier: str, lead: Callable[[], Any], others: Callable[[], Any]) -> Any:
+    """``lead()`` on process 0 while the others wait at ``barrier``, then ``others()`` on them."""
+    result = lead() if jax.process_index() == 0 else None
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices(barrier)
+    return result if jax.process_index() == 0 else others()
+
+
 def shared_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> Path:
     """:func:`prepare_data` on process 0 while the others wait, then its directory for all."""
-    lead = jax.process_index() == 0
-    data_dir = prepare_data(cfg, workdir, log) if lead else None
-    if jax.process_count() > 1:
-        multihost_utils.sync_global_devices("graspformer_prepare_data")
-    return data_dir or (prepare_data(cfg, workdir, log) if cfg.data.shards
-                        else RunDir(workdir).data)
+    return lead_first("graspformer_prepare_data", lambda: prepare_data(cfg, workdir, log),
+                      lambda: (prepare_data(cfg, workdir, log) if cfg.data.shards
+                               else RunDir(workdir).data))
 
 
 def shared_extra(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> list[Path]:
     """``data.extra_train``'s training shard sets (``extra_data.prepare_extra``): prepared by
     process 0 while the others wait, then only checked by them."""
-    lead = jax.process_index() == 0
-    dirs = prepare_extra(cfg, workdir, log) if lead else None
-    if jax.process_count() > 1:
-        multihost_utils.sync_global_devices("graspformer_prepare_extra")
-    return dirs if dirs is not None else prepare_extra(cfg, workdir, log)
+    prepare = lambda: prepare_extra(cfg, workdir, log)  # noqa: E731
+    return lead_first("graspformer_prepare_extra", prepare, prepare)
 
 
 def check_batch_layout(cfg: TrainConfig, mesh) -> None:
