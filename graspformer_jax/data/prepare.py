@@ -393,4 +393,19 @@ def prepare_folder(src, out, *, split: str, **kwargs) -> dict:
     if split not in choices:
         raise ValueError(f"{src}: a {layout} folder takes data.split in {choices}, got "
                          f"{split!r}")
-    return prepare(src, out, split=split, **kwargs)
+    return prepare(src, out, split=split, **_grouping_map(layout, src, kwargs))
+
+
+def _grouping_map(layout: str, src, kwargs: dict) -> dict:
+    """``object_map`` (``data.object_map``) as the layout's own keyword: Cornell's object map,
+    VMRD's scene map; Jacquard groups views by their folder and takes none."""
+    kwargs = dict(kwargs)
+    grouping = kwargs.pop("object_map", None)
+    if layout == "cornell":
+        kwargs["object_map"] = grouping
+    elif layout == "vmrd":
+        kwargs.setdefault("scene_map", grouping)
+    elif grouping is not None:
+        raise ValueError(f"{src}: a jacquard folder groups views by their object folder; "
+                         "data.object_map does not apply")
+    return kwargs
