@@ -8,7 +8,8 @@
 default ``val``), or a raw Cornell / VMRD / Jacquard folder (label-free crop, predictions mapped
 back to the source image; every image in the folder is evaluated). No test-time augmentation
 unless ``--tta`` asks for it (e.g. ``--tta flip,rot90``: 8 views fused by voting, see
-``graspformer_jax.evaluation.tta``); the report then says so, and its accuracy is a TTA accuracy,
+``graspformer_jax.evaluation.tta``) or the bundle was exported with one (``--tta none``: one
+pass); the report then says so, and its accuracy is a TTA accuracy,
 not a single-pass one.
 
 The checkpoint or bundle records its training images' source ids: eval counts the images of
@@ -35,7 +36,7 @@ from pathlib import Path
 from graspformer_jax.cli import command, crop_arg, quiet_libraries
 from graspformer_jax.evaluation import category_report
 from graspformer_jax.evaluation import report as report_lib
-from graspformer_jax.evaluation.tta import with_tta
+from graspformer_jax.evaluation.tta import SPEC_HELP
 from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE, MAPG_MAX_PER_CLASS
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.inference.live import open_predictor
@@ -74,8 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="label-free crop for raw folders: centre, pad, full or x0,y0,side "
                         "(default: the dataset's: Cornell 140,60,360, VMRD pad, Jacquard full)")
     p.add_argument("--tta", default=None, metavar="SPEC",
-                   help="test-time augmentation: view groups flip, vflip, rot90, rotN (comma: "
-                        "their product) and options +max, +mean (default: none, single pass)")
+                   help=f"{SPEC_HELP} (default: a bundle's own, else a single pass)")
     p.add_argument("--exclude-train", action="store_true",
                    help="drop the images that trained the model (by source id, as recorded in "
                         "the checkpoint or bundle)")
@@ -134,12 +134,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     quiet_libraries()
     source = report_lib.open_source(args.data, split=args.split, crop=args.crop)
-    predictor = open_predictor(args.checkpoint, which=args.which, top_k=args.top_k)
+    predictor = open_predictor(args.checkpoint, which=args.which, top_k=args.top_k,
+                               tta=args.tta)
     print(f"model: {describe_origin(predictor.origin)} of {args.checkpoint}", file=sys.stderr)
     source, overlap = check_overlap(source, predictor, args)
     settings = predictor.settings = decode_settings(args, source, predictor)
-    if args.tta:
-        predictor = with_tta(predictor, args.tta)
     out = Path(args.out) if args.out else Path(args.checkpoint) / (
         f"eval-{Path(args.data).resolve().name}")
     print(f"evaluating {predictor.description} on {source.layout} {args.data} "
@@ -151,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
                                  sensitivity=not args.no_sensitivity)
     result = {"checkpoint": str(args.checkpoint), "which": args.which,
               "origin": predictor.origin, "train_overlap": overlap,
-              "model": predictor.description, "tta": args.tta,
+              "model": predictor.description, "tta": predictor.tta,
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
                            "candidates": args.top_k, "max_grasps": args.max_grasps,
                            "max_per_class": settings.max_per_class, "nms": args.nms,
@@ -162,8 +161,8 @@ def main(argv: list[str] | None = None) -> int:
                            f"images)")
     atomic_write_text(out / "report.json", json.dumps(result, indent=2) + "\n")
     print(report_lib.format_summary(result))
-    if args.tta:
-        print(f"(these accuracies use test-time augmentation {args.tta}: not single-pass)")
+    if predictor.tta:
+        print(f"(these accuracies use test-time augmentation {predictor.tta}: not single-pass)")
     print(f"report: {out / 'report.json'}")
     for kind in ("best", "worst"):
         for path in result.get("pictures", {}).get(kind, []):

@@ -11,7 +11,8 @@ Writes ``OUT/bundle.json`` (image size, crop, decode defaults, I/O), ``config.js
 serialized ``jax.export`` of ``f(params, images (B, S, S, 3) uint8) -> top-K candidate grasps and
 the graspable-score heatmap`` (B symbolic where the export allows it, lowered for CPU and CUDA
 where possible). The export is run once against the live model and the largest difference is
-printed and stored. Load it with ``graspformer_jax.inference.load(OUT)``.
+printed and stored. Load it with ``graspformer_jax.inference.load(OUT)``. ``--tta flip,rot90``
+records a test-time augmentation that loading applies (``load(OUT, tta="none")``: one pass).
 Exit status: 0 done, 2 bad arguments or checkpoint (one ``error:`` line), 3 the export does not
 reproduce the model.
 """
@@ -24,6 +25,7 @@ import sys
 
 from graspformer_jax.cli import command, crop_arg, quiet_libraries
 from graspformer_jax.errors import EXIT_NOT_REPRODUCED
+from graspformer_jax.evaluation.tta import SPEC_HELP
 from graspformer_jax.inference.export import export_bundle
 from graspformer_jax.inference.live import training_crop
 from graspformer_jax.inference.predictor import DecodeSettings, describe_origin
@@ -47,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-grasps", type=int, default=10, help="decode default stored")
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
+    p.add_argument("--tta", default=None, metavar="SPEC",
+                   help=f"{SPEC_HELP}; recorded in bundle.json and applied when the bundle is "
+                        "loaded (default: none)")
     p.add_argument("--fixed-batch", action="store_true", help="export for batch 1 only")
     p.add_argument("--force", action="store_true", help="replace an existing OUT")
     return p
@@ -65,10 +70,10 @@ def main(argv: list[str] | None = None) -> int:
     meta = export_bundle(cfg, found.params, args.out, top_k=args.top_k, crop=crop,
                          settings=settings, symbolic_batch=not args.fixed_batch,
                          source=str(args.checkpoint), origin=found.origin,
-                         train_data=found.train_data, overwrite=args.force)
+                         train_data=found.train_data, tta=args.tta, overwrite=args.force)
     diff = meta["verification"]["max_abs_diff"]
     print(json.dumps({"out": args.out, "step": meta["step"], "origin": found.origin,
-                      "image_size": meta["image_size"],
+                      "image_size": meta["image_size"], "tta": meta["tta"],
                       "crop": meta["crop"], "symbolic_batch": meta["symbolic_batch"],
                       "platforms": meta["platforms"], "max_abs_diff_vs_live": diff}, indent=1))
     if max(diff.values()) > 1e-4:

@@ -9,6 +9,8 @@ is printed on stderr and recorded per image (``checkpoint``: step, best/latest, 
 fixed crop box that does not fit an image, or that was chosen for training images of another
 size (e.g. Cornell's 640x480 box on a 1024x1024 Jacquard view), is replaced by the centre crop
 with a printed note (recorded as ``crop_note``), or refused with ``--foreign-crop error``.
+``--tta flip,rot90`` runs test-time augmentation (a bundle exported with ``--tta`` runs its
+own unless ``--tta none``); each entry records it (``tta``).
 
 Prints JSON: per image its path, the label-free crop box ``[x0, y0, side]`` and the grasps
 ranked by score, in the image's own pixels: ``x, y`` centre, ``w`` opening, ``h`` jaw size,
@@ -33,6 +35,7 @@ from graspformer_jax import viz
 from graspformer_jax.cli import command, crop_arg, quiet_libraries
 from graspformer_jax.data.readers.sample import read_rgb
 from graspformer_jax.evaluation.pictures import detection_figure
+from graspformer_jax.evaluation.tta import SPEC_HELP
 from graspformer_jax.inference.live import open_predictor
 from graspformer_jax.inference.predictor import (
     FOREIGN_CROP_POLICIES,
@@ -56,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-per-class", type=int, default=None,
                    help="grasps kept per predicted category (default: no cap)")
     p.add_argument("--score-threshold", type=float, default=0.0)
+    p.add_argument("--tta", default=None, metavar="SPEC",
+                   help=f"{SPEC_HELP} (default: a bundle's own, else a single pass)")
     p.add_argument("--nms-iou", type=float, default=0.5)
     p.add_argument("--which", default="latest", choices=("best", "latest"),
                    help="checkpoint step of a workdir (default: latest, the final parameters)")
@@ -74,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
                               max_grasps=args.max_grasps,
                               max_per_class=args.max_per_class)
     predictor = open_predictor(args.checkpoint, settings=settings, which=args.which,
-                               foreign_crop=args.foreign_crop)
+                               foreign_crop=args.foreign_crop, tta=args.tta)
     print(f"model: {describe_origin(predictor.origin)} of {args.checkpoint}", file=sys.stderr)
     predictor.settings = settings
     results = predictor.predict_arrays(images, crop=args.crop)  # a given --crop: as it is
@@ -82,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     for path, image, res in zip(args.images, images, results, strict=True):
         entry = {"image": str(path), "crop_box": list(res.crop_box),
                  **({"crop_note": res.crop_note} if res.crop_note else {}),
-                 "checkpoint": predictor.origin,
+                 "checkpoint": predictor.origin, "tta": predictor.tta,
                  "grasps": res.records(predictor.class_names)}
         if args.viz:
             png = Path(args.viz) / f"{Path(path).stem}_grasps.png"

@@ -74,6 +74,34 @@ def test_eval_predict_export_reload(workdir, tmp_path, capsys):
     assert bundle.predict(read_rgb(IMAGE)) == live[0]["grasps"]
 
 
+def test_tta_in_eval_predict_and_the_bundle(workdir, tmp_path, capsys):
+    """``--tta`` reaches eval and predict on a checkpoint; ``export --tta`` records it and the
+    loaded bundle applies it (``tta="none"``: one pass), and eval on that bundle reports it."""
+    out = tmp_path / "eval"
+    args = ["--checkpoint", str(workdir), "--data", str(workdir / "data"), "--out", str(out),
+            "--quiet", "--pictures", "0", "--no-sensitivity"]
+    assert eval_cli.main([*args, "--tta", "flip"]) == 0
+    assert "test-time augmentation flip" in capsys.readouterr().out
+    report = json.loads((out / "report.json").read_text())
+    assert report["tta"] == "flip" and report["origin"]["step"] == 3
+    assert predict_cli.main(["--checkpoint", str(workdir), str(IMAGE), "--tta", "flip"]) == 0
+    entry = json.loads(capsys.readouterr().out)[0]
+    assert entry["tta"] == "flip" and entry["checkpoint"]["step"] == 3 and entry["grasps"]
+
+    bundle_dir = tmp_path / "bundle_tta"
+    assert export_cli.main(["--checkpoint", str(workdir), "--out", str(bundle_dir),
+                            "--tta", "flip"]) == 0
+    assert json.loads(capsys.readouterr().out)["tta"] == "flip"
+    assert inference.load(bundle_dir).tta == "flip"
+    assert inference.load(bundle_dir, tta="none").tta is None
+    assert eval_cli.main([*args[:1], str(bundle_dir), *args[2:]]) == 0
+    assert json.loads((out / "report.json").read_text())["tta"] == "flip"
+    assert export_cli.main(["--checkpoint", str(workdir), "--out", str(tmp_path / "x"),
+                            "--tta", "spin"]) == 2
+    assert "error: TTA spec: unknown view group 'spin'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
 def test_clear_errors(workdir, tmp_path, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()

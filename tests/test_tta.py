@@ -64,6 +64,7 @@ class BlobDetector:
 
     image_size, n_classes, class_names, description = S, 1, None, "blob"
     settings = DecodeSettings(max_grasps=None)
+    origin, train_data = {"step": 7}, {}
 
     def run_batch(self, images):
         grasps, scores = [], []
@@ -114,3 +115,18 @@ def test_fusions_by_hand():
     np.testing.assert_allclose(g[1, :4], w[0] * b[0, :4] + w[1] * b2[0, :4])
     assert g[1, 4] == pytest.approx(0.5 * np.arctan2(w[1] * np.sin(0.2), w[0] + w[1] * np.cos(0.2)))
     np.testing.assert_allclose(g[0], a[0])  # alone: its own geometry
+
+
+def test_tta_keeps_the_base_origin_and_the_per_category_cap():
+    """The wrapper says which parameters it holds (eval and predict print it) and decodes
+    with the base's per-category cap (one grasp per category per image on scenes)."""
+    g = np.array([13.0, 15.0, 14.0, 5.0, np.radians(30.0)])
+    image = _draw(g)[None]
+    base = BlobDetector()
+    wrapped = tta.with_tta(base, "flip")
+    assert wrapped.origin == {"step": 7} and wrapped.tta == "flip"
+    rows, _ = wrapped.detect_batch(image)
+    assert len(rows[0]) > 1  # the blob and the decoy's two mapped-back places, one class
+    capped = DecodeSettings(max_grasps=None, max_per_class=1)
+    rows, _ = wrapped.detect_batch(image, capped)
+    assert len(rows[0]) == 1 and geometry.iou(rows[0][0][:5], g) > 0.7

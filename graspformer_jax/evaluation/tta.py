@@ -33,6 +33,8 @@ from graspformer_jax import geometry
 from graspformer_jax.evaluation import decode
 
 FUSIONS = ("vote", "max")
+SPEC_HELP = ("test-time augmentation: view groups flip, vflip, rot90, rotN (comma: their "
+             "product) and options +max, +mean; 'none': single pass")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,6 +164,9 @@ class TTAPredictor:
         self.per_view, self.match_iou = int(per_view), float(match_iou)
         self.image_size, self.n_classes = base.image_size, base.n_classes
         self.class_names, self.settings = base.class_names, base.settings
+        # what the base holds and was trained on (eval and predict print and record them)
+        self.origin, self.train_data = base.origin, base.train_data
+        self.tta = self.spec.text
         self.description = f"{base.description} with TTA {self.spec.text} " \
                            f"({len(self.spec.views)} views)"
 
@@ -189,7 +194,8 @@ class TTAPredictor:
                            mean_boxes=self.spec.mean_boxes)
             rows.append(decode.select_grasps(g, c, f, score_threshold=st.score_threshold,
                                              nms_iou=st.nms_iou, max_grasps=st.max_grasps,
-                                             class_aware=st.class_aware))
+                                             class_aware=st.class_aware,
+                                             max_per_class=st.max_per_class))
         return rows, heatmaps
 
     def run_batch(self, images: np.ndarray):

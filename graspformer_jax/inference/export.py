@@ -20,6 +20,7 @@ from flax import serialization
 from jax import export
 
 from graspformer_jax.configs import save_config, to_dict
+from graspformer_jax.evaluation import tta as tta_lib
 from graspformer_jax.inference.live import class_names_for, device_function, training_manifest
 from graspformer_jax.inference.predictor import (
     BUNDLE_FORMAT,
@@ -64,15 +65,28 @@ def _max_abs_diff(a: dict, b: dict) -> dict:
             if np.size(a[k]) else 0.0 for k in a}
 
 
+def _checked_tta(spec: str | None) -> str | None:
+    """The canonical text of a test-time augmentation spec (None for none); InferenceError
+    for a bad one, before anything is exported."""
+    if not spec or spec == "none":
+        return None
+    try:
+        return tta_lib.parse_spec(spec).text
+    except ValueError as err:
+        raise InferenceError(str(err)) from err
+
+
 def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre",
                   settings: DecodeSettings = DecodeSettings(), refine: bool = True,
                   symbolic_batch: bool = True, source: str = "", step: int | None = None,
                   origin: dict | None = None, train_data: dict | None = None,
-                  verify: bool = True, overwrite: bool = False) -> dict:
+                  tta: str | None = None, verify: bool = True,
+                  overwrite: bool = False) -> dict:
     """Write an inference bundle for ``train_cfg.model`` at ``train_cfg.data.image_size``.
 
     ``origin`` (``step``, ``which``, ``params``: ema / raw) and ``train_data`` (the training
-    images' ``source_ids`` and ``source_sizes``) are recorded in ``bundle.json``
+    images' ``source_ids`` and ``source_sizes``) are recorded in ``bundle.json``, and so is
+    ``tta`` (a test-time augmentation spec that ``inference.load`` applies; None: one pass)
     (``training.checkpoints.open_for_inference`` gives both); ``step`` alone is the older
     form of ``origin``.
 
@@ -85,6 +99,7 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
     if out_dir.exists() and not overwrite:
         raise InferenceError(f"{out_dir}: exists; pass overwrite (--force) to replace it")
     model_cfg, size = train_cfg.model, int(train_cfg.data.image_size)
+    tta = _checked_tta(tta)
     params = jax.device_get(params)
     t0 = time.perf_counter()
     exported, info = export_function(model_cfg, params, size, top_k=top_k, refine=refine,
@@ -114,7 +129,7 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
             "image_size": size, "crop": crop if isinstance(crop, str) else list(crop),
             "n_classes": int(model_cfg.n_classes), "n_angle_bins": int(model_cfg.n_angle_bins),
             "anchor_scale": float(model_cfg.anchor_scale), "top_k": int(top_k),
-            "refine_angle": bool(refine), "decode": dataclasses.asdict(settings),
+            "refine_angle": bool(refine), "decode": dataclasses.asdict(settings), "tta": tta,
             "exported": EXPORTED_FILE, "params": PARAMS_FILE, "params_orbax": ORBAX_DIR,
             "class_names": class_names_for(
                 model_cfg, training_manifest(train_cfg, source or None)),

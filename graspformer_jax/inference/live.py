@@ -25,6 +25,7 @@ from graspformer_jax.inference.predictor import (
     Predictor,
     is_bundle,
     load,
+    with_tta_spec,
 )
 from graspformer_jax.models.detector import GraspDetector
 from graspformer_jax.training.checkpoints import CheckpointError, open_for_inference
@@ -117,13 +118,15 @@ def from_checkpoint(checkpoint_dir, *, which: str = "latest", top_k: int = 100, 
 
 def open_predictor(path, *, crop=None, settings: DecodeSettings | None = None,
                    which: str = "latest", top_k: int = 100,
-                   foreign_crop: str = "centre") -> Predictor:
+                   foreign_crop: str = "centre", tta: str | None = None) -> Predictor:
     """A bundle directory (has ``bundle.json``) or a training checkpoint (``which`` step:
-    latest by default), as a Predictor; its ``origin`` records the step it holds."""
+    latest by default), as a Predictor; its ``origin`` records the step it holds. ``tta``: a
+    test-time augmentation spec, ``"none"``, or None (a bundle's own; one pass for a
+    checkpoint)."""
     if is_bundle(path):
-        return load(path, crop=crop, settings=settings, foreign_crop=foreign_crop)
+        return load(path, crop=crop, settings=settings, foreign_crop=foreign_crop, tta=tta)
     if not Path(path).exists():
         raise InferenceError(f"{path}: no such checkpoint or bundle directory")
     pred, _ = from_checkpoint(path, which=which, top_k=top_k, crop=crop,
                               settings=settings or DecodeSettings(), foreign_crop=foreign_crop)
-    return pred
+    return with_tta_spec(pred, tta)

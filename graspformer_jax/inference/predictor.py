@@ -152,7 +152,10 @@ class Predictor:
     ``params``: ema / raw); ``train_data`` the training images (``source_ids``,
     ``source_sizes`` ``{"WxH": count}``; empty when unknown). ``foreign_crop`` (one of
     ``FOREIGN_CROP_POLICIES``) is what a fixed crop that does not suit an image gives.
+    ``tta``: the test-time augmentation spec applied (None: one pass; ``evaluation.tta``).
     """
+
+    tta: str | None = None
 
     def __init__(self, run: Callable, params: Any, *, image_size: int, crop="centre",
                  settings: DecodeSettings = DecodeSettings(), batch: int | None = None,
@@ -280,12 +283,33 @@ def _check_params_fit(params, exported, where: str) -> None:
 
 
 def load(directory, *, crop=None, settings: DecodeSettings | None = None,
-         foreign_crop: str = "centre") -> Predictor:
+         foreign_crop: str = "centre", tta: str | None = None) -> Predictor:
     """Open an exported bundle as a :class:`Predictor` (needs only jax, flax.serialization,
     NumPy, OpenCV and shapely). ``crop`` / ``settings`` override the bundle's defaults;
-    ``foreign_crop`` is the Predictor's policy for a fixed crop that does not suit an image."""
+    ``foreign_crop`` is the Predictor's policy for a fixed crop that does not suit an image.
+    ``tta``: a test-time augmentation spec (``evaluation.tta``), ``"none"`` for one pass, or
+    None for the bundle's own (``bundle.json`` ``"tta"``, recorded by ``export --tta``)."""
     directory = Path(directory)
     meta = _read_bundle_json(directory)
+    return with_tta_spec(_load_single(directory, meta, crop, settings, foreign_crop),
+                         meta.get("tta") if tta is None else tta)
+
+
+def with_tta_spec(predictor: Predictor, spec: str | None):
+    """``predictor`` wrapped in test-time augmentation ``spec`` (None, ``""`` or ``"none"``:
+    itself); a bad spec is an InferenceError."""
+    if not spec or spec == "none":
+        return predictor
+    from graspformer_jax.evaluation import tta  # NumPy/OpenCV only, loaded when asked for
+
+    try:
+        return tta.TTAPredictor(predictor, spec)
+    except ValueError as err:
+        raise InferenceError(str(err)) from err
+
+
+def _load_single(directory: Path, meta: dict, crop, settings, foreign_crop) -> Predictor:
+    """The bundle's single-pass Predictor."""
     exported_path = directory / meta.get("exported", EXPORTED_FILE)
     params_path = directory / meta.get("params", PARAMS_FILE)
     for p in (exported_path, params_path):
