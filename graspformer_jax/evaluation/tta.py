@@ -165,7 +165,8 @@ class TTAPredictor:
         self.image_size, self.n_classes = base.image_size, base.n_classes
         self.class_names, self.settings = base.class_names, base.settings
         # what the base holds and was trained on (eval and predict print and record them)
-        self.origin, self.train_data = base.origin, base.train_data
+        self.origin = dict(getattr(base, "origin", None) or {})
+        self.train_data = dict(getattr(base, "train_data", None) or {})
         self.tta = self.spec.text
         self.description = f"{base.description} with TTA {self.spec.text} " \
                            f"({len(self.spec.views)} views)"
