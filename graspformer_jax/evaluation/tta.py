@@ -214,6 +214,13 @@ class TTAPredictor:
         return self.predict_arrays([image_rgb], crop)[0].records(self.class_names)
 
 
+def canonical_spec(spec: str | None) -> str | None:
+    """The spec's text after checking it (ValueError naming the bad part), or None for a
+    single pass (None, ``""`` or ``"none"``)."""
+    return None if not spec or spec == "none" else parse_spec(spec).text
+
+
 def with_tta(predictor, spec: str | None, **kwargs):
-    """``predictor`` itself when ``spec`` is empty, else a :class:`TTAPredictor`."""
-    return predictor if not spec else TTAPredictor(predictor, spec, **kwargs)
+    """``predictor`` itself for a single-pass spec (:func:`canonical_spec`), else a
+    :class:`TTAPredictor`."""
+    return predictor if canonical_spec(spec) is None else TTAPredictor(predictor, spec, **kwargs)

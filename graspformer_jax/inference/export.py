@@ -68,10 +68,8 @@ def _max_abs_diff(a: dict, b: dict) -> dict:
 def _checked_tta(spec: str | None) -> str | None:
     """The canonical text of a test-time augmentation spec (None for none); InferenceError
     for a bad one, before anything is exported."""
-    if not spec or spec == "none":
-        return None
     try:
-        return tta_lib.parse_spec(spec).text
+        return tta_lib.canonical_spec(spec)
     except ValueError as err:
         raise InferenceError(str(err)) from err
 

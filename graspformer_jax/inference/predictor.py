@@ -296,14 +296,14 @@ def load(directory, *, crop=None, settings: DecodeSettings | None = None,
 
 
 def with_tta_spec(predictor: Predictor, spec: str | None):
-    """``predictor`` wrapped in test-time augmentation ``spec`` (None, ``""`` or ``"none"``:
-    itself); a bad spec is an InferenceError."""
-    if not spec or spec == "none":
+    """``evaluation.tta.with_tta`` (None, ``""`` or ``"none"``: ``predictor`` itself); a bad
+    spec is an InferenceError."""
+    if not spec:
         return predictor
     from graspformer_jax.evaluation import tta  # NumPy/OpenCV only, loaded when asked for
 
     try:
-        return tta.TTAPredictor(predictor, spec)
+        return tta.with_tta(predictor, spec)
     except ValueError as err:
         raise InferenceError(str(err)) from err
 
