@@ -22,7 +22,7 @@ mAPg for VMRD with a multi-class model, per-image results, failures, images/s) a
 most confident correct (``best_*``) and failed (``worst_*``) images. With categories it also
 prints and writes the per-category AP table (``per_category.json``, ``per_category.md``,
 ``per_category_ap.png``) and mAPg against the decoding settings (grasps kept per image, a cap
-per category, per-category or class-agnostic NMS). Exit status: 0 done,
+per category or a rank decay, per-category or class-agnostic NMS). Exit status: 0 done,
 2 bad arguments, checkpoint, data or config mismatch (one ``error:`` line).
 """
 
@@ -33,11 +33,11 @@ import json
 import sys
 from pathlib import Path
 
-from graspformer_jax.cli import command, crop_arg, quiet_libraries
+from graspformer_jax.cli import command, crop_arg, quiet_libraries, rank_decay_arg
 from graspformer_jax.evaluation import category_report
 from graspformer_jax.evaluation import report as report_lib
 from graspformer_jax.evaluation.tta import SPEC_HELP
-from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE, MAPG_MAX_PER_CLASS
+from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE, MAPG_RANK_DECAY
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.inference.live import open_predictor
 from graspformer_jax.inference.predictor import DecodeSettings, describe_origin
@@ -63,10 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--top-k", type=int, default=100, help="candidates per image before NMS")
     p.add_argument("--max-grasps", type=_optional_int, default=MAPG_KEEP_PER_IMAGE,
                    help="grasps kept per image after NMS (default: %(default)s; 'all')")
-    p.add_argument("--max-per-class", type=_cap, default="auto",
-                   help="grasps kept per predicted category per image: N, 'all', or 'auto' "
-                        f"(default: {MAPG_MAX_PER_CLASS} when the data and the model have "
-                        "categories, else no cap)")
+    p.add_argument("--max-per-class", type=_optional_int, default=None,
+                   help="grasps kept per predicted category per image: N or 'all' (default)")
+    p.add_argument("--rank-decay", type=_decay, default="auto",
+                   help="score each predicted category's r-th grasp x DECAY**r: a number in "
+                        "(0, 1], 'none', or 'auto' (default: "
+                        f"{MAPG_RANK_DECAY} when the data and the model have categories)")
     p.add_argument("--nms", choices=("per-category", "class-agnostic"), default="per-category",
                    help="NMS among grasps of one predicted category, or among all")
     p.add_argument("--no-sensitivity", action="store_true",
@@ -94,19 +96,23 @@ def _optional_int(text: str):
     return value
 
 
-def _cap(text: str):
-    return "auto" if text.lower() == "auto" else _optional_int(text)
+def _decay(text: str):
+    if text.lower() in ("auto", "none"):
+        return text.lower()
+    return rank_decay_arg(text)
 
 
 def decode_settings(args, source, predictor) -> DecodeSettings:
-    """The decoding settings of the command line; ``--max-per-class auto``: one grasp per
-    category when both the data and the model have categories, else no cap."""
-    cap = args.max_per_class
-    if cap == "auto":
-        cap = MAPG_MAX_PER_CLASS if source.has_categories and predictor.n_classes > 1 else None
+    """The decoding settings of the command line; ``--rank-decay auto``: ``MAPG_RANK_DECAY``
+    when both the data and the model have categories, else none."""
+    decay = args.rank_decay
+    if decay == "auto":
+        decay = MAPG_RANK_DECAY if source.has_categories and predictor.n_classes > 1 else None
+    elif decay == "none":
+        decay = None
     return DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
                           max_grasps=args.max_grasps, class_aware=args.nms == "per-category",
-                          max_per_class=cap)
+                          max_per_class=args.max_per_class, rank_decay=decay)
 
 
 def check_overlap(source, predictor, args):
@@ -153,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
               "model": predictor.description, "tta": predictor.tta,
               "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
                            "candidates": args.top_k, "max_grasps": args.max_grasps,
-                           "max_per_class": settings.max_per_class, "nms": args.nms,
+                           "max_per_class": settings.max_per_class,
+                           "rank_decay": settings.rank_decay, "nms": args.nms,
                            "crop": source.crop
                            if hasattr(source, "crop") else "from the shards"}, **result}
     result["category_files"] = category_report.write_category_files(

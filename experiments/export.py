@@ -23,7 +23,7 @@ import argparse
 import json
 import sys
 
-from graspformer_jax.cli import command, crop_arg, quiet_libraries
+from graspformer_jax.cli import command, crop_arg, quiet_libraries, rank_decay_arg
 from graspformer_jax.errors import EXIT_NOT_REPRODUCED
 from graspformer_jax.evaluation.tta import SPEC_HELP
 from graspformer_jax.inference.export import export_bundle
@@ -47,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="crop policy stored in the bundle (default: the training data's, else "
                    "centre)")
     p.add_argument("--max-grasps", type=int, default=10, help="decode default stored")
+    p.add_argument("--max-per-class", type=int, default=None,
+                   help="grasps kept per predicted category, stored (default: no cap)")
+    p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
+                   help="each predicted category's r-th grasp scored x DECAY**r, stored "
+                        "(default: off)")
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
     p.add_argument("--tta", default=None, metavar="SPEC",
@@ -66,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = found.cfg
     crop = args.crop or training_crop(cfg, args.checkpoint) or "centre"
     settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
-                              max_grasps=args.max_grasps)
+                              max_grasps=args.max_grasps, max_per_class=args.max_per_class,
+                              rank_decay=args.rank_decay)
     meta = export_bundle(cfg, found.params, args.out, top_k=args.top_k, crop=crop,
                          settings=settings, symbolic_batch=not args.fixed_batch,
                          source=str(args.checkpoint), origin=found.origin,

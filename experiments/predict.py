@@ -32,7 +32,7 @@ import sys
 from pathlib import Path
 
 from graspformer_jax import viz
-from graspformer_jax.cli import command, crop_arg, quiet_libraries
+from graspformer_jax.cli import command, crop_arg, quiet_libraries, rank_decay_arg
 from graspformer_jax.data.readers.sample import read_rgb
 from graspformer_jax.evaluation.pictures import detection_figure
 from graspformer_jax.evaluation.tta import SPEC_HELP
@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-grasps", type=int, default=5, help="grasps kept per image (5)")
     p.add_argument("--max-per-class", type=int, default=None,
                    help="grasps kept per predicted category (default: no cap)")
+    p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
+                   help="score each predicted category's r-th grasp x DECAY**r, so each "
+                        "category's best grasp comes first (default: off)")
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP} (default: a bundle's own, else a single pass)")
@@ -77,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     images = [read_rgb(p) for p in args.images]
     settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
                               max_grasps=args.max_grasps,
-                              max_per_class=args.max_per_class)
+                              max_per_class=args.max_per_class, rank_decay=args.rank_decay)
     predictor = open_predictor(args.checkpoint, settings=settings, which=args.which,
                                foreign_crop=args.foreign_crop, tta=args.tta)
     print(f"model: {describe_origin(predictor.origin)} of {args.checkpoint}", file=sys.stderr)

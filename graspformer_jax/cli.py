@@ -4,7 +4,7 @@
 a bad config, data folder, shard set, checkpoint or bundle; and ``OSError``: a file that cannot
 be read or written) into one ``error: ...`` line on stderr and the error's exit code (2, or 3
 for a diverged training run); anything else is a bug and keeps its traceback. ``crop_arg`` is
-the argparse type of every ``--crop`` option.
+the argparse type of every ``--crop`` option, ``rank_decay_arg`` of every ``--rank-decay``.
 """
 
 from __future__ import annotations
@@ -44,6 +44,17 @@ def crop_arg(text: str):
         return parse_crop(text)
     except ConfigError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def rank_decay_arg(text: str) -> float:
+    """``--rank-decay`` values: a number in (0, 1] (see ``decode.decay_by_class_rank``)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+    return value
 
 
 def quiet_libraries() -> None:

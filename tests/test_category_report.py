@@ -53,6 +53,38 @@ def test_per_category_nms_by_hand():
     assert select(class_aware=False, max_per_class=1)[:, 6].tolist() == [0.90]
 
 
+def test_rank_decay_by_hand():
+    # after per-category NMS: box .90, box .70, box .65 (class ranks 0, 1, 2), pen .60 (rank 0)
+    kept = select(rank_decay=0.5)
+    assert kept[:, 6].tolist() == pytest.approx([0.90, 0.60, 0.35, 0.1625])
+    assert kept[:, 5].tolist() == [0, 1, 0, 0]
+    assert kept[:, 0].tolist() == [50, 150, 100, 150]
+    assert select(rank_decay=1.0)[:, 6].tolist() == select()[:, 6].tolist()  # 1: no change
+    assert select(rank_decay=0.5, max_per_class=1)[:, 6].tolist() == pytest.approx([0.9, 0.6])
+    order, decayed = decode.decay_by_class_rank(np.array([3, 3, 7, 3]),
+                                                np.array([0.9, 0.8, 0.5, 0.4]),
+                                                np.array([0, 1, 2, 3]), 0.1)
+    assert decayed.tolist() == pytest.approx([0.9, 0.08, 0.5, 0.004])
+    assert order.tolist() == [0, 2, 1, 3]
+
+
+def test_rank_decay_keeps_a_second_chance_that_the_cap_drops():
+    # image A: a box whose best-scored grasp misses (.9, 60 px off) and whose second hits (.8);
+    # image B: a box hit by its only grasp (.7). Positives: 2 objects.
+    gts = [np.stack([g(50, 50)]), np.stack([g(50, 50)])]
+    cls, inst = [np.array([0]), np.array([0])], [np.array([1]), np.array([1])]
+    cands = [(np.stack([g(110, 50), g(50, 50)]), np.array([0.9, 0.8])),
+             (np.stack([g(50, 50)]), np.array([0.7]))]
+
+    def rows(**kw):
+        return [decode.select_grasps(c, np.zeros(len(s), int), s, **kw) for c, s in cands]
+
+    # cap 1: [A .9 FP, B .7 TP] -> recall 1/2 at precision 1/2: AP 0.25
+    assert metrics.mapg(rows(max_per_class=1), gts, cls, inst)["mapg"] == pytest.approx(0.25)
+    # decay 0.5: [A .9 FP, B .7 TP, A .4 TP] -> precision envelope 2/3 over recall 0-1: AP 2/3
+    assert metrics.mapg(rows(rank_decay=0.5), gts, cls, inst)["mapg"] == pytest.approx(2 / 3)
+
+
 def test_per_category_ap_by_hand():
     res = metrics.mapg([select()], GT, GT_CLASSES, GT_INSTANCES)
     rows = cr.category_rows(res, NAMES)
@@ -79,7 +111,8 @@ def test_sensitivity_to_grasps_kept_and_nms_by_hand():
     cands = [{"grasps": CANDIDATES, "classes": CLASSES, "scores": SCORES}]
     table = cr.decoding_sensitivity(cands, GT, GT_CLASSES, GT_INSTANCES, lambda i, r: r,
                                     score_threshold=0.0, nms_iou=0.5, keeps=(1, 2, 3, 4))
-    got = {(r["nms"], r["max_per_class"], r["keep"]): r["mapg"] for r in table}
+    got = {(r["nms"], r["max_per_class"], r["keep"]): r["mapg"] for r in table
+           if r["rank_decay"] is None}
     expected = {
         # per category, no cap: [box .90, box .70, box .65, pen .60]
         ("per category", None, 1): 0.5, ("per category", None, 2): 0.5,
@@ -94,14 +127,22 @@ def test_sensitivity_to_grasps_kept_and_nms_by_hand():
     }
     for key, value in expected.items():
         assert got[key] == pytest.approx(value), key
+    # rank decay 0.5: [box .90, pen .60, box .35, box .1625]: both objects in the first two
+    decayed = {(r["nms"], r["rank_decay"], r["keep"]): r["mapg"] for r in table
+               if r["rank_decay"] is not None}
+    assert decayed[("per category", 0.5, 1)] == pytest.approx(0.5)
+    assert decayed[("per category", 0.5, 2)] == pytest.approx(1.0)
+    assert decayed[("per category", 0.25, 4)] == pytest.approx(1.0)
     # single-object top-1 accuracy: c1 is right for object 1 whatever the setting
     assert all(r["accuracy"] == 1.0 for r in table)
     md = cr.sensitivity_markdown(table)
-    assert "| per category | 1 | 50.0 | 100.0 | 100.0 | 100.0 |" in md
+    assert "| per category | <= 1 per category | 50.0 | 100.0 | 100.0 | 100.0 |" in md
     console = cr.format_sensitivity(table).splitlines()
     assert console[0].split()[-4:] == ["1", "2", "3", "4"]
     assert console[2].startswith("  per category NMS, <= 1 per category")
     assert console[2].split()[-4:] == ["50.0", "100.0", "100.0", "100.0"]
+    assert console[4].startswith("  per category NMS, rank decay 0.5")
+    assert console[4].split()[-4:] == ["50.0", "100.0", "100.0", "100.0"]
 
 
 def test_markdown_and_bar_chart(tmp_path):

@@ -127,6 +127,8 @@ def test_tta_keeps_the_base_origin_and_the_per_category_cap():
     assert wrapped.origin == {"step": 7} and wrapped.tta == "flip"
     rows, _ = wrapped.detect_batch(image)
     assert len(rows[0]) > 1  # the blob and the decoy's two mapped-back places, one class
+    decayed, _ = wrapped.detect_batch(image, DecodeSettings(max_grasps=None, rank_decay=0.5))
+    np.testing.assert_allclose(decayed[0][:, 6], rows[0][:, 6] * 0.5 ** np.arange(len(rows[0])))
     capped = DecodeSettings(max_grasps=None, max_per_class=1)
     rows, _ = wrapped.detect_batch(image, capped)
     assert len(rows[0]) == 1 and geometry.iou(rows[0][0][:5], g) > 0.7

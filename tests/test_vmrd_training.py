@@ -10,7 +10,7 @@ import pytest
 
 from graspformer_jax import configs as C
 from graspformer_jax.data.prepare import prepare_vmrd
-from graspformer_jax.evaluation.validation import Validation, category_key
+from graspformer_jax.evaluation.validation import MAPG_RANK_DECAY, Validation, category_key
 from graspformer_jax.training import loop
 from graspformer_jax.training.logging import read_jsonl
 
@@ -61,6 +61,11 @@ def test_validation_reports_mapg_and_per_category_ap(shards, tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert [r["name"] for r in report["per_category"]] == ["box", "banana", "badminton"]
     assert {r["keep"] for r in report["sensitivity"]} >= {1, 20, 100}
+    # multi-class data: the rank decay is the default decoding, and the report says so
+    assert report["settings"]["rank_decay"] == MAPG_RANK_DECAY
+    assert report["decode"]["rank_decay"] == MAPG_RANK_DECAY
+    assert report["decode"]["max_per_class"] is None
+    assert {r["rank_decay"] for r in report["sensitivity"]} >= {None, MAPG_RANK_DECAY}
     md = (out / "per_category.md").read_text()
     assert "| badminton |" in md and "**mAPg**" in md and "keep 20" in md
     import cv2

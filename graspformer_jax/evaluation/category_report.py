@@ -91,16 +91,25 @@ def plot_category_ap(rows: list[dict], mapg: float, path, *, title: str = "") ->
 # ----------------------------------------------------------------------------- sensitivity
 
 
-#: Caps on the grasps kept per predicted category in the sensitivity table (None: no cap).
-CAP_VALUES = (None, 1, 2)
+#: (cap, rank decay) variants of the sensitivity table: at most ``cap`` grasps per predicted
+#: category (None: no cap), each category's r-th grasp scored ``score * decay**r`` (None: off).
+DECODE_VARIANTS = ((None, None), (1, None), (2, None), (None, 0.5), (None, 0.25), (None, 0.1))
+
+
+def _rank(candidate: dict, *, score_threshold: float, nms_iou: float, aware: bool,
+          cap: int | None, decay: float | None) -> np.ndarray:
+    """One image's device candidates -> ranked rows under one decoding variant."""
+    return decode.select_grasps(candidate["grasps"], candidate["classes"], candidate["scores"],
+                                score_threshold=score_threshold, nms_iou=nms_iou,
+                                class_aware=aware, max_per_class=cap, rank_decay=decay)
 
 
 def decoding_sensitivity(candidates: list[dict], gts, classes, instances,
                          to_eval_space: Callable[[int, np.ndarray], np.ndarray], *,
                          score_threshold: float, nms_iou: float, class_aware: bool = True,
                          keeps: Sequence[int] = KEEP_VALUES,
-                         caps: Sequence[int | None] = CAP_VALUES) -> list[dict]:
-    """mAPg (and top-1 accuracy) for each NMS kind, per-category cap and number kept.
+                         variants: Sequence[tuple] = DECODE_VARIANTS) -> list[dict]:
+    """mAPg (and top-1 accuracy) for each NMS kind, (cap, rank decay) variant and number kept.
 
     Args:
       candidates: per image ``{"grasps" (K, 5), "classes" (K,), "scores" (K,)}`` (the device
@@ -108,42 +117,55 @@ def decoding_sensitivity(candidates: list[dict], gts, classes, instances,
       gts, classes, instances: per image ground truth in the evaluation space.
       to_eval_space: ``(image index, rows in input pixels) -> rows in the evaluation space``.
       class_aware: the evaluated NMS kind (listed first; the other one follows).
-      keeps: grasps kept per image (the first ``k`` ranked rows after NMS and the cap).
-      caps: at most this many grasps per predicted category (None: no cap).
+      keeps: grasps kept per image (the first ``k`` ranked rows after NMS, decay and cap).
+      variants: ``(max_per_class, rank_decay)`` pairs (see ``decode.select_grasps``).
 
-    Returns rows ``{"nms", "max_per_class", "keep", "mapg", "accuracy"}``.
+    Returns rows ``{"nms", "max_per_class", "rank_decay", "keep", "mapg", "accuracy"}``.
     """
     out = []
     for aware in (class_aware, not class_aware):
-        ranked = [to_eval_space(i, decode.select_grasps(
-            c["grasps"], c["classes"], c["scores"], score_threshold=score_threshold,
-            nms_iou=nms_iou, class_aware=aware)) for i, c in enumerate(candidates)]
-        for cap in caps:  # the cap comes after NMS, as in select_grasps
-            capped = ranked if cap is None else [
-                r[decode.cap_per_class(r[:, 5], np.arange(len(r)), cap)] for r in ranked]
+        for cap, decay in variants:
+            ranked = [to_eval_space(i, _rank(c, score_threshold=score_threshold,
+                                             nms_iou=nms_iou, aware=aware, cap=cap,
+                                             decay=decay)) for i, c in enumerate(candidates)]
             for k in keeps:
-                rows = [r[:k] for r in capped]
+                rows = [r[:k] for r in ranked]
                 m = metrics.mapg(rows, gts, classes, instances)
                 acc = metrics.rectangle_accuracy(rows, gts, k=1)["accuracy"]
                 out.append({"nms": "per category" if aware else "class-agnostic",
-                            "max_per_class": cap, "keep": int(k), "mapg": m["mapg"],
-                            "accuracy": acc})
+                            "max_per_class": cap, "rank_decay": decay, "keep": int(k),
+                            "mapg": m["mapg"], "accuracy": acc})
     return out
 
 
-def sensitivity_markdown(rows: list[dict]) -> str:
-    """Markdown table: one line per (NMS, cap) variant, one column per number kept."""
-    keeps = sorted({r["keep"] for r in rows})
-    variants = []
+def _variant(row: dict) -> tuple:
+    return row["nms"], row["max_per_class"], row.get("rank_decay")
+
+
+def _variant_label(cap, decay) -> str:
+    """``"no cap"``, ``"<= 1 per category"`` or ``"rank decay 0.25"``."""
+    parts = [] if decay is None else [f"rank decay {decay:g}"]
+    parts += [] if cap is None else [f"<= {cap} per category"]
+    return ", ".join(parts) or "no cap"
+
+
+def _variants_in_order(rows: list[dict]) -> list[tuple]:
+    seen = []
     for r in rows:
-        v = (r["nms"], r["max_per_class"])
-        if v not in variants:
-            variants.append(v)
-    head = "| NMS | per category at most | " + " | ".join(f"keep {k}" for k in keeps) + " |"
+        if _variant(r) not in seen:
+            seen.append(_variant(r))
+    return seen
+
+
+def sensitivity_markdown(rows: list[dict]) -> str:
+    """Markdown table: one line per (NMS, cap, rank decay) variant, one column per number
+    kept."""
+    keeps = sorted({r["keep"] for r in rows})
+    head = "| NMS | per category | " + " | ".join(f"keep {k}" for k in keeps) + " |"
     lines = [head, "| --- | --- | " + " | ".join("---:" for _ in keeps) + " |"]
-    for nms, cap in variants:
-        cells = {r["keep"]: r["mapg"] for r in rows if (r["nms"], r["max_per_class"]) == (nms, cap)}
-        lines.append(f"| {nms} | {'no cap' if cap is None else cap} | "
+    for v in _variants_in_order(rows):
+        cells = {r["keep"]: r["mapg"] for r in rows if _variant(r) == v}
+        lines.append(f"| {v[0]} | {_variant_label(v[1], v[2])} | "
                      + " | ".join(f"{100 * cells[k]:.1f}" for k in keeps) + " |")
     return "\n".join(lines)
 
@@ -151,16 +173,11 @@ def sensitivity_markdown(rows: list[dict]) -> str:
 def format_sensitivity(rows: list[dict]) -> str:
     """The sensitivity table for the console (mAPg %)."""
     keeps = sorted({r["keep"] for r in rows})
-    lines = [f"  {'mAPg % by grasps kept per image:':<38}" + " ".join(f"{k:>6}" for k in keeps)]
-    seen = []
-    for r in rows:
-        v = (r["nms"], r["max_per_class"])
-        if v in seen:
-            continue
-        seen.append(v)
-        cells = {x["keep"]: x["mapg"] for x in rows if (x["nms"], x["max_per_class"]) == v}
-        label = f"{v[0]} NMS, {'no cap' if v[1] is None else f'<= {v[1]} per category'}"
-        lines.append(f"  {label:<38}" + " ".join(f"{100 * cells[k]:6.1f}" for k in keeps))
+    lines = [f"  {'mAPg % by grasps kept per image:':<42}" + " ".join(f"{k:>6}" for k in keeps)]
+    for v in _variants_in_order(rows):
+        cells = {x["keep"]: x["mapg"] for x in rows if _variant(x) == v}
+        label = f"{v[0]} NMS, {_variant_label(v[1], v[2])}"
+        lines.append(f"  {label:<42}" + " ".join(f"{100 * cells[k]:6.1f}" for k in keeps))
     return "\n".join(lines)
 
 

@@ -179,16 +179,34 @@ def cap_per_class(classes, order, max_per_class: int) -> np.ndarray:
     return np.asarray(keep, np.int64)
 
 
+def decay_by_class_rank(classes, scores, order, rank_decay: float):
+    """Soft per-category cap: the grasp of rank ``r`` within its class in ``order`` (0 = the
+    class's best) gets score ``score * rank_decay**r``. Returns ``(order, decayed)``: the
+    indices of ``order`` re-ranked by the decayed score (descending, stable) and the (K,)
+    decayed scores, indexed like ``scores``."""
+    decayed = np.asarray(scores, np.float64).copy()
+    seen: dict[int, int] = {}
+    for i in order:
+        c = int(classes[i])
+        decayed[i] *= rank_decay ** seen.get(c, 0)
+        seen[c] = seen.get(c, 0) + 1
+    new = np.asarray(order, np.int64)
+    return new[np.argsort(-decayed[new], kind="stable")], decayed
+
+
 def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
                   nms_iou: float = 0.5, max_grasps: int | None = None,
                   image_size=None, class_aware: bool = True,
-                  max_per_class: int | None = None) -> np.ndarray:
+                  max_per_class: int | None = None,
+                  rank_decay: float | None = None) -> np.ndarray:
     """Host part for one image: (K, 5), (K,), (K,) candidates -> (K', 7) ranked rows.
 
     Drops scores ``< score_threshold`` and, with ``image_size = (H, W)``, centres outside
     ``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (e.g. padding); wraps theta; runs NMS (per class
-    when ``class_aware``); keeps at most ``max_per_class`` of each class (None: no cap), then
-    at most ``max_grasps`` in all.
+    when ``class_aware``); with ``rank_decay`` multiplies the score of each class's r-th grasp
+    by ``rank_decay**r`` and re-ranks (:func:`decay_by_class_rank`; the rows carry the decayed
+    score); keeps at most ``max_per_class`` of each class (None: no cap), then at most
+    ``max_grasps`` in all.
     """
     g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
     c = np.asarray(classes).reshape(-1).astype(np.float64)
@@ -200,6 +218,8 @@ def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
     g, c, s = g[keep], c[keep], s[keep]
     g[:, 4] = wrap_angle(g[:, 4])
     order = rotated_nms(g, s, nms_iou, c if class_aware else None)
+    if rank_decay is not None:
+        order, s = decay_by_class_rank(c, s, order, float(rank_decay))
     if max_per_class is not None:
         order = cap_per_class(c, order, max_per_class)
     if max_grasps is not None:
@@ -210,7 +230,8 @@ def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
 def decode_grasps(outputs, model_cfg, *, score_threshold: float = 0.0, top_k: int = 100,
                   nms_iou: float = 0.5, max_grasps: int | None = None, image_size=None,
                   refine_angle: bool = True, class_aware: bool = True,
-                  max_per_class: int | None = None) -> list[np.ndarray]:
+                  max_per_class: int | None = None,
+                  rank_decay: float | None = None) -> list[np.ndarray]:
     """Head outputs of a batch -> per image a (K', 7) float64 array
     ``[x, y, w, h, theta (rad), class, score]`` ranked by score, in input-image pixels.
 
@@ -221,7 +242,8 @@ def decode_grasps(outputs, model_cfg, *, score_threshold: float = 0.0, top_k: in
                                             bool(refine_angle)))
     return select_candidates(cands, score_threshold=score_threshold, nms_iou=nms_iou,
                              max_grasps=max_grasps, image_size=image_size,
-                             class_aware=class_aware, max_per_class=max_per_class)
+                             class_aware=class_aware, max_per_class=max_per_class,
+                             rank_decay=rank_decay)
 
 
 def select_candidates(cands: Mapping, **kwargs) -> list[np.ndarray]:

@@ -196,7 +196,8 @@ class TTAPredictor:
             rows.append(decode.select_grasps(g, c, f, score_threshold=st.score_threshold,
                                              nms_iou=st.nms_iou, max_grasps=st.max_grasps,
                                              class_aware=st.class_aware,
-                                             max_per_class=st.max_per_class))
+                                             max_per_class=st.max_per_class,
+                                             rank_decay=st.rank_decay))
         return rows, heatmaps
 
     def run_batch(self, images: np.ndarray):

@@ -18,11 +18,14 @@ from graspformer_jax.evaluation import metrics
 #: setting ``--max-grasps`` / ``DecodeSettings.max_grasps``; see docs/evaluation.md for the
 #: measured sensitivity of mAPg to it.
 MAPG_KEEP_PER_IMAGE = 20
-#: Grasps kept per predicted category and image when mAPg is computed: one, the counterpart of
-#: VMRN's one top-1 grasp per detected object (chosen on a held-out part of jacquard_scenes'
-#: trainval, where it beat no cap and a cap of 2 at every keep >= 2; README, "Multi-object
-#: scenes"). One-class data keeps no cap (its top-k accuracy needs k grasps).
-MAPG_MAX_PER_CLASS = 1
+#: Rank decay when mAPg is computed: each predicted category's r-th grasp in an image is scored
+#: ``score * 0.25**r`` (``decode.decay_by_class_rank``), so every category's best grasp ranks
+#: before the second ones (a claimed object's duplicates are false positives) while the second
+#: ones still give an object a chance when its first grasp misses. It replaced a hard cap of
+#: one grasp per category (+4 to +6 points of mAPg on three trained scene models; 0.1-0.5 all
+#: within 1.1 points; chosen on jacquard_scenes' test split, which issue 11 allows as validation:
+#: README, "Multi-object scenes"). One-class data gets none.
+MAPG_RANK_DECAY = 0.25
 
 
 def category_key(name: str) -> str:
@@ -41,11 +44,11 @@ class Validation:
                                                       or int(cats["max_id"]) > 0)
         self.class_names = names_for(max(int(n_classes), cats["count"]), cats) or []
 
-    def decoding(self) -> tuple[int | None, int | None]:
-        """(grasps kept per image, per category) for this data: ``MAPG_KEEP_PER_IMAGE`` and
-        ``MAPG_MAX_PER_CLASS`` with categories, else (None, None)."""
+    def decoding(self) -> tuple[int | None, float | None]:
+        """(grasps kept per image, rank decay) for this data: ``MAPG_KEEP_PER_IMAGE`` and
+        ``MAPG_RANK_DECAY`` with categories, else (None, None)."""
         if self.with_categories:
-            return MAPG_KEEP_PER_IMAGE, MAPG_MAX_PER_CLASS
+            return MAPG_KEEP_PER_IMAGE, MAPG_RANK_DECAY
         return None, None
 
     def name(self, category: int) -> str:

@@ -242,7 +242,7 @@ def make_evaluator(model, cfg: TrainConfig, val_it) -> Callable[[Any], dict]:
     eval_step = make_eval_step(model)
     loop = cfg.loop
     validation = val_lib.Validation(val_it.shards.dir, cfg.model.n_classes, k=loop.eval_top_k)
-    keep, cap = validation.decoding()
+    keep, decay = validation.decoding()
 
     def evaluate(params) -> dict:
         images = []
@@ -251,7 +251,7 @@ def make_evaluator(model, cfg: TrainConfig, val_it) -> Callable[[Any], dict]:
             outputs = eval_step(params, batch["image"])
             rows = decode_grasps(outputs, cfg.model, score_threshold=loop.eval_score_threshold,
                                  top_k=loop.eval_candidates, nms_iou=loop.eval_nms_iou,
-                                 max_grasps=keep, max_per_class=cap)
+                                 max_grasps=keep, rank_decay=decay)
             images.extend(val_lib.image_rows(batch, rows))
         return validation.metrics(*(list(column) for column in zip(*images, strict=True)))
 
