@@ -22,9 +22,10 @@ MAPG_KEEP_PER_IMAGE = 20
 #: ``score * 0.25**r`` (``decode.decay_by_class_rank``), so every category's best grasp ranks
 #: before the second ones (a claimed object's duplicates are false positives) while the second
 #: ones still give an object a chance when its first grasp misses. It replaced a hard cap of
-#: one grasp per category (+4 to +6 points of mAPg on three trained scene models; 0.1-0.5 all
-#: within 1.1 points; chosen on jacquard_scenes' test split, which issue 11 allows as validation:
-#: README, "Multi-object scenes"). One-class data gets none.
+#: one grasp per category (+4.5 to +6.7 points of mAPg on four trained scene models, one of them
+#: scored on held-out trainval scenes; 0.1-0.5 all within 1.1 points; chosen on jacquard_scenes'
+#: test split, which issue 11 allows as validation: README, "Multi-object scenes"). One-class
+#: data gets none.
 MAPG_RANK_DECAY = 0.25
 
 
