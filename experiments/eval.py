@@ -97,9 +97,10 @@ def _optional_int(text: str):
 
 
 def _decay(text: str):
-    if text.lower() in ("auto", "none"):
-        return text.lower()
-    return rank_decay_arg(text)
+    """``--rank-decay``: ``"auto"``, None for ``none``, else a number in (0, 1]."""
+    if text.lower() == "auto":
+        return "auto"
+    return None if text.lower() == "none" else rank_decay_arg(text)
 
 
 def decode_settings(args, source, predictor) -> DecodeSettings:
@@ -108,8 +109,6 @@ def decode_settings(args, source, predictor) -> DecodeSettings:
     decay = args.rank_decay
     if decay == "auto":
         decay = MAPG_RANK_DECAY if source.has_categories and predictor.n_classes > 1 else None
-    elif decay == "none":
-        decay = None
     return DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
                           max_grasps=args.max_grasps, class_aware=args.nms == "per-category",
                           max_per_class=args.max_per_class, rank_decay=decay)

@@ -96,14 +96,6 @@ def plot_category_ap(rows: list[dict], mapg: float, path, *, title: str = "") ->
 DECODE_VARIANTS = ((None, None), (1, None), (2, None), (None, 0.5), (None, 0.25), (None, 0.1))
 
 
-def _rank(candidate: dict, *, score_threshold: float, nms_iou: float, aware: bool,
-          cap: int | None, decay: float | None) -> np.ndarray:
-    """One image's device candidates -> ranked rows under one decoding variant."""
-    return decode.select_grasps(candidate["grasps"], candidate["classes"], candidate["scores"],
-                                score_threshold=score_threshold, nms_iou=nms_iou,
-                                class_aware=aware, max_per_class=cap, rank_decay=decay)
-
-
 def decoding_sensitivity(candidates: list[dict], gts, classes, instances,
                          to_eval_space: Callable[[int, np.ndarray], np.ndarray], *,
                          score_threshold: float, nms_iou: float, class_aware: bool = True,
@@ -124,10 +116,12 @@ def decoding_sensitivity(candidates: list[dict], gts, classes, instances,
     """
     out = []
     for aware in (class_aware, not class_aware):
-        for cap, decay in variants:
-            ranked = [to_eval_space(i, _rank(c, score_threshold=score_threshold,
-                                             nms_iou=nms_iou, aware=aware, cap=cap,
-                                             decay=decay)) for i, c in enumerate(candidates)]
+        after_nms = [to_eval_space(i, decode.select_grasps(
+            c["grasps"], c["classes"], c["scores"], score_threshold=score_threshold,
+            nms_iou=nms_iou, class_aware=aware)) for i, c in enumerate(candidates)]
+        for cap, decay in variants:  # decay and cap come after NMS, as in select_grasps
+            ranked = [decode.rerank_rows(r, rank_decay=decay, max_per_class=cap)
+                      for r in after_nms]
             for k in keeps:
                 rows = [r[:k] for r in ranked]
                 m = metrics.mapg(rows, gts, classes, instances)

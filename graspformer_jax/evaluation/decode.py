@@ -194,6 +194,24 @@ def decay_by_class_rank(classes, scores, order, rank_decay: float):
     return new[np.argsort(-decayed[new], kind="stable")], decayed
 
 
+def rerank_rows(rows, *, rank_decay: float | None = None, max_per_class: int | None = None,
+                max_grasps: int | None = None) -> np.ndarray:
+    """The steps after NMS, on (K, 7) rows ranked by score: the rank decay
+    (:func:`decay_by_class_rank`; the rows carry the decayed score), at most ``max_per_class``
+    of each class, then at most ``max_grasps`` (None: each step off)."""
+    rows = np.asarray(rows, np.float64).reshape(-1, 7)
+    order, scores = np.arange(len(rows)), rows[:, 6]
+    if rank_decay is not None:
+        order, scores = decay_by_class_rank(rows[:, 5], scores, order, float(rank_decay))
+    if max_per_class is not None:
+        order = cap_per_class(rows[:, 5], order, max_per_class)
+    if max_grasps is not None:
+        order = order[:max_grasps]
+    out = rows[order]
+    out[:, 6] = scores[order]
+    return out
+
+
 def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
                   nms_iou: float = 0.5, max_grasps: int | None = None,
                   image_size=None, class_aware: bool = True,
@@ -203,10 +221,9 @@ def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
 
     Drops scores ``< score_threshold`` and, with ``image_size = (H, W)``, centres outside
     ``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (e.g. padding); wraps theta; runs NMS (per class
-    when ``class_aware``); with ``rank_decay`` multiplies the score of each class's r-th grasp
-    by ``rank_decay**r`` and re-ranks (:func:`decay_by_class_rank`; the rows carry the decayed
-    score); keeps at most ``max_per_class`` of each class (None: no cap), then at most
-    ``max_grasps`` in all.
+    when ``class_aware``); then :func:`rerank_rows`: with ``rank_decay`` each class's r-th
+    grasp is scored ``score * rank_decay**r`` and re-ranked, at most ``max_per_class`` of each
+    class are kept (None: no cap), then at most ``max_grasps`` in all.
     """
     g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
     c = np.asarray(classes).reshape(-1).astype(np.float64)
@@ -218,13 +235,9 @@ def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
     g, c, s = g[keep], c[keep], s[keep]
     g[:, 4] = wrap_angle(g[:, 4])
     order = rotated_nms(g, s, nms_iou, c if class_aware else None)
-    if rank_decay is not None:
-        order, s = decay_by_class_rank(c, s, order, float(rank_decay))
-    if max_per_class is not None:
-        order = cap_per_class(c, order, max_per_class)
-    if max_grasps is not None:
-        order = order[:max_grasps]
-    return np.concatenate([g[order], c[order, None], s[order, None]], axis=1)
+    rows = np.concatenate([g[order], c[order, None], s[order, None]], axis=1)
+    return rerank_rows(rows, rank_decay=rank_decay, max_per_class=max_per_class,
+                       max_grasps=max_grasps)
 
 
 def decode_grasps(outputs, model_cfg, *, score_threshold: float = 0.0, top_k: int = 100,
