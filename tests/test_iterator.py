@@ -113,18 +113,26 @@ def test_process_sharding_is_disjoint(data):
     assert same == [3, 3, 3]
 
 
-def _drawn_shard(tmp_path, grasp):
-    """A one-sample shard set whose image is the grasp's rectangle drawn in white."""
+def _draw(image, grasp, colour):
+    corners = geometry.grasps_to_rectangles(np.array([grasp]))[0]
+    cv2.fillPoly(image, [np.round(corners * 16).astype(np.int32)], colour,
+                 lineType=cv2.LINE_8, shift=4)
+
+
+def _drawn_shard(tmp_path, grasp, negative=None):
+    """A one-sample shard set whose image is the grasp's rectangle drawn in white (and the
+    optional negative rectangle in green, stored as the sample's negative)."""
     size = 96
     image = np.zeros((size, size, 3), np.uint8)
-    corners = geometry.grasps_to_rectangles(np.array([grasp]))[0]
-    cv2.fillPoly(image, [np.round(corners * 16).astype(np.int32)], (255, 255, 255),
-                 lineType=cv2.LINE_8, shift=4)
+    _draw(image, grasp, (255, 255, 255))
+    if negative is not None:
+        _draw(image, negative, (0, 255, 0))
     sample = Sample(image=image, grasps=np.array([grasp]), classes=np.zeros(1, np.int32),
-                    instances=np.zeros(1, np.int32), source_id="synthetic/0")
+                    instances=np.zeros(1, np.int32), source_id="synthetic/0",
+                    negatives=None if negative is None else np.array([negative]))
     t = transforms.transform_sample(sample, (0, 0, size), size, 0.0)
     w = shards.ShardWriter(tmp_path, config={"size": size}, source_ids=["synthetic/0"],
-                           split="train")
+                           split="train", with_negatives=negative is not None)
     w.add(t, 0, 0)
     w.finish()
     return tmp_path
@@ -156,6 +164,31 @@ def test_augmentation_moves_grasps_with_pixels(tmp_path):
         assert np.rad2deg(geometry.angle_difference(blob_theta, g[0, 4])) < 4.0
         seen_flip |= abs(np.rad2deg(geometry.angle_difference(g[0, 4], -grasp[4]))) < 31
     assert seen_flip
+
+
+def test_augmentation_moves_negatives_with_pixels(tmp_path):
+    grasp = [30.0, 30.0, 30.0, 10.0, np.deg2rad(25.0)]
+    negative = [62.0, 64.0, 24.0, 12.0, np.deg2rad(-40.0)]
+    path = _drawn_shard(tmp_path, grasp, negative)
+    aug = Augment(flip=True, vflip=True, shift=0.05, scale=(0.9, 1.1), rotate=30.0,
+                  brightness=0.0, contrast=0.0, saturation=0.0)
+    it = ShardIterator(path, 1, seed=0, augment=aug, prefetch=0, include_negatives=True)
+    moved = 0
+    for _ in range(12):
+        b = next(it)
+        n = b["negatives"][0, : b["neg_count"][0]]
+        green = (b["image"][0, :, :, 1] > 127) & (b["image"][0, :, :, 0] < 128)
+        if len(n) == 0:  # its centre left the image: then so did most of its pixels
+            assert green.sum() < 0.5 * negative[2] * negative[3]
+            continue
+        ys, xs = np.nonzero(green)
+        poly = shapely.buffer(geometry.grasp_polygons(n)[0], 1.0)
+        assert shapely.contains_xy(poly, xs, ys).mean() > 0.98
+        assert np.hypot(xs.mean() - n[0, 0], ys.mean() - n[0, 1]) < 0.7
+        moved += not np.allclose(n[0, :2], negative[:2], atol=1.0)
+    assert moved >= 6
+    with pytest.raises(shards.ShardError, match="no negative rectangles"):
+        ShardIterator(_drawn_shard(tmp_path / "plain", grasp), 1, include_negatives=True)
 
 
 def test_colour_jitter_keeps_geometry_and_matches_a_float_reference(data):

@@ -249,12 +249,13 @@ BF16_LOSS_RTOL = 1e-2
 
 @pytest.fixture(scope="module")
 def option_runs(tmp_path_factory, shards):
-    """{name: (losses per step, final params)} of three 4-step runs, and "initial": the
+    """{name: (losses per step, final params)} of four 4-step runs, and "initial": the
     parameters they all start from."""
     root = tmp_path_factory.mktemp("options")
     runs = {}
     for name, extra in (("float32", []), ("bfloat16", ["model.dtype=bfloat16"]),
-                        ("microbatches", ["loop.microbatches=4"])):
+                        ("microbatches", ["loop.microbatches=4"]),
+                        ("hard_negatives", ["objective.hard_negative_weight=4"])):
         cfg = C.build_config("default", OPTIONS + extra + [f"data.shards={shards}"])
         result = loop.train(cfg, root / name, log=lambda text: None)
         assert result.steps == 4
@@ -279,6 +280,16 @@ def test_microbatches_give_the_update_of_one_whole_batch(option_runs):
     np.testing.assert_allclose(losses, ref_losses, rtol=MICRO_LOSS_RTOL)
     for a, b in zip(params, ref_params, strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=MICRO_PARAM_ATOL)
+
+
+def test_hard_negative_weight_reaches_the_step_through_the_config(option_runs):
+    """objective.hard_negative_weight=4: the iterator reads the shards' cneg rectangles and the
+    first loss (same parameters, same batch) is the float32 run's plus three more times the
+    marked cells' confidence terms: strictly larger, finite."""
+    losses, _ = option_runs["hard_negatives"]
+    ref_losses, _ = option_runs["float32"]
+    assert np.all(np.isfinite(losses))
+    assert losses[0] > ref_losses[0] * (1 + 1e-4)
 
 
 def test_bf16_compute_trains_close_to_float32(option_runs):

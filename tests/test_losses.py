@@ -162,6 +162,23 @@ def test_total_loss_hand_values():
     assert float(terms_p["conf"]) == pytest.approx(4 * bce, rel=1e-5)  # summed over 4 cells / 1
 
 
+def test_hard_negative_weight_scales_only_the_marked_cells_confidence_term():
+    outputs, targets, conf, pos = _one_level_case()
+    marked = targets["s8"].replace(hard_negative=jnp.asarray([[[0.0, 0.0], [1.0, 0.0]]]))
+    x = np.asarray(conf, np.float64)[0]
+    y = np.asarray(pos, np.float64)[0]
+    bce = np.log1p(np.exp(-x)) * y + np.log1p(np.exp(x)) * (1 - y)  # (2, 2) per cell
+    weights = np.array([[1.0, 1.0], [3.0, 1.0]])  # cell (1, 0) counts 3 times, the mean stays /4
+    _, terms = total_loss(outputs, {"s8": marked}, ObjectiveConfig(hard_negative_weight=3.0),
+                          anchor_scale=4.0, decode_fn=_decode)
+    assert float(terms["conf"]) == pytest.approx(np.sum(bce * weights) / 4, rel=1e-5)
+    _, same = total_loss(outputs, {"s8": marked}, ObjectiveConfig(), anchor_scale=4.0,
+                         decode_fn=_decode)  # weight 1: the marks change nothing
+    assert float(same["conf"]) == pytest.approx(np.mean(bce), rel=1e-5)
+    with pytest.raises(ValueError, match="hard_negative_weight"):
+        ObjectiveConfig(hard_negative_weight=-1.0)
+
+
 def test_total_loss_no_positives_is_finite_and_masks_weight():
     outputs, targets, conf, _ = _one_level_case()
     empty = targets["s8"].replace(positive=jnp.zeros((1, 2, 2)),

@@ -55,7 +55,14 @@ def test_round_trip_matches_transform(clean):
     np.testing.assert_allclose(train.field(4, "grasps"), expected.grasps, atol=1e-4)
     assert train.field(4, "rotation") == 120.0
     assert train.field(4, "crop").tolist() == list(cornell.CORNELL_CROP)
+    assert train.has_negatives and len(expected.negatives) > 0  # cneg.txt, moved the same way
+    np.testing.assert_allclose(train.field(4, "negatives"), expected.negatives, atol=1e-4)
+    np.testing.assert_allclose(  # and those are the reader's rectangles under the sample's map
+        expected.negatives, geometry.transform_grasps(
+            sample.negatives, transforms.sample_matrix(cornell.CORNELL_CROP, 64, 120.0)),
+        atol=1e-9)
     batch = train.gather([4, 0, 44])
+    assert "negatives" not in batch  # only on request
     assert batch["grasps"].shape == (3, train.max_grasps, 5)
     assert batch["count"][0] == len(expected.grasps)
     assert not batch["grasps"][0, batch["count"][0]:].any()
@@ -101,9 +108,9 @@ KILLER = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("target,where", [(20, "save"), (13, "replace")])
+@pytest.mark.parametrize("target,where", [(25, "save"), (13, "replace")])
 def test_sigkill_mid_write_then_resume(clean, tmp_path, target, where):
-    """Killed in the middle of shard 2 (8 files a shard), the set must not look complete, and
+    """Killed in the middle of shard 2 (10 files a shard), the set must not look complete, and
     a re-run must resume after the complete shards and give the clean run's content."""
     out = tmp_path / "killed"
     proc = subprocess.run([sys.executable, "-c", KILLER, str(out), str(target), where],

@@ -158,3 +158,46 @@ def test_clip_box_centre_moves_neighbour_targets_into_their_cell():
     np.testing.assert_allclose(box[2, 1], [15, 19, 30, 10])  # cell 8..24 -> 8 + 8 - 1 = 15
     np.testing.assert_allclose(box[1, 3], [25, 15, 30, 10])  # x -> 24 + 1, y -> 16 - 1
     np.testing.assert_allclose(box[3, 3], [25, 25, 30, 10])
+
+
+def _assign_with_negatives(grasps, negatives, **cfg_kw):
+    g = np.asarray(grasps, np.float32).reshape(1, -1, 5)
+    n = np.asarray(negatives, np.float32).reshape(1, -1, 5)
+    padded = np.concatenate([n, np.zeros((1, 2, 5), np.float32)], axis=1)  # 2 padding rows
+    return assign_targets(
+        g, np.array([g.shape[1]], np.int32), np.zeros(g.shape[:2], np.int32), image_size=S,
+        strides=(8, 16, 32), anchor_scale=4.0, n_angle_bins=N_BINS,
+        cfg=ObjectiveConfig(**cfg_kw), negatives=(padded, np.array([n.shape[1]], np.int32)))
+
+
+def _cells(mask):
+    return {tuple(int(v) for v in rc) for rc in np.argwhere(np.asarray(mask[0]) > 0)}
+
+
+def test_hard_negatives_are_the_cells_a_negative_would_claim_minus_the_positives():
+    # positive at (20, 20) claims the s8 3x3 block rows/cols 1..3; the negative at (36, 20)
+    # (cell row 2, col 4) claims rows 1..3 x cols 3..5, of which col 3 is positive
+    t = _assign_with_negatives([[20.0, 20.0, 30.0, 30.0, 0.0]],
+                               [[36.0, 20.0, 30.0, 30.0, 1.0]], pos_radius=1.5)
+    assert _cells(t["s8"].hard_negative) == {(r, c) for r in (1, 2, 3) for c in (4, 5)}
+    assert not (np.asarray(t["s8"].hard_negative) * np.asarray(t["s8"].positive)).any()
+    for name in ("s16", "s32"):  # the negative's size (30 px) puts it on s8 only
+        assert not np.asarray(t[name].hard_negative).any()
+    # a large negative (sqrt(60*60) -> the s16 anchor 64) marks s16 cells, own cell only
+    t = _assign_with_negatives([[20.0, 20.0, 30.0, 30.0, 0.0]],
+                               [[40.0, 40.0, 60.0, 60.0, 0.0]], pos_radius=0.5)
+    assert _cells(t["s16"].hard_negative) == {(2, 2)}
+    assert not np.asarray(t["s8"].hard_negative).any()
+
+
+def test_hard_negatives_skip_ignored_cells_and_padding_rows():
+    # ignore radius 2.5 around the positive at (20, 20): s8 cells rows/cols 0..4 are ignored,
+    # so of the negative at (36, 20) (claims cols 3..5) only col 5 stays a hard negative
+    t = _assign_with_negatives([[20.0, 20.0, 30.0, 30.0, 0.0]],
+                               [[36.0, 20.0, 30.0, 30.0, 1.0]], pos_radius=1.5,
+                               ignore_radius=2.5)
+    assert _cells(t["s8"].hard_negative) == {(1, 5), (2, 5), (3, 5)}
+    # the two zero padding rows (centre (0, 0), size 0) never mark cell (0, 0)
+    t = _assign_with_negatives([[20.0, 20.0, 30.0, 30.0, 0.0]],
+                               [[52.0, 52.0, 30.0, 30.0, 0.0]], pos_radius=0.5)
+    assert _cells(t["s8"].hard_negative) == {(6, 6)}

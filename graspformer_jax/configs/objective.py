@@ -48,6 +48,9 @@ class ObjectiveConfig:
         along the jaws costs what it costs the rectangle metric).
       size_weight: weight of ``|log(w / w_gt)| + |log(h / h_gt)|`` on positive cells (the
         "size" term; 0 = off), a scale-free size error beside CIoU.
+      hard_negative_weight: weight of a hard-negative cell's confidence term (a counted
+        negative cell claimed by a Cornell ``cneg`` rectangle, ``objective/targets.py``)
+        relative to other negative cells; 1.0 = off (the negatives are then not read).
     """
 
     box_weight: float = 0.05
@@ -68,6 +71,7 @@ class ObjectiveConfig:
     conf_target: Literal["binary", "iou", "iou_angle"] = "binary"
     box_frame: Literal["image", "grasp"] = "image"
     size_weight: float = 0.0
+    hard_negative_weight: float = 1.0
 
     def __post_init__(self):
         check_choices(self)
@@ -79,9 +83,17 @@ class ObjectiveConfig:
         require(0.0 <= self.box_centre_margin < 0.5,
                 "ObjectiveConfig.box_centre_margin must be in [0, 0.5), got "
                 f"{self.box_centre_margin}")
+        require(self.hard_negative_weight >= 0,
+                "ObjectiveConfig.hard_negative_weight must be >= 0, got "
+                f"{self.hard_negative_weight}")
         require(0.0 <= self.angle_label_smoothing < 1.0,
                 "ObjectiveConfig.angle_label_smoothing must be in [0, 1), got "
                 f"{self.angle_label_smoothing}")
+
+    @property
+    def uses_negatives(self) -> bool:
+        """True when the loss reads the data's negative rectangles (hard negatives)."""
+        return self.hard_negative_weight != 1.0
 
     def weight(self, term: str) -> float:
         """The weight of a loss term (one of ``LOSS_TERMS``)."""

@@ -54,9 +54,11 @@ def colour_matrix(rng: np.random.Generator, aug: Augment, image: np.ndarray) -> 
 
 
 def augment_sample(image: np.ndarray, grasps: np.ndarray, classes: np.ndarray,
-                   instances: np.ndarray, aug: Augment, rng: np.random.Generator):
-    """Augment one sample (image (S, S, 3) uint8; grasps (N, 5)); returns the new image and
-    the kept grasps, classes and instances."""
+                   instances: np.ndarray, aug: Augment, rng: np.random.Generator,
+                   negatives: np.ndarray | None = None):
+    """Augment one sample (image (S, S, 3) uint8; grasps (N, 5)); returns the new image, the
+    kept grasps, classes and instances, and the optional (K, 5) ``negatives`` moved the same
+    way (those whose centre leaves the image dropped; None when none were given)."""
     size = image.shape[0]
     m = augment_matrix(rng, aug, size)
     colour = colour_matrix(rng, aug, image)
@@ -66,6 +68,9 @@ def augment_sample(image: np.ndarray, grasps: np.ndarray, classes: np.ndarray,
         image = cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         grasps, classes, instances = moved[keep], classes[keep], instances[keep]
+        if negatives is not None and len(negatives):
+            negatives = geometry.transform_grasps(negatives, m)
+            negatives = negatives[transforms.centres_inside(negatives, size)]
     if colour is not None:
         image = cv2.transform(image, colour)
-    return image, grasps, classes, instances
+    return image, grasps, classes, instances, negatives

@@ -4,7 +4,8 @@ background prefetch, process sharding and optional online augmentation.
 Batches are dicts of NumPy arrays (``docs/interfaces.md``): ``image`` (B, S, S, 3) uint8,
 ``grasps`` (B, G, 5) float32 zero padded to the manifest's G, ``count`` (B,) int32,
 ``classes`` / ``instances`` (B, G) int32, ``valid`` (B,) bool (False for padding rows of a
-padded last batch), ``index`` (B,) int64 global sample index (-1 for padding rows).
+padded last batch), ``index`` (B,) int64 global sample index (-1 for padding rows); with
+``include_negatives`` also ``negatives`` (B, K, 5) float32 and ``neg_count`` (B,) int32.
 
 Epoch ``e`` visits the samples in the order ``permutation(SeedSequence([seed, e]))``; process
 ``p`` of ``P`` takes every ``P``-th sample of that order starting at ``p``, so processes are
@@ -25,7 +26,7 @@ import numpy as np
 
 from graspformer_jax.configs import Augment
 from graspformer_jax.data.augment import augment_sample
-from graspformer_jax.data.shards import BOX_FIELDS, ShardSet
+from graspformer_jax.data.shards import BOX_FIELDS, NEGATIVE_FIELDS, ShardError, ShardSet
 
 STATE_VERSION = 1
 
@@ -38,15 +39,17 @@ class ShardIterator:
     batches are prepared by a background thread (0: none). ``augment``: None, True, a dict
     or an ``Augment``. ``max_grasps`` overrides the padding G (default: the manifest's).
     ``include_boxes`` adds ``boxes``/``box_count``/``box_classes``/``box_instances`` when the
-    shards have them (VMRD). ``verify`` checks the shard checksums on opening (``"lazy"``: each
-    shard when first read; ``False``: never).
+    shards have them (VMRD). ``include_negatives`` adds ``negatives``/``neg_count`` (Cornell
+    ``cneg`` rectangles, moved with the augmentation; zeros for sets without them); a set
+    where no part has negatives raises. ``verify`` checks the shard checksums on opening
+    (``"lazy"``: each shard when first read; ``False``: never).
     """
 
     def __init__(self, path, batch_size: int, *, shuffle: bool = True, seed: int = 0,
                  drop_remainder: bool = True, process_index: int = 0, process_count: int = 1,
                  prefetch: int = 2, augment=None, epochs: int | None = None,
                  max_grasps: int | None = None, include_boxes: bool = False,
-                 verify: bool | str = True):
+                 include_negatives: bool = False, verify: bool | str = True):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if not 0 <= process_index < process_count:
@@ -67,6 +70,13 @@ class ShardIterator:
         self.epochs = epochs
         self.max_grasps = self.shards.max_grasps if max_grasps is None else int(max_grasps)
         self.include_boxes = include_boxes and self.shards.has_boxes
+        self.max_negatives = None
+        if include_negatives:
+            if not self.shards.has_negatives:
+                raise ShardError(f"{self.shards.dir}: the shards hold no negative rectangles "
+                                 "(written before they were stored, or not Cornell); "
+                                 "re-run the data preparation")
+            self.max_negatives = max(1, self.shards.max_negatives)
         n = self.shards.num_samples
         if drop_remainder:
             self.per_process = n // process_count
@@ -109,7 +119,8 @@ class ShardIterator:
         idx = self.epoch_order(epoch)[position * self.batch_size: (position + 1) * self.batch_size]
         valid = idx >= 0
         batch = self.shards.gather(np.where(valid, idx, 0), max_grasps=self.max_grasps,
-                                   with_boxes=self.include_boxes)
+                                   with_boxes=self.include_boxes,
+                                   max_negatives=self.max_negatives)
         if self.augment is not None:
             self._augment_batch(batch, idx, valid, epoch)
         if not valid.all():
@@ -118,6 +129,8 @@ class ShardIterator:
         out = {k: batch[k] for k in ("image", "grasps", "count", "classes", "instances")}
         if self.include_boxes:
             out.update({k: batch[k] for k in BOX_FIELDS})
+        if self.max_negatives is not None:
+            out.update({k: batch[k] for k in NEGATIVE_FIELDS})
         out["valid"] = valid
         out["index"] = idx
         return out
@@ -128,9 +141,17 @@ class ShardIterator:
             rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch, int(idx[row]),
                                                                 0xA06]))
             n = int(batch["count"][row])
-            image, grasps, classes, instances = augment_sample(
+            negatives = None
+            if self.max_negatives is not None:
+                negatives = batch["negatives"][row, :batch["neg_count"][row]].astype(np.float64)
+            image, grasps, classes, instances, negatives = augment_sample(
                 batch["image"][row], batch["grasps"][row, :n].astype(np.float64),
-                batch["classes"][row, :n], batch["instances"][row, :n], self.augment, rng)
+                batch["classes"][row, :n], batch["instances"][row, :n], self.augment, rng,
+                negatives=negatives)
+            if negatives is not None:
+                batch["negatives"][row] = 0
+                batch["negatives"][row, :len(negatives)] = negatives
+                batch["neg_count"][row] = len(negatives)
             batch["image"][row] = image
             k = len(grasps)
             batch["count"][row] = k

@@ -46,13 +46,14 @@ def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str
                 read: Callable[[object, ReadReport], Sample], crop, size: int, rotations: int,
                 config: dict, strict: bool = False, shard_size: int = 256,
                 with_boxes: bool = False, progress: bool = True, rebuild: bool = False,
-                source_root=None) -> dict:
+                source_root=None, with_negatives: bool = False) -> dict:
     """Write one shard set from ``items`` (source handles, in order) read by ``read``.
 
     Every source gives ``rotations`` samples (angles ``k * 360 / rotations``); a sample with no
     grasp left after the transform is dropped and counted. The manifest records the data set
     kind's category set (``categories.dataset_category_names``) and ``source_root`` (where
-    pictures find the source images). Returns the split's report.
+    pictures find the source images); ``with_negatives`` stores each sample's negative
+    rectangles (Cornell ``cneg``). Returns the split's report.
     """
     from graspformer_jax.categories import dataset_category_names
 
@@ -63,7 +64,7 @@ def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str
     writer = shards.ShardWriter(out_dir, config=config, source_ids=list(source_ids), split=name,
                                 shard_size=shard_size, with_boxes=with_boxes, rebuild=rebuild,
                                 category_names=dataset_category_names(config.get("dataset")),
-                                source_root=source_root)
+                                source_root=source_root, with_negatives=with_negatives)
     if writer.complete:
         m = writer.manifest
         return {**m["report"], "dir": str(out_dir), "up_to_date": True,
@@ -153,7 +154,7 @@ def choose_split(n: int, *, method: str, val_fraction: float, seed: int, fold: i
 
 def _write_train_val(out, *, dataset: str, items, source_ids, read, train_idx, val_idx, crop,
                      size, rotations, val_rotations, config, strict, shard_size, with_boxes,
-                     progress, rebuild, source_root=None) -> dict:
+                     progress, rebuild, source_root=None, with_negatives=False) -> dict:
     out = Path(out)
     start = time.perf_counter()
     result = {"dataset": dataset, "out": str(out), "config": config,
@@ -168,7 +169,7 @@ def _write_train_val(out, *, dataset: str, items, source_ids, read, train_idx, v
             source_ids=[source_ids[i] for i in idx], read=read, crop=crop, size=size,
             rotations=rots, config={**config, "dataset": dataset}, strict=strict,
             shard_size=shard_size, with_boxes=with_boxes, progress=progress, rebuild=rebuild,
-            source_root=source_root)
+            source_root=source_root, with_negatives=with_negatives)
     result["seconds"] = round(time.perf_counter() - start, 3)
     return result
 
@@ -200,7 +201,8 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
                     val_rotations: int = 1, with_depth: bool = False, progress: bool = True,
                     rebuild: bool = False) -> dict:
     """Cornell folder(s) -> ``out/train`` (rotated ``rotations`` times) and ``out/val``
-    (unrotated) shard sets; returns the report.
+    (unrotated) shard sets, each sample with its ``cneg`` negative rectangles; returns the
+    report.
 
     ``split`` ``"image"`` or ``"object"``; object ids come from ``object_map`` (a file of
     ``<image id> <object id>`` lines), else the embedded hand-made map when it covers every
@@ -220,9 +222,10 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
     train_idx, val_idx = choose_split(len(stems), method=split, val_fraction=val_fraction,
                                       seed=seed, fold=fold, folds=folds, groups=groups)
     files = [s.with_name(s.name + suffix) for s in stems for suffix in ("cpos.txt", "r.png")]
+    files += [f for s in stems if (f := s.with_name(s.name + "cneg.txt")).is_file()]
     config = {"split": split, "val_fraction": val_fraction, "seed": seed, "fold": fold,
               "folds": folds, "strict": strict, "object_ids": group_source,
-              "sources": _fingerprint(files)}
+              "sources": _fingerprint(files), "negatives": True}
 
     def read(stem, report):
         return cornell.read_cornell_sample(stem, report=report, strict=strict)
@@ -232,7 +235,7 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
                               size=size, rotations=rotations, val_rotations=val_rotations,
                               config=config, strict=strict, shard_size=shard_size,
                               with_boxes=False, progress=progress, rebuild=rebuild,
-                              source_root=src)
+                              source_root=src, with_negatives=True)
     result["src"] = str(src)
     return result
 

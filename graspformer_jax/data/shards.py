@@ -13,6 +13,7 @@ A shard set is one directory (e.g. ``out/train``)::
     shard-00000.crop.npy           (n, 3) int32 crop box (x0, y0, side) in source pixels
     shard-00000.rotation.npy       (n,) float32 rotation in degrees
     [shard-00000.boxes.npy (n, M_k, 4) float32, box_count (n,), box_classes, box_instances]
+    [shard-00000.negatives.npy (n, K_k, 5) float32 Cornell negative rectangles, neg_count (n,)]
 
 Every file is written to a temporary name and moved into place with ``os.replace``; the shard's
 JSON record (sizes, sha256) comes after its arrays and the manifest after all shards, so an
@@ -42,6 +43,7 @@ FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 LOCK = ".writer.lock"
 BOX_FIELDS = ("boxes", "box_count", "box_classes", "box_instances")
+NEGATIVE_FIELDS = ("negatives", "neg_count")
 
 
 class ShardError(GraspformerError, RuntimeError):
@@ -99,7 +101,7 @@ class ShardWriter:
 
     def __init__(self, directory, *, config: dict, source_ids: list[str], split: str,
                  shard_size: int = 256, with_boxes: bool = False, rebuild: bool = False,
-                 category_names=None, source_root=None):
+                 category_names=None, source_root=None, with_negatives: bool = False):
         if shard_size < 1:
             raise ValueError(f"shard_size must be >= 1, got {shard_size}")
         self.dir = Path(directory)
@@ -108,6 +110,7 @@ class ShardWriter:
         self.split = split
         self.shard_size = shard_size
         self.with_boxes = with_boxes
+        self.with_negatives = with_negatives
         self.category_names = None if category_names is None else list(category_names)
         self.source_root = None if source_root is None else str(Path(source_root).absolute())
         self.hash = config_hash(config, self.source_ids)
@@ -240,6 +243,12 @@ class ShardWriter:
             arrays["box_instances"] = _pad_stack(
                 [np.zeros(0) if s.box_instances is None else s.box_instances for s in samples],
                 m, (), np.int32)
+        if self.with_negatives:
+            negatives = [np.zeros((0, 5)) if s.negatives is None else s.negatives
+                         for s in samples]
+            arrays["negatives"] = _pad_stack(negatives, max(1, max(len(a) for a in negatives)),
+                                             (5,), np.float32)
+            arrays["neg_count"] = np.array([len(a) for a in negatives], np.int32)
         name = f"shard-{k:05d}"
         files = {field: atomic_save_npy(self.dir / f"{name}.{field}.npy", a)
                  for field, a in arrays.items()}
@@ -274,7 +283,7 @@ class ShardWriter:
             for field, info in self.shards[0]["files"].items():
                 fields[field] = {"dtype": info["dtype"], "per_sample_shape": info["shape"][1:]}
         for variable in ("grasps", "classes", "instances", "boxes", "box_classes",
-                         "box_instances"):
+                         "box_instances", "negatives"):
             if variable in fields:
                 fields[variable]["per_sample_shape"][0] = None  # padded per shard
         manifest = {
@@ -287,6 +296,8 @@ class ShardWriter:
             "max_grasps": max([s["max_grasps"] for s in self.shards], default=1),
             "max_boxes": max([s["files"]["boxes"]["shape"][1] for s in self.shards
                               if "boxes" in s["files"]], default=0),
+            "max_negatives": max([s["files"]["negatives"]["shape"][1] for s in self.shards
+                                  if "negatives" in s["files"]], default=0),
             "image_size": self.config.get("size"),
             "fields": fields,
             "shards": [{k: s[k] for k in ("name", "count", "offset", "max_grasps", "files")}
@@ -406,6 +417,14 @@ class ShardSet:
         return bool(self.arrays) and "boxes" in self.arrays[0]
 
     @property
+    def max_negatives(self) -> int:
+        return int(self.manifest.get("max_negatives", 0))
+
+    @property
+    def has_negatives(self) -> bool:
+        return bool(self.arrays) and "negatives" in self.arrays[0]
+
+    @property
     def source_ids(self) -> list[str]:
         return self.manifest["source_ids"]
 
@@ -435,12 +454,16 @@ class ShardSet:
             return np.array(a[: self.arrays[shard[0]]["count"][pos[0]]])
         if name in ("boxes", "box_classes", "box_instances"):
             return np.array(a[: self.arrays[shard[0]]["box_count"][pos[0]]])
+        if name == "negatives":
+            return np.array(a[: self.arrays[shard[0]]["neg_count"][pos[0]]])
         return np.array(a)
 
-    def gather(self, index, *, max_grasps: int | None = None, with_boxes: bool = False) -> dict:
+    def gather(self, index, *, max_grasps: int | None = None, with_boxes: bool = False,
+               max_negatives: int | None = None) -> dict:
         """Read samples at global ``index`` (B,) into fixed-shape arrays padded to
         ``max_grasps`` (default the manifest's): image, grasps, count, classes, instances,
-        crop, rotation (and boxes fields)."""
+        crop, rotation (and boxes fields). ``max_negatives`` (K) adds ``negatives`` (B, K, 5)
+        and ``neg_count`` (B,), zero for a set written without negatives."""
         index = np.asarray(index, np.int64)
         b = len(index)
         g = self.max_grasps if max_grasps is None else max_grasps
@@ -459,6 +482,9 @@ class ShardSet:
             out.update(boxes=np.zeros((b, m, 4), np.float32), box_count=np.zeros((b,), np.int32),
                        box_classes=np.zeros((b, m), np.int32),
                        box_instances=np.zeros((b, m), np.int32))
+        if max_negatives is not None:
+            out.update(negatives=np.zeros((b, max(1, max_negatives), 5), np.float32),
+                       neg_count=np.zeros((b,), np.int32))
         shard, pos = self.locate(index)
         for k in np.unique(shard):
             if self._unverified:
@@ -483,4 +509,16 @@ class ShardSet:
                 out["box_classes"][rows, :mk] = a["box_classes"][local]
                 out["box_instances"][rows, :mk] = a["box_instances"][local]
                 out["box_count"][rows] = a["box_count"][local]
+            if max_negatives is not None and "negatives" in a:
+                _copy_negatives(out, a, rows, local, self.dir, int(k))
         return out
+
+
+def _copy_negatives(out: dict, arrays: dict, rows, local, directory, shard: int) -> None:
+    """Copy one shard's negatives (and counts) at ``local`` into ``out``'s ``rows``."""
+    kk = arrays["negatives"].shape[1]
+    if kk > out["negatives"].shape[1]:
+        raise ValueError(f"{directory}: shard {shard} holds {kk} negatives per sample, more "
+                         f"than max_negatives={out['negatives'].shape[1]}")
+    out["negatives"][rows, :kk] = arrays["negatives"][local]
+    out["neg_count"][rows] = arrays["neg_count"][local]

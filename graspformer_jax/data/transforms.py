@@ -171,7 +171,8 @@ def transform_boxes(boxes: np.ndarray, matrix, size: int) -> tuple[np.ndarray, n
 @dataclasses.dataclass
 class TransformedSample:
     """A sample in model-input pixels; ``crop_box``, ``size`` and ``rotation`` (degrees) say how
-    to map back (``to_original``)."""
+    to map back (``to_original``). ``negatives``: (K, 5) Cornell negative rectangles moved the
+    same way (centres inside the image), None when the source has none."""
 
     image: np.ndarray
     grasps: np.ndarray
@@ -184,6 +185,7 @@ class TransformedSample:
     boxes: np.ndarray | None = None
     box_classes: np.ndarray | None = None
     box_instances: np.ndarray | None = None
+    negatives: np.ndarray | None = None
     dropped_grasps: int = 0
 
 
@@ -205,11 +207,16 @@ def transform_sample(sample: Sample, crop_box, size: int = 224, degrees: float =
         boxes = boxes[box_keep]
         box_classes = np.asarray(sample.box_classes, np.int32)[box_keep]
         box_instances = np.asarray(sample.box_instances, np.int32)[box_keep]
+    negatives = None
+    if sample.negatives is not None:
+        negatives = (geometry.transform_grasps(sample.negatives, matrix)
+                     if len(sample.negatives) else np.zeros((0, 5)))
+        negatives = negatives[centres_inside(negatives, size)]
     return TransformedSample(
         image=image, grasps=grasps[keep], classes=np.asarray(sample.classes, np.int32)[keep],
         instances=np.asarray(sample.instances, np.int32)[keep], source_id=sample.source_id,
         crop_box=crop_box, size=size, rotation=float(degrees), boxes=boxes,
-        box_classes=box_classes, box_instances=box_instances,
+        box_classes=box_classes, box_instances=box_instances, negatives=negatives,
         dropped_grasps=int((~keep).sum()))
 
 

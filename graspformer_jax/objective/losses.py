@@ -99,17 +99,21 @@ def level_box_terms(pred_xywh, tgt, angle_logits, cfg: ObjectiveConfig):
 def level_losses(out, tgt, stride: int, cfg: ObjectiveConfig, anchor_scale: float,
                  decode_fn=decode_box) -> dict[str, jax.Array]:
     """Summed (unnormalised) loss terms of one level, and its counts ``n_pos`` (positive cells)
-    and ``conf_cells`` (cells counted by the confidence loss)."""
+    and ``conf_cells`` (cells counted by the confidence loss; a hard-negative cell counts once,
+    its confidence term ``hard_negative_weight`` times)."""
     pos = tgt.positive
     pred_xywh = decode_fn(out.box, stride, anchor_scale * stride)
     box, size, conf_target = level_box_terms(pred_xywh, tgt, out.angle, cfg)
     angle_ce = softmax_ce(out.angle, tgt.angle_bin, cfg.angle_label_smoothing)
     conf = confidence_loss(out.confidence, conf_target, cfg, positive=pos)
+    conf_weight = tgt.cell_weight
+    if tgt.hard_negative is not None:
+        conf_weight = conf_weight + (cfg.hard_negative_weight - 1.0) * tgt.hard_negative
     return {
         "box": jnp.sum(box * pos),
         "angle": jnp.sum(angle_ce * pos),
         "class": jnp.sum(softmax_ce(out.category, tgt.category) * pos),
-        "conf": jnp.sum(conf * tgt.cell_weight),
+        "conf": jnp.sum(conf * conf_weight),
         "size": jnp.sum(size * pos),
         "n_pos": jnp.sum(pos),
         "conf_cells": jnp.sum(tgt.cell_weight),

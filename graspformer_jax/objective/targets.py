@@ -13,6 +13,9 @@ Runs inside the jitted train step. The rules are documented in docs/objective.md
 * Box: the assigned grasp's ``(x, y, w, h)``; with ``cfg.clip_box_centre`` the centre is moved
   to the nearest point of the cell (inset by ``cfg.box_centre_margin`` cells).
 * Angle: ``angle_to_bin`` of ``geometry`` (bins over ``[-pi/2, pi/2)``), the same formula in jnp.
+* Hard negatives (optional, Cornell ``cneg`` rectangles): a cell that is neither positive nor
+  ignored is a hard negative when a negative rectangle of its level would claim it by the
+  positive rule above (its centre's cell, or within ``pos_radius``).
 """
 
 from __future__ import annotations
@@ -40,6 +43,9 @@ class LevelTargets:
     grasp: (B, h, w, 5) float32 the assigned grasp ``(x, y, w, h, theta)`` as labelled (its
         centre never clipped; 0 where negative), for the grasp-frame box terms; None when a
         caller builds targets by hand without it.
+    hard_negative: (B, h, w) float32, 1 on counted negative cells claimed by a negative
+        rectangle (weighted by ``hard_negative_weight`` in the confidence loss); None without
+        negatives.
     """
 
     positive: jnp.ndarray
@@ -49,6 +55,7 @@ class LevelTargets:
     category: jnp.ndarray
     grasp_index: jnp.ndarray
     grasp: jnp.ndarray | None = None
+    hard_negative: jnp.ndarray | None = None
 
 
 def angle_to_bin_jnp(theta, n_bins: int):
@@ -72,20 +79,32 @@ def assign_levels(grasps, strides, anchor_scale: float, mode: str):
     return best[..., None] == jnp.arange(n_levels)
 
 
-def _level_targets(grasps, classes, usable, valid, image_hw, stride, n_angle_bins, cfg):
-    """Targets of one level. usable: (B, G) bool, grasps that may claim a cell of this level."""
+def _claims(centres, usable, image_hw, stride, radius):
+    """Cells claimed by rectangle centres: (B, G, >=2) centres (x, y) px, usable (B, G) bool ->
+    ``(inside, dx, dy, cheb)``: (B, h, w, G) bool claim (the centre's cell, or Chebyshev
+    distance < ``radius`` cells, usable only), the offsets in cells ((B, 1, w, G), (B, h, 1, G))
+    and the Chebyshev distance (B, h, w, G)."""
     rows, cols = image_hw[0] // stride, image_hw[1] // stride
     cy = (jnp.arange(rows, dtype=jnp.float32) + 0.5) * stride
     cx = (jnp.arange(cols, dtype=jnp.float32) + 0.5) * stride
-    gx = grasps[:, None, None, :, 0]  # (B, 1, 1, G)
-    gy = grasps[:, None, None, :, 1]
+    gx = centres[:, None, None, :, 0]  # (B, 1, 1, G)
+    gy = centres[:, None, None, :, 1]
     dx = (gx - cx[None, None, :, None]) / stride  # (B, 1, w, G)
     dy = (gy - cy[None, :, None, None]) / stride  # (B, h, 1, G)
     cheb = jnp.maximum(jnp.abs(dx), jnp.abs(dy))  # (B, h, w, G)
     own_col = jnp.floor(gx / stride) == jnp.arange(cols)[None, None, :, None]
     own_row = jnp.floor(gy / stride) == jnp.arange(rows)[None, :, None, None]
+    inside = usable[:, None, None, :] & ((cheb < radius) | (own_col & own_row))
+    return inside, dx, dy, cheb
+
+
+def _level_targets(grasps, classes, usable, valid, image_hw, stride, n_angle_bins, cfg,
+                   negatives=None):
+    """Targets of one level. usable: (B, G) bool, grasps that may claim a cell of this level;
+    negatives: optional ``(rects (B, K, 5), usable (B, K) bool)`` of this level."""
+    rows, cols = image_hw[0] // stride, image_hw[1] // stride
+    inside, dx, dy, cheb = _claims(grasps, usable, image_hw, stride, cfg.pos_radius)
     usable = usable[:, None, None, :]
-    inside = usable & ((cheb < cfg.pos_radius) | (own_col & own_row))
     dist2 = jnp.where(inside, dx * dx + dy * dy, jnp.inf)
     nearest = jnp.argmin(dist2, axis=-1).astype(jnp.int32)  # first index on ties
     positive = inside.any(axis=-1)
@@ -108,14 +127,20 @@ def _level_targets(grasps, classes, usable, valid, image_hw, stride, n_angle_bin
     category = jnp.where(positive, classes[b_idx, nearest], 0).astype(jnp.int32)
     grasp_index = jnp.where(positive, nearest, -1)
     valid_f = valid.astype(jnp.float32)[:, None, None]
+    cell_weight = (1.0 - ignored.astype(jnp.float32)) * valid_f
+    hard_negative = None
+    if negatives is not None:
+        claimed = _claims(negatives[0], negatives[1], image_hw, stride, cfg.pos_radius)[0]
+        hard_negative = (claimed.any(axis=-1) & ~positive).astype(jnp.float32) * cell_weight
     return LevelTargets(
         positive=pos_f * valid_f,
-        cell_weight=(1.0 - ignored.astype(jnp.float32)) * valid_f,
+        cell_weight=cell_weight,
         box=box,
         angle_bin=angle_bin.astype(jnp.int32),
         category=category,
         grasp_index=grasp_index.astype(jnp.int32),
         grasp=chosen * pos_f[..., None],
+        hard_negative=hard_negative,
     )
 
 
@@ -130,6 +155,7 @@ def assign_targets(
     n_angle_bins: int,
     cfg: ObjectiveConfig,
     valid=None,
+    negatives=None,
 ) -> dict[str, LevelTargets]:
     """Assign padded ground-truth grasps to head cells.
 
@@ -137,6 +163,9 @@ def assign_targets(
     count: (B,) number of valid grasps per image. classes: (B, G) int category per grasp.
     image_size: S or (H, W) of the model input (multiples of the largest stride).
     valid: optional (B,) bool; invalid images get no positives and zero confidence weight.
+    negatives: optional ``(rects, neg_count)``, (B, K, 5) negative rectangles (rows >=
+    neg_count padding) and (B,) counts; they mark ``hard_negative`` cells, assigned to levels
+    by the same size rule.
     Returns {"s8": LevelTargets, ...} keyed by ``level_name(stride)``.
     """
     grasps = jnp.asarray(grasps, jnp.float32)
@@ -157,9 +186,17 @@ def assign_targets(
     real = (jnp.arange(n_grasps)[None, :] < count[:, None]) & valid[:, None]
     real = real & (grasps[..., 2] > 0) & (grasps[..., 3] > 0)
     levels = assign_levels(grasps, strides, anchor_scale, cfg.level_assignment)
+    neg_levels = neg_rects = neg_real = None
+    if negatives is not None:
+        neg_rects = jnp.asarray(negatives[0], jnp.float32)
+        neg_count = jnp.asarray(negatives[1], jnp.int32)
+        neg_real = (jnp.arange(neg_rects.shape[1])[None, :] < neg_count[:, None]) & \
+            valid[:, None] & (neg_rects[..., 2] > 0) & (neg_rects[..., 3] > 0)
+        neg_levels = assign_levels(neg_rects, strides, anchor_scale, cfg.level_assignment)
     return {
         level_name(s): _level_targets(
-            grasps, classes, real & levels[..., i], valid, image_hw, s, n_angle_bins, cfg
+            grasps, classes, real & levels[..., i], valid, image_hw, s, n_angle_bins, cfg,
+            None if negatives is None else (neg_rects, neg_real & neg_levels[..., i]),
         )
         for i, s in enumerate(strides)
     }

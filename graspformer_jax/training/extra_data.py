@@ -58,6 +58,15 @@ class MixedShardSet:
     def has_boxes(self) -> bool:
         return all(p.has_boxes for p in self.parts)
 
+    @property
+    def max_negatives(self) -> int:
+        return max(p.max_negatives for p in self.parts)
+
+    @property
+    def has_negatives(self) -> bool:
+        """True when any part holds negatives (the others read as none: Jacquard has none)."""
+        return any(p.has_negatives for p in self.parts)
+
     def all_source_ids(self) -> list[str]:
         return [sid for p in self.parts for sid in p.all_source_ids()]
 
@@ -68,14 +77,16 @@ class MixedShardSet:
         part = np.searchsorted(self.offsets, index, side="right") - 1
         return part, index - self.offsets[part]
 
-    def gather(self, index, *, max_grasps: int | None = None, with_boxes: bool = False) -> dict:
+    def gather(self, index, *, max_grasps: int | None = None, with_boxes: bool = False,
+               max_negatives: int | None = None) -> dict:
         """As ``ShardSet.gather``, over all parts."""
         g = self.max_grasps if max_grasps is None else max_grasps
         part, local = self._split(index)
         out = None
         for k in np.unique(part):
             rows = np.nonzero(part == k)[0]
-            got = self.parts[k].gather(local[rows], max_grasps=g, with_boxes=with_boxes)
+            got = self.parts[k].gather(local[rows], max_grasps=g, with_boxes=with_boxes,
+                                       max_negatives=max_negatives)
             if out is None:
                 out = {name: np.zeros((len(part),) + a.shape[1:], a.dtype)
                        for name, a in got.items()}

@@ -227,12 +227,15 @@ def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
     training shard sets mixed in) and the whole validation split (every process evaluates
     all of it)."""
     train_source = MixedShardSet([data_dir / "train", *extra]) if extra else data_dir / "train"
+    negatives = cfg.objective.uses_negatives
     train_it = ShardIterator(
         train_source, cfg.data.batch_size // process_count, shuffle=True,
         seed=cfg.loop.seed, drop_remainder=True, process_index=process_index,
-        process_count=process_count, prefetch=cfg.data.prefetch, augment=cfg.data.augment)
+        process_count=process_count, prefetch=cfg.data.prefetch, augment=cfg.data.augment,
+        include_negatives=negatives)
     val_it = ShardIterator(data_dir / "val", cfg.data.eval_batch_size, shuffle=False,
-                           drop_remainder=False, prefetch=0, augment=None)
+                           drop_remainder=False, prefetch=0, augment=None,
+                           include_negatives=negatives)
     return train_it, val_it
 
 

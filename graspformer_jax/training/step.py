@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import optax
 
 from graspformer_jax.configs import LOSS_TERMS, ObjectiveConfig
+from graspformer_jax.data.shards import NEGATIVE_FIELDS
 from graspformer_jax.models.levels import STRIDES
 from graspformer_jax.objective.losses import loss_normalizers, total_loss
 from graspformer_jax.objective.targets import assign_targets
@@ -20,25 +21,34 @@ from graspformer_jax.training.state import TrainState
 
 #: Iterator batch keys the train step reads (others, e.g. "index", stay on the host).
 BATCH_KEYS = ("image", "grasps", "count", "classes", "valid")
+#: Keys it reads when the batch has them (hard negatives, ``objective.hard_negative_weight``).
+OPTIONAL_BATCH_KEYS = NEGATIVE_FIELDS
 
 
 def step_inputs(batch: dict) -> dict:
-    """The part of an iterator batch that goes into the jitted step (``BATCH_KEYS``)."""
+    """The part of an iterator batch that goes into the jitted step (``BATCH_KEYS`` and those
+    of ``OPTIONAL_BATCH_KEYS`` it has)."""
     missing = [k for k in BATCH_KEYS if k not in batch]
     if missing:
         raise KeyError(f"train step: batch lacks keys {missing} (has {sorted(batch)})")
-    return {k: batch[k] for k in BATCH_KEYS}
+    return {k: batch[k] for k in (*BATCH_KEYS, *OPTIONAL_BATCH_KEYS) if k in batch}
 
 
 def make_targets_fn(model_cfg, objective_cfg: ObjectiveConfig):
     """targets(batch, image_hw) -> ``{level: LevelTargets}`` of a batch (jnp, in jit)."""
 
     def targets(batch, image_hw):
+        negatives = None
+        if objective_cfg.uses_negatives:
+            if "negatives" not in batch:
+                raise KeyError("train step: objective.hard_negative_weight is set but the batch "
+                               "has no negatives (the iterator needs include_negatives=True)")
+            negatives = (batch["negatives"], batch["neg_count"])
         return assign_targets(batch["grasps"], batch["count"], batch["classes"],
                               image_size=image_hw, strides=STRIDES,
                               anchor_scale=float(model_cfg.anchor_scale),
                               n_angle_bins=int(model_cfg.n_angle_bins), cfg=objective_cfg,
-                              valid=batch["valid"])
+                              valid=batch["valid"], negatives=negatives)
 
     return targets
 
