@@ -144,6 +144,12 @@ def _level_targets(grasps, classes, usable, valid, image_hw, stride, n_angle_bin
     )
 
 
+def _real_rows(rects, count, valid):
+    """(B, G) bool: rows below ``count`` of valid images with ``w > 0`` and ``h > 0``."""
+    rows = jnp.arange(rects.shape[1])[None, :] < count[:, None]
+    return rows & valid[:, None] & (rects[..., 2] > 0) & (rects[..., 3] > 0)
+
+
 def assign_targets(
     grasps,
     count,
@@ -181,17 +187,15 @@ def assign_targets(
     for s in strides:
         if image_hw[0] % s or image_hw[1] % s:
             raise ValueError(f"assign_targets: image size {image_hw} is not a multiple of {s}")
-    batch, n_grasps = grasps.shape[:2]
+    batch = grasps.shape[0]
     valid = jnp.ones((batch,), bool) if valid is None else jnp.asarray(valid, bool)
-    real = (jnp.arange(n_grasps)[None, :] < count[:, None]) & valid[:, None]
-    real = real & (grasps[..., 2] > 0) & (grasps[..., 3] > 0)
+    real = _real_rows(grasps, count, valid)
     levels = assign_levels(grasps, strides, anchor_scale, cfg.level_assignment)
     neg_levels = neg_rects = neg_real = None
     if negatives is not None:
         neg_rects = jnp.asarray(negatives[0], jnp.float32)
         neg_count = jnp.asarray(negatives[1], jnp.int32)
-        neg_real = (jnp.arange(neg_rects.shape[1])[None, :] < neg_count[:, None]) & \
-            valid[:, None] & (neg_rects[..., 2] > 0) & (neg_rects[..., 3] > 0)
+        neg_real = _real_rows(neg_rects, neg_count, valid)
         neg_levels = assign_levels(neg_rects, strides, anchor_scale, cfg.level_assignment)
     return {
         level_name(s): _level_targets(
