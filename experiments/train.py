@@ -3,6 +3,7 @@
     python -m experiments.train                       # the embedded default, a few CPU minutes
     python -m experiments.train --recipe cornell_sample_cpu --workdir runs/cornell
     python -m experiments.train --recipe paper --data shards/cornell --init-from weights/swin_t
+    python -m experiments.train --recipe cornell_sample_cpu --init-from runs/pretrain  # its encoder
     python -m experiments.train --set optim.lr=3e-4 --set loop.epochs=20 --workdir runs/x
     python -m experiments.train --workdir runs/x --resume   # continue an interrupted run
     python -m experiments.train --workdir runs/x --resume --extend --set loop.steps=600
@@ -55,7 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--data", default=None, metavar="DIR",
                         help="shards from data_prep (DIR/train, DIR/val): sets data.shards")
     parser.add_argument("--init-from", default=None, metavar="DIR",
-                        help="imported Swin encoder weights (experiments.import_swin output)")
+                        help="start the encoder from imported Swin weights (experiments."
+                             "import_swin output) or from another training run's final "
+                             "parameters (a workdir: pretraining)")
     parser.add_argument("--resume", action="store_true",
                         help="continue from the workdir's latest checkpoint")
     parser.add_argument("--extend", action="store_true",

@@ -29,6 +29,7 @@ from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.data.shards import ShardError
 from graspformer_jax.models.detector import GraspDetector
+from graspformer_jax.models.import_weights import WeightImportError
 from graspformer_jax.training import checkpoints as ck
 from graspformer_jax.training import loop
 from graspformer_jax.training.logging import read_jsonl
@@ -226,7 +227,8 @@ def test_init_from_merges_the_imported_encoder(tmp_path):
     others = {k: v for k, v in merged.items() if k != "encoder"}
     assert others and all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(others))
     assert messages and f"from {tmp_path / 'w'}" in messages[0]
-    with pytest.raises(import_weights.WeightImportError, match="no imported encoder here"):
+    with pytest.raises(import_weights.WeightImportError,
+                       match="no imported encoder here .* and no training run's checkpoint"):
         loop._init_params_from(str(tmp_path), params, messages.append)
 
 
@@ -266,7 +268,32 @@ def option_runs(tmp_path_factory, shards):
     model = GraspDetector(C.resolve_model("swin_test"))
     start = jax.jit(lambda: init_params(model, init_key, 64))()
     runs["initial"] = (None, [np.asarray(x) for x in jax.tree.leaves(start)])
+    runs["workdir"] = (root / "float32", None)
     return runs
+
+
+def test_init_from_a_training_run_takes_its_final_encoder(option_runs):
+    """--init-from WORKDIR (pretraining): the encoder is the run's latest parameters' encoder,
+    the decoder and head keep the fresh values; another model's run is refused by name."""
+    workdir = option_runs["workdir"][0]
+    _, trained = ck.load_for_inference(workdir, which="latest")
+    shapes = ck.abstract_params(C.resolve_model("swin_test"), 64)
+    fresh = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    messages = []
+    merged = loop._init_params_from(str(workdir), fresh, messages.append)
+    for got, want in zip(jax.tree.leaves(merged["encoder"]), jax.tree.leaves(trained["encoder"]),
+                         strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert any(np.any(np.asarray(x) != 0) for x in jax.tree.leaves(merged["encoder"]))
+    others = {k: v for k, v in merged.items() if k != "encoder"}
+    assert others and all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(others))
+    assert messages == [f"init: {len(jax.tree.leaves(trained['encoder']))} encoder arrays from "
+                        f"{workdir} (the raw parameters of step 4)"]
+    wider = ck.abstract_params(C.apply_override(C.build_config("default", ["model=swin_test"]),
+                                                "model.encoder.embed_dim=32").model, 64)
+    with pytest.raises(WeightImportError, match=f"{workdir}: merge_encoder_params: shape mismatch"):
+        loop._init_params_from(str(workdir), jax.tree.map(
+            lambda s: np.zeros(s.shape, s.dtype), wider), messages.append)
 
 
 def test_microbatches_give_the_update_of_one_whole_batch(option_runs):

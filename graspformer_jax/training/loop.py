@@ -32,6 +32,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.experimental import multihost_utils
 
 from graspformer_jax import categories
@@ -50,7 +51,7 @@ from graspformer_jax.models import import_weights
 from graspformer_jax.models.detector import GraspDetector, count_params
 from graspformer_jax.progress import format_duration
 from graspformer_jax.training import sharding
-from graspformer_jax.training.checkpoints import Checkpointer, CheckpointError
+from graspformer_jax.training.checkpoints import Checkpointer, CheckpointError, open_for_inference
 from graspformer_jax.training.curves import plot_run
 from graspformer_jax.training.divergence import likely_cause
 from graspformer_jax.training.ema import ema_params
@@ -329,10 +330,32 @@ def final_losses(records: list[dict], window: int) -> dict:
     return {k: sum(float(r[k]) for r in tail) / len(tail) for k in keys}
 
 
+def _encoder_params_of(init_from: str) -> tuple[dict, str]:
+    """``(encoder tree, what it is)`` of ``init_from``: an ``experiments.import_swin`` directory
+    or its ``.npz``, or a training workdir / ``checkpoints/`` / step folder, whose final (latest)
+    parameters' encoder is taken (pretraining on one dataset, fine-tuning on another)."""
+    path = Path(init_from)
+    if path.suffix == ".npz" or (path / import_weights.ENCODER_FILE).is_file():
+        return import_weights.load_encoder_params(path), "imported weights"
+    try:
+        found = open_for_inference(path, which="latest")
+    except CheckpointError as err:
+        raise import_weights.WeightImportError(
+            f"{path}: no imported encoder here ({import_weights.ENCODER_FILE}; run python -m "
+            "experiments.import_swin --src CKPT --config NAME --out DIR) and no training "
+            f"run's checkpoint either ({err})") from err
+    encoder = jax.tree.map(np.asarray, found.params["encoder"])
+    return encoder, f"the {found.origin['params']} parameters of step {found.origin['step']}"
+
+
 def _init_params_from(init_from: str, params: Any, log: Callable[[str], None]) -> Any:
-    encoder = import_weights.load_encoder_params(init_from)
-    merged = import_weights.merge_encoder_params(params, encoder)
-    log(f"init: {len(jax.tree.leaves(encoder))} encoder arrays from {init_from}")
+    """``params`` with the encoder subtree of ``init_from`` (:func:`_encoder_params_of`)."""
+    encoder, what = _encoder_params_of(init_from)
+    try:
+        merged = import_weights.merge_encoder_params(params, encoder)
+    except import_weights.WeightImportError as err:
+        raise import_weights.WeightImportError(f"{init_from}: {err}") from err
+    log(f"init: {len(jax.tree.leaves(encoder))} encoder arrays from {init_from} ({what})")
     return merged
 
 
