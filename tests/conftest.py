@@ -1,10 +1,28 @@
-"""Shared test helpers."""
+"""Shared test helpers, and one persistent XLA compilation cache for the whole session.
 
-import jax
-import numpy as np
-import pytest
+Many tests build a fresh ``loop.setup`` (a new ``jax.jit``) for the same tiny model, in this
+process or in subprocesses (kill-and-resume, sharded and multi-process runs, the CLIs): the
+cache compiles each distinct program once. It lives in a temporary folder of its own (never
+the user's ``~/.cache``), is set through the environment before jax is imported so that
+subprocesses inherit it, and is removed at exit. A cached executable is the same compiled
+program, so bit-for-bit comparisons between runs are unaffected."""
 
-from graspformer_jax.training.checkpoints import abstract_params
+import atexit
+import os
+import shutil
+import tempfile
+
+_CACHE = tempfile.mkdtemp(prefix="graspformer-tests-jax-cache-")
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+os.environ["GRASPFORMER_JAX_CACHE"] = _CACHE  # the CLIs' enable_compilation_cache()
+
+import jax  # noqa: E402  (after the cache variables, which jax reads at import)
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from graspformer_jax.training.checkpoints import abstract_params  # noqa: E402
 
 
 @pytest.fixture(scope="session")
