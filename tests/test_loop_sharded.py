@@ -71,24 +71,36 @@ def shards(tmp_path_factory):
     return out
 
 
-def _run(devices: int, shards: Path, workdir: Path, overrides=TINY, resume=False) -> dict:
+def _start(devices: int, shards: Path, workdir: Path, overrides=TINY,
+           resume=False) -> subprocess.Popen:
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO),
            "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
     for name in ("GRASPFORMER_COORDINATOR", "GRASPFORMER_NUM_PROCESSES",
                  "GRASPFORMER_PROCESS_ID", "GRASPFORMER_AUTO_DISTRIBUTED"):
         env.pop(name, None)
-    proc = subprocess.run(
+    return subprocess.Popen(
         [sys.executable, "-c", SCRIPT, str(shards), str(workdir), json.dumps(list(overrides)),
          "1" if resume else "0"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finish(proc: subprocess.Popen) -> dict:
+    try:
+        stdout, stderr = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stdout + stderr
+    line = [x for x in stdout.splitlines() if x.startswith("RESULT ")][-1]
     return json.loads(line[len("RESULT "):])
 
 
 def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
-    one = _run(1, shards, tmp_path / "one")
-    four = _run(4, shards, tmp_path / "four", TINY + ["loop.fsdp=2"])
+    # The two runs compile independently: side by side.
+    started = [_start(1, shards, tmp_path / "one"),
+               _start(4, shards, tmp_path / "four", TINY + ["loop.fsdp=2"])]
+    one, four = [_finish(proc) for proc in started]
     assert (one["devices"], four["devices"]) == (1, 4)
     assert one["steps"] == four["steps"] == 4
     assert len(four["losses"]) == 4 and np.all(np.isfinite(four["losses"]))
@@ -107,6 +119,6 @@ def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
     # step-4 checkpoint, resume on 4 devices; steps 3-4 are retrained and log the same losses
     # bit for bit (same devices, same batches, same keys).
     shutil.rmtree(tmp_path / "four" / "checkpoints" / "4")
-    resumed = _run(4, shards, tmp_path / "four", TINY + ["loop.fsdp=2"], resume=True)
+    resumed = _finish(_start(4, shards, tmp_path / "four", TINY + ["loop.fsdp=2"], resume=True))
     assert resumed["steps"] == 4
     np.testing.assert_array_equal(resumed["losses"], four["losses"])
