@@ -10,9 +10,10 @@ Default data: the 70 shared Cornell samples (``../shared/data/cornell_sample``),
 folds (the packaged object map; ``--object-map`` for another folder; without a map
 ``--split object`` is refused). Re-running the same command skips finished folds and resumes an
 interrupted one. ``--fold i`` runs one fold (run several such processes side by side, then
-``--collect``); ``--jobs N`` starts N such processes itself. Writes ``<workdir>/cv.json``,
-``cv.md`` and ``cv.png`` (per-fold top-1 / top-k / grid, mean +- std over folds). Exit status:
-0 done, 2 bad arguments or data, 1 a fold failed.
+``--collect``); ``--jobs N`` starts N such processes itself. A recipe with ``pretrain.source``
+pretrains its encoder once, in ``<workdir>/pretrain``, before the folds, which all start from
+it. Writes ``<workdir>/cv.json``, ``cv.md`` and ``cv.png`` (per-fold top-1 / top-k / grid,
+mean +- std over folds). Exit status: 0 done, 2 bad arguments or data, 1 a fold failed.
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ def run_parallel(plan, workdir: Path, argv: list[str], jobs: int, folds) -> int:
     from graspformer_jax.training import cv
 
     cv.save_or_check_plan(plan, workdir)
+    cv.shared_pretraining(plan, workdir, lambda t: print(t, flush=True))  # once, before the folds
     pending = [f for f in folds if cv.fold_status(plan, f, workdir) not in ("done", "running")]
     running: dict[int, subprocess.Popen] = {}
     failed, t0, spent = 0, time.perf_counter(), []
@@ -143,25 +145,25 @@ def main(argv: list[str] | None = None) -> int:
     for f in plan.folds:
         print(f"  fold {f.index}: {len(f.test_ids)} test images, objects "
               f"{', '.join(f.test_objects)}", flush=True)
-    if args.jobs > 1:
-        failed = run_parallel(plan, workdir, argv, args.jobs, folds)
-        summary = cv.collect(plan, workdir)
-    else:
-        logging.getLogger("absl").setLevel(logging.ERROR)
-        from graspformer_jax.training import loop
+    logging.getLogger("absl").setLevel(logging.ERROR)
+    from graspformer_jax.training import loop
 
-        loop.enable_compilation_cache()
-        try:
+    loop.enable_compilation_cache()
+    try:
+        if args.jobs > 1:
+            failed = run_parallel(plan, workdir, argv, args.jobs, folds)
+            summary = cv.collect(plan, workdir)
+        else:
             summary = cv.run_cv(plan, workdir, folds=folds, variants=args.variant,
                                 log=lambda t: print(t, flush=True))
-        except (cv.CVError, config_lib.ConfigError, DataError, FileExistsError,
-                FileNotFoundError, ValueError) as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
-        except loop.TrainingDiverged as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 1
-        failed = 0
+            failed = 0
+    except (cv.CVError, config_lib.ConfigError, DataError, FileExistsError,
+            FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except loop.TrainingDiverged as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     print(cv.format_markdown(summary), flush=True)
     print(f"results: {workdir / cv.CV_JSON} (also {cv.CV_MD}, {cv.CV_PNG})")
     return 1 if failed else 0

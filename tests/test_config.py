@@ -1,6 +1,7 @@
 """Typed configs: recipes, ``--set`` overrides (coercion, errors), JSON round trip, one
 conversion path for both, choice fields, and a package that imports no JAX."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -153,7 +154,8 @@ def test_valid_keys_cover_nested_fields():
 
 
 def test_unknown_recipe():
-    with pytest.raises(C.ConfigError, match="known: default, cornell_sample_cpu, paper"):
+    with pytest.raises(C.ConfigError,
+                       match="known: default, cornell_sample_cpu, cornell_jacquard_cpu, paper"):
         C.get_recipe("nope")
 
 
@@ -176,6 +178,21 @@ def test_cornell_sample_cpu_recipe_follows_docs_objective():
             "optim.schedule=cosine", "optim.warmup_steps=100", "optim.clip_norm=1.0",
             "loop.steps=1800", "loop.eval_every=300", "loop.checkpoint_every=600"]
     assert C.build_config("cornell_sample_cpu", sets) == cfg
+
+
+def test_cornell_jacquard_cpu_is_the_cpu_recipe_after_jacquard_pretraining():
+    """docs/accuracy.md's two commands in one: the pretraining is cornell_sample_cpu on the 38
+    Jacquard views with 18 rotations, then cornell_sample_cpu itself."""
+    cfg = C.get_recipe("cornell_jacquard_cpu")
+    assert cfg == dataclasses.replace(C.get_recipe("cornell_sample_cpu"),
+                                      recipe="cornell_jacquard_cpu", pretrain=cfg.pretrain)
+    assert cfg.pretrain == C.PretrainConfig(source="../shared/data/jacquard_sample",
+                                            extra_train=("../shared/data/jacquard_more",),
+                                            extra_rotations=18, steps=None)
+    assert C.build_config("cornell_sample_cpu", [
+        "pretrain.source=../shared/data/jacquard_sample",
+        "pretrain.extra_train=../shared/data/jacquard_more", "pretrain.extra_rotations=18",
+        "recipe=cornell_jacquard_cpu"]) == cfg
 
 
 def test_configs_import_no_jax():

@@ -10,7 +10,7 @@ from graspformer_jax.configs.model import detector_config, swin_config
 from graspformer_jax.configs.objective import ObjectiveConfig
 from graspformer_jax.configs.optim import OptimConfig
 from graspformer_jax.configs.parse import apply_overrides
-from graspformer_jax.configs.train import LoopConfig, TrainConfig
+from graspformer_jax.configs.train import LoopConfig, PretrainConfig, TrainConfig
 from graspformer_jax.errors import ConfigError
 
 
@@ -48,6 +48,19 @@ def cornell_sample_cpu() -> TrainConfig:
         loop=LoopConfig(epochs=None, steps=1800, log_every=50, eval_every=300,
                         checkpoint_every=600, keep_last=2, seed=0, eval_candidates=20),
     )
+
+
+def cornell_jacquard_cpu() -> TrainConfig:
+    """``cornell_sample_cpu`` whose encoder is first pretrained on the 38 Jacquard views of
+    ``../shared/data/jacquard_sample`` and ``jacquard_more`` (18 rotations each; otherwise the
+    same settings and 1,800 steps), in ``<workdir>/pretrain``: one command trains both, about
+    18 + 14 min on 2 CPU cores (a cross-validation pretrains once for all folds). Its
+    cross-validated accuracy against ``cornell_sample_cpu``: docs/accuracy.md."""
+    return dataclasses.replace(
+        cornell_sample_cpu(), recipe="cornell_jacquard_cpu",
+        pretrain=PretrainConfig(source="../shared/data/jacquard_sample",
+                                extra_train=("../shared/data/jacquard_more",),
+                                extra_rotations=18))
 
 
 def paper() -> TrainConfig:
@@ -107,6 +120,7 @@ def jacquard_scenes_cpu() -> TrainConfig:
 RECIPES: dict[str, Callable[[], TrainConfig]] = {
     "default": default,
     "cornell_sample_cpu": cornell_sample_cpu,
+    "cornell_jacquard_cpu": cornell_jacquard_cpu,
     "paper": paper,
     "vmrd": vmrd,
     "jacquard_scenes_cpu": jacquard_scenes_cpu,

@@ -56,6 +56,31 @@ class LoopConfig:
 
 
 @dataclass(frozen=True)
+class PretrainConfig:
+    """Pretraining of the encoder on other data, before the run, when ``source`` is set and
+    ``init_from`` is not (``training/pretraining.py``).
+
+    The pretraining run is the run's own config with ``data.source``, ``data.extra_train`` and
+    ``data.extra_rotations`` replaced by these fields (``steps``: its ``loop.steps``; None: the
+    run's own length) and neither pretraining nor ``init_from`` of its own. It trains in
+    ``<workdir>/pretrain`` (resumed when interrupted, reused when finished; a cross-validation
+    pretrains once, in ``<cv workdir>/pretrain``, for all folds); the run then starts from its
+    final encoder, as ``init_from=<workdir>/pretrain`` would.
+    """
+
+    source: str | None = None
+    extra_train: tuple[str, ...] = ()
+    extra_rotations: int | None = None
+    steps: int | None = None
+
+    def __post_init__(self):
+        require(self.steps is None or self.steps >= 1,
+                f"PretrainConfig.steps must be >= 1 or None, got {self.steps}")
+        require(self.source is not None or (not self.extra_train and self.steps is None),
+                "PretrainConfig: extra_train / steps need pretrain.source")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything that defines a training run (and nothing about where it is written)."""
 
@@ -66,3 +91,4 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     init_from: str | None = None
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)

@@ -37,7 +37,12 @@ import numpy as np
 from graspformer_jax import configs as config_lib
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.progress import format_duration
-from graspformer_jax.training.rundir import CHECKPOINTS_DIR, CONFIG_FILE, RESULT_FILE
+from graspformer_jax.training.rundir import (
+    CHECKPOINTS_DIR,
+    CONFIG_FILE,
+    PRETRAIN_DIR,
+    RESULT_FILE,
+)
 
 PLAN_FILENAME = "plan.json"
 FOLD_FILENAME = "fold.json"
@@ -389,6 +394,26 @@ def add_variants(record: dict, plan: CVPlan, fold: int, train_dir: Path,
     return added
 
 
+def shared_pretraining(plan: CVPlan, workdir: Path, log: Callable[[str], None]) -> str | None:
+    """The folds' pretrained encoder: the recipe's pretraining (``pretrain.source``, from the
+    recipe and overrides, never from a fold's data) trained once in ``<workdir>/pretrain``
+    and reused by every fold (it sees none of the cross-validated images). None when the
+    recipe pretrains nothing. Raises CVError while another process is training it."""
+    from graspformer_jax.training import pretraining
+
+    pre = pretraining.pretraining_config(config_lib.build_config(plan.recipe, plan.overrides))
+    if pre is None:
+        return None
+    directory = workdir / PRETRAIN_DIR
+    if not acquire_lock(directory):
+        raise CVError(f"{directory}: another live process is training the folds' pretraining; "
+                      "run this again once it is done")
+    try:
+        return str(pretraining.ensure_pretrained(pre, directory, log))
+    finally:
+        release_lock(directory)
+
+
 def run_fold(plan: CVPlan, fold: int, workdir: Path, log: Callable[[str], None] = print,
              variants: Sequence[str] = ()) -> dict:
     """Train (or resume) and evaluate one fold; returns its ``fold.json`` record. A finished
@@ -406,11 +431,14 @@ def run_fold(plan: CVPlan, fold: int, workdir: Path, log: Callable[[str], None] 
     if not acquire_lock(fold_dir):
         raise CVError(f"{fold_dir}: another live process is running this fold")
     try:
-        cfg = fold_config(plan, fold)
         train_dir = fold_dir / "train"
+        trained_earlier = (train_dir / RESULT_FILE).exists()
+        encoder = None if trained_earlier else shared_pretraining(plan, workdir, log)
+        cfg = fold_config(plan, fold)
+        cfg = cfg if encoder is None else dataclasses.replace(cfg, init_from=encoder)
         resume = (train_dir / CONFIG_FILE).exists()
         monitor, t0, cpu0 = LoadMonitor(), time.perf_counter(), cpu_seconds()
-        if (train_dir / RESULT_FILE).exists():
+        if trained_earlier:
             log(f"fold {fold}: trained earlier, evaluating")
             trained = json.loads((train_dir / RESULT_FILE).read_text())
         else:

@@ -50,7 +50,7 @@ from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.models import import_weights
 from graspformer_jax.models.detector import GraspDetector, count_params
 from graspformer_jax.progress import format_duration
-from graspformer_jax.training import sharding
+from graspformer_jax.training import pretraining, sharding
 from graspformer_jax.training.checkpoints import Checkpointer, CheckpointError, open_for_inference
 from graspformer_jax.training.curves import plot_run
 from graspformer_jax.training.divergence import likely_cause
@@ -429,6 +429,12 @@ class Run:
             self.checkpointer.close()
 
 
+def _has_checkpoints(files: RunDir) -> bool:
+    """Whether the run directory holds a checkpoint step folder (not a cut save's leftover)."""
+    return files.checkpoints.is_dir() and any(p.is_dir() and p.name.isdigit()
+                                              for p in files.checkpoints.iterdir())
+
+
 def _open_run_dir(cfg: TrainConfig, workdir, resume: bool, extend: bool = False) -> RunDir:
     """The run directory, created; ``config.json`` written (checked against on resume) and an
     old ``result.json`` removed (process 0; with ``extend`` only once the extension is checked,
@@ -487,7 +493,10 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
             (log or (lambda t: print(t, flush=True)))(text)
 
     t_start = time.perf_counter()
+    cfg, pretrain_cfg = pretraining.planned(cfg, workdir)
     files = _open_run_dir(cfg, workdir, resume, extend)
+    if pretrain_cfg is not None and not _has_checkpoints(files):  # a fresh start needs it
+        pretraining.ensure_pretrained(pretrain_cfg, files.pretrain, say)
     mesh = sharding.make_mesh(cfg.loop.fsdp)
     check_batch_layout(cfg, mesh)
     data_dir = shared_data(cfg, files.root, say)

@@ -5,6 +5,8 @@
     <workdir>/tensorboard/    TensorBoard event files
     <workdir>/checkpoints/    orbax checkpoints, one folder per step
     <workdir>/data/           the shards prepared on first use (when data.shards is None)
+    <workdir>/pretrain/       the encoder's pretraining run, a run directory of its own
+                              (when pretrain.source is set; training/pretraining.py)
     <workdir>/curves.png      loss terms and validation accuracy against the step
     <workdir>/result.json     what the finished run reports (written last)
     <workdir>/diverged.json   a sweep's record of a run that stopped on a non-finite loss
@@ -20,6 +22,7 @@ METRICS_FILE = "metrics.jsonl"
 TENSORBOARD_DIR = "tensorboard"
 CHECKPOINTS_DIR = "checkpoints"
 DATA_DIR = "data"
+PRETRAIN_DIR = "pretrain"
 CURVES_FILE = "curves.png"
 RESULT_FILE = "result.json"
 DIVERGED_FILE = "diverged.json"
@@ -53,6 +56,10 @@ class RunDir:
     @property
     def data(self) -> Path:
         return self.root / DATA_DIR
+
+    @property
+    def pretrain(self) -> Path:
+        return self.root / PRETRAIN_DIR
 
     @property
     def curves(self) -> Path:

@@ -1,0 +1,67 @@
+"""Pretraining of the encoder on other data before a run (``TrainConfig.pretrain``).
+
+A run whose config sets ``pretrain.source`` (and no ``init_from``) first trains the pretraining
+run of :func:`pretraining_config` in ``<workdir>/pretrain``, then starts from its final encoder
+(``init_from=<workdir>/pretrain``; the decoder and head start fresh). One command therefore
+trains both, and the saved ``config.json`` names the encoder it started from. A finished
+pretraining is reused, an interrupted one resumed; one of other settings is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+
+from graspformer_jax import configs as config_lib
+from graspformer_jax.configs import ConfigError, PretrainConfig, TrainConfig
+from graspformer_jax.training.rundir import RunDir
+
+
+def pretraining_config(cfg: TrainConfig) -> TrainConfig | None:
+    """The pretraining run of ``cfg``: its own config on ``pretrain.source`` (plus
+    ``pretrain.extra_train`` with ``pretrain.extra_rotations``), an image-wise split of that
+    folder for monitoring, ``pretrain.steps`` long (None: as long as ``cfg``), with no
+    pretraining or ``init_from`` of its own. None when ``cfg`` pretrains nothing (no
+    ``pretrain.source``, or an explicit ``init_from``, which wins)."""
+    pre = cfg.pretrain
+    if pre.source is None or cfg.init_from:
+        return None
+    data = dataclasses.replace(cfg.data, source=pre.source, shards=None, split="image",
+                               fold=None, object_map=None, extra_train=pre.extra_train,
+                               extra_rotations=pre.extra_rotations)
+    loop = cfg.loop if pre.steps is None else dataclasses.replace(cfg.loop, steps=pre.steps)
+    return dataclasses.replace(cfg, data=data, loop=loop, init_from=None,
+                               pretrain=PretrainConfig())
+
+
+def planned(cfg: TrainConfig, workdir: str | Path) -> tuple[TrainConfig, TrainConfig | None]:
+    """``(run config, pretraining config)``: ``cfg`` with ``init_from`` set to
+    ``<workdir>/pretrain`` and the run to train there, or ``(cfg, None)`` without pretraining."""
+    pre = pretraining_config(cfg)
+    if pre is None:
+        return cfg, None
+    return dataclasses.replace(cfg, init_from=str(RunDir(workdir).pretrain)), pre
+
+
+def ensure_pretrained(pre: TrainConfig, directory: str | Path,
+                      log: Callable[[str], None]) -> Path:
+    """Train ``pre`` in ``directory`` unless a finished run of the same config is there
+    (reused); an interrupted one is resumed. Returns ``directory``. Raises ConfigError when
+    ``directory`` holds a pretraining of other settings."""
+    from graspformer_jax.training import loop
+
+    files = RunDir(Path(directory))
+    if files.result.exists():
+        saved = config_lib.load_config(files.config)
+        diff = config_lib.config_diff(saved, loop.resume_view(saved, pre))
+        if diff:
+            raise ConfigError(f"{files.root}: holds a finished pretraining of other settings "
+                              f"({', '.join(diff)}); remove it or choose another --workdir")
+        log(f"pretrain: reusing the finished pretraining in {files.root}")
+        return files.root
+    resume = files.config.exists()
+    log(f"pretrain: {'resuming' if resume else 'training'} the encoder on {pre.data.source} "
+        f"(+ {', '.join(pre.data.extra_train) or 'nothing'}) in {files.root}")
+    loop.train(pre, files.root, resume=resume, log=lambda text: log(f"pretrain {text}"))
+    return files.root
