@@ -1,19 +1,26 @@
 """Shared test helpers, and one persistent XLA compilation cache for the whole session.
 
 Many tests build a fresh ``loop.setup`` (a new ``jax.jit``) for the same tiny model, in this
-process or in subprocesses (kill-and-resume, sharded and multi-process runs, the CLIs): the
-cache compiles each distinct program once. It lives in a temporary folder of its own (never
-the user's ``~/.cache``), is set through the environment before jax is imported so that
-subprocesses inherit it, and is removed at exit. A cached executable is the same compiled
-program, so bit-for-bit comparisons between runs are unaffected."""
+process, in pytest-xdist workers or in subprocesses (kill-and-resume, sharded and multi-process
+runs, the CLIs): the cache compiles each distinct program once. It lives in a temporary folder
+of its own (never the user's ``~/.cache``), is set through the environment before jax is
+imported so that workers and subprocesses inherit it, and is removed at exit by the process
+that made it. A cached executable is the same compiled program, so bit-for-bit comparisons
+between runs are unaffected.
+
+The suite runs in two pytest-xdist workers (``-n 2 --dist loadfile`` in ``pyproject.toml``: a
+file's tests, and so its module fixtures, stay on one worker); they share the one cache."""
 
 import atexit
 import os
 import shutil
 import tempfile
 
-_CACHE = tempfile.mkdtemp(prefix="graspformer-tests-jax-cache-")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+if "GRASPFORMER_TESTS_JAX_CACHE" not in os.environ:  # the first pytest process: make the cache
+    _CACHE = tempfile.mkdtemp(prefix="graspformer-tests-jax-cache-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    os.environ["GRASPFORMER_TESTS_JAX_CACHE"] = _CACHE
+_CACHE = os.environ["GRASPFORMER_TESTS_JAX_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
 os.environ["GRASPFORMER_JAX_CACHE"] = _CACHE  # the CLIs' enable_compilation_cache()

@@ -22,7 +22,7 @@ from graspformer_jax.training.state import TrainState
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "cornell_sample"
 TINY = ["model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
-        "data.rotations=1", "loop.steps=6", "loop.log_every=2", "loop.checkpoint_every=4",
+        "data.rotations=1", "loop.steps=10", "loop.log_every=2", "loop.checkpoint_every=4",
         "loop.keep_last=3", "loop.eval_candidates=20", "optim.warmup_steps=2",
         "loop.tensorboard=false"]
 
@@ -129,7 +129,7 @@ def test_cv_runs_resumes_and_aggregates(tmp_path, capsys):
     assert summary["complete"] and summary["folds_done"] == 2
     records = [json.loads((work / f"fold{f}" / cv.FOLD_FILENAME).read_text()) for f in (0, 1)]
     for r in records:
-        assert r["evaluated_step"] == 6 and r["which"] == "latest" and r["n_images"] == 10
+        assert r["evaluated_step"] == 10 and r["which"] == "latest" and r["n_images"] == 10
         assert r["cpu_seconds"] > 0 and r["load_average"]["samples"] >= 2
     accs = [r["accuracy"] for r in records]
     assert summary["accuracy"]["mean"] == pytest.approx(np.mean(accs))
@@ -159,10 +159,10 @@ def test_cv_runs_resumes_and_aggregates(tmp_path, capsys):
     (work / "fold1" / "train" / "result.json").unlink()
     assert cli.main(argv + ["--fold", "1"]) == 0
     out = capsys.readouterr().out
-    assert "fold 1: resuming" in out and "resume: step 6" in out
+    assert "fold 1: resuming" in out and "resume: step 10" in out
     again = json.loads((work / "fold1" / cv.FOLD_FILENAME).read_text())
     assert again["accuracy"] == records[1]["accuracy"] and again["resumed"]
 
     assert cli.main(["--workdir", str(work), "--collect"]) == 0
-    assert cli.main(argv + ["--set", "loop.steps=7"]) == 2  # another plan, same workdir
+    assert cli.main(argv + ["--set", "loop.steps=11"]) == 2  # another plan, same workdir
     assert "another --workdir" in capsys.readouterr().err

@@ -120,7 +120,8 @@ def test_two_processes_train_to_identical_parameters(tmp_path):
     shard_dir = write_synthetic_shards(tmp_path / "shards")
     port = free_port()
     env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} "
+                        "--xla_force_host_platform_device_count=2",
            "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     logs = [open(tmp_path / f"worker_{i}.log", "w") for i in range(2)]  # noqa: SIM115
     procs = [subprocess.Popen([sys.executable, __file__, "worker", str(i), str(port),

@@ -74,7 +74,8 @@ def shards(tmp_path_factory):
 def _start(devices: int, shards: Path, workdir: Path, overrides=TINY,
            resume=False) -> subprocess.Popen:
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO),
-           "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+           "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} "
+                        f"--xla_force_host_platform_device_count={devices}"}
     for name in ("GRASPFORMER_COORDINATOR", "GRASPFORMER_NUM_PROCESSES",
                  "GRASPFORMER_PROCESS_ID", "GRASPFORMER_AUTO_DISTRIBUTED"):
         env.pop(name, None)

@@ -142,8 +142,7 @@ def test_sweep_skips_finished_and_resumes_interrupted(tmp_path):
 
 def test_sweep_cross_validates_each_point(tmp_path):
     enable_compilation_cache()
-    tiny = [s for s in TINY if not s.startswith("loop.steps")] + ["loop.steps=4",
-                                                                  "data.rotations=1"]
+    tiny = TINY + ["data.rotations=1"]  # TINY's step program: compiled once for the suite
     out = tmp_path / "sweep"
     argv = ["--recipe", "default", "--out", str(out), "--cv", "2", "--cv-src",
             str(EMBEDDED_CORNELL), "--grid", "data.augment.rotate=0,10"]
@@ -155,4 +154,4 @@ def test_sweep_cross_validates_each_point(tmp_path):
                          "fold.json").read_text()) for f in (0, 1)]
     assert float(table[0]["accuracy_mean"]) == pytest.approx(
         np.mean([r["accuracy"] for r in folds]))
-    assert all(r["evaluated_step"] == 4 for r in folds)
+    assert all(r["evaluated_step"] == 10 for r in folds)
