@@ -1,15 +1,12 @@
 """Shared test helpers, and one persistent XLA compilation cache for the whole session.
 
 Many tests build a fresh ``loop.setup`` (a new ``jax.jit``) for the same tiny model, in this
-process, in pytest-xdist workers or in subprocesses (kill-and-resume, sharded and multi-process
+process or in subprocesses (kill-and-resume, sharded and multi-process
 runs, the CLIs): the cache compiles each distinct program once. It lives in a temporary folder
 of its own (never the user's ``~/.cache``), is set through the environment before jax is
-imported so that workers and subprocesses inherit it, and is removed at exit by the process
+imported so that subprocesses inherit it, and is removed at exit by the process
 that made it. A cached executable is the same compiled program, so bit-for-bit comparisons
-between runs are unaffected.
-
-The suite runs in two pytest-xdist workers (``-n 2 --dist loadfile`` in ``pyproject.toml``: a
-file's tests, and so its module fixtures, stay on one worker); they share the one cache."""
+between runs are unaffected."""
 
 import atexit
 import os
