@@ -50,7 +50,7 @@ from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.models import import_weights
 from graspformer_jax.models.detector import GraspDetector, count_params
 from graspformer_jax.progress import format_duration
-from graspformer_jax.training import pretraining, sharding
+from graspformer_jax.training import pretraining, programs, sharding
 from graspformer_jax.training.checkpoints import Checkpointer, CheckpointError, open_for_inference
 from graspformer_jax.training.curves import plot_run
 from graspformer_jax.training.divergence import likely_cause
@@ -60,7 +60,7 @@ from graspformer_jax.training.logging import MetricLogger, ProgressLine, read_js
 from graspformer_jax.training.optim import make_optimizer, make_schedule, warmup_note
 from graspformer_jax.training.rundir import RunDir
 from graspformer_jax.training.state import create_train_state
-from graspformer_jax.training.step import make_eval_step, make_train_step, step_inputs
+from graspformer_jax.training.step import step_inputs
 
 CACHE_ENV = "GRASPFORMER_JAX_CACHE"
 #: The config keys that set a run's length: the only ones ``extend`` lets a resume change.
@@ -243,7 +243,7 @@ def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
 def make_evaluator(model, cfg: TrainConfig, val_it) -> Callable[[Any], dict]:
     """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"[, "mapg", "ap/<name>"]}
     over the whole val split (``evaluation.validation``: mAPg when the data has categories)."""
-    eval_step = make_eval_step(model)
+    eval_step = programs.eval_step(model)
     loop = cfg.loop
     validation = val_lib.Validation(val_it.shards.dir, cfg.model.n_classes, k=loop.eval_top_k)
     keep, decay = validation.decoding()
@@ -454,6 +454,7 @@ def _starting_state(cfg, checkpointer, train_it, init_state, init_key, shardings
                     say) -> tuple[Any, dict | None]:
     """``(state, meta)``: the latest checkpoint's (``resume``; the iterator moves to its
     position) or a fresh state with ``cfg.init_from``'s encoder (meta None), in the mesh layout.
+    ``init_state``: jitted ``rng -> TrainState`` with ``shardings`` as its output layout.
     Refuses to start afresh over the checkpoints of an earlier run."""
     latest = checkpointer.latest_step() if resume else None
     abstract = sharding.on_mesh(jax.eval_shape(init_state, init_key), shardings)
@@ -474,7 +475,7 @@ def _starting_state(cfg, checkpointer, train_it, init_state, init_key, shardings
             f"{checkpointer.directory.parent}: holds checkpoints (steps "
             f"{checkpointer.all_steps()}) of an earlier run; pass --resume to continue it or "
             "choose a new --workdir")
-    state = jax.jit(init_state, out_shardings=shardings)(init_key)
+    state = init_state(init_key)
     if cfg.init_from:
         params = _init_params_from(cfg.init_from, state.params, say)
         state = state.replace(params=jax.device_put(params, shardings.params))
@@ -517,11 +518,12 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
     def init_state(key):
         return create_train_state(model, tx, key, cfg.data.image_size)
 
-    shardings = sharding.state_shardings(jax.eval_shape(init_state, init_key), mesh)
+    program = programs.program_key(cfg, train_it.steps_per_epoch, total, mesh)
+    init_jitted, shardings = programs.init_state(program, init_state, init_key, mesh)
     checkpointer = Checkpointer(files.checkpoints, keep_last=cfg.loop.keep_last,
                                 keep_best=cfg.loop.keep_best,
                                 async_save=cfg.loop.async_checkpoints)
-    state, meta = _starting_state(cfg, checkpointer, train_it, init_state, init_key, shardings,
+    state, meta = _starting_state(cfg, checkpointer, train_it, init_jitted, init_key, shardings,
                                   resume, say)
     if extend:  # the config is written only now: a refused extension leaves the run as it was
         check_extension(cfg, meta, total, train_it.steps_per_epoch, say)
@@ -533,15 +535,14 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
         f"train / {val_it.shards.num_samples} val samples, {train_it.steps_per_epoch} "
         f"steps/epoch, {total} steps; mesh {dict(mesh.shape)} over {jax.process_count()} "
         f"process(es), {cfg.model.dtype} compute, {cfg.loop.microbatches} micro-batch(es)")
-    step = make_train_step(model, tx, cfg.objective, microbatches=cfg.loop.microbatches,
-                           mesh=mesh)
     logger = (MetricLogger(files.root, tensorboard=cfg.loop.tensorboard,
                            resume_step=None if meta is None else start, log=say)
               if lead else _NullLogger())
     meta = meta or {}
     return Run(
         cfg=cfg, files=files, say=say, hooks=hooks or TrainHooks(), train_it=train_it,
-        val_it=val_it, total=total, train_step=sharding.shard_train_step(step, mesh, shardings),
+        val_it=val_it, total=total,
+        train_step=programs.train_step(program, model, tx, cfg, mesh, shardings),
         to_device=lambda batch: sharding.global_batch_from_process_local(step_inputs(batch),
                                                                          mesh),
         step_key=step_key, evaluate=make_evaluator(model, cfg, val_it),

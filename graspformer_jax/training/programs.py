@@ -1,0 +1,70 @@
+"""The jitted programs of a run, shared by the runs of one process that need the same ones.
+
+A cross-validation, the seeds of a sweep point or a test session train several runs in one
+process. ``jax.jit`` keeps its traces and executables per function object, so a fresh closure
+per run retraces the model (seconds) and reloads or recompiles its executable. These functions
+return the same jitted function for the same program key: the configs that enter the traced
+program (model, objective, optimiser), the schedule's length (steps per epoch and total steps,
+constants of the trace), the micro-batch count, the image size and the device mesh. Data,
+seeds and logging settings are not part of the program and do not split the cache.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
+
+import jax
+
+from graspformer_jax.configs import TrainConfig
+from graspformer_jax.training import sharding
+from graspformer_jax.training.step import make_eval_step, make_train_step
+
+#: Programs kept per process (least recently used dropped first).
+MAX_PROGRAMS = 8
+_PROGRAMS: OrderedDict[tuple, Any] = OrderedDict()
+
+
+def _shared(key: tuple, build: Callable[[], Any]) -> Any:
+    """``build()`` once per ``key`` (an LRU of ``MAX_PROGRAMS`` entries)."""
+    program = _PROGRAMS.pop(key, None) or build()
+    _PROGRAMS[key] = program
+    while len(_PROGRAMS) > MAX_PROGRAMS:
+        _PROGRAMS.popitem(last=False)
+    return program
+
+
+def program_key(cfg: TrainConfig, steps_per_epoch: int, total: int, mesh) -> tuple:
+    """What a run's train and init programs depend on (hashable; frozen configs)."""
+    return (cfg.model, cfg.objective, cfg.optim, cfg.loop.microbatches, cfg.data.image_size,
+            steps_per_epoch, total, mesh)
+
+
+def train_step(key: tuple, model, tx, cfg: TrainConfig, mesh, shardings: Any) -> Callable:
+    """``train_step(state, batch, rng) -> (state, metrics)``, jitted with the mesh's
+    shardings (``sharding.shard_train_step``); ``model`` and ``tx`` are those of ``key``."""
+    return _shared(("train", *key), lambda: sharding.shard_train_step(
+        make_train_step(model, tx, cfg.objective, microbatches=cfg.loop.microbatches,
+                        mesh=mesh), mesh, shardings))
+
+
+def init_state(key: tuple, init: Callable, rng, mesh) -> tuple[Callable, Any]:
+    """``(jitted init, shardings)``: ``init(rng) -> TrainState`` (that of ``key``) jitted into
+    the mesh layout, and that layout (``sharding.state_shardings`` of its abstract state)."""
+
+    def build():
+        shardings = sharding.state_shardings(jax.eval_shape(init, rng), mesh)
+        return jax.jit(init, out_shardings=shardings), shardings
+
+    return _shared(("init", *key), build)
+
+
+def eval_step(model) -> Callable:
+    """``eval_step(params, images) -> outputs`` (``step.make_eval_step``) of ``model``."""
+    return _shared(("eval", model.config), lambda: make_eval_step(model))
+
+
+def clear() -> None:
+    """Forget every shared program (their executables are freed with the last reference)."""
+    _PROGRAMS.clear()
