@@ -1,12 +1,17 @@
 """Sharded training through the loop: on 4 virtual CPU devices with ``loop.fsdp=2`` (a 2 x 2
 mesh: data parallel over 2, every parameter copy split FSDP-style over 2) the run logs the same
-losses and ends with the same parameters as on 1 device, and the sharded state checkpoints and
-resumes bit for bit. Tiny model (swin_test) on 64x64 shards of the embedded sample.
+losses and gradient norms and ends with the same parameters as on 1 device, and the sharded
+state checkpoints and resumes bit for bit. Tiny model (swin_test) on 64x64 shards of the
+embedded sample, with test_loop's TINY settings (the one-device run is then the program that
+test_loop compiled, read from the session's compile cache).
 
 Tolerance: the sharded step sums the batch in another order (partial sums per device, then
 all-reduce / reduce-scatter), so float32 results differ by rounding only; AdamW's first steps
-(sign-like updates) amplify that in near-zero gradients. Measured over the 4 steps: 1.6e-7
-relative on the losses, 5.3e-7 absolute on the parameters; the test allows 1e-4 on both.
+(sign-like updates) amplify that in near-zero gradients. The gradient norm is the guard against
+a wrong reduction (a sum instead of a mean over the data axis doubles it), which AdamW's
+scale-free updates would hide in the parameters. Measured over the 10 steps: 1.6e-7 relative on
+the losses, 2.2e-7 relative on the gradient norms (0.46 to 0.83), 5.8e-7 absolute on the
+parameters; the test allows 1e-4 on all three.
 
 Each run is a subprocess: ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` must be set
 before jax is imported."""
@@ -27,10 +32,11 @@ from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = [
+TINY = [  # test_loop.TINY (one compiled program for both files) without TensorBoard
     "model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
-    "loop.steps=4", "loop.log_every=1", "loop.eval_every=4", "loop.checkpoint_every=2",
-    "loop.eval_candidates=20", "optim.warmup_steps=2", "loop.tensorboard=false",
+    "loop.steps=10", "loop.log_every=2", "loop.eval_every=4", "loop.checkpoint_every=4",
+    "loop.keep_last=3", "loop.eval_candidates=20", "optim.warmup_steps=2",
+    "loop.tensorboard=false",
 ]
 RTOL = 1e-4
 PARAM_ATOL = 1e-4
@@ -58,7 +64,9 @@ SCRIPT = textwrap.dedent("""
     result = loop.finish(run)
     train = [r for r in read_jsonl(result.workdir + "/metrics.jsonl") if r["kind"] == "train"]
     print("RESULT " + json.dumps({"devices": jax.device_count(), "steps": result.steps,
-                                  "losses": [r["loss"] for r in train], "param_specs": specs,
+                                  "losses": [r["loss"] for r in train],
+                                  "grad_norms": [r["grad_norm"] for r in train],
+                                  "param_specs": specs,
                                   "val_accuracy": result.val_accuracy}))
 """)
 
@@ -103,9 +111,11 @@ def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
                _start(4, shards, tmp_path / "four", TINY + ["loop.fsdp=2"])]
     one, four = [_finish(proc) for proc in started]
     assert (one["devices"], four["devices"]) == (1, 4)
-    assert one["steps"] == four["steps"] == 4
-    assert len(four["losses"]) == 4 and np.all(np.isfinite(four["losses"]))
+    assert one["steps"] == four["steps"] == 10
+    assert len(four["losses"]) == 10 and np.all(np.isfinite(four["losses"]))
     np.testing.assert_allclose(four["losses"], one["losses"], rtol=RTOL)
+    np.testing.assert_allclose(four["grad_norms"], one["grad_norms"], rtol=RTOL)
+    assert min(one["grad_norms"]) > 1e-3  # norms that could show a factor of 2
     assert one["param_specs"] == [str(PartitionSpec())]  # one device: nothing split
     assert any("fsdp" in spec for spec in four["param_specs"])  # FSDP really split the state
     p1 = np.load(tmp_path / "one" / "final_params.npz")
@@ -116,10 +126,11 @@ def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
     # The parameters moved: a constant loss would match trivially.
     assert len(set(one["losses"])) > 1
 
-    # Resume from the sharded checkpoint of step 2 (restored into the FSDP layout): drop the
-    # step-4 checkpoint, resume on 4 devices; steps 3-4 are retrained and log the same losses
-    # bit for bit (same devices, same batches, same keys).
-    shutil.rmtree(tmp_path / "four" / "checkpoints" / "4")
+    # Resume from the sharded checkpoint of step 4 (restored into the FSDP layout): drop the
+    # later ones, resume on 4 devices; steps 5-10 are retrained and log the same losses bit
+    # for bit (same devices, same batches, same keys).
+    for later in ("8", "10"):
+        shutil.rmtree(tmp_path / "four" / "checkpoints" / later)
     resumed = _finish(_start(4, shards, tmp_path / "four", TINY + ["loop.fsdp=2"], resume=True))
-    assert resumed["steps"] == 4
+    assert resumed["steps"] == 10
     np.testing.assert_array_equal(resumed["losses"], four["losses"])
