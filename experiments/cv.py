@@ -19,11 +19,12 @@ mean +- std over folds). Exit status: 0 done, 2 bad arguments or data, 1 a fold 
 from __future__ import annotations
 
 import argparse
-import logging
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from graspformer_jax.cli import quiet_libraries
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -145,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     for f in plan.folds:
         print(f"  fold {f.index}: {len(f.test_ids)} test images, objects "
               f"{', '.join(f.test_objects)}", flush=True)
-    logging.getLogger("absl").setLevel(logging.ERROR)
+    quiet_libraries()
     from graspformer_jax.training import loop
 
     loop.enable_compilation_cache()

@@ -24,11 +24,11 @@ terms, time) after every replicate. Library: ``graspformer_jax.training.sweep``.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from pathlib import Path
 
 from graspformer_jax import configs as config_lib
+from graspformer_jax.cli import quiet_libraries
 from graspformer_jax.training import sweep as sweep_lib
 
 
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     from graspformer_jax.training import loop
     from graspformer_jax.training.cv import CVError
 
-    logging.getLogger("absl").setLevel(logging.ERROR)
+    quiet_libraries()
     print(f"compilation cache: {loop.enable_compilation_cache()}", flush=True)
     try:
         sweep_lib.sweep(spec, runs, out, log=lambda text: print(text, flush=True))

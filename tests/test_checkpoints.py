@@ -155,7 +155,8 @@ def test_reading_a_checkpoint_is_quiet_but_real_warnings_pass(tmp_path, cfg, fre
     import logging
 
     _save(tmp_path / "checkpoints", fresh_state, 1, 0.5, cfg).close()
-    with caplog.at_level(logging.WARNING):
+    # The absl logger's own level: a CLI main run in-process earlier sets it to ERROR.
+    with caplog.at_level(logging.WARNING, logger="absl"):
         ck.load_for_inference(tmp_path)
         logging.getLogger("absl").warning("Given directory is missing: a real problem")
         logging.getLogger("absl").error("a real error")
