@@ -9,6 +9,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from tiny import TINY_QUIET, as_set_args
 
 from experiments import cv as cli
 from graspformer_jax import configs as C
@@ -21,10 +22,8 @@ from graspformer_jax.training.optim import make_optimizer
 from graspformer_jax.training.state import TrainState
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "cornell_sample"
-TINY = ["model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
-        "data.rotations=1", "loop.steps=10", "loop.log_every=2", "loop.checkpoint_every=4",
-        "loop.keep_last=3", "loop.eval_candidates=20", "optim.warmup_steps=2",
-        "loop.tensorboard=false"]
+# The suite's tiny run on one rotation, with no monitoring evaluation (a fold is scored once).
+CV_TINY = [*TINY_QUIET, "data.rotations=1", "loop.eval_every=0"]
 
 
 def _objects():
@@ -51,7 +50,7 @@ def test_object_folds_are_disjoint_and_test_every_image_once(k, seed):
 
 
 def test_plan_matches_the_prepared_fold(tmp_path):
-    plan = cv.make_plan("default", TINY, src=str(cornell.EMBEDDED_CORNELL), n_folds=3)
+    plan = cv.make_plan("default", CV_TINY, src=str(cornell.EMBEDDED_CORNELL), n_folds=3)
     prepare_cornell(cornell.EMBEDDED_CORNELL, tmp_path, size=32, rotations=1, split="object",
                     fold=2, folds=3, seed=0, progress=False)
     cv.check_fold_data(plan, 2, tmp_path)  # the shards hold exactly the planned test images
@@ -123,7 +122,7 @@ def test_cv_runs_resumes_and_aggregates(tmp_path, capsys):
     enable_compilation_cache()
     work = tmp_path / "cv"
     argv = ["--recipe", "default", "--src", str(cornell.EMBEDDED_CORNELL), "--folds", "2",
-            "--workdir", str(work)] + [a for s in TINY for a in ("--set", s)]
+            "--workdir", str(work)] + as_set_args(CV_TINY)
     assert cli.main(argv) == 0
     summary = json.loads((work / cv.CV_JSON).read_text())
     assert summary["complete"] and summary["folds_done"] == 2

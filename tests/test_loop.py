@@ -23,6 +23,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from tiny import TINY, as_set_args
 
 from graspformer_jax import configs as C
 from graspformer_jax.data.prepare import prepare_cornell
@@ -36,11 +37,6 @@ from graspformer_jax.training.logging import read_jsonl
 from graspformer_jax.training.state import TrainState, init_params
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = [
-    "model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
-    "loop.steps=10", "loop.log_every=2", "loop.eval_every=4", "loop.checkpoint_every=4",
-    "loop.keep_last=3", "loop.eval_candidates=20", "optim.warmup_steps=2",
-]
 # A run that stops for ever after step ARGV[2] (the test kills it), started as a script.
 HANG_AFTER = textwrap.dedent("""
     import sys, time
@@ -71,8 +67,7 @@ ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)}
 def _train_cli(workdir, shards, *extra):
     cmd = [sys.executable, "-m", "experiments.train", "--workdir", str(workdir),
            "--data", str(shards)]
-    for item in TINY:
-        cmd += ["--set", item]
+    cmd += as_set_args(TINY)
     cmd += list(extra)
     return subprocess.run(cmd, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=600)
 
@@ -144,7 +139,7 @@ def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path, shards):
         return {**batch, "grasps": grasps}
 
     work = tmp_path / "nan"
-    cfg = C.build_config("default", TINY + [f"data.shards={shards}"])
+    cfg = C.build_config("default", [*TINY, f"data.shards={shards}"])
     with pytest.raises(loop.TrainingDiverged) as err:
         loop.train(cfg, work, log=lambda text: None, hooks=loop.TrainHooks(edit_batch=poison))
     message = str(err.value)
@@ -160,7 +155,7 @@ def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path, shards):
 
 
 def test_workdir_misuse_is_refused(tmp_path, shards):
-    cfg = C.build_config("default", TINY + [f"data.shards={shards}"])
+    cfg = C.build_config("default", [*TINY, f"data.shards={shards}"])
     work = tmp_path / "w"
     C.save_config(cfg, work / "config.json")
     other = C.apply_override(cfg, "optim.lr=0.5")
@@ -184,7 +179,7 @@ def test_short_run_then_extend_the_finished_run(tmp_path, shards):
     that continues it; with ``extend`` it goes on from its step-8 checkpoint to step 12 and
     says how the cosine schedule was re-planned."""
     work = tmp_path / "short"
-    cfg = C.build_config("default", TINY + [f"data.shards={shards}", "optim.warmup_steps=30",
+    cfg = C.build_config("default", [*TINY, f"data.shards={shards}", "optim.warmup_steps=30",
                                             "loop.steps=8", "loop.tensorboard=false"])
     lines = []
     assert loop.train(cfg, work, log=lines.append).steps == 8

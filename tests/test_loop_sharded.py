@@ -2,8 +2,8 @@
 mesh: data parallel over 2, every parameter copy split FSDP-style over 2) the run logs the same
 losses and gradient norms and ends with the same parameters as on 1 device, and the sharded
 state checkpoints and resumes bit for bit. Tiny model (swin_test) on 64x64 shards of the
-embedded sample, with test_loop's TINY settings (the one-device run is then the program that
-test_loop compiled, read from the session's compile cache).
+embedded sample, with the suite's tiny settings (tests/tiny.py): the one-device run is then the
+program that test_loop compiled, read from the session's compile cache.
 
 Tolerance: the sharded step sums the batch in another order (partial sums per device, then
 all-reduce / reduce-scatter), so float32 results differ by rounding only; AdamW's first steps
@@ -27,17 +27,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from jax.sharding import PartitionSpec
+from tiny import TINY_QUIET
 
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = [  # test_loop.TINY (one compiled program for both files) without TensorBoard
-    "model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
-    "loop.steps=10", "loop.log_every=2", "loop.eval_every=4", "loop.checkpoint_every=4",
-    "loop.keep_last=3", "loop.eval_candidates=20", "optim.warmup_steps=2",
-    "loop.tensorboard=false",
-]
 RTOL = 1e-4
 PARAM_ATOL = 1e-4
 
@@ -79,7 +74,7 @@ def shards(tmp_path_factory):
     return out
 
 
-def _start(devices: int, shards: Path, workdir: Path, overrides=TINY,
+def _start(devices: int, shards: Path, workdir: Path, overrides=TINY_QUIET,
            resume=False) -> subprocess.Popen:
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO),
            "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} "
@@ -108,7 +103,7 @@ def _finish(proc: subprocess.Popen) -> dict:
 def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
     # The two runs compile independently: side by side.
     started = [_start(1, shards, tmp_path / "one"),
-               _start(4, shards, tmp_path / "four", TINY + ["loop.fsdp=2"])]
+               _start(4, shards, tmp_path / "four", [*TINY_QUIET, "loop.fsdp=2"])]
     one, four = [_finish(proc) for proc in started]
     assert (one["devices"], four["devices"]) == (1, 4)
     assert one["steps"] == four["steps"] == 10
@@ -131,6 +126,7 @@ def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
     # for bit (same devices, same batches, same keys).
     for later in ("8", "10"):
         shutil.rmtree(tmp_path / "four" / "checkpoints" / later)
-    resumed = _finish(_start(4, shards, tmp_path / "four", TINY + ["loop.fsdp=2"], resume=True))
+    resumed = _finish(_start(4, shards, tmp_path / "four", [*TINY_QUIET, "loop.fsdp=2"],
+                             resume=True))
     assert resumed["steps"] == 10
     np.testing.assert_array_equal(resumed["losses"], four["losses"])

@@ -9,6 +9,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from tiny import TINY_QUIET
 
 from graspformer_jax import configs as C
 from graspformer_jax.data.readers import cornell
@@ -17,11 +18,8 @@ from graspformer_jax.training import cv, loop, pretraining
 
 JACQUARD = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
             / "jacquard_sample").resolve()
-# test_loop's tiny run (the suite compiles its step program once), on one rotation.
-TINY = ["model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
-        "data.rotations=1", "loop.steps=10", "loop.log_every=2", "loop.eval_every=4",
-        "loop.checkpoint_every=4", "loop.keep_last=3", "loop.eval_candidates=20",
-        "optim.warmup_steps=2", "loop.tensorboard=false"]
+# The suite's tiny run (tests/tiny.py) on one rotation.
+PRE_TINY = [*TINY_QUIET, "data.rotations=1"]
 
 
 def test_pretraining_config_is_the_run_on_the_other_data():
@@ -52,7 +50,7 @@ def test_pretraining_config_is_the_run_on_the_other_data():
 
 
 def test_one_command_pretrains_then_starts_from_its_final_encoder(tmp_path):
-    cfg = C.build_config("default", TINY + [f"pretrain.source={JACQUARD}"])
+    cfg = C.build_config("default", [*PRE_TINY, f"pretrain.source={JACQUARD}"])
     work, lines = tmp_path / "run", []
     run = loop.setup(cfg, work, log=lines.append)
     run.close()
@@ -83,7 +81,7 @@ def test_one_command_pretrains_then_starts_from_its_final_encoder(tmp_path):
 
 
 def test_cv_folds_share_the_recipes_pretraining(tmp_path, monkeypatch):
-    plan = cv.make_plan("default", TINY + [f"pretrain.source={JACQUARD}"],
+    plan = cv.make_plan("default", [*PRE_TINY, f"pretrain.source={JACQUARD}"],
                         src=str(cornell.EMBEDDED_CORNELL), n_folds=2)
     ensured, trained = [], []
 

@@ -8,6 +8,7 @@ import shutil
 
 import numpy as np
 import pytest
+from tiny import TINY_QUIET, as_set_args
 
 from experiments import sweep as cli
 from graspformer_jax import configs as C
@@ -16,14 +17,8 @@ from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.training import sweep as S
 from graspformer_jax.training.loop import enable_compilation_cache
 
-# Same shapes, model and objective as tests/test_loop.py (compiles are shared through the
-# persistent cache); the swept keys (seed, augmentation) do not change the compiled step.
-TINY = [
-    "model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
-    "loop.steps=10", "loop.log_every=2", "loop.eval_every=4", "loop.checkpoint_every=4",
-    "loop.keep_last=3", "loop.eval_candidates=20", "optim.warmup_steps=2",
-    "loop.tensorboard=false",
-]
+# The suite's tiny run (tests/tiny.py): the swept keys (seed, augmentation) do not change the
+# compiled step, so every point reuses test_loop's program.
 
 
 def test_grid_is_a_cartesian_product_with_the_same_seeds():
@@ -103,7 +98,7 @@ def test_sweep_skips_finished_and_resumes_interrupted(tmp_path):
     prepare_cornell(EMBEDDED_CORNELL, shards, size=64, rotations=1, val_fraction=0.2,
                     progress=False)
     out = tmp_path / "sweep"
-    spec = S.SweepSpec("default", tuple(TINY + [f"data.shards={shards}"]), seed=3, n_seeds=2)
+    spec = S.SweepSpec("default", (*TINY_QUIET, f"data.shards={shards}"), seed=3, n_seeds=2)
     runs = S.plan_runs(S.parse_grid(["data.augment.rotate=0,10"]), [])
     messages = []
     rows = S.sweep(spec, runs, out, log=messages.append)
@@ -142,11 +137,11 @@ def test_sweep_skips_finished_and_resumes_interrupted(tmp_path):
 
 def test_sweep_cross_validates_each_point(tmp_path):
     enable_compilation_cache()
-    tiny = TINY + ["data.rotations=1"]  # TINY's step program: compiled once for the suite
+    tiny = [*TINY_QUIET, "data.rotations=1"]
     out = tmp_path / "sweep"
     argv = ["--recipe", "default", "--out", str(out), "--cv", "2", "--cv-src",
             str(EMBEDDED_CORNELL), "--grid", "data.augment.rotate=0,10"]
-    assert cli.main(argv + [a for s in tiny for a in ("--set", s)]) == 0
+    assert cli.main(argv + as_set_args(tiny)) == 0
     with open(out / "results.csv") as f:
         table = list(csv.DictReader(f))
     assert [r["n"] for r in table] == ["2", "2"]  # 2 folds x 1 seed per point

@@ -1,0 +1,20 @@
+"""The tiny training run that the suite's training tests share: one definition.
+
+A run's compiled program depends on its model, objective and optimiser settings, batch size,
+image size and step count (``graspformer_jax.training.programs``); the suite compiles each
+distinct program once (in process, and through the session's persistent compile cache for the
+subprocesses). The tests that train therefore start from these settings unchanged and add only
+what does not split the program (logging, TensorBoard, monitoring evaluation, the data)."""
+
+TINY = (
+    "model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
+    "loop.steps=10", "loop.log_every=2", "loop.eval_every=4", "loop.checkpoint_every=4",
+    "loop.keep_last=3", "loop.eval_candidates=20", "optim.warmup_steps=2",
+)
+# TINY without TensorBoard's event files: for tests that do not read them.
+TINY_QUIET = (*TINY, "loop.tensorboard=false")
+
+
+def as_set_args(overrides) -> list[str]:
+    """``["a=1", "b=2"]`` -> ``["--set", "a=1", "--set", "b=2"]`` for the CLIs."""
+    return [arg for item in overrides for arg in ("--set", item)]
