@@ -450,14 +450,15 @@ def _open_run_dir(cfg: TrainConfig, workdir, resume: bool, extend: bool = False)
     return files
 
 
-def _starting_state(cfg, checkpointer, train_it, init_state, init_key, shardings, resume,
+def _starting_state(cfg, checkpointer, train_it, init, init_key, resume,
                     say) -> tuple[Any, dict | None]:
     """``(state, meta)``: the latest checkpoint's (``resume``; the iterator moves to its
     position) or a fresh state with ``cfg.init_from``'s encoder (meta None), in the mesh layout.
-    ``init_state``: jitted ``rng -> TrainState`` with ``shardings`` as its output layout.
-    Refuses to start afresh over the checkpoints of an earlier run."""
+    ``init``: ``programs.init_state``'s (jitted ``rng -> TrainState``, its output shardings,
+    the abstract state carrying them). Refuses to start afresh over an earlier run's
+    checkpoints."""
+    init_state, shardings, abstract = init
     latest = checkpointer.latest_step() if resume else None
-    abstract = sharding.on_mesh(jax.eval_shape(init_state, init_key), shardings)
     if latest is not None:
         state, it_state, meta = checkpointer.restore(latest, abstract)
         if it_state.get("process_count") == train_it.process_count:
@@ -519,12 +520,12 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
         return create_train_state(model, tx, key, cfg.data.image_size)
 
     program = programs.program_key(cfg, train_it.steps_per_epoch, total, mesh)
-    init_jitted, shardings = programs.init_state(program, init_state, init_key, mesh)
+    init = programs.init_state(program, init_state, init_key, mesh)
+    _, shardings, _ = init  # the state's layout, which the train step keeps
     checkpointer = Checkpointer(files.checkpoints, keep_last=cfg.loop.keep_last,
                                 keep_best=cfg.loop.keep_best,
                                 async_save=cfg.loop.async_checkpoints)
-    state, meta = _starting_state(cfg, checkpointer, train_it, init_jitted, init_key, shardings,
-                                  resume, say)
+    state, meta = _starting_state(cfg, checkpointer, train_it, init, init_key, resume, say)
     if extend:  # the config is written only now: a refused extension leaves the run as it was
         check_extension(cfg, meta, total, train_it.steps_per_epoch, say)
         if lead:

@@ -49,13 +49,16 @@ def train_step(key: tuple, model, tx, cfg: TrainConfig, mesh, shardings: Any) ->
                         mesh=mesh), mesh, shardings))
 
 
-def init_state(key: tuple, init: Callable, rng, mesh) -> tuple[Callable, Any]:
-    """``(jitted init, shardings)``: ``init(rng) -> TrainState`` (that of ``key``) jitted into
-    the mesh layout, and that layout (``sharding.state_shardings`` of its abstract state)."""
+def init_state(key: tuple, init: Callable, rng, mesh) -> tuple[Callable, Any, Any]:
+    """``(jitted init, shardings, abstract state)``: ``init(rng) -> TrainState`` (that of
+    ``key``) jitted into the mesh layout, that layout (``sharding.state_shardings``), and the
+    state's ``jax.ShapeDtypeStruct``s carrying it (a checkpoint's restore target)."""
 
     def build():
-        shardings = sharding.state_shardings(jax.eval_shape(init, rng), mesh)
-        return jax.jit(init, out_shardings=shardings), shardings
+        abstract = jax.eval_shape(init, rng)
+        shardings = sharding.state_shardings(abstract, mesh)
+        return (jax.jit(init, out_shardings=shardings), shardings,
+                sharding.on_mesh(abstract, shardings))
 
     return _shared(("init", *key), build)
 
