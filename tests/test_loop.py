@@ -174,16 +174,16 @@ def test_workdir_misuse_is_refused(tmp_path, shards):
 
 
 def test_short_run_then_extend_the_finished_run(tmp_path, shards):
-    """An 8-step try of a config that warms up for 30 steps trains (the warm-up cut to 2 steps,
-    and said); resuming it at another length without ``extend`` is refused with the command
-    that continues it; with ``extend`` it goes on from its step-8 checkpoint to step 12 and
-    says how the cosine schedule was re-planned."""
+    """A 10-step try of a config that warms up for 30 steps trains (the warm-up cut to 2 steps,
+    and said: then its program is TINY's, already compiled); resuming it at another length
+    without ``extend`` is refused with the command that continues it; with ``extend`` it goes on
+    from its step-10 checkpoint to step 12 and says how the cosine schedule was re-planned."""
     work = tmp_path / "short"
     cfg = C.build_config("default", [*TINY, f"data.shards={shards}", "optim.warmup_steps=30",
-                                            "loop.steps=8", "loop.tensorboard=false"])
+                                            "loop.tensorboard=false"])
     lines = []
-    assert loop.train(cfg, work, log=lines.append).steps == 8
-    assert ("warm-up: optim.warmup_steps=30 does not fit a run of 8 steps; warming up for 2 "
+    assert loop.train(cfg, work, log=lines.append).steps == 10
+    assert ("warm-up: optim.warmup_steps=30 does not fit a run of 10 steps; warming up for 2 "
             "steps (25% of the run) instead") in lines
 
     longer = C.apply_override(cfg, "loop.steps=12")
@@ -193,15 +193,15 @@ def test_short_run_then_extend_the_finished_run(tmp_path, shards):
     lines.clear()
     result = loop.train(longer, work, resume=True, extend=True, log=lines.append)
     assert result.steps == 12 and result.checkpoint.endswith("checkpoints/12")
-    assert any(line.startswith("resume: step 8 from") for line in lines), lines
+    assert any(line.startswith("resume: step 10 from") for line in lines), lines
     [note] = [line for line in lines if line.startswith("extend:")]
-    lr = re.search(r"^extend: 8 -> 12 steps; the cosine schedule is re-planned over 12 steps: "
-                   r"the learning rate at step 8 goes from (\S+) to (\S+)$", note)
+    lr = re.search(r"^extend: 10 -> 12 steps; the cosine schedule is re-planned over 12 "
+                   r"steps: the learning rate at step 10 goes from (\S+) to (\S+)$", note)
     assert lr and float(lr.group(1)) < float(lr.group(2)), note  # the finished cosine was ~0
     assert [r["step"] for r in _records(work, "train")] == list(range(1, 13))
     assert C.load_config(work / "config.json").loop.steps == 12
-    shorter = C.apply_override(cfg, "loop.steps=10")
-    with pytest.raises(C.ConfigError, match="the run is at step 12 and would end at step 10"):
+    shorter = C.apply_override(cfg, "loop.steps=11")
+    with pytest.raises(C.ConfigError, match="the run is at step 12 and would end at step 11"):
         loop.train(shorter, work, resume=True, extend=True, log=lines.append)
     assert C.load_config(work / "config.json").loop.steps == 12  # the refusal changed nothing
     assert json.loads((work / "result.json").read_text())["steps"] == 12

@@ -110,8 +110,11 @@ def test_bf16_detector_loss_matches_float32_and_trains_float32_params():
     bf16_cfg = GraspDetector(detector_config("swin_test", dtype="bfloat16"))
     assert isinstance(training_model(bf16_cfg), MixedPrecisionModel)
     assert training_model(model) is model
-    new_state, metrics = jax.jit(make_train_step(bf16_cfg, tx, objective))(state, batch, rng)
+    # Traced, not compiled: the step's output dtypes. That the bf16 step runs and trains close
+    # to float32 is test_loop's bf16 run (through the config and the loop).
+    new_state, metrics = jax.eval_shape(make_train_step(bf16_cfg, tx, objective), state, batch,
+                                        rng)
     dtypes = {leaf.dtype for leaf in jax.tree.leaves((new_state.params, new_state.opt_state))
               if jnp.issubdtype(leaf.dtype, jnp.floating)}
     assert dtypes == {jnp.dtype(jnp.float32)}  # master weights and optimiser state stay float32
-    assert np.isfinite(float(metrics["loss"])) and float(metrics["grad_norm"]) > 0
+    assert metrics["loss"].dtype == jnp.float32 and metrics["grad_norm"].shape == ()
