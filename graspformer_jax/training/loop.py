@@ -454,13 +454,11 @@ def _starting_state(cfg, checkpointer, train_it, init, init_key, resume,
                     say) -> tuple[Any, dict | None]:
     """``(state, meta)``: the latest checkpoint's (``resume``; the iterator moves to its
     position) or a fresh state with ``cfg.init_from``'s encoder (meta None), in the mesh layout.
-    ``init``: ``programs.init_state``'s (jitted ``rng -> TrainState``, its output shardings,
-    the abstract state carrying them). Refuses to start afresh over an earlier run's
-    checkpoints."""
-    init_state, shardings, abstract = init
+    ``init``: the run's ``programs.InitProgram``. Refuses to start afresh over an earlier
+    run's checkpoints."""
     latest = checkpointer.latest_step() if resume else None
     if latest is not None:
-        state, it_state, meta = checkpointer.restore(latest, abstract)
+        state, it_state, meta = checkpointer.restore(latest, init.abstract)
         if it_state.get("process_count") == train_it.process_count:
             # The stored iterator state is process 0's; all processes step in lockstep, so
             # (epoch, position) hold for each, with its own process index.
@@ -476,10 +474,10 @@ def _starting_state(cfg, checkpointer, train_it, init, init_key, resume,
             f"{checkpointer.directory.parent}: holds checkpoints (steps "
             f"{checkpointer.all_steps()}) of an earlier run; pass --resume to continue it or "
             "choose a new --workdir")
-    state = init_state(init_key)
+    state = init.jitted(init_key)
     if cfg.init_from:
         params = _init_params_from(cfg.init_from, state.params, say)
-        state = state.replace(params=jax.device_put(params, shardings.params))
+        state = state.replace(params=jax.device_put(params, init.shardings.params))
     return state, None
 
 
@@ -521,7 +519,6 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
 
     program = programs.program_key(cfg, train_it.steps_per_epoch, total, mesh)
     init = programs.init_state(program, init_state, init_key, mesh)
-    _, shardings, _ = init  # the state's layout, which the train step keeps
     checkpointer = Checkpointer(files.checkpoints, keep_last=cfg.loop.keep_last,
                                 keep_best=cfg.loop.keep_best,
                                 async_save=cfg.loop.async_checkpoints)
@@ -543,7 +540,7 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
     return Run(
         cfg=cfg, files=files, say=say, hooks=hooks or TrainHooks(), train_it=train_it,
         val_it=val_it, total=total,
-        train_step=programs.train_step(program, model, tx, cfg, mesh, shardings),
+        train_step=programs.train_step(program, model, tx, cfg, mesh, init.shardings),
         to_device=lambda batch: sharding.global_batch_from_process_local(step_inputs(batch),
                                                                          mesh),
         step_key=step_key, evaluate=make_evaluator(model, cfg, val_it),

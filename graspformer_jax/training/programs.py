@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 
@@ -49,16 +49,24 @@ def train_step(key: tuple, model, tx, cfg: TrainConfig, mesh, shardings: Any) ->
                         mesh=mesh), mesh, shardings))
 
 
-def init_state(key: tuple, init: Callable, rng, mesh) -> tuple[Callable, Any, Any]:
-    """``(jitted init, shardings, abstract state)``: ``init(rng) -> TrainState`` (that of
-    ``key``) jitted into the mesh layout, that layout (``sharding.state_shardings``), and the
-    state's ``jax.ShapeDtypeStruct``s carrying it (a checkpoint's restore target)."""
+class InitProgram(NamedTuple):
+    """A run's jitted state init (``jitted(rng) -> TrainState`` in the mesh layout), that
+    layout (``sharding.state_shardings``) and the state's ``jax.ShapeDtypeStruct``s carrying
+    it (a checkpoint's restore target)."""
+
+    jitted: Callable
+    shardings: Any
+    abstract: Any
+
+
+def init_state(key: tuple, init: Callable, rng, mesh) -> InitProgram:
+    """The :class:`InitProgram` of ``init(rng) -> TrainState`` (that of ``key``)."""
 
     def build():
         abstract = jax.eval_shape(init, rng)
         shardings = sharding.state_shardings(abstract, mesh)
-        return (jax.jit(init, out_shardings=shardings), shardings,
-                sharding.on_mesh(abstract, shardings))
+        return InitProgram(jax.jit(init, out_shardings=shardings), shardings,
+                           sharding.on_mesh(abstract, shardings))
 
     return _shared(("init", *key), build)
 
