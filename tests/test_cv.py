@@ -9,7 +9,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from tiny import TINY_QUIET, as_set_args
+from tiny import TINY_ONE_ROTATION, as_set_args
 
 from experiments import cv as cli
 from graspformer_jax import configs as C
@@ -22,8 +22,8 @@ from graspformer_jax.training.optim import make_optimizer
 from graspformer_jax.training.state import TrainState
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "cornell_sample"
-# The suite's tiny run on one rotation, with no monitoring evaluation (a fold is scored once).
-CV_TINY = [*TINY_QUIET, "data.rotations=1", "loop.eval_every=0"]
+# No monitoring evaluation: a fold is scored once, at its end.
+CV_TINY = [*TINY_ONE_ROTATION, "loop.eval_every=0"]
 
 
 def _objects():

@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from tiny import TINY, as_set_args
+from tiny import TINY, TINY_QUIET, as_set_args
 
 from graspformer_jax import configs as C
 from graspformer_jax.data.prepare import prepare_cornell
@@ -179,8 +179,8 @@ def test_short_run_then_extend_the_finished_run(tmp_path, shards):
     without ``extend`` is refused with the command that continues it; with ``extend`` it goes on
     from its step-10 checkpoint to step 12 and says how the cosine schedule was re-planned."""
     work = tmp_path / "short"
-    cfg = C.build_config("default", [*TINY, f"data.shards={shards}", "optim.warmup_steps=30",
-                                            "loop.tensorboard=false"])
+    cfg = C.build_config("default", [*TINY_QUIET, f"data.shards={shards}",
+                                     "optim.warmup_steps=30"])
     lines = []
     assert loop.train(cfg, work, log=lines.append).steps == 10
     assert ("warm-up: optim.warmup_steps=30 does not fit a run of 10 steps; warming up for 2 "

@@ -9,7 +9,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from tiny import TINY_QUIET
+from tiny import TINY_ONE_ROTATION
 
 from graspformer_jax import configs as C
 from graspformer_jax.data.readers import cornell
@@ -18,9 +18,6 @@ from graspformer_jax.training import cv, loop, pretraining
 
 JACQUARD = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
             / "jacquard_sample").resolve()
-# The suite's tiny run (tests/tiny.py) on one rotation.
-PRE_TINY = [*TINY_QUIET, "data.rotations=1"]
-
 
 def test_pretraining_config_is_the_run_on_the_other_data():
     cfg = C.build_config("cornell_jacquard_cpu", ["data.split=object", "data.fold=2",
@@ -50,7 +47,7 @@ def test_pretraining_config_is_the_run_on_the_other_data():
 
 
 def test_one_command_pretrains_then_starts_from_its_final_encoder(tmp_path):
-    cfg = C.build_config("default", [*PRE_TINY, f"pretrain.source={JACQUARD}"])
+    cfg = C.build_config("default", [*TINY_ONE_ROTATION, f"pretrain.source={JACQUARD}"])
     work, lines = tmp_path / "run", []
     run = loop.setup(cfg, work, log=lines.append)
     run.close()
@@ -81,7 +78,7 @@ def test_one_command_pretrains_then_starts_from_its_final_encoder(tmp_path):
 
 
 def test_cv_folds_share_the_recipes_pretraining(tmp_path, monkeypatch):
-    plan = cv.make_plan("default", [*PRE_TINY, f"pretrain.source={JACQUARD}"],
+    plan = cv.make_plan("default", [*TINY_ONE_ROTATION, f"pretrain.source={JACQUARD}"],
                         src=str(cornell.EMBEDDED_CORNELL), n_folds=2)
     ensured, trained = [], []
 

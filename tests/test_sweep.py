@@ -8,7 +8,7 @@ import shutil
 
 import numpy as np
 import pytest
-from tiny import TINY_QUIET, as_set_args
+from tiny import TINY_ONE_ROTATION, TINY_QUIET, as_set_args
 
 from experiments import sweep as cli
 from graspformer_jax import configs as C
@@ -16,9 +16,6 @@ from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.training import sweep as S
 from graspformer_jax.training.loop import enable_compilation_cache
-
-# The suite's tiny run (tests/tiny.py): the swept keys (seed, augmentation) do not change the
-# compiled step, so every point reuses test_loop's program.
 
 
 def test_grid_is_a_cartesian_product_with_the_same_seeds():
@@ -98,6 +95,7 @@ def test_sweep_skips_finished_and_resumes_interrupted(tmp_path):
     prepare_cornell(EMBEDDED_CORNELL, shards, size=64, rotations=1, val_fraction=0.2,
                     progress=False)
     out = tmp_path / "sweep"
+    # The suite's tiny run: the swept keys (seed, augmentation) leave its compiled step as is.
     spec = S.SweepSpec("default", (*TINY_QUIET, f"data.shards={shards}"), seed=3, n_seeds=2)
     runs = S.plan_runs(S.parse_grid(["data.augment.rotate=0,10"]), [])
     messages = []
@@ -137,11 +135,10 @@ def test_sweep_skips_finished_and_resumes_interrupted(tmp_path):
 
 def test_sweep_cross_validates_each_point(tmp_path):
     enable_compilation_cache()
-    tiny = [*TINY_QUIET, "data.rotations=1"]
     out = tmp_path / "sweep"
     argv = ["--recipe", "default", "--out", str(out), "--cv", "2", "--cv-src",
             str(EMBEDDED_CORNELL), "--grid", "data.augment.rotate=0,10"]
-    assert cli.main(argv + as_set_args(tiny)) == 0
+    assert cli.main(argv + as_set_args(TINY_ONE_ROTATION)) == 0
     with open(out / "results.csv") as f:
         table = list(csv.DictReader(f))
     assert [r["n"] for r in table] == ["2", "2"]  # 2 folds x 1 seed per point

@@ -13,6 +13,8 @@ TINY = (
 )
 # TINY without TensorBoard's event files: for tests that do not read them.
 TINY_QUIET = (*TINY, "loop.tensorboard=false")
+# TINY_QUIET on one offline rotation, for the runs that prepare their own data (CV, pretraining).
+TINY_ONE_ROTATION = (*TINY_QUIET, "data.rotations=1")
 
 
 def as_set_args(overrides) -> list[str]:
