@@ -53,8 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=5, help="top-k accuracy (default: 5)")
     p.add_argument("--variant", action="append", default=[], metavar="V",
                    help="also score the same final checkpoints as: raw (raw parameters of a "
-                        "run with an EMA), tta:SPEC, raw/tta:SPEC; reported beside the "
-                        "headline (repeatable; added to finished folds without retraining)")
+                        "run with an EMA), tta:SPEC, vote:IOU (box voting), or parts joined "
+                        "by / (raw/tta:SPEC); reported beside the headline (repeatable; "
+                        "added to finished folds without retraining)")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help="test-time augmentation for the held-out scoring (see experiments.eval "
                         "--tta); reported instead of single-pass accuracy, so use its own workdir")

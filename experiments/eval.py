@@ -33,7 +33,14 @@ import json
 import sys
 from pathlib import Path
 
-from graspformer_jax.cli import command, crop_arg, quiet_libraries, rank_decay_arg
+from graspformer_jax.cli import (
+    VOTE_IOU_HELP,
+    command,
+    crop_arg,
+    quiet_libraries,
+    rank_decay_arg,
+    vote_iou_arg,
+)
 from graspformer_jax.evaluation import category_report
 from graspformer_jax.evaluation import report as report_lib
 from graspformer_jax.evaluation.tta import SPEC_HELP
@@ -60,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=5, help="top-k accuracy (default: 5)")
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
+    p.add_argument("--vote-iou", type=vote_iou_arg, default=None, metavar="IOU",
+                   help=VOTE_IOU_HELP)
     p.add_argument("--top-k", type=int, default=100, help="candidates per image before NMS")
     p.add_argument("--max-grasps", type=_optional_int, default=MAPG_KEEP_PER_IMAGE,
                    help="grasps kept per image after NMS (default: %(default)s; 'all')")
@@ -111,7 +120,8 @@ def decode_settings(args, source, predictor) -> DecodeSettings:
         decay = MAPG_RANK_DECAY if source.has_categories and predictor.n_classes > 1 else None
     return DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
                           max_grasps=args.max_grasps, class_aware=args.nms == "per-category",
-                          max_per_class=args.max_per_class, rank_decay=decay)
+                          max_per_class=args.max_per_class, rank_decay=decay,
+                          vote_iou=args.vote_iou)
 
 
 def check_overlap(source, predictor, args):
@@ -160,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                            "candidates": args.top_k, "max_grasps": args.max_grasps,
                            "max_per_class": settings.max_per_class,
                            "rank_decay": settings.rank_decay, "nms": args.nms,
+                           "vote_iou": settings.vote_iou,
                            "crop": source.crop
                            if hasattr(source, "crop") else "from the shards"}, **result}
     result["category_files"] = category_report.write_category_files(

@@ -23,7 +23,14 @@ import argparse
 import json
 import sys
 
-from graspformer_jax.cli import command, crop_arg, quiet_libraries, rank_decay_arg
+from graspformer_jax.cli import (
+    VOTE_IOU_HELP,
+    command,
+    crop_arg,
+    quiet_libraries,
+    rank_decay_arg,
+    vote_iou_arg,
+)
 from graspformer_jax.errors import EXIT_NOT_REPRODUCED
 from graspformer_jax.evaluation.tta import SPEC_HELP
 from graspformer_jax.inference.export import export_bundle
@@ -54,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: off)")
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
+    p.add_argument("--vote-iou", type=vote_iou_arg, default=None, metavar="IOU",
+                   help=f"{VOTE_IOU_HELP}; stored")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP}; recorded in bundle.json and applied when the bundle is "
                         "loaded (default: none)")
@@ -72,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     crop = args.crop or training_crop(cfg, args.checkpoint) or "centre"
     settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
                               max_grasps=args.max_grasps, max_per_class=args.max_per_class,
-                              rank_decay=args.rank_decay)
+                              rank_decay=args.rank_decay, vote_iou=args.vote_iou)
     meta = export_bundle(cfg, found.params, args.out, top_k=args.top_k, crop=crop,
                          settings=settings, symbolic_batch=not args.fixed_batch,
                          source=str(args.checkpoint), origin=found.origin,

@@ -32,7 +32,14 @@ import sys
 from pathlib import Path
 
 from graspformer_jax import viz
-from graspformer_jax.cli import command, crop_arg, quiet_libraries, rank_decay_arg
+from graspformer_jax.cli import (
+    VOTE_IOU_HELP,
+    command,
+    crop_arg,
+    quiet_libraries,
+    rank_decay_arg,
+    vote_iou_arg,
+)
 from graspformer_jax.data.readers.sample import read_rgb
 from graspformer_jax.evaluation.pictures import detection_figure
 from graspformer_jax.evaluation.tta import SPEC_HELP
@@ -65,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP} (default: a bundle's own, else a single pass)")
     p.add_argument("--nms-iou", type=float, default=0.5)
+    p.add_argument("--vote-iou", type=vote_iou_arg, default=None, metavar="IOU",
+                   help=VOTE_IOU_HELP)
     p.add_argument("--which", default="latest", choices=("best", "latest"),
                    help="checkpoint step of a workdir (default: latest, the final parameters)")
     p.add_argument("--foreign-crop", default="centre", choices=FOREIGN_CROP_POLICIES,
@@ -80,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     images = [read_rgb(p) for p in args.images]
     settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
                               max_grasps=args.max_grasps,
-                              max_per_class=args.max_per_class, rank_decay=args.rank_decay)
+                              max_per_class=args.max_per_class, rank_decay=args.rank_decay,
+                              vote_iou=args.vote_iou)
     predictor = open_predictor(args.checkpoint, settings=settings, which=args.which,
                                foreign_crop=args.foreign_crop, tta=args.tta)
     print(f"model: {describe_origin(predictor.origin)} of {args.checkpoint}", file=sys.stderr)

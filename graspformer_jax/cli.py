@@ -4,7 +4,8 @@
 a bad config, data folder, shard set, checkpoint or bundle; and ``OSError``: a file that cannot
 be read or written) into one ``error: ...`` line on stderr and the error's exit code (2, or 3
 for a diverged training run); anything else is a bug and keeps its traceback. ``crop_arg`` is
-the argparse type of every ``--crop`` option, ``rank_decay_arg`` of every ``--rank-decay``.
+the argparse type of every ``--crop`` option, ``rank_decay_arg`` of every ``--rank-decay``,
+``vote_iou_arg`` of every ``--vote-iou``.
 """
 
 from __future__ import annotations
@@ -54,6 +55,22 @@ def rank_decay_arg(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
     if not 0.0 < value <= 1.0:
         raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+    return value
+
+
+#: The help text of every ``--vote-iou`` option.
+VOTE_IOU_HELP = ("box voting: each kept grasp's box becomes the score-weighted mean of the "
+                 "candidates overlapping it by IoU > this, in [0, 1) (default: off)")
+
+
+def vote_iou_arg(text: str) -> float:
+    """``--vote-iou`` values: a number in [0, 1) (see ``decode.vote_boxes``)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
     return value
 
 

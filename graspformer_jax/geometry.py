@@ -132,3 +132,18 @@ def iou_matrix(grasps_a, grasps_b) -> np.ndarray:
 def iou(grasp_a, grasp_b) -> float:
     """Exact polygon IoU of two single grasps ``[x, y, w, h, theta]``."""
     return float(iou_matrix(np.reshape(grasp_a, (1, 5)), np.reshape(grasp_b, (1, 5)))[0, 0])
+
+
+def weighted_mean_grasp(grasps, weights) -> np.ndarray:
+    """(N, 5) grasps, (N,) weights >= 0 (not all 0) -> their weighted mean ``[x, y, w, h,
+    theta]``: centre and size arithmetically, theta as the circular mean of ``2 theta``
+    (theta is defined mod pi), wrapped to ``[-pi/2, pi/2)``."""
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    w = np.asarray(weights, np.float64).reshape(-1)
+    if len(g) == 0 or len(w) != len(g) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError(f"weighted_mean_grasp: need N >= 1 grasps and N weights >= 0 with a "
+                         f"positive sum, got {g.shape} grasps and weights {w[:4]}...")
+    w = w / w.sum()
+    two = 2.0 * g[:, 4]
+    theta = 0.5 * np.arctan2(np.sum(w * np.sin(two)), np.sum(w * np.cos(two)))
+    return np.concatenate([w @ g[:, :4], [wrap_angle(theta)]])

@@ -91,6 +91,14 @@ def test_object_split_without_a_map_is_refused(tmp_path, capsys):
     assert "error:" in capsys.readouterr().err
 
 
+def test_variants_parse_and_bad_ones_are_refused():
+    assert cv.parse_variant("vote:0.5") == cv.Variant(vote_iou=0.5)
+    assert cv.parse_variant("raw/tta:flip/vote:0.3") == cv.Variant(True, "flip", 0.3)
+    for bad in ("vote:1", "vote:-0.1", "vote:x", "best", "tta:spin"):
+        with pytest.raises((cv.CVError, ValueError)):
+            cv.parse_variant(bad)
+
+
 def test_final_parameters_not_the_best(tmp_path):
     """The best-on-validation checkpoint (step 1) differs from the final one (step 2): the
     cross-validation must score step 2's parameters."""

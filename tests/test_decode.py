@@ -198,3 +198,27 @@ def test_score_heatmap_takes_the_max_over_levels():
     both = d.device_outputs(as_head_outputs(out), ANCHOR_SCALE, top_k=3)
     assert set(both) == {"grasps", "classes", "scores", "heatmap"}
     np.testing.assert_allclose(np.asarray(both["scores"][0]), [0.95, 0.9, 0.6], rtol=1e-5)
+
+
+def test_box_voting_by_hand():
+    """vote_iou: a kept grasp becomes the score-weighted mean of the candidates overlapping it
+    by IoU > vote_iou (itself included); the score and the ranking stay; candidates of
+    another class vote only without class-aware NMS."""
+    g = np.array([[50, 50, 40, 10, 0],      # kept (0.9)
+                  [52, 50, 40, 10, 0],      # IoU 38/42 with it: suppressed, votes
+                  [50, 51, 40, 10, 0],      # IoU 9/11, another class
+                  [150, 50, 40, 12, 0]],    # far away: kept, alone
+                 float)
+    scores, classes = np.array([0.9, 0.3, 0.6, 0.5]), np.array([0, 0, 1, 0])
+    plain = d.select_grasps(g, classes, scores, nms_iou=0.5)
+    voted = d.select_grasps(g, classes, scores, nms_iou=0.5, vote_iou=0.5)
+    np.testing.assert_array_equal(voted[:, 5:], plain[:, 5:])
+    np.testing.assert_allclose(voted[0, :5], [(0.9 * 50 + 0.3 * 52) / 1.2, 50, 40, 10, 0])
+    np.testing.assert_allclose(voted[1:, :5], plain[1:, :5])  # the class-1 grasp and the far one
+    agnostic = d.select_grasps(g, classes, scores, nms_iou=0.5, vote_iou=0.5, class_aware=False)
+    np.testing.assert_allclose(agnostic[0, :2], [(0.9 * 50 + 0.3 * 52 + 0.6 * 50) / 1.8,
+                                                 (0.9 * 50 + 0.3 * 50 + 0.6 * 51) / 1.8])
+    # Above 38/42 = 0.905 only the kept grasp itself votes.
+    np.testing.assert_allclose(d.select_grasps(g, classes, scores, vote_iou=0.95), plain)
+    with pytest.raises(ValueError, match="vote_iou must be in"):
+        d.vote_boxes(g[:1], [0], g, scores, classes, 1.0)

@@ -84,18 +84,21 @@ def test_tta_in_eval_predict_and_the_bundle(workdir, tmp_path, capsys):
     assert "test-time augmentation flip" in capsys.readouterr().out
     report = json.loads((out / "report.json").read_text())
     assert report["tta"] == "flip" and report["origin"]["step"] == 3
-    assert predict_cli.main(["--checkpoint", str(workdir), str(IMAGE), "--tta", "flip"]) == 0
+    assert predict_cli.main(["--checkpoint", str(workdir), str(IMAGE), "--tta", "flip",
+                             "--vote-iou", "0.5"]) == 0
     entry = json.loads(capsys.readouterr().out)[0]
     assert entry["tta"] == "flip" and entry["checkpoint"]["step"] == 3 and entry["grasps"]
 
     bundle_dir = tmp_path / "bundle_tta"
     assert export_cli.main(["--checkpoint", str(workdir), "--out", str(bundle_dir),
-                            "--tta", "flip", "--rank-decay", "0.5", "--max-per-class", "2"]) == 0
+                            "--tta", "flip", "--rank-decay", "0.5", "--max-per-class", "2",
+                            "--vote-iou", "0.5"]) == 0
     assert json.loads(capsys.readouterr().out)["tta"] == "flip"
     assert inference.load(bundle_dir).tta == "flip"
     single = inference.load(bundle_dir, tta="none")
     assert single.tta is None  # the stored decoding defaults come back with the bundle
     assert single.settings.rank_decay == 0.5 and single.settings.max_per_class == 2
+    assert single.settings.vote_iou == 0.5
     assert eval_cli.main([*args[:1], str(bundle_dir), *args[2:]]) == 0
     assert json.loads((out / "report.json").read_text())["tta"] == "flip"
     assert export_cli.main(["--checkpoint", str(workdir), "--out", str(tmp_path / "x"),

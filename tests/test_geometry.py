@@ -133,3 +133,18 @@ def test_validate_grasps_names_problem():
         geo.validate_grasps([[1, 1, 1, 1, 0], [np.nan, 1, 1, 1, 0]], where="file.txt")
     with pytest.raises(ValueError, match="non-positive"):
         geo.validate_grasps([[1, 1, 0, 1, 0]])
+
+
+def test_weighted_mean_grasp_by_hand():
+    """Centre and size: the weighted mean; theta: the mean of 2 theta on the circle, so 0 and
+    60 deg give 30 deg, and 80 and -80 deg (10 deg either side of the wrap) give -90 deg."""
+    g = np.array([[10, 20, 30, 8, 0.0], [30, 40, 50, 12, math.radians(60)]])
+    np.testing.assert_allclose(geo.weighted_mean_grasp(g, [1, 1]),
+                               [20, 30, 40, 10, math.radians(30)], atol=1e-12)
+    np.testing.assert_allclose(geo.weighted_mean_grasp(g, [3, 1])[:4], [15, 25, 35, 9])
+    across = np.array([[0, 0, 10, 5, math.radians(80)], [0, 0, 10, 5, math.radians(-80)]])
+    assert geo.weighted_mean_grasp(across, [1, 1])[4] == pytest.approx(-math.pi / 2)
+    np.testing.assert_allclose(geo.weighted_mean_grasp(g[:1], [0.2]), g[0])
+    for bad in ([1, -1], [0, 0], [1]):
+        with pytest.raises(ValueError, match="weighted_mean_grasp"):
+            geo.weighted_mean_grasp(g, bad)

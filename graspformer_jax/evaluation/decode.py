@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from graspformer_jax.data.transforms import to_original  # noqa: F401  (re-exported, see docstring)
-from graspformer_jax.geometry import bin_to_angle, iou_matrix, wrap_angle
+from graspformer_jax.geometry import bin_to_angle, iou_matrix, weighted_mean_grasp, wrap_angle
 from graspformer_jax.models.head import decode_box
 from graspformer_jax.models.levels import LEVELS, STRIDES, level_name
 
@@ -212,18 +212,44 @@ def rerank_rows(rows, *, rank_decay: float | None = None, max_per_class: int | N
     return out
 
 
+def vote_boxes(kept, kept_classes, grasps, scores, classes, vote_iou: float,
+               class_aware: bool = True) -> np.ndarray:
+    """Box voting (Gidaris & Komodakis 2015): each of the (M, 5) ``kept`` grasps becomes the
+    score-weighted :func:`geometry.weighted_mean_grasp` of the (K, 5) candidates ``grasps``
+    whose IoU with it is ``> vote_iou`` (of its class when ``class_aware``), itself included
+    when it is a candidate. A kept grasp no candidate overlaps stays as it is. Returns (M, 5)."""
+    kept = np.asarray(kept, np.float64).reshape(-1, 5)
+    if not 0.0 <= vote_iou < 1.0:
+        raise ValueError(f"vote_iou must be in [0, 1), got {vote_iou}")
+    if len(kept) == 0 or len(grasps) == 0:
+        return kept
+    members = iou_matrix(kept, grasps) > vote_iou
+    if class_aware:
+        members &= np.asarray(kept_classes)[:, None] == np.asarray(classes)[None, :]
+    weights = np.asarray(scores, np.float64)
+    out = kept.copy()
+    for i in range(len(kept)):
+        m = members[i] & (weights > 0)
+        if np.any(m):
+            out[i] = weighted_mean_grasp(np.asarray(grasps)[m], weights[m])
+    return out
+
+
 def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
                   nms_iou: float = 0.5, max_grasps: int | None = None,
                   image_size=None, class_aware: bool = True,
                   max_per_class: int | None = None,
-                  rank_decay: float | None = None) -> np.ndarray:
+                  rank_decay: float | None = None,
+                  vote_iou: float | None = None) -> np.ndarray:
     """Host part for one image: (K, 5), (K,), (K,) candidates -> (K', 7) ranked rows.
 
     Drops scores ``< score_threshold`` and, with ``image_size = (H, W)``, centres outside
     ``[-0.5, W - 0.5) x [-0.5, H - 0.5)`` (e.g. padding); wraps theta; runs NMS (per class
-    when ``class_aware``); then :func:`rerank_rows`: with ``rank_decay`` each class's r-th
-    grasp is scored ``score * rank_decay**r`` and re-ranked, at most ``max_per_class`` of each
-    class are kept (None: no cap), then at most ``max_grasps`` in all.
+    when ``class_aware``); with ``vote_iou`` each kept grasp's geometry becomes the
+    :func:`vote_boxes` mean of the candidates overlapping it (None: off); then
+    :func:`rerank_rows`: with ``rank_decay`` each class's r-th grasp is scored
+    ``score * rank_decay**r`` and re-ranked, at most ``max_per_class`` of each class are kept
+    (None: no cap), then at most ``max_grasps`` in all.
     """
     g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
     c = np.asarray(classes).reshape(-1).astype(np.float64)
@@ -235,7 +261,10 @@ def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
     g, c, s = g[keep], c[keep], s[keep]
     g[:, 4] = wrap_angle(g[:, 4])
     order = rotated_nms(g, s, nms_iou, c if class_aware else None)
-    rows = np.concatenate([g[order], c[order, None], s[order, None]], axis=1)
+    kept = g[order]
+    if vote_iou is not None:
+        kept = vote_boxes(kept, c[order], g, s, c, vote_iou, class_aware)
+    rows = np.concatenate([kept, c[order, None], s[order, None]], axis=1)
     return rerank_rows(rows, rank_decay=rank_decay, max_per_class=max_per_class,
                        max_grasps=max_grasps)
 
@@ -244,7 +273,8 @@ def decode_grasps(outputs, model_cfg, *, score_threshold: float = 0.0, top_k: in
                   nms_iou: float = 0.5, max_grasps: int | None = None, image_size=None,
                   refine_angle: bool = True, class_aware: bool = True,
                   max_per_class: int | None = None,
-                  rank_decay: float | None = None) -> list[np.ndarray]:
+                  rank_decay: float | None = None,
+                  vote_iou: float | None = None) -> list[np.ndarray]:
     """Head outputs of a batch -> per image a (K', 7) float64 array
     ``[x, y, w, h, theta (rad), class, score]`` ranked by score, in input-image pixels.
 
@@ -256,7 +286,7 @@ def decode_grasps(outputs, model_cfg, *, score_threshold: float = 0.0, top_k: in
     return select_candidates(cands, score_threshold=score_threshold, nms_iou=nms_iou,
                              max_grasps=max_grasps, image_size=image_size,
                              class_aware=class_aware, max_per_class=max_per_class,
-                             rank_decay=rank_decay)
+                             rank_decay=rank_decay, vote_iou=vote_iou)
 
 
 def select_candidates(cands: Mapping, **kwargs) -> list[np.ndarray]:

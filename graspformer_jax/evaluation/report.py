@@ -515,12 +515,15 @@ def format_summary(report: dict) -> str:
 
 
 def _decode_text(d: dict) -> str:
-    """``"per-category NMS 0.5, rank decay 0.25, <= 1 per category, 20 kept per image"``."""
+    """``"per-category NMS 0.5, box voting IoU > 0.5, rank decay 0.25, <= 1 per category,
+    20 kept per image"``."""
     nms = "per-category" if d.get("class_aware", True) else "class-agnostic"
     cap = d.get("max_per_class")
     keep = d.get("max_grasps")
     decay = d.get("rank_decay")
+    vote = d.get("vote_iou")
     return (f"{nms} NMS {d.get('nms_iou', 0.5):g}"
+            + ("" if vote is None else f", box voting IoU > {vote:g}")
             + ("" if decay is None else f", rank decay {decay:g}")
             + ("" if cap is None else f", <= {cap} per category")
             + (", all kept" if keep is None else f", {keep} kept per image"))

@@ -135,19 +135,10 @@ def fuse(grasps: list[np.ndarray], scores: list[np.ndarray], classes: list[np.nd
         best_j[:, v] = np.where(has, cols[k], -1)
     fused = best.mean(axis=1) if fusion == "vote" else s
     if mean_boxes:
-        g = np.stack([_mean_grasp(g, best_j[i], best[i]) for i in range(len(s))])
+        g = np.stack([geometry.weighted_mean_grasp(g[best_j[i][best_j[i] >= 0]],
+                                                   best[i][best_j[i] >= 0])
+                      for i in range(len(s))])
     return g, fused, c
-
-
-def _mean_grasp(g: np.ndarray, members: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Score-weighted mean of the member grasps: centre and size arithmetically, the angle as
-    the circular mean of 2 theta (theta is defined mod pi)."""
-    keep = members >= 0
-    m, w = g[members[keep]], weights[keep]
-    w = w / max(w.sum(), 1e-12)
-    two = 2.0 * m[:, 4]
-    theta = 0.5 * math.atan2(float(np.sum(w * np.sin(two))), float(np.sum(w * np.cos(two))))
-    return np.concatenate([(w[:, None] * m[:, :4]).sum(0), [theta]])
 
 
 class TTAPredictor:
@@ -197,7 +188,8 @@ class TTAPredictor:
                                              nms_iou=st.nms_iou, max_grasps=st.max_grasps,
                                              class_aware=st.class_aware,
                                              max_per_class=st.max_per_class,
-                                             rank_decay=st.rank_decay))
+                                             rank_decay=st.rank_decay,
+                                             vote_iou=st.vote_iou))
         return rows, heatmaps
 
     def run_batch(self, images: np.ndarray):

@@ -112,7 +112,9 @@ class DecodeSettings:
     """Host-side decoding: keep scores >= ``score_threshold``, rotated NMS at ``nms_iou``
     (per class when ``class_aware``), each class's r-th grasp scored ``score * rank_decay**r``
     (None: off; ``decode.decay_by_class_rank``), at most ``max_per_class`` of one class (None:
-    no cap) and ``max_grasps`` per image (None: all)."""
+    no cap) and ``max_grasps`` per image (None: all); with ``vote_iou`` each kept grasp's box
+    is the score-weighted mean of the candidates overlapping it by IoU > ``vote_iou``
+    (``decode.vote_boxes``; None: off)."""
 
     score_threshold: float = 0.0
     nms_iou: float = 0.5
@@ -120,6 +122,7 @@ class DecodeSettings:
     class_aware: bool = True
     max_per_class: int | None = None
     rank_decay: float | None = None
+    vote_iou: float | None = None
 
     def select_kwargs(self) -> dict:
         """The keywords of ``decode.select_grasps`` / ``select_candidates``."""
@@ -337,7 +340,7 @@ def _load_single(directory: Path, meta: dict, crop, settings, foreign_crop) -> P
     d = meta.get("decode", {})
     default = DecodeSettings(**{k: d[k] for k in
                                 ("score_threshold", "nms_iou", "max_grasps", "class_aware",
-                                 "max_per_class", "rank_decay")
+                                 "max_per_class", "rank_decay", "vote_iou")
                                 if k in d})
     return Predictor(exported.call, params, image_size=s,
                      crop=meta.get("crop", "centre") if crop is None else crop,

@@ -31,6 +31,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -336,11 +337,19 @@ def final_parameters(train_dir: Path, *, ema: bool = True):
     return step, cfg, params
 
 
-def parse_variant(text: str) -> tuple[bool, str | None]:
-    """An extra evaluation of the same final checkpoint: ``raw`` (the raw parameters of a run
-    that keeps an EMA), ``tta:SPEC`` (test-time augmentation) or ``raw/tta:SPEC`` ->
-    ``(raw, tta spec)``."""
-    raw, tta = False, None
+class Variant(NamedTuple):
+    """An extra evaluation of a fold's final checkpoint (:func:`parse_variant`)."""
+
+    raw: bool = False
+    tta: str | None = None
+    vote_iou: float | None = None
+
+
+def parse_variant(text: str) -> Variant:
+    """``/``-joined parts: ``raw`` (the raw parameters of a run that keeps an EMA),
+    ``tta:SPEC`` (test-time augmentation), ``vote:IOU`` (box voting in the decoding,
+    ``decode.vote_boxes``), e.g. ``raw/tta:flip`` or ``vote:0.5``."""
+    raw, tta, vote = False, None, None
     for part in text.split("/"):
         if part == "raw":
             raw = True
@@ -348,9 +357,20 @@ def parse_variant(text: str) -> tuple[bool, str | None]:
             from graspformer_jax.evaluation.tta import parse_spec
 
             tta = parse_spec(part[4:]).text
+        elif part.startswith("vote:") and _is_fraction(part[5:]):
+            vote = float(part[5:])
         else:
-            raise CVError(f"variant {text!r}: use raw, tta:SPEC or raw/tta:SPEC")
-    return raw, tta
+            raise CVError(f"variant {text!r}: use raw, tta:SPEC, vote:IOU (0 <= IOU < 1) or "
+                          "such parts joined by / (e.g. raw/tta:flip)")
+    return Variant(raw, tta, vote)
+
+
+def _is_fraction(text: str) -> bool:
+    """``text`` is a number in [0, 1)."""
+    try:
+        return 0.0 <= float(text) < 1.0
+    except ValueError:
+        return False
 
 
 def evaluate_fold(plan: CVPlan, fold: int, train_dir: Path, out_dir: Path | None,
@@ -361,10 +381,10 @@ def evaluate_fold(plan: CVPlan, fold: int, train_dir: Path, out_dir: Path | None
     from graspformer_jax.inference import live as inference
 
     opts = plan.eval
-    raw, tta = parse_variant(variant) if variant else (False, opts.tta)
+    raw, tta, vote = parse_variant(variant) if variant else Variant(tta=opts.tta)
     step, cfg, params = final_parameters(train_dir, ema=not raw)
     settings = inference.DecodeSettings(score_threshold=opts.score_threshold,
-                                        nms_iou=opts.nms_iou, max_grasps=None)
+                                        nms_iou=opts.nms_iou, max_grasps=None, vote_iou=vote)
     predictor = inference.from_params(cfg.model, params, cfg.data.image_size,
                                       top_k=opts.candidates, settings=settings,
                                       description=f"{train_dir / CHECKPOINTS_DIR} step {step}")
@@ -377,7 +397,7 @@ def evaluate_fold(plan: CVPlan, fold: int, train_dir: Path, out_dir: Path | None
                                  pictures_dir=out_dir)
     ema = getattr(cfg.optim, "ema_decay", 0.0) > 0 and not raw
     return {"evaluated_step": step, "which": "latest", "params": "ema" if ema else "raw",
-            "tta": tta, **result}
+            "tta": tta, "vote_iou": vote, **result}
 
 
 def add_variants(record: dict, plan: CVPlan, fold: int, train_dir: Path,
@@ -389,7 +409,7 @@ def add_variants(record: dict, plan: CVPlan, fold: int, train_dir: Path,
         if v not in have:
             r = evaluate_fold(plan, fold, train_dir, None, v)
             have[v] = {k: r[k] for k in ("accuracy", "top_k_accuracy", "grid", "params", "tta",
-                                         "evaluated_step", "n_images")}
+                                         "vote_iou", "evaluated_step", "n_images")}
             added = True
     return added
 
@@ -522,7 +542,8 @@ def summarise_variants(records: Sequence[dict]) -> dict:
     out = {}
     for name in sorted(names):
         vs = [r["variants"][name] for r in records]
-        entry = {"params": vs[0]["params"], "tta": vs[0]["tta"]}
+        entry = {"params": vs[0]["params"], "tta": vs[0]["tta"],
+                 "vote_iou": vs[0].get("vote_iou")}
         for key in ("accuracy", "top_k_accuracy"):
             m, s = mean_std([v[key] for v in vs])
             dm, ds = mean_std([v[key] - r[key] for v, r in zip(vs, records, strict=True)])
@@ -562,11 +583,12 @@ def format_markdown(summary: dict) -> str:
     if summary.get("variants"):
         lines += ["Other evaluations of the same final checkpoints (difference: variant minus "
                   "headline, per fold):", "",
-                  f"| variant | params | TTA | top-1 | top-{k} | top-1 diff | top-{k} diff |",
-                  "|---|---|---|---|---|---|---|"]
+                  f"| variant | params | TTA | box voting | top-1 | top-{k} | top-1 diff | "
+                  f"top-{k} diff |", "|---|---|---|---|---|---|---|---|"]
         for name, v in summary["variants"].items():
             a, t = v["accuracy"], v["top_k_accuracy"]
-            lines.append(f"| {name} | {v['params']} | {v['tta'] or '-'} | "
+            vote = "-" if v.get("vote_iou") is None else f"IoU > {v['vote_iou']:g}"
+            lines.append(f"| {name} | {v['params']} | {v['tta'] or '-'} | {vote} | "
                          f"{100 * a['mean']:.1f} ± {100 * a['std']:.1f} | "
                          f"{100 * t['mean']:.1f} ± {100 * t['std']:.1f} | "
                          f"{_signed(a['diff_mean'])} ± {100 * a['diff_std']:.1f} | "
