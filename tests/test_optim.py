@@ -11,7 +11,9 @@ import pytest
 from graspformer_jax.configs import OptimConfig, get_recipe
 from graspformer_jax.training.optim import (
     SHORT_RUN_WARMUP_FRACTION,
+    clip_by_global_norm,
     fitted_warmup,
+    global_norm,
     make_optimizer,
     make_schedule,
     warmup_note,
@@ -120,6 +122,27 @@ def test_clip_norm_bounds_the_update():
                              total_steps=1)
     updates, _ = no_clip.update(grads, no_clip.init(params), params)
     assert float(optax.tree.norm(updates)) == pytest.approx(float(optax.tree.norm(grads)))
+
+
+def test_fused_global_norm_and_clip_match_float64_and_optax():
+    """The one-reduction norm equals the float64 norm of all leaves (and optax's per-leaf one);
+    the clip built on it gives optax's clipped updates, below and above the limit, with the
+    same (empty) state, so checkpoints keep their layout."""
+    rng = np.random.default_rng(0)
+    tree = {"w": rng.normal(size=(7, 5)).astype(np.float32), "b": rng.normal(size=3).astype(
+        np.float32), "deep": {"k": rng.normal(size=(2, 3, 4)).astype(np.float32)}}
+    want = np.sqrt(sum(np.sum(np.asarray(x, np.float64) ** 2) for x in jax.tree.leaves(tree)))
+    for fused in (True, False):
+        assert float(jax.jit(lambda t, f=fused: global_norm(t, fused=f))(tree)) == \
+            pytest.approx(want, rel=1e-6)
+    for limit in (0.5 * want, 2.0 * want):
+        ours, theirs = clip_by_global_norm(limit), optax.clip_by_global_norm(limit)
+        got, state = ours.update(tree, ours.init(tree))
+        ref, ref_state = theirs.update(tree, theirs.init(tree))
+        assert type(state) is type(ref_state)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-6)
+        assert float(global_norm(got)) == pytest.approx(min(limit, want), rel=1e-6)
 
 
 def test_bad_configs_raise():

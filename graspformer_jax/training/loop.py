@@ -511,7 +511,8 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
     if warmup_note(cfg.optim, total):
         say(warmup_note(cfg.optim, total))
     model = GraspDetector(cfg.model)
-    tx = make_optimizer(cfg.optim, steps_per_epoch=train_it.steps_per_epoch, total_steps=total)
+    tx = make_optimizer(cfg.optim, steps_per_epoch=train_it.steps_per_epoch, total_steps=total,
+                        fused_norm=sharding.params_replicated(mesh))
     init_key, step_key = jax.random.split(jax.random.key(cfg.loop.seed))
 
     def init_state(key):

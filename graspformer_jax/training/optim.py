@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import optax
 
 from graspformer_jax.configs.optim import NO_DECAY_PATTERNS, OptimConfig
@@ -73,13 +74,44 @@ def weight_decay_mask(params, patterns=NO_DECAY_PATTERNS):
     return jax.tree_util.tree_map_with_path(decide, params)
 
 
-def make_optimizer(cfg: OptimConfig, *, steps_per_epoch: int,
-                   total_steps: int) -> optax.GradientTransformation:
+def global_norm(tree, *, fused: bool = True) -> jax.Array:
+    """The L2 norm of all leaves of ``tree`` together (a float32 scalar).
+
+    ``fused``: one reduction over the concatenated leaves. XLA's CPU compiler emits a kernel per
+    reduction, so this compiles several seconds faster than one reduction per leaf for a model's
+    ~200 parameter arrays. For replicated trees; an FSDP-sharded tree takes ``fused=False``
+    (``optax.tree.norm``, per leaf), since a concatenation would gather its shards."""
+    leaves = jax.tree.leaves(tree)
+    if not fused or not leaves:
+        return optax.tree.norm(tree)
+    flat = jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in leaves])
+    return jnp.sqrt(jnp.sum(jnp.square(flat)))
+
+
+def clip_by_global_norm(max_norm: float, *, fused: bool = True) -> optax.GradientTransformation:
+    """``optax.clip_by_global_norm`` (the same rule and state) with :func:`global_norm`: updates
+    whose norm is ``>= max_norm`` are scaled to it."""
+    if not fused:
+        return optax.clip_by_global_norm(max_norm)
+
+    def update(updates, state, params=None):
+        del params
+        norm = global_norm(updates)
+        keep = norm < max_norm
+        return jax.tree.map(lambda t: jnp.where(keep, t, (t / norm.astype(t.dtype)) * max_norm),
+                            updates), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
+def make_optimizer(cfg: OptimConfig, *, steps_per_epoch: int, total_steps: int,
+                   fused_norm: bool = True) -> optax.GradientTransformation:
     """Build the optax transformation: [clip] -> [masked decay] -> SGD or AdamW with schedule
     [-> an EMA of the parameters when ``cfg.ema_decay > 0``].
 
     The decay mask is computed from the parameter tree the transformation is initialised with,
-    so the transformation can be built before the model.
+    so the transformation can be built before the model. ``fused_norm``: the clip's
+    :func:`global_norm` (False for FSDP-sharded parameters).
     """
     schedule = make_schedule(cfg, steps_per_epoch=steps_per_epoch, total_steps=total_steps)
 
@@ -88,7 +120,7 @@ def make_optimizer(cfg: OptimConfig, *, steps_per_epoch: int,
 
     parts = []
     if cfg.clip_norm is not None:
-        parts.append(optax.clip_by_global_norm(cfg.clip_norm))
+        parts.append(clip_by_global_norm(cfg.clip_norm, fused=fused_norm))
     if cfg.name == "sgd":
         if cfg.weight_decay > 0:
             parts.append(optax.add_decayed_weights(cfg.weight_decay, mask=mask))

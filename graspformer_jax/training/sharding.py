@@ -93,6 +93,11 @@ def make_mesh(fsdp_size: int = 1, devices: Sequence[jax.Device] | None = None) -
     return Mesh(grid, BATCH_AXES)
 
 
+def params_replicated(mesh: Mesh | None) -> bool:
+    """True when every device holds whole parameters (no mesh, or an ``"fsdp"`` axis of 1)."""
+    return mesh is None or mesh.shape[FSDP_AXIS] == 1
+
+
 def batch_sharding(mesh: Mesh) -> NamedSharding:
     """Split the leading (batch) axis over every device of ``mesh``; other axes whole."""
     return NamedSharding(mesh, PartitionSpec(BATCH_AXES))

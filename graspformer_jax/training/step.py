@@ -15,7 +15,8 @@ from graspformer_jax.data.shards import NEGATIVE_FIELDS
 from graspformer_jax.models.levels import STRIDES
 from graspformer_jax.objective.losses import loss_normalizers, total_loss
 from graspformer_jax.objective.targets import assign_targets
-from graspformer_jax.training import precision
+from graspformer_jax.training import precision, sharding
+from graspformer_jax.training.optim import global_norm
 from graspformer_jax.training.sharding import split_microbatches
 from graspformer_jax.training.state import TrainState
 
@@ -120,13 +121,14 @@ def make_train_step(model, tx: optax.GradientTransformation, objective_cfg: Obje
     scalars ``loss`` (the weighted total), the unweighted ``LOSS_TERMS``, ``grad_norm``, ``n_pos``.
     """
     grads_of = make_grad_fn(precision.training_model(model), objective_cfg, microbatches, mesh)
+    fused_norm = sharding.params_replicated(mesh)  # the norm of optim.global_norm
 
     def train_step(state: TrainState, batch, rng):
         (loss, terms), grads = grads_of(state.params, batch, rng)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, **{t: terms[t] for t in LOSS_TERMS},
-                   "grad_norm": optax.tree.norm(grads), "n_pos": terms["n_pos"]}
+                   "grad_norm": global_norm(grads, fused=fused_norm), "n_pos": terms["n_pos"]}
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     return train_step
