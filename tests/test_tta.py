@@ -115,6 +115,9 @@ def test_fusions_by_hand():
     np.testing.assert_allclose(g[1, :4], w[0] * b[0, :4] + w[1] * b2[0, :4])
     assert g[1, 4] == pytest.approx(0.5 * np.arctan2(w[1] * np.sin(0.2), w[0] + w[1] * np.cos(0.2)))
     np.testing.assert_allclose(g[0], a[0])  # alone: its own geometry
+    zero = [np.zeros(2), np.zeros(1)]  # scores that underflowed: no weights, no averaging
+    g, _, _ = tta.fuse(grasps, zero, classes, fusion="vote", mean_boxes=True)
+    np.testing.assert_allclose(g, np.concatenate([a, b, b2]))
 
 
 def test_tta_keeps_the_base_origin_and_the_per_category_cap():

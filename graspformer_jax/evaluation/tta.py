@@ -135,10 +135,18 @@ def fuse(grasps: list[np.ndarray], scores: list[np.ndarray], classes: list[np.nd
         best_j[:, v] = np.where(has, cols[k], -1)
     fused = best.mean(axis=1) if fusion == "vote" else s
     if mean_boxes:
-        g = np.stack([geometry.weighted_mean_grasp(g[best_j[i][best_j[i] >= 0]],
-                                                   best[i][best_j[i] >= 0])
-                      for i in range(len(s))])
+        g = np.stack([_mean_of_matches(g, best_j[i], best[i], i) for i in range(len(s))])
     return g, fused, c
+
+
+def _mean_of_matches(g: np.ndarray, members: np.ndarray, weights: np.ndarray,
+                     own: int) -> np.ndarray:
+    """The score-weighted mean of candidate ``own``'s per-view matches ``members`` (-1: none
+    in that view); its own geometry when their scores are all 0."""
+    found = members >= 0
+    if weights[found].sum() <= 0:
+        return g[own]
+    return geometry.weighted_mean_grasp(g[members[found]], weights[found])
 
 
 class TTAPredictor:
