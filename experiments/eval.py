@@ -34,12 +34,11 @@ import sys
 from pathlib import Path
 
 from graspformer_jax.cli import (
-    VOTE_IOU_HELP,
+    add_vote_iou_argument,
     command,
     crop_arg,
     quiet_libraries,
     rank_decay_arg,
-    vote_iou_arg,
 )
 from graspformer_jax.evaluation import category_report
 from graspformer_jax.evaluation import report as report_lib
@@ -67,8 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=5, help="top-k accuracy (default: 5)")
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
-    p.add_argument("--vote-iou", type=vote_iou_arg, default=None, metavar="IOU",
-                   help=VOTE_IOU_HELP)
+    add_vote_iou_argument(p)
     p.add_argument("--top-k", type=int, default=100, help="candidates per image before NMS")
     p.add_argument("--max-grasps", type=_optional_int, default=MAPG_KEEP_PER_IMAGE,
                    help="grasps kept per image after NMS (default: %(default)s; 'all')")

@@ -24,12 +24,11 @@ import json
 import sys
 
 from graspformer_jax.cli import (
-    VOTE_IOU_HELP,
+    add_vote_iou_argument,
     command,
     crop_arg,
     quiet_libraries,
     rank_decay_arg,
-    vote_iou_arg,
 )
 from graspformer_jax.errors import EXIT_NOT_REPRODUCED
 from graspformer_jax.evaluation.tta import SPEC_HELP
@@ -61,8 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: off)")
     p.add_argument("--score-threshold", type=float, default=0.0)
     p.add_argument("--nms-iou", type=float, default=0.5)
-    p.add_argument("--vote-iou", type=vote_iou_arg, default=None, metavar="IOU",
-                   help=f"{VOTE_IOU_HELP}; stored")
+    add_vote_iou_argument(p, "; stored")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP}; recorded in bundle.json and applied when the bundle is "
                         "loaded (default: none)")

@@ -33,12 +33,11 @@ from pathlib import Path
 
 from graspformer_jax import viz
 from graspformer_jax.cli import (
-    VOTE_IOU_HELP,
+    add_vote_iou_argument,
     command,
     crop_arg,
     quiet_libraries,
     rank_decay_arg,
-    vote_iou_arg,
 )
 from graspformer_jax.data.readers.sample import read_rgb
 from graspformer_jax.evaluation.pictures import detection_figure
@@ -72,8 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP} (default: a bundle's own, else a single pass)")
     p.add_argument("--nms-iou", type=float, default=0.5)
-    p.add_argument("--vote-iou", type=vote_iou_arg, default=None, metavar="IOU",
-                   help=VOTE_IOU_HELP)
+    add_vote_iou_argument(p)
     p.add_argument("--which", default="latest", choices=("best", "latest"),
                    help="checkpoint step of a workdir (default: latest, the final parameters)")
     p.add_argument("--foreign-crop", default="centre", choices=FOREIGN_CROP_POLICIES,

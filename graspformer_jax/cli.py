@@ -4,8 +4,8 @@
 a bad config, data folder, shard set, checkpoint or bundle; and ``OSError``: a file that cannot
 be read or written) into one ``error: ...`` line on stderr and the error's exit code (2, or 3
 for a diverged training run); anything else is a bug and keeps its traceback. ``crop_arg`` is
-the argparse type of every ``--crop`` option, ``rank_decay_arg`` of every ``--rank-decay``,
-``vote_iou_arg`` of every ``--vote-iou``.
+the argparse type of every ``--crop`` option, ``rank_decay_arg`` of every ``--rank-decay``;
+``add_vote_iou_argument`` adds the ``--vote-iou`` option.
 """
 
 from __future__ import annotations
@@ -58,20 +58,23 @@ def rank_decay_arg(text: str) -> float:
     return value
 
 
-#: The help text of every ``--vote-iou`` option.
-VOTE_IOU_HELP = ("box voting: each kept grasp's box becomes the score-weighted mean of the "
-                 "candidates overlapping it by IoU > this, in [0, 1) (default: off)")
+def _vote_iou_arg(text: str) -> float:
+    """``--vote-iou`` values: ``decode.check_vote_iou``'s rule, as an argparse error."""
+    from graspformer_jax.evaluation.decode import check_vote_iou
 
-
-def vote_iou_arg(text: str) -> float:
-    """``--vote-iou`` values: a number in [0, 1) (see ``decode.vote_boxes``)."""
     try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
-    return value
+        return check_vote_iou(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def add_vote_iou_argument(parser: argparse.ArgumentParser, note: str = "") -> None:
+    """``--vote-iou IOU`` (``DecodeSettings.vote_iou``, default None: off); ``note`` ends the
+    help text."""
+    parser.add_argument("--vote-iou", type=_vote_iou_arg, default=None, metavar="IOU",
+                        help="box voting: each kept grasp's box becomes the score-weighted mean "
+                             "of the candidates overlapping it by IoU > this, in [0, 1) "
+                             f"(default: off){note}")
 
 
 def quiet_libraries() -> None:

@@ -212,6 +212,17 @@ def rerank_rows(rows, *, rank_decay: float | None = None, max_per_class: int | N
     return out
 
 
+def check_vote_iou(vote_iou) -> float:
+    """``vote_iou`` as a float; ValueError unless it is a number in [0, 1)."""
+    try:
+        value = float(vote_iou)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if not 0.0 <= value < 1.0:
+        raise ValueError(f"vote_iou must be in [0, 1), got {vote_iou!r}")
+    return value
+
+
 def vote_boxes(kept, kept_classes, grasps, scores, classes, vote_iou: float,
                class_aware: bool = True) -> np.ndarray:
     """Box voting (Gidaris & Komodakis 2015): each of the (M, 5) ``kept`` grasps becomes the
@@ -219,8 +230,8 @@ def vote_boxes(kept, kept_classes, grasps, scores, classes, vote_iou: float,
     whose IoU with it is ``> vote_iou`` (of its class when ``class_aware``), itself included
     when it is a candidate. A kept grasp no candidate overlaps stays as it is. Returns (M, 5)."""
     kept = np.asarray(kept, np.float64).reshape(-1, 5)
-    if not 0.0 <= vote_iou < 1.0:
-        raise ValueError(f"vote_iou must be in [0, 1), got {vote_iou}")
+    vote_iou = check_vote_iou(vote_iou)
+    grasps = np.asarray(grasps, np.float64).reshape(-1, 5)
     if len(kept) == 0 or len(grasps) == 0:
         return kept
     members = iou_matrix(kept, grasps) > vote_iou
@@ -231,7 +242,7 @@ def vote_boxes(kept, kept_classes, grasps, scores, classes, vote_iou: float,
     for i in range(len(kept)):
         m = members[i] & (weights > 0)
         if np.any(m):
-            out[i] = weighted_mean_grasp(np.asarray(grasps)[m], weights[m])
+            out[i] = weighted_mean_grasp(grasps[m], weights[m])
     return out
 
 

@@ -357,20 +357,17 @@ def parse_variant(text: str) -> Variant:
             from graspformer_jax.evaluation.tta import parse_spec
 
             tta = parse_spec(part[4:]).text
-        elif part.startswith("vote:") and _is_fraction(part[5:]):
-            vote = float(part[5:])
+        elif part.startswith("vote:"):
+            from graspformer_jax.evaluation.decode import check_vote_iou
+
+            try:
+                vote = check_vote_iou(part[5:])
+            except ValueError as err:
+                raise CVError(f"variant {text!r}: {err}") from None
         else:
-            raise CVError(f"variant {text!r}: use raw, tta:SPEC, vote:IOU (0 <= IOU < 1) or "
+            raise CVError(f"variant {text!r}: use raw, tta:SPEC, vote:IOU or "
                           "such parts joined by / (e.g. raw/tta:flip)")
     return Variant(raw, tta, vote)
-
-
-def _is_fraction(text: str) -> bool:
-    """``text`` is a number in [0, 1)."""
-    try:
-        return 0.0 <= float(text) < 1.0
-    except ValueError:
-        return False
 
 
 def evaluate_fold(plan: CVPlan, fold: int, train_dir: Path, out_dir: Path | None,
