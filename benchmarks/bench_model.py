@@ -109,16 +109,18 @@ def detector_train(name: str, size: int, batch: int, micro: int = 1, remat: bool
 
     from graspformer_jax.configs import ObjectiveConfig, get_recipe
     from graspformer_jax.models.detector import GraspDetector
-    from graspformer_jax.training.optim import make_optimizer
+    from graspformer_jax.training.optim import optimizer_at
     from graspformer_jax.training.state import create_train_state
     from graspformer_jax.training.step import make_train_step
 
     model = GraspDetector(dataclasses.replace(model_config(name, remat), dtype=dtype))
     paper_sgd = get_recipe("paper").optim
-    tx = make_optimizer(paper_sgd, steps_per_epoch=100, total_steps=1000)
-    step = make_train_step(model, tx, ObjectiveConfig(), microbatches=micro)
-    state = jax.jit(lambda: create_train_state(model, tx, jax.random.PRNGKey(0), size))()
-    jitted = jax.jit(step, donate_argnums=(0,))
+    optimizer = optimizer_at(paper_sgd)
+    step = make_train_step(model, optimizer, ObjectiveConfig(), microbatches=micro)
+    state = jax.jit(lambda: create_train_state(model, optimizer(0.0), jax.random.PRNGKey(0),
+                                               size))()
+    # The peak learning rate, a constant here (the loop feeds each step's as an input).
+    jitted = jax.jit(lambda st, b, r: step(st, b, r, paper_sgd.lr), donate_argnums=(0,))
     return jitted, state, synthetic_batch(batch, size), jax.random.PRNGKey(1)
 
 

@@ -34,14 +34,15 @@ def make_step(size: int, overrides: list[str]):
 
     from graspformer_jax import configs as C
     from graspformer_jax.models.detector import GraspDetector
-    from graspformer_jax.training.optim import make_optimizer
+    from graspformer_jax.training.optim import optimizer_at
     from graspformer_jax.training.state import create_train_state
     from graspformer_jax.training.step import make_train_step
 
     cfg = C.build_config("cornell_sample_cpu", SETTINGS[size] + overrides)
     model = GraspDetector(cfg.model)
-    tx = make_optimizer(cfg.optim, steps_per_epoch=126, total_steps=cfg.loop.steps)
-    state = jax.jit(lambda k: create_train_state(model, tx, k, size))(jax.random.key(0))
+    optimizer = optimizer_at(cfg.optim)
+    state = jax.jit(lambda k: create_train_state(model, optimizer(0.0), k, size))(
+        jax.random.key(0))
     rng = np.random.default_rng(0)
     b, g = cfg.data.batch_size, 30
     scale = size / 160
@@ -51,7 +52,8 @@ def make_step(size: int, overrides: list[str]):
     batch = {"image": rng.integers(0, 255, (b, size, size, 3), dtype=np.uint8),
              "grasps": grasps, "count": np.full((b,), g, np.int32),
              "classes": np.zeros((b, g), np.int32), "valid": np.ones((b,), bool)}
-    return jax.jit(make_train_step(model, tx, cfg.objective), donate_argnums=(0,)), state, batch
+    step = make_train_step(model, optimizer, cfg.objective)  # at the peak learning rate
+    return jax.jit(lambda st, b, r: step(st, b, r, cfg.optim.lr), donate_argnums=(0,)), state, batch
 
 
 def main(argv=None) -> int:

@@ -181,17 +181,23 @@ def detector_forward_fn(batch: int):
     return (lambda p, x: model.apply({"params": p}, x)), (params, images), False
 
 
-def _train_step_fn(model, tx, objective, size: int, batch: int):
-    """The project's own train step (``training.step.make_train_step``) on a synthetic batch."""
+def _train_step_fn(model, optim, objective, size: int, batch: int):
+    """The project's own train step (``training.step.make_train_step``) on a synthetic batch,
+    at ``optim``'s peak learning rate."""
     import jax
+    import numpy as np
     from bench_model import synthetic_batch
 
+    from graspformer_jax.training.optim import optimizer_at
     from graspformer_jax.training.state import create_train_state
     from graspformer_jax.training.step import make_train_step
 
-    step = make_train_step(model, tx, objective)
-    state = jax.jit(lambda: create_train_state(model, tx, jax.random.PRNGKey(0), size))()
-    return step, (state, synthetic_batch(batch, size), jax.random.PRNGKey(1)), True
+    optimizer = optimizer_at(optim)
+    step = make_train_step(model, optimizer, objective)
+    state = jax.jit(lambda: create_train_state(model, optimizer(0.0), jax.random.PRNGKey(0),
+                                               size))()
+    args = (state, synthetic_batch(batch, size), jax.random.PRNGKey(1), np.float32(optim.lr))
+    return step, args, True
 
 
 def detector_train_fn(batch: int):
@@ -199,23 +205,19 @@ def detector_train_fn(batch: int):
 
     from graspformer_jax.configs import ObjectiveConfig, get_recipe
     from graspformer_jax.models.detector import GraspDetector
-    from graspformer_jax.training.optim import make_optimizer
 
-    tx = make_optimizer(get_recipe("paper").optim, steps_per_epoch=100, total_steps=1000)
-    return _train_step_fn(GraspDetector(model_config("swin_t")), tx, ObjectiveConfig(), SIZE,
-                          batch)
+    return _train_step_fn(GraspDetector(model_config("swin_t")), get_recipe("paper").optim,
+                          ObjectiveConfig(), SIZE, batch)
 
 
 def cpu_recipe_train_fn(batch: int):
     """The cornell_sample_cpu recipe's model, optimiser and objective at its image size."""
     from graspformer_jax.configs import build_config
     from graspformer_jax.models.detector import GraspDetector
-    from graspformer_jax.training.optim import make_optimizer
 
     cfg = build_config("cornell_sample_cpu")
-    tx = make_optimizer(cfg.optim, steps_per_epoch=100, total_steps=cfg.loop.steps)
-    return _train_step_fn(GraspDetector(cfg.model), tx, cfg.objective, cfg.data.image_size,
-                          batch)
+    return _train_step_fn(GraspDetector(cfg.model), cfg.optim, cfg.objective,
+                          cfg.data.image_size, batch)
 
 
 # case name -> () -> (function, example arguments, whether argument 0 is a donated state)

@@ -62,15 +62,15 @@ def worker(process_id: int, port: int, shard_dir: str, out_dir: str) -> None:
     from graspformer_jax.data.iterator import ShardIterator
     from graspformer_jax.models.detector import GraspDetector
     from graspformer_jax.training.checkpoints import Checkpointer
-    from graspformer_jax.training.optim import make_optimizer
+    from graspformer_jax.training.optim import optimizer_at
     from graspformer_jax.training.state import create_train_state
     from graspformer_jax.training.step import make_train_step, step_inputs
 
     assert jax.process_count() == 2 and jax.device_count() == 4 and jax.local_device_count() == 2
     model = GraspDetector(detector_config("swin_test"))
-    tx = make_optimizer(OptimConfig(name="sgd", lr=0.05, momentum=0.9, schedule="constant"),
-                        steps_per_epoch=1, total_steps=100)
-    step = make_train_step(model, tx, ObjectiveConfig(level_assignment="all"))
+    optim = OptimConfig(name="sgd", lr=0.05, momentum=0.9, schedule="constant")
+    tx = optimizer_at(optim)(optim.lr)
+    step = make_train_step(model, optimizer_at(optim), ObjectiveConfig(level_assignment="all"))
     mesh = sharding.make_mesh()
     assert mesh.devices.size == 4
     state = jax.jit(lambda: create_train_state(model, tx, jax.random.PRNGKey(0), S))()
@@ -85,7 +85,8 @@ def worker(process_id: int, port: int, shard_dir: str, out_dir: str) -> None:
         local = next(it)
         seen += [int(x) for x in local["index"]]
         batch = sharding.global_batch_from_process_local(step_inputs(local), mesh)
-        state, metrics = sharded_step(state, batch, jax.random.PRNGKey(100 + i))
+        state, metrics = sharded_step(state, batch, jax.random.PRNGKey(100 + i),
+                                      np.float32(optim.lr))
         losses.append(float(metrics["loss"]))
     params = jax.tree.map(np.asarray, state.params)
 

@@ -14,8 +14,10 @@ from graspformer_jax.training.optim import (
     clip_by_global_norm,
     fitted_warmup,
     global_norm,
+    learning_rate_table,
     make_optimizer,
     make_schedule,
+    optimizer_at,
     warmup_note,
     weight_decay_mask,
 )
@@ -83,6 +85,39 @@ def test_step_schedule_with_warmup_keeps_epoch_boundaries():
     lr = make_schedule(cfg, steps_per_epoch=5, total_steps=100)
     assert [float(lr(s)) for s in (0, 2, 4, 9, 10, 20)] == pytest.approx(
         [0.0, 0.5, 1.0, 1.0, 0.1, 0.01])
+
+
+@pytest.mark.parametrize("cfg", [
+    OptimConfig(name="adamw", lr=2e-3, schedule="cosine", warmup_steps=3, final_lr_ratio=0.1,
+                weight_decay=0.05, clip_norm=1.0),
+    OptimConfig(name="sgd", lr=0.1, momentum=0.9, schedule="step", decay_every_epochs=1.0,
+                warmup_steps=2, weight_decay=1e-4),
+], ids=["adamw-cosine", "sgd-step"])
+def test_learning_rate_as_input_follows_the_schedule_with_the_same_state(cfg):
+    """The loop's path: entry ``step`` of the table fed to ``optimizer_at`` gives, update for
+    update, the parameters and optimiser state of the schedule inside ``make_optimizer``."""
+    steps_per_epoch, total = 3, 9
+    table = learning_rate_table(cfg, steps_per_epoch=steps_per_epoch, total_steps=total)
+    schedule = make_schedule(cfg, steps_per_epoch=steps_per_epoch, total_steps=total)
+    assert table.dtype == np.float32 and table.shape == (total,)
+    np.testing.assert_allclose(table, [float(schedule(jnp.int32(i))) for i in range(total)],
+                               rtol=1e-6, atol=1e-12)
+    assert table[0] == 0.0 and table.max() == pytest.approx(cfg.lr, rel=1e-6)  # the warm-up
+    baked = make_optimizer(cfg, steps_per_epoch=steps_per_epoch, total_steps=total)
+    fed = optimizer_at(cfg)
+    params = {"w": jnp.asarray([[1.0, -2.0], [0.5, 3.0]]), "b": jnp.asarray([0.1, -0.1])}
+    a, sa = params, baked.init(params)
+    b, sb = params, fed(0.0).init(params)
+    assert jax.tree.structure(sa) == jax.tree.structure(sb)  # checkpoints keep their layout
+    rng = np.random.default_rng(0)
+    for step in range(total):
+        g = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape), jnp.float32), params)
+        ua, sa = baked.update(g, sa, a)
+        ub, sb = jax.jit(lambda g, s, p, lr: fed(lr).update(g, s, p))(g, sb, b, table[step])
+        a, b = optax.apply_updates(a, ua), optax.apply_updates(b, ub)
+        for x, y in zip(jax.tree.leaves((a, sa)), jax.tree.leaves((b, sb)), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
+    assert not np.allclose(np.asarray(a["w"]), np.asarray(params["w"]))  # it did train
 
 
 def test_sgd_momentum_matches_manual_trace():

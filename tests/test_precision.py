@@ -80,15 +80,15 @@ def perturbed(params, scale: float = 0.02):
 def test_bf16_detector_loss_matches_float32_and_trains_float32_params():
     from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config
     from graspformer_jax.models.detector import GraspDetector
-    from graspformer_jax.training.optim import make_optimizer
+    from graspformer_jax.training.optim import optimizer_at
     from graspformer_jax.training.state import create_train_state
     from graspformer_jax.training.step import make_loss_fn, make_train_step
 
     model = GraspDetector(detector_config("swin_test"))
     bf16_model = MixedPrecisionModel(model, "bfloat16")
     objective = ObjectiveConfig(level_assignment="all")
-    tx = make_optimizer(OptimConfig(name="sgd", lr=0.01, momentum=0.9, schedule="constant"),
-                        steps_per_epoch=1, total_steps=10)
+    optimizer = optimizer_at(OptimConfig(name="sgd", lr=0.01, momentum=0.9, schedule="constant"))
+    tx = optimizer(0.01)
     state = jax.jit(lambda: create_train_state(bf16_model, tx, jax.random.PRNGKey(0), S))()
     state = state.replace(params=perturbed(state.params))
     batch = _batch()
@@ -112,8 +112,8 @@ def test_bf16_detector_loss_matches_float32_and_trains_float32_params():
     assert training_model(model) is model
     # Traced, not compiled: the step's output dtypes. That the bf16 step runs and trains close
     # to float32 is test_loop's bf16 run (through the config and the loop).
-    new_state, metrics = jax.eval_shape(make_train_step(bf16_cfg, tx, objective), state, batch,
-                                        rng)
+    new_state, metrics = jax.eval_shape(make_train_step(bf16_cfg, optimizer, objective), state,
+                                        batch, rng, np.float32(0.01))
     dtypes = {leaf.dtype for leaf in jax.tree.leaves((new_state.params, new_state.opt_state))
               if jnp.issubdtype(leaf.dtype, jnp.floating)}
     assert dtypes == {jnp.dtype(jnp.float32)}  # master weights and optimiser state stay float32

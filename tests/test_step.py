@@ -10,7 +10,7 @@ import pytest
 from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config
 from graspformer_jax.models.detector import GraspDetector
 from graspformer_jax.training import sharding
-from graspformer_jax.training.optim import make_optimizer, weight_decay_mask
+from graspformer_jax.training.optim import optimizer_at, weight_decay_mask
 from graspformer_jax.training.state import TrainState, create_train_state
 from graspformer_jax.training.step import (
     make_eval_loss_step,
@@ -43,17 +43,20 @@ def setup():
     model = GraspDetector(detector_config("swin_test"))
     cfg = OptimConfig(name="adamw", lr=3e-3, weight_decay=0.01, schedule="constant",
                       clip_norm=5.0)
-    tx = make_optimizer(cfg, steps_per_epoch=1, total_steps=100)
+    optimizer = optimizer_at(cfg)
+    tx = optimizer(cfg.lr)
     objective = ObjectiveConfig(level_assignment="all")
     state0 = jax.jit(lambda: create_train_state(model, tx, jax.random.PRNGKey(0), S))()
-    return model, tx, objective, jitted(make_train_step(model, tx, objective), state0), state0
+    step = make_train_step(model, optimizer, objective)
+    return model, tx, objective, jitted(step, state0, cfg.lr), state0
 
 
-def jitted(step, state):
-    """The loop's path: the plain step jitted once on a (1-device) mesh with its shardings."""
+def jitted(step, state, lr):
+    """The loop's path: the plain step jitted once on a (1-device) mesh with its shardings,
+    at the constant learning rate ``lr``."""
     mesh = sharding.make_mesh()
     run = sharding.shard_train_step(step, mesh, sharding.state_shardings(state, mesh))
-    return lambda st, batch, key: run(st, step_inputs(batch), key)
+    return lambda st, batch, key: run(st, step_inputs(batch), key, np.float32(lr))
 
 
 def _copy(state):

@@ -57,7 +57,12 @@ from graspformer_jax.training.divergence import likely_cause
 from graspformer_jax.training.ema import ema_params
 from graspformer_jax.training.extra_data import MixedShardSet, prepare_extra
 from graspformer_jax.training.logging import MetricLogger, ProgressLine, read_jsonl
-from graspformer_jax.training.optim import make_optimizer, make_schedule, warmup_note
+from graspformer_jax.training.optim import (
+    learning_rate_table,
+    make_schedule,
+    optimizer_at,
+    warmup_note,
+)
 from graspformer_jax.training.rundir import RunDir
 from graspformer_jax.training.state import create_train_state
 from graspformer_jax.training.step import step_inputs
@@ -393,6 +398,7 @@ class Run:
     val_it: ShardIterator
     total: int
     train_step: Callable
+    learning_rates: np.ndarray  # float32 (total,): the learning rate of each step (0-based)
     to_device: Callable[[dict], Any]
     step_key: Any
     evaluate: Callable[[Any], dict]
@@ -511,14 +517,13 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
     if warmup_note(cfg.optim, total):
         say(warmup_note(cfg.optim, total))
     model = GraspDetector(cfg.model)
-    tx = make_optimizer(cfg.optim, steps_per_epoch=train_it.steps_per_epoch, total_steps=total,
-                        fused_norm=sharding.params_replicated(mesh))
+    optimizer = optimizer_at(cfg.optim, fused_norm=sharding.params_replicated(mesh))
     init_key, step_key = jax.random.split(jax.random.key(cfg.loop.seed))
 
     def init_state(key):
-        return create_train_state(model, tx, key, cfg.data.image_size)
+        return create_train_state(model, optimizer(0.0), key, cfg.data.image_size)
 
-    program = programs.program_key(cfg, train_it.steps_per_epoch, total, mesh)
+    program = programs.program_key(cfg, mesh)
     init = programs.init_state(program, init_state, init_key, mesh)
     checkpointer = Checkpointer(files.checkpoints, keep_last=cfg.loop.keep_last,
                                 keep_best=cfg.loop.keep_best,
@@ -541,7 +546,9 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
     return Run(
         cfg=cfg, files=files, say=say, hooks=hooks or TrainHooks(), train_it=train_it,
         val_it=val_it, total=total,
-        train_step=programs.train_step(program, model, tx, cfg, mesh, init.shardings),
+        train_step=programs.train_step(program, model, optimizer, cfg, mesh, init.shardings),
+        learning_rates=learning_rate_table(cfg.optim, steps_per_epoch=train_it.steps_per_epoch,
+                                           total_steps=total),
         to_device=lambda batch: sharding.global_batch_from_process_local(step_inputs(batch),
                                                                          mesh),
         step_key=step_key, evaluate=make_evaluator(model, cfg, val_it),
@@ -563,7 +570,8 @@ def train_one_step(run: Run) -> dict[str, float]:
     if run.hooks.edit_batch is not None:
         batch = run.hooks.edit_batch(run.step + 1, batch)
     key = jax.random.fold_in(run.step_key, run.step)
-    run.state, metrics = run.train_step(run.state, run.to_device(batch), key)
+    run.state, metrics = run.train_step(run.state, run.to_device(batch), key,
+                                        run.learning_rates[run.step])
     run.step += 1
     values = {k: float(v) for k, v in jax.device_get(metrics).items()}
     bad = [k for k, v in values.items() if not math.isfinite(v)]

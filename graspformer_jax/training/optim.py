@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from graspformer_jax.configs.optim import NO_DECAY_PATTERNS, OptimConfig
@@ -104,16 +107,41 @@ def clip_by_global_norm(max_norm: float, *, fused: bool = True) -> optax.Gradien
     return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 
+def learning_rate_table(cfg: OptimConfig, *, steps_per_epoch: int,
+                        total_steps: int) -> np.ndarray:
+    """float32 (total_steps,): the learning rate of optimiser steps 0 .. total_steps - 1
+    (:func:`make_schedule`, evaluated once on the host). The loop feeds entry ``step`` to the
+    train step, so the compiled step does not depend on the schedule or the run's length."""
+    schedule = make_schedule(cfg, steps_per_epoch=steps_per_epoch, total_steps=total_steps)
+    return np.asarray(schedule(np.arange(total_steps, dtype=np.int32)), np.float32)
+
+
+def optimizer_at(cfg: OptimConfig, *, fused_norm: bool = True
+                 ) -> Callable[[jax.Array | float], optax.GradientTransformation]:
+    """``optimizer(lr)``: the transformation of :func:`make_optimizer` whose learning rate is
+    ``lr`` (a scalar, traced in the train step) instead of the schedule. Its state has the same
+    layout as :func:`make_optimizer`'s (the learning rate stays a schedule of the step count,
+    one that returns ``lr``), so checkpoints of either restore into the other."""
+    return lambda lr: _transformation(cfg, lambda count: lr, fused_norm)
+
+
 def make_optimizer(cfg: OptimConfig, *, steps_per_epoch: int, total_steps: int,
                    fused_norm: bool = True) -> optax.GradientTransformation:
-    """Build the optax transformation: [clip] -> [masked decay] -> SGD or AdamW with schedule
-    [-> an EMA of the parameters when ``cfg.ema_decay > 0``].
+    """Build the optax transformation: [clip] -> [masked decay] -> SGD or AdamW with the
+    schedule of :func:`make_schedule` [-> an EMA of the parameters when ``cfg.ema_decay > 0``].
 
     The decay mask is computed from the parameter tree the transformation is initialised with,
     so the transformation can be built before the model. ``fused_norm``: the clip's
-    :func:`global_norm` (False for FSDP-sharded parameters).
+    :func:`global_norm` (False for FSDP-sharded parameters). The train step uses
+    :func:`optimizer_at` (the learning rate as an input) with the same state.
     """
     schedule = make_schedule(cfg, steps_per_epoch=steps_per_epoch, total_steps=total_steps)
+    return _transformation(cfg, schedule, fused_norm)
+
+
+def _transformation(cfg: OptimConfig, schedule: optax.Schedule,
+                    fused_norm: bool) -> optax.GradientTransformation:
+    """The chain of :func:`make_optimizer` with learning rate ``schedule(count)``."""
 
     def mask(tree):
         return weight_decay_mask(tree, cfg.no_decay_patterns)

@@ -4,20 +4,22 @@ A cross-validation, the seeds of a sweep point or a test session train several r
 process. ``jax.jit`` keeps its traces and executables per function object, so a fresh closure
 per run retraces the model (seconds) and reloads or recompiles its executable. These functions
 return the same jitted function for the same program key: the configs that enter the traced
-program (model, objective, optimiser), the schedule's length (steps per epoch and total steps,
-constants of the trace), the micro-batch count, the image size and the device mesh. Data,
-seeds and logging settings are not part of the program and do not split the cache.
+program (model, objective, the optimiser less its learning-rate schedule), the micro-batch
+count, the image size and the device mesh. The learning rate is an input of the step
+(``optim.learning_rate_table``), so the schedule and the run's length do not split the cache;
+neither do data, seeds and logging settings.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
 
-from graspformer_jax.configs import TrainConfig
+from graspformer_jax.configs import OptimConfig, TrainConfig
 from graspformer_jax.training import sharding
 from graspformer_jax.training.step import make_eval_step, make_train_step
 
@@ -35,17 +37,29 @@ def _shared(key: tuple, build: Callable[[], Any]) -> Any:
     return program
 
 
-def program_key(cfg: TrainConfig, steps_per_epoch: int, total: int, mesh) -> tuple:
+def without_schedule(optim: OptimConfig) -> OptimConfig:
+    """``optim`` with its learning-rate schedule (peak, shape, warm-up, decay) at the defaults:
+    what of it enters the compiled step (the rate itself is the step's input)."""
+    default = OptimConfig()
+    return dataclasses.replace(
+        optim, lr=default.lr, schedule=default.schedule, warmup_steps=default.warmup_steps,
+        decay_every_epochs=default.decay_every_epochs, decay_factor=default.decay_factor,
+        final_lr_ratio=default.final_lr_ratio)
+
+
+def program_key(cfg: TrainConfig, mesh) -> tuple:
     """What a run's train and init programs depend on (hashable; frozen configs)."""
-    return (cfg.model, cfg.objective, cfg.optim, cfg.loop.microbatches, cfg.data.image_size,
-            steps_per_epoch, total, mesh)
+    return (cfg.model, cfg.objective, without_schedule(cfg.optim), cfg.loop.microbatches,
+            cfg.data.image_size, mesh)
 
 
-def train_step(key: tuple, model, tx, cfg: TrainConfig, mesh, shardings: Any) -> Callable:
-    """``train_step(state, batch, rng) -> (state, metrics)``, jitted with the mesh's
-    shardings (``sharding.shard_train_step``); ``model`` and ``tx`` are those of ``key``."""
+def train_step(key: tuple, model, optimizer: Callable, cfg: TrainConfig, mesh,
+               shardings: Any) -> Callable:
+    """``train_step(state, batch, rng, lr) -> (state, metrics)``, jitted with the mesh's
+    shardings (``sharding.shard_train_step``); ``model`` and ``optimizer``
+    (``optim.optimizer_at``) are those of ``key``."""
     return _shared(("train", *key), lambda: sharding.shard_train_step(
-        make_train_step(model, tx, cfg.objective, microbatches=cfg.loop.microbatches,
+        make_train_step(model, optimizer, cfg.objective, microbatches=cfg.loop.microbatches,
                         mesh=mesh), mesh, shardings))
 
 

@@ -169,18 +169,18 @@ def shard_train_step(
     state_sharding: Any,
     donate_state: bool = True,
 ) -> Callable:
-    """Jit ``train_step(state, batch, rng) -> (state, metrics)`` with explicit shardings.
+    """Jit ``train_step(state, batch, rng, lr) -> (state, metrics)`` with explicit shardings.
 
     ``state_sharding`` is `state_shardings(...)` of the state; the batch (any pytree of arrays
-    with a leading batch axis) is split over all devices; the rng key and the metrics are
-    replicated. With ``donate_state`` the input state's buffers are reused for the output,
-    so do not touch the old state after the call.
+    with a leading batch axis) is split over all devices; the rng key, the learning rate and
+    the metrics are replicated. With ``donate_state`` the input state's buffers are reused for
+    the output, so do not touch the old state after the call.
     """
     batch = batch_sharding(mesh)
     replicated = replicated_sharding(mesh)
     return jax.jit(
         train_step,
-        in_shardings=(state_sharding, batch, replicated),
+        in_shardings=(state_sharding, batch, replicated, replicated),
         out_shardings=(state_sharding, replicated),
         donate_argnums=(0,) if donate_state else (),
     )

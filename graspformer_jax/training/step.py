@@ -6,6 +6,8 @@ donation, through ``sharding.shard_train_step`` (one path for one device and for
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -110,22 +112,26 @@ def make_grad_fn(model, objective_cfg: ObjectiveConfig, microbatches: int = 1, m
     return grads
 
 
-def make_train_step(model, tx: optax.GradientTransformation, objective_cfg: ObjectiveConfig,
-                    *, microbatches: int = 1, mesh=None):
-    """train_step(state, batch, rng) -> (new_state, metrics), a plain (not jitted) function.
+def make_train_step(model, optimizer: Callable[[jax.Array], optax.GradientTransformation],
+                    objective_cfg: ObjectiveConfig, *, microbatches: int = 1, mesh=None):
+    """train_step(state, batch, rng, lr) -> (new_state, metrics), a plain (not jitted) function.
 
     batch: ``step_inputs`` of an iterator batch (uint8 ``image`` (B, S, S, 3), ``grasps``
     (B, G, 5), ``count``, ``classes``, ``valid``). rng: PRNG key for drop-path (the loop passes
-    ``fold_in(base, step)``). The model computes in ``model.config.dtype``
-    (``precision.training_model``); ``microbatches`` see :func:`make_grad_fn`. metrics: float32
-    scalars ``loss`` (the weighted total), the unweighted ``LOSS_TERMS``, ``grad_norm``, ``n_pos``.
+    ``fold_in(base, step)``). lr: float32 scalar, this step's learning rate (the loop reads it
+    from ``optim.learning_rate_table``); ``optimizer(lr)`` is the update
+    (``optim.optimizer_at``). The learning rate is an input, not a constant of the trace, so
+    runs that differ only in schedule or length share one compiled step. The model computes in
+    ``model.config.dtype`` (``precision.training_model``); ``microbatches`` see
+    :func:`make_grad_fn`. metrics: float32 scalars ``loss`` (the weighted total), the
+    unweighted ``LOSS_TERMS``, ``grad_norm``, ``n_pos``.
     """
     grads_of = make_grad_fn(precision.training_model(model), objective_cfg, microbatches, mesh)
     fused_norm = sharding.params_replicated(mesh)  # the norm of optim.global_norm
 
-    def train_step(state: TrainState, batch, rng):
+    def train_step(state: TrainState, batch, rng, lr):
         (loss, terms), grads = grads_of(state.params, batch, rng)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        updates, opt_state = optimizer(lr).update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, **{t: terms[t] for t in LOSS_TERMS},
                    "grad_norm": global_norm(grads, fused=fused_norm), "n_pos": terms["n_pos"]}
