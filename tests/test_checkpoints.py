@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from graspformer_jax import configs as C
+from graspformer_jax.models.detector import GraspDetector
 from graspformer_jax.training import checkpoints as ck
 from graspformer_jax.training.optim import make_optimizer
-from graspformer_jax.training.state import TrainState
+from graspformer_jax.training.state import TrainState, init_params
 
 IMAGE = 64
 
@@ -123,6 +124,20 @@ def test_load_for_inference_errors(tmp_path, cfg, fresh_state):
     ckpt.close()
     with pytest.raises(ck.CheckpointError, match="parameters do not fit the model config"):
         ck.load_for_inference(other)
+
+
+def test_abstract_params_are_traced_once_and_handed_out_as_copies(cfg):
+    """The cached tree is the model's (the shapes of a real init) and callers get copies."""
+    first = ck.abstract_params(cfg.model, IMAGE)
+    first["decoder"] = None  # a caller editing its tree
+    second = ck.abstract_params(cfg.model, IMAGE)
+    assert second["decoder"] is not None and second is not first
+    real = jax.eval_shape(lambda: init_params(GraspDetector(cfg.model), jax.random.key(1), IMAGE))
+    assert jax.tree.structure(second) == jax.tree.structure(real)
+    assert all(a.shape == b.shape and a.dtype == b.dtype
+               for a, b in zip(jax.tree.leaves(second), jax.tree.leaves(real), strict=True))
+    assert ck.abstract_params(cfg.model, IMAGE + 32)["head_s8"] is not None  # another size
+    assert ck._abstract_params.cache_info().hits >= 1
 
 
 def test_unfinished_save_is_ignored(tmp_path, cfg, fresh_state):

@@ -17,6 +17,7 @@ Restores always use an abstract target, so containers come back with their own k
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import shutil
@@ -202,8 +203,10 @@ class Checkpointer:
         return restored["params"]
 
     def params_metadata(self, step: int) -> Any:
-        """The stored parameter tree's metadata (shapes and dtypes), without reading arrays."""
-        return self._manager.item_metadata(step)["params"]
+        """The stored parameter tree's metadata (shapes and dtypes), without reading arrays:
+        of the ``params`` item alone (the manager's ``item_metadata`` reads every item's,
+        the optimiser state's included, about 3x as long)."""
+        return ocp.StandardCheckpointHandler().metadata(self.step_dir(step) / "params")
 
     def wait(self) -> None:
         """Block until pending async saves are written (their errors surface here)."""
@@ -288,7 +291,16 @@ def check_params_match(stored: Any, expected: Any, where: str) -> None:
 
 
 def abstract_params(model_cfg: Any, image_size: int) -> Any:
-    """Shapes and dtypes of ``GraspDetector(model_cfg)``'s parameters (no compute)."""
+    """Shapes and dtypes of ``GraspDetector(model_cfg)``'s parameters (no compute): a fresh
+    tree of ``jax.ShapeDtypeStruct`` leaves (a copy of the cached one; callers may edit it)."""
+    return jax.tree.map(lambda leaf: leaf, _abstract_params(model_cfg, image_size))
+
+
+@functools.lru_cache(maxsize=16)
+def _abstract_params(model_cfg: Any, image_size: int) -> Any:
+    """:func:`abstract_params`, traced once per (frozen, hashable) model config and size:
+    tracing the model's init takes seconds, and a process loading several checkpoints (a
+    cross-validation, the eval and export CLIs) asks for the same tree again."""
     model = GraspDetector(model_cfg)
     images = jax.ShapeDtypeStruct((1, image_size, image_size, 3), jnp.uint8)
     variables = jax.eval_shape(lambda x: model.init(jax.random.key(0), x), images)
