@@ -200,3 +200,20 @@ def test_fixed_crop_on_a_foreign_image_can_be_an_error(bundle_dir):
         bundle.predict(np.zeros((300, 400, 3), np.uint8))
     with pytest.raises(inference.InferenceError, match="foreign_crop must be one of"):
         inference.load(bundle_dir, foreign_crop="ignore")
+
+
+def test_live_predictors_of_one_model_share_one_jitted_function(random_params):
+    """Predictors of one model config and decoding settings (the folds of a CV, an eval after
+    training) reuse one jitted function, so its traces and executables; others get their own."""
+    from graspformer_jax.inference.live import from_params
+
+    cfg = config_lib.resolve_model("swin_test")
+    params = random_params(cfg, 64)
+    a = from_params(cfg, params, 64)
+    b = from_params(config_lib.resolve_model("swin_test"), random_params(cfg, 64, seed=1), 64)
+    assert a._run is b._run and a.params is not b.params
+    assert from_params(cfg, params, 64, top_k=50)._run is not a._run
+    assert from_params(cfg, params, 64, refine=False)._run is not a._run
+    wider = config_lib.apply_override(config_lib.build_config("default", ["model=swin_test"]),
+                                      "model.decoder_width=8").model
+    assert from_params(wider, random_params(wider, 64), 64)._run is not a._run

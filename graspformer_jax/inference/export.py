@@ -21,7 +21,11 @@ from jax import export
 
 from graspformer_jax.configs import save_config, to_dict
 from graspformer_jax.evaluation import tta as tta_lib
-from graspformer_jax.inference.live import class_names_for, device_function, training_manifest
+from graspformer_jax.inference.live import (
+    class_names_for,
+    jitted_device_function,
+    training_manifest,
+)
 from graspformer_jax.inference.predictor import (
     BUNDLE_FORMAT,
     BUNDLE_JSON,
@@ -41,7 +45,7 @@ def export_function(model_cfg, params, image_size: int, *, top_k: int = 100,
     """``jax.export`` of :func:`device_function` for (B, S, S, 3) uint8 images; B symbolic
     when possible (else 1), lowered for ``platforms`` when possible (else the default one).
     Returns ``(exported, info)``."""
-    fn = jax.jit(device_function(model_cfg, top_k, refine))
+    fn = jitted_device_function(model_cfg, int(top_k), bool(refine))
     pspec = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype), params)
     errors = []
     for sym in ((True, False) if symbolic_batch else (False,)):
@@ -109,7 +113,7 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
         n = 2 if info["symbolic_batch"] else 1
         images = np.random.default_rng(0).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
         got = restored.call(params, images)
-        want = jax.jit(device_function(model_cfg, top_k, refine))(params, images)
+        want = jitted_device_function(model_cfg, int(top_k), bool(refine))(params, images)
         verification = {"images": n, "max_abs_diff": _max_abs_diff(got, want)}
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))

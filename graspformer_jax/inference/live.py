@@ -7,6 +7,7 @@ Unlike the bundle loader this needs the model definition, the configs and the ch
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -43,12 +44,21 @@ def device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callabl
     return run
 
 
+@functools.lru_cache(maxsize=8)
+def jitted_device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callable:
+    """``jax.jit(device_function(...))``, one per (frozen) model config and decoding
+    settings: the predictors of one model in a process (the folds of a cross-validation, an
+    evaluation after training) share its traces and executables instead of re-tracing the
+    model (seconds) for each."""
+    return jax.jit(device_function(model_cfg, top_k, refine))
+
+
 def from_params(model_cfg, params, image_size: int, *, top_k: int = 100, refine: bool = True,
                 crop="centre", settings: DecodeSettings = DecodeSettings(),
                 description: str = "", **predictor_kwargs) -> Predictor:
     """A :class:`Predictor` running the live model (jitted) with ``params``
     (``predictor_kwargs``: its ``origin``, ``train_data``, ``foreign_crop``)."""
-    return Predictor(jax.jit(device_function(model_cfg, top_k, refine)), params,
+    return Predictor(jitted_device_function(model_cfg, int(top_k), bool(refine)), params,
                      image_size=image_size, crop=crop, settings=settings,
                      n_classes=model_cfg.n_classes, class_names=class_names_for(model_cfg),
                      description=description or "live model", **predictor_kwargs)
