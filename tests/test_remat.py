@@ -26,7 +26,7 @@ def test_remat_blocks_keep_parameters_outputs_and_gradients():
                         drop_path_rate=0.3)
     remat = dataclasses.replace(plain, remat=True)
     images = jax.random.normal(jax.random.PRNGKey(0), (2, 64, 64, 3))
-    params = SwinEncoder(plain).init(jax.random.PRNGKey(1), images)["params"]
+    params = jax.jit(SwinEncoder(plain).init)(jax.random.PRNGKey(1), images)["params"]
     remat_params = jax.eval_shape(SwinEncoder(remat).init, jax.random.PRNGKey(1), images)
     assert jax.tree.structure(remat_params["params"]) == jax.tree.structure(params)
 

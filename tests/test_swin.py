@@ -151,7 +151,7 @@ def _one_block(rule: str):
 
     block = SwinBlock(dim=16, num_heads=2, window_size=7, shift=3, window_rule=rule)
     x = jax.random.normal(jax.random.key(0), (1, 7, 14, 16))
-    params = block.init(jax.random.key(1), x)
+    params = jax.jit(block.init)(jax.random.key(1), x)
     params = jax.tree_util.tree_map(lambda p: p * 20.0 if p.shape == (169, 2) else p, params)
     return jax.jit(lambda x: block.apply(params, x)), x
 
@@ -174,7 +174,7 @@ def test_window_rule_on_a_7x14_map(rule):
 def test_window_rules_differ_only_in_the_last_stage_at_224x448():
     cfg = swin_config("swin_test", out_indices=(0, 1, 2, 3))
     x = jax.random.normal(jax.random.key(3), (1, 224, 448, 3))
-    params = SwinEncoder(cfg).init(jax.random.key(4), x[:, :64, :64])  # size-independent
+    params = jax.jit(SwinEncoder(cfg).init)(jax.random.key(4), x[:, :64, :64])  # any size
     params = jax.tree_util.tree_map(lambda p: p * 20.0 if p.shape[:1] == (169,) else p, params)
 
     def run(rule):
