@@ -13,12 +13,17 @@ from graspformer_jax.objective.targets import angle_to_bin_jnp, assign_targets
 S = 64
 N_BINS = 18
 
+# The hand-made cases run jitted, as training does (eager, each op compiles on its own: tens of
+# seconds); test_runs_under_jit_and_matches_eager checks that both give the same targets.
+_assign_jitted = jax.jit(assign_targets, static_argnames=(
+    "image_size", "strides", "anchor_scale", "n_angle_bins", "cfg"))
+
 
 def _assign(grasps, count=None, classes=None, valid=None, **cfg_kw):
     g = np.asarray(grasps, np.float32).reshape(1, -1, 5)
     count = np.array([g.shape[1]] if count is None else [count], np.int32)
     classes = np.zeros(g.shape[:2], np.int32) if classes is None else np.asarray([classes])
-    return assign_targets(
+    return _assign_jitted(
         g, count, classes, image_size=S, strides=(8, 16, 32), anchor_scale=4.0,
         n_angle_bins=N_BINS, cfg=ObjectiveConfig(**cfg_kw),
         valid=None if valid is None else np.array([valid]),
@@ -164,7 +169,7 @@ def _assign_with_negatives(grasps, negatives, **cfg_kw):
     g = np.asarray(grasps, np.float32).reshape(1, -1, 5)
     n = np.asarray(negatives, np.float32).reshape(1, -1, 5)
     padded = np.concatenate([n, np.zeros((1, 2, 5), np.float32)], axis=1)  # 2 padding rows
-    return assign_targets(
+    return _assign_jitted(
         g, np.array([g.shape[1]], np.int32), np.zeros(g.shape[:2], np.int32), image_size=S,
         strides=(8, 16, 32), anchor_scale=4.0, n_angle_bins=N_BINS,
         cfg=ObjectiveConfig(**cfg_kw), negatives=(padded, np.array([n.shape[1]], np.int32)))
