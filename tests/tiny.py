@@ -1,8 +1,9 @@
 """The tiny training run that the suite's training tests share: one definition.
 
-A run's compiled program depends on its model, objective and optimiser settings, batch size,
-image size and step count (``graspformer_jax.training.programs``); the suite compiles each
-distinct program once (in process, and through the session's persistent compile cache for the
+A run's compiled program depends on its model, objective and optimiser settings (not the
+learning-rate schedule), batch size and image size (``graspformer_jax.training.programs``; the
+run's length does not enter it: the learning rate is an input of the step); the suite compiles
+each distinct program once (in process, and through the session's persistent compile cache for the
 subprocesses). The tests that train therefore start from these settings unchanged and add only
 what does not split the program (logging, TensorBoard, monitoring evaluation, the data)."""
 
