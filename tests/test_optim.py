@@ -92,7 +92,8 @@ def test_step_schedule_with_warmup_keeps_epoch_boundaries():
                 weight_decay=0.05, clip_norm=1.0),
     OptimConfig(name="sgd", lr=0.1, momentum=0.9, schedule="step", decay_every_epochs=1.0,
                 warmup_steps=2, weight_decay=1e-4),
-], ids=["adamw-cosine", "sgd-step"])
+    OptimConfig(name="sgd", lr=0.01, momentum=0.9, schedule="constant"),
+], ids=["adamw-cosine", "sgd-step", "sgd-constant"])
 def test_learning_rate_as_input_follows_the_schedule_with_the_same_state(cfg):
     """The loop's path: entry ``step`` of the table fed to ``optimizer_at`` gives, update for
     update, the parameters and optimiser state of the schedule inside ``make_optimizer``."""
@@ -102,7 +103,8 @@ def test_learning_rate_as_input_follows_the_schedule_with_the_same_state(cfg):
     assert table.dtype == np.float32 and table.shape == (total,)
     np.testing.assert_allclose(table, [float(schedule(jnp.int32(i))) for i in range(total)],
                                rtol=1e-6, atol=1e-12)
-    assert table[0] == 0.0 and table.max() == pytest.approx(cfg.lr, rel=1e-6)  # the warm-up
+    assert table.max() == pytest.approx(cfg.lr, rel=1e-6)
+    assert table[0] == (0.0 if cfg.warmup_steps else cfg.lr)  # the warm-up starts at 0
     baked = make_optimizer(cfg, steps_per_epoch=steps_per_epoch, total_steps=total)
     fed = optimizer_at(cfg)
     params = {"w": jnp.asarray([[1.0, -2.0], [0.5, 3.0]]), "b": jnp.asarray([0.1, -0.1])}

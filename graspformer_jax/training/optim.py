@@ -113,7 +113,9 @@ def learning_rate_table(cfg: OptimConfig, *, steps_per_epoch: int,
     (:func:`make_schedule`, evaluated once on the host). The loop feeds entry ``step`` to the
     train step, so the compiled step does not depend on the schedule or the run's length."""
     schedule = make_schedule(cfg, steps_per_epoch=steps_per_epoch, total_steps=total_steps)
-    return np.asarray(schedule(np.arange(total_steps, dtype=np.int32)), np.float32)
+    steps = np.arange(total_steps, dtype=np.int32)
+    rates = np.asarray(schedule(steps), np.float32)  # a constant schedule gives one scalar
+    return np.broadcast_to(rates, steps.shape).copy()
 
 
 def optimizer_at(cfg: OptimConfig, *, fused_norm: bool = True
