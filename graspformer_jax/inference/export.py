@@ -45,7 +45,7 @@ def export_function(model_cfg, params, image_size: int, *, top_k: int = 100,
     """``jax.export`` of :func:`device_function` for (B, S, S, 3) uint8 images; B symbolic
     when possible (else 1), lowered for ``platforms`` when possible (else the default one).
     Returns ``(exported, info)``."""
-    fn = jitted_device_function(model_cfg, int(top_k), bool(refine))
+    fn = jitted_device_function(model_cfg, top_k, refine)
     pspec = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype), params)
     errors = []
     for sym in ((True, False) if symbolic_batch else (False,)):
@@ -113,7 +113,7 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
         n = 2 if info["symbolic_batch"] else 1
         images = np.random.default_rng(0).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
         got = restored.call(params, images)
-        want = jitted_device_function(model_cfg, int(top_k), bool(refine))(params, images)
+        want = jitted_device_function(model_cfg, top_k, refine)(params, images)
         verification = {"images": n, "max_abs_diff": _max_abs_diff(got, want)}
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))

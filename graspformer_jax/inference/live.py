@@ -44,12 +44,16 @@ def device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callabl
     return run
 
 
-@functools.lru_cache(maxsize=8)
 def jitted_device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callable:
     """``jax.jit(device_function(...))``, one per (frozen) model config and decoding
     settings: the predictors of one model in a process (the folds of a cross-validation, an
     evaluation after training) share its traces and executables instead of re-tracing the
     model (seconds) for each."""
+    return _jitted_device_function(model_cfg, int(top_k), bool(refine))
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_device_function(model_cfg, top_k: int, refine: bool) -> Callable:
     return jax.jit(device_function(model_cfg, top_k, refine))
 
 
@@ -58,7 +62,7 @@ def from_params(model_cfg, params, image_size: int, *, top_k: int = 100, refine:
                 description: str = "", **predictor_kwargs) -> Predictor:
     """A :class:`Predictor` running the live model (jitted) with ``params``
     (``predictor_kwargs``: its ``origin``, ``train_data``, ``foreign_crop``)."""
-    return Predictor(jitted_device_function(model_cfg, int(top_k), bool(refine)), params,
+    return Predictor(jitted_device_function(model_cfg, top_k, refine), params,
                      image_size=image_size, crop=crop, settings=settings,
                      n_classes=model_cfg.n_classes, class_names=class_names_for(model_cfg),
                      description=description or "live model", **predictor_kwargs)
