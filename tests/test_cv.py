@@ -99,6 +99,23 @@ def test_variants_parse_and_bad_ones_are_refused():
             cv.parse_variant(bad)
 
 
+def test_variants_keep_their_per_fold_values_and_pair_them_with_the_headline():
+    """cv.json's variants hold each fold's top-1 / top-k, and the paired difference is the
+    mean and sample std of variant minus headline over folds (by hand: +1/4, -1/4, +2/4)."""
+    heads, tta = [0.5, 0.75, 0.25], [0.75, 0.5, 0.75]
+    records = [{"fold": f, "accuracy": h, "top_k_accuracy": 1.0,
+                "variants": {"tta:flip": {"params": "raw", "tta": "flip", "accuracy": t,
+                                          "top_k_accuracy": 1.0}}}
+               for f, h, t in zip((2, 0, 1), heads, tta, strict=True)]
+    v = cv.summarise_variants(records)["tta:flip"]
+    assert v["folds"] == [{"fold": f, "accuracy": t, "top_k_accuracy": 1.0}
+                          for f, t in zip((2, 0, 1), tta, strict=True)]
+    assert v["accuracy"]["diff_mean"] == pytest.approx(1 / 6)
+    assert v["accuracy"]["diff_std"] == pytest.approx(np.std([0.25, -0.25, 0.5], ddof=1))
+    assert cv._variant_top1_by_fold({"variants": {"tta:flip": v}}) == {
+        "tta:flip": {2: 0.75, 0: 0.5, 1: 0.75}}
+
+
 def test_final_parameters_not_the_best(tmp_path):
     """The best-on-validation checkpoint (step 1) differs from the final one (step 2): the
     cross-validation must score step 2's parameters."""
@@ -159,6 +176,11 @@ def test_cv_runs_resumes_and_aggregates(tmp_path, capsys):
            for f in (0, 1)]
     assert [r["accuracy"] for r in raw] == accs  # no EMA here: raw is the headline
     assert variants["raw"]["accuracy"]["diff_mean"] == 0.0
+    assert [f["accuracy"] for f in variants["raw"]["folds"]] == accs
+    md = (work / cv.CV_MD).read_text()
+    assert "| top-1 raw | top-1 tta:flip |" in md
+    head0 = f"| {100 * accs[0]:.1f} | {100 * records[0]['top_k_accuracy']:.1f} | "
+    assert f"{head0}{100 * raw[0]['accuracy']:.1f} | " in md  # fold 0's raw column
     assert cli.main(argv + ["--variant", "best"]) == 2  # not a variant: never best-on-val
 
     # Fold 1 killed after its last checkpoint, before its result: resumed, same score.

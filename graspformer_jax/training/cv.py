@@ -533,8 +533,9 @@ def summarise(plan: CVPlan, records: Sequence[dict]) -> dict:
 
 
 def summarise_variants(records: Sequence[dict]) -> dict:
-    """Per variant present in every record: mean +- std of top-1 / top-k over folds and the
-    paired difference to the headline evaluation (variant minus headline, per fold)."""
+    """Per variant present in every record: mean +- std of top-1 / top-k over folds, the
+    paired difference to the headline evaluation (variant minus headline, per fold) and the
+    per-fold values (``folds``), so that two runs' variants can be paired by fold too."""
     names = set.intersection(*(set(r.get("variants", {})) for r in records)) if records else set()
     out = {}
     for name in sorted(names):
@@ -545,6 +546,9 @@ def summarise_variants(records: Sequence[dict]) -> dict:
             m, s = mean_std([v[key] for v in vs])
             dm, ds = mean_std([v[key] - r[key] for v, r in zip(vs, records, strict=True)])
             entry[key] = {"mean": m, "std": s, "diff_mean": dm, "diff_std": ds}
+        entry["folds"] = [{"fold": r["fold"], "accuracy": v["accuracy"],
+                           "top_k_accuracy": v["top_k_accuracy"]}
+                          for v, r in zip(vs, records, strict=True)]
         out[name] = entry
     return out
 
@@ -553,6 +557,12 @@ def _signed(fraction: float) -> str:
     """A difference in points with its sign (``+4.3``; ``0.0`` rather than ``-0.0``)."""
     points = round(100 * fraction, 1) + 0.0
     return f"{points:+.1f}" if points else "0.0"
+
+
+def _variant_top1_by_fold(summary: dict) -> dict[str, dict[int, float]]:
+    """{variant name: {fold: top-1}} from cv.json's ``variants`` (empty where none)."""
+    return {name: {f["fold"]: f["accuracy"] for f in v.get("folds", [])}
+            for name, v in summary.get("variants", {}).items()}
 
 
 def format_markdown(summary: dict) -> str:
@@ -591,12 +601,16 @@ def format_markdown(summary: dict) -> str:
                          f"{_signed(a['diff_mean'])} ± {100 * a['diff_std']:.1f} | "
                          f"{_signed(t['diff_mean'])} ± {100 * t['diff_std']:.1f} |")
         lines.append("")
-    lines += [f"| fold | images | test objects | top-1 | top-{k} | step | train min | load |",
-              "|---|---|---|---|---|---|---|---|"]
+    per_variant = _variant_top1_by_fold(summary)
+    lines += [f"| fold | images | test objects | top-1 | top-{k} | "
+              + "".join(f"top-1 {name} | " for name in per_variant) + "step | train min | load |",
+              "|---|---|---|---|---|" + "---|" * len(per_variant) + "---|---|---|"]
     for r in summary["folds"]:
         lines.append(f"| {r['fold']} | {r['n_images']} | {', '.join(r['test_objects'])} | "
                      f"{100 * r['accuracy']:.1f} | {100 * r['top_k_accuracy']:.1f} | "
-                     f"{r['evaluated_step']} | {r['train_seconds'] / 60:.1f} | "
+                     + "".join(f"{100 * by_fold[r['fold']]:.1f} | " if r["fold"] in by_fold
+                               else "- | " for by_fold in per_variant.values())
+                     + f"{r['evaluated_step']} | {r['train_seconds'] / 60:.1f} | "
                      f"{r['load_average']['mean']} |")
     if summary.get("failures"):
         lines += ["", "Top-1 failures:", ""]
@@ -608,7 +622,8 @@ def format_markdown(summary: dict) -> str:
 
 
 def plot_folds(summary: dict, path: Path) -> Path:
-    """cv.png: per-fold top-1 and top-k bars with the mean +- std bands."""
+    """cv.png: per-fold top-1 and top-k bars with the mean +- std bands, and the per-fold top-1
+    of up to six variants as black markers; the title names the overrides."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -629,11 +644,16 @@ def plot_folds(summary: dict, path: Path) -> Path:
             ax.axhline(m, color=colour, linestyle="--", linewidth=1)
             ax.axhspan(m - s, m + s, color=colour, alpha=0.12,
                        label=f"{name} mean ± std {m:.1f} ± {s:.1f} %")
+    for marker, (name, by_fold) in zip("D^vs<>", _variant_top1_by_fold(summary).items(),
+                                       strict=False):  # the first six variants
+        ax.plot(x - 0.2, [100 * by_fold.get(r["fold"], np.nan) for r in folds], marker,
+                color="black", markersize=6, linestyle="none", label=f"top-1, {name}")
     ax.set_xticks(x, [f"fold {r['fold']}\n({r['n_images']} img)" for r in folds])
     ax.set_ylim(0, 105)
     ax.set_ylabel("rectangle accuracy on held-out images (%)")
     ax.set_title(f"{summary['recipe']}: {summary['n_folds']}-fold {summary['split']}-wise CV "
-                 f"({summary['folds_done']} folds done)", fontsize=10)
+                 f"({summary['folds_done']} folds done)\noverrides: "
+                 f"{' '.join(summary['overrides']) or 'none'}", fontsize=10)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
