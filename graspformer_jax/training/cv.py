@@ -560,8 +560,8 @@ def _signed(fraction: float) -> str:
 
 
 def _variant_top1_by_fold(summary: dict) -> dict[str, dict[int, float]]:
-    """{variant name: {fold: top-1}} from cv.json's ``variants`` (empty where none)."""
-    return {name: {f["fold"]: f["accuracy"] for f in v.get("folds", [])}
+    """{variant name: {fold: top-1}} from a summary's ``variants`` (empty where none)."""
+    return {name: {f["fold"]: f["accuracy"] for f in v["folds"]}
             for name, v in summary.get("variants", {}).items()}
 
 
