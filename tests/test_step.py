@@ -47,15 +47,19 @@ def setup():
     tx = optimizer(cfg.lr)
     objective = ObjectiveConfig(level_assignment="all")
     state0 = jax.jit(lambda: create_train_state(model, tx, jax.random.PRNGKey(0), S))()
-    step = make_train_step(model, optimizer, objective)
-    return model, tx, objective, jitted(step, state0, cfg.lr), state0
-
-
-def jitted(step, state, lr):
-    """The loop's path: the plain step jitted once on a (1-device) mesh with its shardings,
-    at the constant learning rate ``lr``."""
     mesh = sharding.make_mesh()
-    run = sharding.shard_train_step(step, mesh, sharding.state_shardings(state, mesh))
+    shardings = sharding.state_shardings(state0, mesh)
+    # In the mesh layout, as the loop's init makes it: a state that is not would be traced
+    # (and compiled) once more at the second step, whose input is the first step's output.
+    state0 = jax.device_put(state0, shardings)
+    step = make_train_step(model, optimizer, objective)
+    return model, tx, objective, jitted(step, mesh, shardings, cfg.lr), state0
+
+
+def jitted(step, mesh, shardings, lr):
+    """The loop's path: the plain step jitted once on a (1-device) mesh with the state's
+    ``shardings``, at the constant learning rate ``lr``."""
+    run = sharding.shard_train_step(step, mesh, shardings)
     return lambda st, batch, key: run(st, step_inputs(batch), key, np.float32(lr))
 
 
