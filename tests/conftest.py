@@ -6,7 +6,13 @@ runs, the CLIs): the cache compiles each distinct program once. It lives in a te
 of its own (never the user's ``~/.cache``), is set through the environment before jax is
 imported so that subprocesses inherit it, and is removed at exit by the process
 that made it. A cached executable is the same compiled program, so bit-for-bit comparisons
-between runs are unaffected."""
+between runs are unaffected.
+
+The tests' programs are compile-bound (tiny models, a few steps each), so they are compiled at
+LLVM optimisation level 0 (``--xla_backend_optimization_level=0``, appended to any
+``XLA_FLAGS`` and inherited by subprocesses): on this 2-core CPU the test model's train step
+compiles 2.2x faster and runs 2.4x slower. Users' runs, the CV and the benchmarks keep XLA's
+default level."""
 
 import atexit
 import os
@@ -21,6 +27,9 @@ _CACHE = os.environ["GRASPFORMER_TESTS_JAX_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
 os.environ["GRASPFORMER_JAX_CACHE"] = _CACHE  # the CLIs' enable_compilation_cache()
+_FAST_COMPILE = "--xla_backend_optimization_level=0"
+if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 
 import jax  # noqa: E402  (after the cache variables, which jax reads at import)
 import numpy as np  # noqa: E402
