@@ -9,7 +9,7 @@ import pytest
 
 from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config
 from graspformer_jax.models.detector import GraspDetector
-from graspformer_jax.training import sharding
+from graspformer_jax.training import programs, sharding
 from graspformer_jax.training.optim import optimizer_at, weight_decay_mask
 from graspformer_jax.training.state import TrainState, create_train_state
 from graspformer_jax.training.step import (
@@ -46,14 +46,14 @@ def setup():
     optimizer = optimizer_at(cfg)
     tx = optimizer(cfg.lr)
     objective = ObjectiveConfig(level_assignment="all")
-    state0 = jax.jit(lambda: create_train_state(model, tx, jax.random.PRNGKey(0), S))()
     mesh = sharding.make_mesh()
-    shardings = sharding.state_shardings(state0, mesh)
-    # In the mesh layout, as the loop's init makes it: a state that is not would be traced
-    # (and compiled) once more at the second step, whose input is the first step's output.
-    state0 = jax.device_put(state0, shardings)
+    # The loop's init program, so the state is in the mesh layout: one that is not would be
+    # traced (and compiled) once more at the second step, whose input is the first's output.
+    init = programs.init_state(("test_step",), lambda rng: create_train_state(model, tx, rng, S),
+                               jax.random.PRNGKey(0), mesh)
+    state0 = init.jitted(jax.random.PRNGKey(0))
     step = make_train_step(model, optimizer, objective)
-    return model, tx, objective, jitted(step, mesh, shardings, cfg.lr), state0
+    return model, tx, objective, jitted(step, mesh, init.shardings, cfg.lr), state0
 
 
 def jitted(step, mesh, shardings, lr):
