@@ -5,6 +5,8 @@ parameters on its held-out images.
     python -m experiments.cv --recipe cornell_sample_cpu --workdir runs/cv_cpu --jobs 2
     python -m experiments.cv --recipe cornell_sample_cpu --workdir runs/cv_cpu --fold 3
     python -m experiments.cv --workdir runs/cv_cpu --collect
+    python -m experiments.cv --recipe cornell_sample_cpu --train-seeds 0,1 --workdir runs/cv_seeds
+    python -m experiments.cv --pool runs/cv_cpu runs/cv_cpu_seed1 --workdir runs/cv_pooled
 
 Default data: the 70 shared Cornell samples (``../shared/data/cornell_sample``), object-wise
 folds (the packaged object map; ``--object-map`` for another folder; without a map
@@ -13,7 +15,11 @@ interrupted one. ``--fold i`` runs one fold (run several such processes side by 
 ``--collect``); ``--jobs N`` starts N such processes itself. A recipe with ``pretrain.source``
 pretrains its encoder once, in ``<workdir>/pretrain``, before the folds, which all start from
 it. Writes ``<workdir>/cv.json``, ``cv.md`` and ``cv.png`` (per-fold top-1 / top-k / grid,
-mean +- std over folds). Exit status: 0 done, 2 bad arguments or data, 1 a fold failed.
+mean +- std over folds). ``--train-seeds 0,1`` runs the whole CV once per training seed
+(``loop.seed``) in ``<workdir>/seed<S>`` and pools them into ``seeds.json``, ``seeds.md`` and
+``seeds.png`` (mean +- std over all fold-runs and the spread between seeds);
+``--pool DIR ...`` pools finished CVs that differ only in the seed. Exit status: 0 done,
+2 bad arguments or data, 1 a fold failed.
 """
 
 from __future__ import annotations
@@ -56,17 +62,25 @@ def build_parser() -> argparse.ArgumentParser:
                         "run with an EMA), tta:SPEC, vote:IOU (box voting), or parts joined "
                         "by / (raw/tta:SPEC); reported beside the headline (repeatable; "
                         "added to finished folds without retraining)")
+    p.add_argument("--train-seeds", default=None, metavar="S,S,...",
+                   help="run the CV once per training seed (loop.seed), in <workdir>/seed<S>, "
+                        "and pool them into <workdir>/seeds.json|md|png (with --collect: only "
+                        "pool the finished ones)")
+    p.add_argument("--pool", nargs="+", default=None, metavar="DIR",
+                   help="only pool these finished CVs (workdirs or cv.json files of one recipe "
+                        "that differ only in loop.seed) into --workdir/seeds.json|md|png")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help="test-time augmentation for the held-out scoring (see experiments.eval "
                         "--tta); reported instead of single-pass accuracy, so use its own workdir")
     return p
 
 
-def _plan_from_args(args):
+def _plan_from_args(args, overrides=None):
     from graspformer_jax.training import cv
 
     opts = cv.EvalOptions(k=args.k, tta=args.tta)
-    return cv.make_plan(args.recipe, args.overrides, src=args.src or cv.DEFAULT_SOURCE,
+    overrides = args.overrides if overrides is None else overrides
+    return cv.make_plan(args.recipe, overrides, src=args.src or cv.DEFAULT_SOURCE,
                         split=args.split, n_folds=args.folds, seed=args.seed,
                         object_map=args.object_map, eval_options=opts)
 
@@ -121,53 +135,103 @@ def run_parallel(plan, workdir: Path, argv: list[str], jobs: int, folds) -> int:
     return failed
 
 
+def _announce(plan, workdir: Path) -> None:
+    print(f"cv: {plan.n_folds}-fold {plan.split}-wise on {plan.src}, recipe {plan.recipe}, "
+          f"workdir {workdir}", flush=True)
+    for f in plan.folds:
+        print(f"  fold {f.index}: {len(f.test_ids)} test images, objects "
+              f"{', '.join(f.test_objects)}", flush=True)
+
+
+def _run_plan(args, argv: list[str], plan, workdir: Path, folds) -> tuple[dict, int]:
+    """Run (or with --collect only aggregate) one plan; returns (summary, failed folds)."""
+    from graspformer_jax.training import cv
+
+    if args.collect:
+        return cv.collect(cv.load_plan(workdir), workdir), 0
+    _announce(plan, workdir)
+    if args.jobs > 1:
+        failed = run_parallel(plan, workdir, argv, args.jobs, folds)
+        return cv.collect(plan, workdir), failed
+    return cv.run_cv(plan, workdir, folds=folds, variants=args.variant,
+                     log=lambda t: print(t, flush=True)), 0
+
+
+def _run_seeds(args, workdir: Path) -> int:
+    """--train-seeds: one CV per training seed in <workdir>/seed<S>, then the pooled report."""
+    from graspformer_jax.training import cv, cv_seeds
+
+    seeds = cv_seeds.parse_seeds(args.train_seeds)
+    if args.jobs > 1 or args.fold is not None:
+        raise cv.CVError("--train-seeds runs every fold of every seed in this process; "
+                         "drop --jobs / --fold (or run one seed's CV per command)")
+    summaries = []
+    for seed in seeds:
+        plan = _plan_from_args(args, cv_seeds.seed_overrides(args.overrides, seed))
+        print(f"cv: training seed {seed} ({seeds.index(seed) + 1} of {len(seeds)})", flush=True)
+        summary, _ = _run_plan(args, [], plan, cv_seeds.seed_workdir(workdir, seed), None)
+        if "accuracy" in summary:
+            a = summary["accuracy"]
+            print(f"cv: training seed {seed}: top-1 {100 * a['mean']:.1f} ± "
+                  f"{100 * a['std']:.1f} % over {summary['folds_done']} folds "
+                  f"({cv_seeds.seed_workdir(workdir, seed) / cv.CV_MD})", flush=True)
+        summaries.append(summary)
+    unfinished = [s for s, summary in zip(seeds, summaries, strict=True)
+                  if not summary["complete"]]
+    if unfinished:
+        raise cv.CVError(f"training seeds {unfinished} have unfinished folds; nothing pooled")
+    pooled = cv_seeds.write_report(summaries, workdir)
+    print(cv_seeds.format_markdown(pooled), flush=True)
+    print(f"results: {workdir / cv_seeds.SEEDS_JSON} (also {cv_seeds.SEEDS_MD}, "
+          f"{cv_seeds.SEEDS_PNG})")
+    return 0
+
+
+def _pool(args, workdir: Path) -> int:
+    """--pool: the pooled report of finished CVs, without running anything."""
+    from graspformer_jax.training import cv_seeds
+
+    pooled = cv_seeds.write_report([cv_seeds.load_summary(Path(d)) for d in args.pool], workdir)
+    print(cv_seeds.format_markdown(pooled), flush=True)
+    print(f"results: {workdir / cv_seeds.SEEDS_JSON} (also {cv_seeds.SEEDS_MD}, "
+          f"{cv_seeds.SEEDS_PNG})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     from graspformer_jax import configs as config_lib
     from graspformer_jax.data.readers.sample import DataError
     from graspformer_jax.training import cv
+    from graspformer_jax.training.loop import TrainingDiverged, enable_compilation_cache
 
     workdir = Path(args.workdir)
+    errors = (cv.CVError, config_lib.ConfigError, DataError, FileExistsError,
+              FileNotFoundError, ValueError)
     try:
-        if args.collect:
-            summary = cv.collect(cv.load_plan(workdir), workdir)
-            print(cv.format_markdown(summary))
-            return 0
-        plan = _plan_from_args(args)
-        folds = args.fold if args.fold is not None else list(range(plan.n_folds))
-        bad = [f for f in folds if not 0 <= f < plan.n_folds]
-        if bad or args.jobs < 1:
+        if args.pool:
+            return _pool(args, workdir)
+        if not args.collect:
+            quiet_libraries()
+            enable_compilation_cache()
+        if args.train_seeds is not None:
+            return _run_seeds(args, workdir)
+        plan = None if args.collect else _plan_from_args(args)
+        folds = args.fold if args.fold is not None else (
+            list(range(plan.n_folds)) if plan else None)
+        if plan and ([f for f in folds if not 0 <= f < plan.n_folds] or args.jobs < 1):
             raise cv.CVError(f"--fold must be in 0..{plan.n_folds - 1} and --jobs >= 1")
-    except (cv.CVError, config_lib.ConfigError, DataError, ValueError) as err:
+        summary, failed = _run_plan(args, argv, plan, workdir, folds)
+    except errors as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(f"cv: {plan.n_folds}-fold {plan.split}-wise on {plan.src}, recipe {plan.recipe}, "
-          f"workdir {workdir}", flush=True)
-    for f in plan.folds:
-        print(f"  fold {f.index}: {len(f.test_ids)} test images, objects "
-              f"{', '.join(f.test_objects)}", flush=True)
-    quiet_libraries()
-    from graspformer_jax.training import loop
-
-    loop.enable_compilation_cache()
-    try:
-        if args.jobs > 1:
-            failed = run_parallel(plan, workdir, argv, args.jobs, folds)
-            summary = cv.collect(plan, workdir)
-        else:
-            summary = cv.run_cv(plan, workdir, folds=folds, variants=args.variant,
-                                log=lambda t: print(t, flush=True))
-            failed = 0
-    except (cv.CVError, config_lib.ConfigError, DataError, FileExistsError,
-            FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except loop.TrainingDiverged as err:
+    except TrainingDiverged as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     print(cv.format_markdown(summary), flush=True)
-    print(f"results: {workdir / cv.CV_JSON} (also {cv.CV_MD}, {cv.CV_PNG})")
+    if not args.collect:
+        print(f"results: {workdir / cv.CV_JSON} (also {cv.CV_MD}, {cv.CV_PNG})")
     return 1 if failed else 0
 
 
