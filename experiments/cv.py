@@ -144,11 +144,9 @@ def _announce(plan, workdir: Path) -> None:
 
 
 def _run_plan(args, argv: list[str], plan, workdir: Path, folds) -> tuple[dict, int]:
-    """Run (or with --collect only aggregate) one plan; returns (summary, failed folds)."""
+    """Run one plan's folds; returns (summary, failed folds)."""
     from graspformer_jax.training import cv
 
-    if args.collect:
-        return cv.collect(cv.load_plan(workdir), workdir), 0
     _announce(plan, workdir)
     if args.jobs > 1:
         failed = run_parallel(plan, workdir, argv, args.jobs, folds)
@@ -157,8 +155,8 @@ def _run_plan(args, argv: list[str], plan, workdir: Path, folds) -> tuple[dict, 
                      log=lambda t: print(t, flush=True)), 0
 
 
-def _run_seeds(args, workdir: Path) -> int:
-    """--train-seeds: one CV per training seed in <workdir>/seed<S>, then the pooled report."""
+def _run_seeds(args, workdir: Path) -> dict:
+    """--train-seeds: one CV per training seed in <workdir>/seed<S>; returns the pooled report."""
     from graspformer_jax.training import cv, cv_seeds
 
     seeds = cv_seeds.parse_seeds(args.train_seeds)
@@ -166,32 +164,28 @@ def _run_seeds(args, workdir: Path) -> int:
         raise cv.CVError("--train-seeds runs every fold of every seed in this process; "
                          "drop --jobs / --fold (or run one seed's CV per command)")
     summaries = []
-    for seed in seeds:
+    for i, seed in enumerate(seeds):
         plan = _plan_from_args(args, cv_seeds.seed_overrides(args.overrides, seed))
-        print(f"cv: training seed {seed} ({seeds.index(seed) + 1} of {len(seeds)})", flush=True)
-        summary, _ = _run_plan(args, [], plan, cv_seeds.seed_workdir(workdir, seed), None)
+        seed_dir = cv_seeds.seed_workdir(workdir, seed)
+        print(f"cv: training seed {seed} ({i + 1} of {len(seeds)})", flush=True)
+        summary = (cv.collect(cv.load_plan(seed_dir), seed_dir) if args.collect
+                   else _run_plan(args, [], plan, seed_dir, None)[0])
         if "accuracy" in summary:
             a = summary["accuracy"]
             print(f"cv: training seed {seed}: top-1 {100 * a['mean']:.1f} ± "
                   f"{100 * a['std']:.1f} % over {summary['folds_done']} folds "
-                  f"({cv_seeds.seed_workdir(workdir, seed) / cv.CV_MD})", flush=True)
+                  f"({seed_dir / cv.CV_MD})", flush=True)
         summaries.append(summary)
     unfinished = [s for s, summary in zip(seeds, summaries, strict=True)
                   if not summary["complete"]]
     if unfinished:
         raise cv.CVError(f"training seeds {unfinished} have unfinished folds; nothing pooled")
-    pooled = cv_seeds.write_report(summaries, workdir)
-    print(cv_seeds.format_markdown(pooled), flush=True)
-    print(f"results: {workdir / cv_seeds.SEEDS_JSON} (also {cv_seeds.SEEDS_MD}, "
-          f"{cv_seeds.SEEDS_PNG})")
-    return 0
+    return cv_seeds.write_report(summaries, workdir)
 
 
-def _pool(args, workdir: Path) -> int:
-    """--pool: the pooled report of finished CVs, without running anything."""
+def _print_pooled(pooled: dict, workdir: Path) -> int:
     from graspformer_jax.training import cv_seeds
 
-    pooled = cv_seeds.write_report([cv_seeds.load_summary(Path(d)) for d in args.pool], workdir)
     print(cv_seeds.format_markdown(pooled), flush=True)
     print(f"results: {workdir / cv_seeds.SEEDS_JSON} (also {cv_seeds.SEEDS_MD}, "
           f"{cv_seeds.SEEDS_PNG})")
@@ -211,16 +205,20 @@ def main(argv: list[str] | None = None) -> int:
               FileNotFoundError, ValueError)
     try:
         if args.pool:
-            return _pool(args, workdir)
-        if not args.collect:
-            quiet_libraries()
-            enable_compilation_cache()
+            from graspformer_jax.training import cv_seeds
+
+            summaries = [cv_seeds.load_summary(Path(d)) for d in args.pool]
+            return _print_pooled(cv_seeds.write_report(summaries, workdir), workdir)
+        if args.collect and args.train_seeds is None:
+            print(cv.format_markdown(cv.collect(cv.load_plan(workdir), workdir)))
+            return 0
+        quiet_libraries()
+        enable_compilation_cache()
         if args.train_seeds is not None:
-            return _run_seeds(args, workdir)
-        plan = None if args.collect else _plan_from_args(args)
-        folds = args.fold if args.fold is not None else (
-            list(range(plan.n_folds)) if plan else None)
-        if plan and ([f for f in folds if not 0 <= f < plan.n_folds] or args.jobs < 1):
+            return _print_pooled(_run_seeds(args, workdir), workdir)
+        plan = _plan_from_args(args)
+        folds = args.fold if args.fold is not None else list(range(plan.n_folds))
+        if [f for f in folds if not 0 <= f < plan.n_folds] or args.jobs < 1:
             raise cv.CVError(f"--fold must be in 0..{plan.n_folds - 1} and --jobs >= 1")
         summary, failed = _run_plan(args, argv, plan, workdir, folds)
     except errors as err:
@@ -230,8 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     print(cv.format_markdown(summary), flush=True)
-    if not args.collect:
-        print(f"results: {workdir / cv.CV_JSON} (also {cv.CV_MD}, {cv.CV_PNG})")
+    print(f"results: {workdir / cv.CV_JSON} (also {cv.CV_MD}, {cv.CV_PNG})")
     return 1 if failed else 0
 
 

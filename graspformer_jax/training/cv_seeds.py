@@ -87,8 +87,14 @@ def load_summary(path: Path) -> dict:
     return summary
 
 
-def _check_poolable(summaries: Sequence[dict]) -> None:
-    """Same recipe, data, folds, evaluation and non-seed overrides; distinct training seeds."""
+def _other_overrides(summary: dict) -> list[str]:
+    """A summary's overrides without ``loop.seed``."""
+    return [o for o in summary["overrides"] if not _is_seed_override(o)]
+
+
+def _check_poolable(summaries: Sequence[dict], seeds: Sequence[int]) -> None:
+    """Same recipe, data, folds, evaluation and non-seed overrides; distinct training seeds
+    (``seeds``, one per summary)."""
     if not summaries:
         raise CVError("nothing to pool")
     first = summaries[0]
@@ -96,16 +102,13 @@ def _check_poolable(summaries: Sequence[dict]) -> None:
         for key in SHARED_KEYS:
             if s[key] != first[key]:
                 raise CVError(f"cannot pool: {key} differs ({first[key]!r} vs {s[key]!r})")
-        mine = [o for o in s["overrides"] if not _is_seed_override(o)]
-        theirs = [o for o in first["overrides"] if not _is_seed_override(o)]
-        if mine != theirs:
+        if _other_overrides(s) != _other_overrides(first):
             raise CVError(f"cannot pool: overrides other than {SEED_KEY} differ "
-                          f"({theirs} vs {mine})")
+                          f"({_other_overrides(first)} vs {_other_overrides(s)})")
         if [f["test_objects"] for f in s["folds"]] != [f["test_objects"] for f in first["folds"]]:
             raise CVError("cannot pool: the folds hold different test objects")
-    seeds = [training_seed(s) for s in summaries]
     if len(set(seeds)) != len(seeds):
-        raise CVError(f"cannot pool: training seeds repeat ({seeds})")
+        raise CVError(f"cannot pool: training seeds repeat ({list(seeds)})")
 
 
 def _pool_values(by_seed: list[list[float]]) -> dict:
@@ -123,25 +126,27 @@ def _pool_values(by_seed: list[list[float]]) -> dict:
 def pool_summaries(summaries: Sequence[dict]) -> dict:
     """seeds.json's content from finished CV summaries that differ only in the training seed
     (sorted by seed). Accuracies are fractions in [0, 1]."""
-    _check_poolable(summaries)
-    summaries = sorted(summaries, key=training_seed)
+    seeds = [training_seed(s) for s in summaries]
+    _check_poolable(summaries, seeds)
+    seeds, summaries = zip(*sorted(zip(seeds, summaries, strict=True), key=lambda p: p[0]),
+                           strict=True)
     first = summaries[0]
     by_seed = {key: [[f[key] for f in s["folds"]] for s in summaries]
                for key in ("accuracy", "top_k_accuracy")}
+    fold_means = np.mean(by_seed["accuracy"], axis=0)
     out = {key: first[key] for key in SHARED_KEYS}
-    out |= {"overrides": [o for o in first["overrides"] if not _is_seed_override(o)],
-            "seeds": [training_seed(s) for s in summaries],
+    out |= {"overrides": _other_overrides(first), "seeds": list(seeds),
             "fold_runs": sum(len(s["folds"]) for s in summaries),
             "n_images": sum(s["pooled"]["n_images"] for s in summaries),
             "accuracy": _pool_values(by_seed["accuracy"]),
             "top_k_accuracy": _pool_values(by_seed["top_k_accuracy"]),
-            "per_seed": [{"seed": training_seed(s), "accuracy": s["accuracy"],
-                          "top_k_accuracy": s["top_k_accuracy"],
-                          "folds": [f["accuracy"] for f in s["folds"]]} for s in summaries],
+            "per_seed": [{"seed": seed, "accuracy": s["accuracy"],
+                          "top_k_accuracy": s["top_k_accuracy"], "folds": folds}
+                         for seed, s, folds in zip(seeds, summaries, by_seed["accuracy"],
+                                                   strict=True)],
             "per_fold": [{"fold": f["fold"], "test_objects": f["test_objects"],
-                          "accuracy": statistics.fmean(s["folds"][i]["accuracy"]
-                                                       for s in summaries)}
-                         for i, f in enumerate(first["folds"])]}
+                          "accuracy": float(m)} for f, m in zip(first["folds"], fold_means,
+                                                                strict=True)]}
     names = set.intersection(*(set(s.get("variants", {})) for s in summaries))
     out["variants"] = {name: _pool_variant([s["variants"][name] for s in summaries])
                        for name in sorted(names)}
