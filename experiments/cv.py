@@ -165,11 +165,13 @@ def _run_seeds(args, workdir: Path) -> dict:
                          "drop --jobs / --fold (or run one seed's CV per command)")
     summaries = []
     for i, seed in enumerate(seeds):
-        plan = _plan_from_args(args, cv_seeds.seed_overrides(args.overrides, seed))
+        overrides = cv_seeds.seed_overrides(args.overrides, seed)
         seed_dir = cv_seeds.seed_workdir(workdir, seed)
         print(f"cv: training seed {seed} ({i + 1} of {len(seeds)})", flush=True)
-        summary = (cv.collect(cv.load_plan(seed_dir), seed_dir) if args.collect
-                   else _run_plan(args, [], plan, seed_dir, None)[0])
+        if args.collect:
+            summary = cv.collect(cv.load_plan(seed_dir), seed_dir)
+        else:
+            summary = _run_plan(args, [], _plan_from_args(args, overrides), seed_dir, None)[0]
         if "accuracy" in summary:
             a = summary["accuracy"]
             print(f"cv: training seed {seed}: top-1 {100 * a['mean']:.1f} ± "

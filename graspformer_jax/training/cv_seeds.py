@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from graspformer_jax import configs as config_lib
-from graspformer_jax.fileio import atomic_write_text
+from graspformer_jax.fileio import atomic_write_json, atomic_write_text
 from graspformer_jax.training.cv import CV_JSON, CVError, mean_std
 
 SEEDS_JSON, SEEDS_MD, SEEDS_PNG = "seeds.json", "seeds.md", "seeds.png"
@@ -241,7 +241,7 @@ def write_report(summaries: Sequence[dict], workdir: Path) -> dict:
     pooled = pool_summaries(summaries)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(workdir / SEEDS_JSON, json.dumps(pooled, indent=2) + "\n")
+    atomic_write_json(workdir / SEEDS_JSON, pooled, indent=2)
     atomic_write_text(workdir / SEEDS_MD, format_markdown(pooled))
     plot_seeds(pooled, workdir / SEEDS_PNG)
     return pooled
