@@ -24,7 +24,8 @@ def _summary(seed_override, fold_acc, *, recipe="default", extra=(), complete=Tr
             "accuracy": {"mean": mean, "std": 0.0}, "top_k_accuracy": {"mean": 1.0, "std": 0.0},
             "pooled": {"n_images": 4 * len(fold_acc)},
             "variants": {"tta:flip": {"accuracy": {"mean": 0.5},
-                                      "folds": [{"fold": i, "accuracy": 0.5}
+                                      "folds": [{"fold": i, "accuracy": 0.5,
+                                                 "top_k_accuracy": 0.5 + 0.25 * i}
                                                 for i in range(len(fold_acc))]}}}
 
 
@@ -53,17 +54,26 @@ def test_pooled_statistics_match_hand_values():
     assert a["fold_seed_std"] == pytest.approx((0.25 + 0.75) / math.sqrt(2) / 2)
     assert [f["accuracy"] for f in pooled["per_fold"]] == pytest.approx([0.625, 0.625])
     assert [s["folds"] for s in pooled["per_seed"]] == [[0.5, 1.0], [0.75, 0.25]]
-    assert pooled["variants"]["tta:flip"]["mean"] == pytest.approx(0.5)
+    v = pooled["variants"]["tta:flip"]
+    assert v["mean"] == pytest.approx(0.5)
+    # top-5 per fold 0.5, 0.75 in both seeds: mean 0.625, deviations +-0.125 (x2) over 3
+    assert v["top_k_accuracy"]["mean"] == pytest.approx(0.625)
+    assert v["top_k_accuracy"]["std"] == pytest.approx(math.sqrt(4 * 0.125 ** 2 / 3))
     md = cv_seeds.format_markdown(pooled)
     assert "**top-1 62.5 ± 32.3 %**" in md
     assert "| 1 | 50.0 ± 0.0 | 100.0 ± 0.0 | 75.0 / 25.0 |" in md
+    assert "| tta:flip | 50.0 ± 0.0 | 62.5 ± 14.4 | 50.0 / 50.0 |" in md
 
 
 def test_variants_without_per_fold_values_pool_their_means_only():
     old = _summary(None, [0.5, 1.0])
     del old["variants"]["tta:flip"]["folds"]
-    v = cv_seeds.pool_summaries([old, _summary(1, [0.75, 0.25])])["variants"]["tta:flip"]
+    pooled = cv_seeds.pool_summaries([old, _summary(1, [0.75, 0.25])])
+    v = pooled["variants"]["tta:flip"]
     assert v["std"] is None and v["seed_means"] == [0.5, 0.5] and v["mean"] == 0.5
+    assert "top_k_accuracy" not in v
+    assert "| tta:flip | 50.0 (per-fold values not kept in every summary) | not kept |" in (
+        cv_seeds.format_markdown(pooled))
 
 
 @pytest.mark.parametrize("other,match", [

@@ -154,14 +154,30 @@ def pool_summaries(summaries: Sequence[dict]) -> dict:
 
 
 def _pool_variant(entries: Sequence[dict]) -> dict:
-    """One variant over seeds: as the headline when every summary kept its per-fold values;
+    """One variant over seeds: top-1 as the headline when every summary kept its per-fold
+    values, with the pooled top-k under ``top_k_accuracy`` when every fold kept that too;
     otherwise (summaries written before they were kept) only the per-seed means and their
     mean (``std`` None)."""
     if all("folds" in e for e in entries):
-        return _pool_values([[f["accuracy"] for f in e["folds"]] for e in entries])
+        out = _pool_values([[f["accuracy"] for f in e["folds"]] for e in entries])
+        if all("top_k_accuracy" in f for e in entries for f in e["folds"]):
+            out["top_k_accuracy"] = _pool_values([[f["top_k_accuracy"] for f in e["folds"]]
+                                                  for e in entries])
+        return out
     means = [e["accuracy"]["mean"] for e in entries]
     return {"mean": statistics.fmean(means), "std": None, "seed_std": mean_std(means)[1],
             "seed_means": means}
+
+
+def _variant_row(name: str, v: dict) -> str:
+    """One row of seeds.md's variant table: pooled top-1, pooled top-k, per-seed top-1."""
+    if v["std"] is None:
+        top1 = f"{_pct(v['mean'])} (per-fold values not kept in every summary)"
+    else:
+        top1 = f"{_pct(v['mean'])} ± {_pct(v['std'])}"
+    t = v.get("top_k_accuracy")
+    top_k = f"{_pct(t['mean'])} ± {_pct(t['std'])}" if t else "not kept"
+    return f"| {name} | {top1} | {top_k} | {' / '.join(_pct(m) for m in v['seed_means'])} |"
 
 
 def _pct(x: float) -> str:
@@ -192,12 +208,9 @@ def format_markdown(pooled: dict) -> str:
     lines += [f"| {f['fold']} | {', '.join(f['test_objects'])} | {_pct(f['accuracy'])} |"
               for f in pooled["per_fold"]]
     if pooled["variants"]:
-        lines += ["", "| variant | top-1 over fold-runs | per-seed means |", "|---|---|---|"]
-        lines += [f"| {name} | {_pct(v['mean'])}"
-                  + (f" ± {_pct(v['std'])}" if v["std"] is not None else " (per-fold values "
-                     "not kept in every summary)") + " | "
-                  f"{' / '.join(_pct(m) for m in v['seed_means'])} |"
-                  for name, v in pooled["variants"].items()]
+        lines += ["", f"| variant | top-1 over fold-runs | top-{k} over fold-runs | "
+                  "top-1 per-seed means |", "|---|---|---|---|"]
+        lines += [_variant_row(name, v) for name, v in pooled["variants"].items()]
     return "\n".join(lines) + "\n"
 
 
