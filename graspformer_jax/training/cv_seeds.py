@@ -241,7 +241,9 @@ def plot_seeds(pooled: dict, path: Path) -> Path:
     ax.set_xticks(x, [f"fold {f['fold']}" for f in folds])
     ax.set_ylim(0, 105)
     ax.set_ylabel("top-1 rectangle accuracy on held-out images (%)")
-    ax.set_title(f"{pooled['recipe']}: {pooled['n_folds']}-fold {pooled['split']}-wise CV, "
+    overrides = " ".join(pooled["overrides"])
+    ax.set_title(f"{pooled['recipe']}{' ' + overrides if overrides else ''}: "
+                 f"{pooled['n_folds']}-fold {pooled['split']}-wise CV, "
                  f"training seeds {', '.join(map(str, pooled['seeds']))}", fontsize=10)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
