@@ -111,6 +111,11 @@ def _check_poolable(summaries: Sequence[dict], seeds: Sequence[int]) -> None:
         raise CVError(f"cannot pool: training seeds repeat ({list(seeds)})")
 
 
+def _fold_values(entries: Sequence[dict], key: str) -> list[list[float]]:
+    """(seeds, folds) values of ``key`` from entries that each hold per-fold ``folds``."""
+    return [[f[key] for f in e["folds"]] for e in entries]
+
+
 def _pool_values(by_seed: list[list[float]]) -> dict:
     """(seeds, folds) values -> mean/std over all fold-runs, seed_std, fold_seed_std."""
     values = np.asarray(by_seed, np.float64)
@@ -131,8 +136,7 @@ def pool_summaries(summaries: Sequence[dict]) -> dict:
     seeds, summaries = zip(*sorted(zip(seeds, summaries, strict=True), key=lambda p: p[0]),
                            strict=True)
     first = summaries[0]
-    by_seed = {key: [[f[key] for f in s["folds"]] for s in summaries]
-               for key in ("accuracy", "top_k_accuracy")}
+    by_seed = {key: _fold_values(summaries, key) for key in ("accuracy", "top_k_accuracy")}
     fold_means = np.mean(by_seed["accuracy"], axis=0)
     out = {key: first[key] for key in SHARED_KEYS}
     out |= {"overrides": _other_overrides(first), "seeds": list(seeds),
@@ -159,10 +163,9 @@ def _pool_variant(entries: Sequence[dict]) -> dict:
     otherwise (summaries written before they were kept) only the per-seed means and their
     mean (``std`` None)."""
     if all("folds" in e for e in entries):
-        out = _pool_values([[f["accuracy"] for f in e["folds"]] for e in entries])
+        out = _pool_values(_fold_values(entries, "accuracy"))
         if all("top_k_accuracy" in f for e in entries for f in e["folds"]):
-            out["top_k_accuracy"] = _pool_values([[f["top_k_accuracy"] for f in e["folds"]]
-                                                  for e in entries])
+            out["top_k_accuracy"] = _pool_values(_fold_values(entries, "top_k_accuracy"))
         return out
     means = [e["accuracy"]["mean"] for e in entries]
     return {"mean": statistics.fmean(means), "std": None, "seed_std": mean_std(means)[1],
@@ -174,14 +177,19 @@ def _variant_row(name: str, v: dict) -> str:
     if v["std"] is None:
         top1 = f"{_pct(v['mean'])} (per-fold values not kept in every summary)"
     else:
-        top1 = f"{_pct(v['mean'])} ± {_pct(v['std'])}"
+        top1 = _pct_pm(v)
     t = v.get("top_k_accuracy")
-    top_k = f"{_pct(t['mean'])} ± {_pct(t['std'])}" if t else "not kept"
+    top_k = _pct_pm(t) if t else "not kept"
     return f"| {name} | {top1} | {top_k} | {' / '.join(_pct(m) for m in v['seed_means'])} |"
 
 
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
+
+
+def _pct_pm(stat: dict) -> str:
+    """``{"mean": 0.871, "std": 0.098}`` -> ``"87.1 ± 9.8"`` (percent)."""
+    return f"{_pct(stat['mean'])} ± {_pct(stat['std'])}"
 
 
 def format_markdown(pooled: dict) -> str:
@@ -192,17 +200,15 @@ def format_markdown(pooled: dict) -> str:
              f"{pooled['n_folds']}-fold {pooled['split']}-wise on `{pooled['src']}` (fold seed "
              f"{pooled['seed']}); overrides besides {SEED_KEY}: "
              f"{' '.join(pooled['overrides']) or 'none'}; final parameters.", "",
-             f"**top-1 {_pct(a['mean'])} ± {_pct(a['std'])} %** (mean ± sample std over "
+             f"**top-1 {_pct_pm(a)} %** (mean ± sample std over "
              f"{pooled['fold_runs']} fold-runs, {pooled['n_images']} image evaluations), "
-             f"top-{k} {_pct(t['mean'])} ± {_pct(t['std'])} %. Std of the per-seed means: "
+             f"top-{k} {_pct_pm(t)} %. Std of the per-seed means: "
              f"{_pct(a['seed_std'])} points"
              + (f"; a fold's std across seeds, mean over folds: {_pct(a['fold_seed_std'])} "
                 "points" if "fold_seed_std" in a else "") + ".", "",
              f"| training seed | top-1 | top-{k} | top-1 per fold |", "|---|---|---|---|"]
     for s in pooled["per_seed"]:
-        lines.append(f"| {s['seed']} | {_pct(s['accuracy']['mean'])} ± "
-                     f"{_pct(s['accuracy']['std'])} | {_pct(s['top_k_accuracy']['mean'])} ± "
-                     f"{_pct(s['top_k_accuracy']['std'])} | "
+        lines.append(f"| {s['seed']} | {_pct_pm(s['accuracy'])} | {_pct_pm(s['top_k_accuracy'])} | "
                      f"{' / '.join(_pct(v) for v in s['folds'])} |")
     lines += ["", "| fold | test objects | top-1, mean over seeds |", "|---|---|---|"]
     lines += [f"| {f['fold']} | {', '.join(f['test_objects'])} | {_pct(f['accuracy'])} |"
