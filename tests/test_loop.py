@@ -291,6 +291,39 @@ def test_init_from_a_training_run_takes_its_final_encoder(option_runs):
             lambda s: np.zeros(s.shape, s.dtype), wider), messages.append)
 
 
+def test_init_scope_all_starts_the_run_from_every_final_parameter(option_runs, shards,
+                                                                   tmp_path):
+    """init_scope=all: the run's starting parameters are the init_from run's final ones, the
+    decoder and heads included; another model's run and an encoder-only file are refused."""
+    workdir = option_runs["workdir"][0]
+    _, trained = ck.load_for_inference(workdir, which="latest")
+    cfg = C.build_config("default", OPTIONS + [f"data.shards={shards}", f"init_from={workdir}",
+                                               "init_scope=all"])
+    lines = []
+    run = loop.setup(cfg, tmp_path / "run", log=lines.append)
+    try:
+        started = jax.tree.map(np.asarray, run.state.params)
+    finally:
+        run.close()
+    for got, want in zip(jax.tree.leaves(started), jax.tree.leaves(trained), strict=True):
+        np.testing.assert_array_equal(got, np.asarray(want))
+    initial = jax.tree.unflatten(jax.tree.structure(started), option_runs["initial"][1])
+    heads = [k for k in started if k != "encoder"]
+    assert heads and any(  # what init_scope=encoder would have left fresh was replaced too
+        not np.array_equal(a, b) for k in heads
+        for a, b in zip(jax.tree.leaves(started[k]), jax.tree.leaves(initial[k]), strict=True))
+    n = len(jax.tree.leaves(trained))
+    assert f"init: all {n} arrays from {workdir} (the raw parameters of step 4)" in lines
+    wider = ck.abstract_params(C.apply_override(C.build_config("default", ["model=swin_test"]),
+                                                "model.encoder.embed_dim=32").model, 64)
+    with pytest.raises(ck.CheckpointError, match="init_scope=all: .* do not fit the model"):
+        loop._init_params_from(str(workdir), wider, lines.append, scope="all")
+    (tmp_path / "w").mkdir()
+    np.savez(tmp_path / "w" / "encoder_params.npz", x=np.zeros(1))
+    with pytest.raises(C.ConfigError, match="imported weights hold an encoder only"):
+        loop._init_params_from(str(tmp_path / "w"), trained, lines.append, scope="all")
+
+
 def test_microbatches_give_the_update_of_one_whole_batch(option_runs):
     """loop.microbatches=4: four slices of one image each, gradients summed with the whole
     batch's loss normalisers, one update: the same losses and parameters as batch 4 at once."""

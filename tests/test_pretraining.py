@@ -44,6 +44,12 @@ def test_pretraining_config_is_the_run_on_the_other_data():
         C.get_recipe("default"), None)
     with pytest.raises(C.ConfigError, match="need pretrain.source"):
         C.apply_override(C.get_recipe("default"), "pretrain.steps=3")
+    # init_scope=all changes where the run starts, not its pretraining.
+    whole = C.apply_override(cfg, "init_scope=all")
+    assert pretraining.pretraining_config(whole) == pre
+    assert pretraining.planned(whole, "runs/x")[0].init_scope == "all"
+    with pytest.raises(C.ConfigError, match="init_scope=all: nothing to start from"):
+        pretraining.planned(C.apply_override(C.get_recipe("default"), "init_scope=all"), "r")
 
 
 def test_one_command_pretrains_then_starts_from_its_final_encoder(tmp_path):

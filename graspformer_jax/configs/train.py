@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
-from graspformer_jax.configs.base import require
+from graspformer_jax.configs.base import check_choices, require
 from graspformer_jax.configs.data import DataConfig
 from graspformer_jax.configs.model import DetectorConfig, detector_config
 from graspformer_jax.configs.objective import ObjectiveConfig
@@ -82,7 +83,13 @@ class PretrainConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Everything that defines a training run (and nothing about where it is written)."""
+    """Everything that defines a training run (and nothing about where it is written).
+
+    ``init_from``: imported Swin weights or a training workdir to start from (and the run's
+    pretraining's workdir when ``pretrain.source`` is set); ``init_scope``: take its encoder
+    only (the decoder and heads start fresh), or ``"all"`` its every parameter (a training
+    workdir of the same model).
+    """
 
     recipe: str = "custom"
     model: DetectorConfig = field(default_factory=lambda: detector_config("swin_test"))
@@ -91,4 +98,8 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     init_from: str | None = None
+    init_scope: Literal["encoder", "all"] = "encoder"
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+
+    def __post_init__(self):
+        check_choices(self)

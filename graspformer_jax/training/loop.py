@@ -51,7 +51,12 @@ from graspformer_jax.models import import_weights
 from graspformer_jax.models.detector import GraspDetector, count_params
 from graspformer_jax.progress import format_duration
 from graspformer_jax.training import pretraining, programs, sharding
-from graspformer_jax.training.checkpoints import Checkpointer, CheckpointError, open_for_inference
+from graspformer_jax.training.checkpoints import (
+    Checkpointer,
+    CheckpointError,
+    check_params_match,
+    open_for_inference,
+)
 from graspformer_jax.training.curves import plot_run
 from graspformer_jax.training.divergence import likely_cause
 from graspformer_jax.training.ema import ema_params
@@ -353,8 +358,12 @@ def _encoder_params_of(init_from: str) -> tuple[dict, str]:
     return encoder, f"the {found.origin['params']} parameters of step {found.origin['step']}"
 
 
-def _init_params_from(init_from: str, params: Any, log: Callable[[str], None]) -> Any:
-    """``params`` with the encoder subtree of ``init_from`` (:func:`_encoder_params_of`)."""
+def _init_params_from(init_from: str, params: Any, log: Callable[[str], None], *,
+                      scope: str = "encoder") -> Any:
+    """``params`` with the encoder subtree of ``init_from`` (:func:`_encoder_params_of`), or
+    (``scope="all"``) all of its final parameters (:func:`_all_params_of`)."""
+    if scope == "all":
+        return _all_params_of(init_from, params, log)
     encoder, what = _encoder_params_of(init_from)
     try:
         merged = import_weights.merge_encoder_params(params, encoder)
@@ -362,6 +371,25 @@ def _init_params_from(init_from: str, params: Any, log: Callable[[str], None]) -
         raise import_weights.WeightImportError(f"{init_from}: {err}") from err
     log(f"init: {len(jax.tree.leaves(encoder))} encoder arrays from {init_from} ({what})")
     return merged
+
+
+def _all_params_of(init_from: str, params: Any, log: Callable[[str], None]) -> Any:
+    """The final (latest) parameters of the training run ``init_from``, in the dtypes of
+    ``params``, whose every array they must match by path and shape."""
+    path = Path(init_from)
+    if path.suffix == ".npz" or (path / import_weights.ENCODER_FILE).is_file():
+        raise ConfigError(f"{path}: imported weights hold an encoder only; init_scope=all needs "
+                          "a training workdir of the same model (or init_scope=encoder)")
+    try:
+        found = open_for_inference(path, which="latest")
+        check_params_match(found.params, params, f"{path} (init_scope=all)")
+    except CheckpointError as err:
+        raise CheckpointError(f"init_scope=all: {err}") from err
+    loaded = jax.tree.map(lambda new, old: jnp.asarray(new, dtype=old.dtype),
+                          found.params, params)
+    log(f"init: all {len(jax.tree.leaves(loaded))} arrays from {init_from} (the "
+        f"{found.origin['params']} parameters of step {found.origin['step']})")
+    return loaded
 
 
 @jax.jit
@@ -482,7 +510,7 @@ def _starting_state(cfg, checkpointer, train_it, init, init_key, resume,
             "choose a new --workdir")
     state = init.jitted(init_key)
     if cfg.init_from:
-        params = _init_params_from(cfg.init_from, state.params, say)
+        params = _init_params_from(cfg.init_from, state.params, say, scope=cfg.init_scope)
         state = state.replace(params=jax.device_put(params, init.shardings.params))
     return state, None
 

@@ -2,7 +2,8 @@
 
 A run whose config sets ``pretrain.source`` (and no ``init_from``) first trains the pretraining
 run of :func:`pretraining_config` in ``<workdir>/pretrain``, then starts from its final encoder
-(``init_from=<workdir>/pretrain``; the decoder and head start fresh). One command therefore
+(``init_from=<workdir>/pretrain``; the decoder and head start fresh unless ``init_scope`` is
+``"all"``, which takes every parameter). One command therefore
 trains both, and the saved ``config.json`` names the encoder it started from. A finished
 pretraining is reused, an interrupted one resumed; one of other settings is refused.
 """
@@ -22,7 +23,7 @@ def pretraining_config(cfg: TrainConfig) -> TrainConfig | None:
     """The pretraining run of ``cfg``: its own config on ``pretrain.source`` (plus
     ``pretrain.extra_train`` with ``pretrain.extra_rotations``), an image-wise split of that
     folder for monitoring, ``pretrain.steps`` long (None: as long as ``cfg``), with no
-    pretraining or ``init_from`` of its own. None when ``cfg`` pretrains nothing (no
+    pretraining, ``init_from`` or ``init_scope`` of its own. None when ``cfg`` pretrains nothing (no
     ``pretrain.source``, or an explicit ``init_from``, which wins)."""
     pre = cfg.pretrain
     if pre.source is None or cfg.init_from:
@@ -31,15 +32,19 @@ def pretraining_config(cfg: TrainConfig) -> TrainConfig | None:
                                fold=None, object_map=None, extra_train=pre.extra_train,
                                extra_rotations=pre.extra_rotations)
     loop = cfg.loop if pre.steps is None else dataclasses.replace(cfg.loop, steps=pre.steps)
-    return dataclasses.replace(cfg, data=data, loop=loop, init_from=None,
+    return dataclasses.replace(cfg, data=data, loop=loop, init_from=None, init_scope="encoder",
                                pretrain=PretrainConfig())
 
 
 def planned(cfg: TrainConfig, workdir: str | Path) -> tuple[TrainConfig, TrainConfig | None]:
     """``(run config, pretraining config)``: ``cfg`` with ``init_from`` set to
-    ``<workdir>/pretrain`` and the run to train there, or ``(cfg, None)`` without pretraining."""
+    ``<workdir>/pretrain`` and the run to train there, or ``(cfg, None)`` without pretraining.
+    Raises ConfigError for ``init_scope="all"`` with nothing to start from."""
     pre = pretraining_config(cfg)
     if pre is None:
+        if cfg.init_scope == "all" and not cfg.init_from:
+            raise ConfigError("init_scope=all: nothing to start from; set init_from=WORKDIR "
+                              "or pretrain.source")
         return cfg, None
     return dataclasses.replace(cfg, init_from=str(RunDir(workdir).pretrain)), pre
 
