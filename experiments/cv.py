@@ -7,6 +7,7 @@ parameters on its held-out images.
     python -m experiments.cv --workdir runs/cv_cpu --collect
     python -m experiments.cv --recipe cornell_sample_cpu --train-seeds 0,1 --workdir runs/cv_seeds
     python -m experiments.cv --pool runs/cv_cpu runs/cv_cpu_seed1 --workdir runs/cv_pooled
+    python -m experiments.cv --ensemble runs/cv_seeds/seed0 runs/cv_seeds/seed1 --workdir runs/ens
 
 Default data: the 70 shared Cornell samples (``../shared/data/cornell_sample``), object-wise
 folds (the packaged object map; ``--object-map`` for another folder; without a map
@@ -18,7 +19,9 @@ it. Writes ``<workdir>/cv.json``, ``cv.md`` and ``cv.png`` (per-fold top-1 / top
 mean +- std over folds). ``--train-seeds 0,1`` runs the whole CV once per training seed
 (``loop.seed``) in ``<workdir>/seed<S>`` and pools them into ``seeds.json``, ``seeds.md`` and
 ``seeds.png`` (mean +- std over all fold-runs and the spread between seeds);
-``--pool DIR ...`` pools finished CVs that differ only in the seed. Exit status: 0 done,
+``--pool DIR ...`` pools finished CVs that differ only in the seed; ``--ensemble DIR ...``
+scores each fold of such CVs by the ensemble of their final parameters (nothing trained; its
+own cv.json, cv.md and cv.png in ``--workdir``). Exit status: 0 done,
 2 bad arguments or data, 1 a fold failed.
 """
 
@@ -69,6 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pool", nargs="+", default=None, metavar="DIR",
                    help="only pool these finished CVs (workdirs or cv.json files of one recipe "
                         "that differ only in loop.seed) into --workdir/seeds.json|md|png")
+    p.add_argument("--ensemble", nargs="+", default=None, metavar="DIR",
+                   help="train nothing: score each fold by the ensemble of these finished CVs' "
+                        "final parameters (workdirs of one recipe that differ only in "
+                        "loop.seed; head outputs averaged), as a CV in --workdir")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help="test-time augmentation for the held-out scoring (see experiments.eval "
                         "--tta); reported instead of single-pass accuracy, so use its own workdir")
@@ -194,6 +201,17 @@ def _print_pooled(pooled: dict, workdir: Path) -> int:
     return 0
 
 
+def _run_folds(args, argv: list[str], workdir: Path) -> tuple[dict, int]:
+    """The plain CV of the arguments (``--fold`` / ``--jobs`` as given)."""
+    from graspformer_jax.training import cv
+
+    plan = _plan_from_args(args)
+    folds = args.fold if args.fold is not None else list(range(plan.n_folds))
+    if [f for f in folds if not 0 <= f < plan.n_folds] or args.jobs < 1:
+        raise cv.CVError(f"--fold must be in 0..{plan.n_folds - 1} and --jobs >= 1")
+    return _run_plan(args, argv, plan, workdir, folds)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
@@ -212,17 +230,22 @@ def main(argv: list[str] | None = None) -> int:
             summaries = [cv_seeds.load_summary(Path(d)) for d in args.pool]
             return _print_pooled(cv_seeds.write_report(summaries, workdir), workdir)
         if args.collect and args.train_seeds is None:
-            print(cv.format_markdown(cv.collect(cv.load_plan(workdir), workdir)))
+            from graspformer_jax.training import cv_ensemble
+
+            print(cv.format_markdown(cv_ensemble.collect_workdir(workdir)))
             return 0
         quiet_libraries()
         enable_compilation_cache()
-        if args.train_seeds is not None:
+        if args.ensemble:
+            from graspformer_jax.training import cv_ensemble
+
+            summary, failed = cv_ensemble.run_ensemble(
+                [Path(d) for d in args.ensemble], workdir, variants=args.variant,
+                log=lambda t: print(t, flush=True)), 0
+        elif args.train_seeds is not None:
             return _print_pooled(_run_seeds(args, workdir), workdir)
-        plan = _plan_from_args(args)
-        folds = args.fold if args.fold is not None else list(range(plan.n_folds))
-        if [f for f in folds if not 0 <= f < plan.n_folds] or args.jobs < 1:
-            raise cv.CVError(f"--fold must be in 0..{plan.n_folds - 1} and --jobs >= 1")
-        summary, failed = _run_plan(args, argv, plan, workdir, folds)
+        else:
+            summary, failed = _run_folds(args, argv, workdir)
     except errors as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -217,3 +217,37 @@ def test_live_predictors_of_one_model_share_one_jitted_function(random_params):
     wider = config_lib.apply_override(config_lib.build_config("default", ["model=swin_test"]),
                                       "model.decoder_width=8").model
     assert from_params(wider, random_params(wider, 64), 64)._run is not a._run
+
+
+def test_an_ensemble_decodes_its_members_mean_raw_outputs(random_params):
+    """ensemble_from_params: the members' raw head outputs, averaged in float64 here, then
+    decoded, give the ensemble's candidates; two copies of one model are that model; members
+    of another model are refused by name."""
+    import jax
+
+    from graspformer_jax.evaluation import decode
+    from graspformer_jax.inference.live import ensemble_from_params, from_params
+    from graspformer_jax.models.detector import GraspDetector
+
+    cfg = config_lib.resolve_model("swin_test")
+    a, b = random_params(cfg, SIZE, seed=3), random_params(cfg, SIZE, seed=4)
+    images = np.random.default_rng(0).integers(0, 256, (2, SIZE, SIZE, 3), dtype=np.uint8)
+    model = GraspDetector(cfg)
+    outs = [model.apply({"params": p}, images, train=False) for p in (a, b)]
+    mean = jax.tree.map(lambda x, y: ((np.float64(x) + np.float64(y)) / 2).astype(np.float32),
+                        *outs)
+    want = decode.device_outputs(mean, float(cfg.anchor_scale), 20)
+    got = ensemble_from_params(cfg, [a, b], SIZE, top_k=20).run_batch(images)
+    for key in ("grasps", "scores"):
+        np.testing.assert_allclose(got[key], np.asarray(want[key]), rtol=1e-4, atol=1e-4)
+    alone = from_params(cfg, a, SIZE, top_k=20).run_batch(images)
+    assert not np.allclose(got["scores"], alone["scores"])  # b changed the ranking's scores
+    twice = ensemble_from_params(cfg, [a, a], SIZE, top_k=20).run_batch(images)
+    np.testing.assert_allclose(twice["grasps"], alone["grasps"], rtol=1e-5, atol=1e-4)
+    wider = config_lib.apply_override(config_lib.build_config("default", ["model=swin_test"]),
+                                      "model.decoder_width=8").model
+    with pytest.raises(inference.InferenceError, match="runs/b: its parameters do not fit"):
+        ensemble_from_params(cfg, [a, random_params(wider, SIZE)], SIZE, names=["runs/a",
+                                                                               "runs/b"])
+    with pytest.raises(inference.InferenceError, match="2 or more members"):
+        ensemble_from_params(cfg, [a], SIZE)

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 from graspformer_jax.categories import names_for
 from graspformer_jax.data.readers.vmrd import VMRD_CLASSES
@@ -55,6 +56,56 @@ def jitted_device_function(model_cfg, top_k: int = 100, refine: bool = True) -> 
 @functools.lru_cache(maxsize=8)
 def _jitted_device_function(model_cfg, top_k: int, refine: bool) -> Callable:
     return jax.jit(device_function(model_cfg, top_k, refine))
+
+
+def ensemble_device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callable:
+    """``f(stacked, images) -> decode.device_outputs(...)`` of an ensemble of the live model:
+    ``stacked`` holds M members' parameters (every leaf (M, ...), :func:`stack_params`); their
+    raw head outputs (logits and regressions, per cell and level) are averaged over the
+    members and decoded once, as one model's are (not jitted)."""
+    model = GraspDetector(model_cfg)
+    anchor_scale = float(model_cfg.anchor_scale)
+
+    def run(stacked, images):
+        each = jax.vmap(lambda p: model.apply({"params": p}, images, train=False))(stacked)
+        mean = jax.tree.map(lambda x: x.mean(axis=0), each)
+        return decode.device_outputs(mean, anchor_scale, int(top_k), bool(refine))
+
+    return run
+
+
+def stack_params(members: Sequence[Any], names: Sequence[str] | None = None) -> Any:
+    """One tree whose leaves are the ``members``' (same structure and shapes) stacked on a
+    new leading axis. Raises InferenceError naming the member (``names``) that does not fit."""
+    if len(members) < 2:
+        raise InferenceError(f"an ensemble needs 2 or more members, got {len(members)}")
+    names = list(names or (f"member {i}" for i in range(len(members))))
+    first = jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), members[0])
+    for name, other in zip(names[1:], members[1:], strict=True):
+        shapes = jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), other)
+        if shapes != first:
+            raise InferenceError(f"{name}: its parameters do not fit {names[0]}'s (another "
+                                 "model config); an ensemble's members must be one model")
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *members)
+
+
+def ensemble_from_params(model_cfg, members: Sequence[Any], image_size: int, *,
+                         top_k: int = 100, refine: bool = True, names=None,
+                         settings: DecodeSettings = DecodeSettings(), description: str = "",
+                         **predictor_kwargs) -> Predictor:
+    """A :class:`Predictor` over the ensemble of ``members`` (parameter trees of one model
+    config; :func:`ensemble_device_function`, jitted)."""
+    stacked = stack_params(members, names)
+    run = _jitted_ensemble_function(model_cfg, int(top_k), bool(refine))
+    return Predictor(run, stacked, image_size=image_size, settings=settings,
+                     n_classes=model_cfg.n_classes, class_names=class_names_for(model_cfg),
+                     description=description or f"ensemble of {len(members)}",
+                     **predictor_kwargs)
+
+
+@functools.lru_cache(maxsize=4)
+def _jitted_ensemble_function(model_cfg, top_k: int, refine: bool) -> Callable:
+    return jax.jit(ensemble_device_function(model_cfg, top_k, refine))
 
 
 def from_params(model_cfg, params, image_size: int, *, top_k: int = 100, refine: bool = True,

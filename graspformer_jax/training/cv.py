@@ -371,20 +371,16 @@ def parse_variant(text: str) -> Variant:
 
 
 def evaluate_fold(plan: CVPlan, fold: int, train_dir: Path, out_dir: Path | None,
-                  variant: str | None = None) -> dict:
+                  variant: str | None = None, members: Sequence[Path] = ()) -> dict:
     """Score the final parameters of ``train_dir`` on the fold's held-out images (the plan's
-    evaluation, or a ``variant`` of it: see :func:`parse_variant`)."""
+    evaluation, or a ``variant`` of it: see :func:`parse_variant`). ``members``: other runs of
+    the same model whose final parameters form an ensemble with ``train_dir``'s
+    (``inference.live.ensemble_from_params``)."""
     from graspformer_jax.evaluation import report as report_lib
-    from graspformer_jax.inference import live as inference
 
     opts = plan.eval
     raw, tta, vote = parse_variant(variant) if variant else Variant(tta=opts.tta)
-    step, cfg, params = final_parameters(train_dir, ema=not raw)
-    settings = inference.DecodeSettings(score_threshold=opts.score_threshold,
-                                        nms_iou=opts.nms_iou, max_grasps=None, vote_iou=vote)
-    predictor = inference.from_params(cfg.model, params, cfg.data.image_size,
-                                      top_k=opts.candidates, settings=settings,
-                                      description=f"{train_dir / CHECKPOINTS_DIR} step {step}")
+    step, cfg, predictor = _fold_predictor(plan, train_dir, members, raw, vote)
     if tta:
         from graspformer_jax.evaluation.tta import with_tta
 
@@ -397,14 +393,43 @@ def evaluate_fold(plan: CVPlan, fold: int, train_dir: Path, out_dir: Path | None
             "tta": tta, "vote_iou": vote, **result}
 
 
+def _fold_predictor(plan: CVPlan, train_dir: Path, members: Sequence[Path], raw: bool,
+                    vote: float | None):
+    """``(step, config, predictor)`` of ``train_dir``'s final parameters, alone or with the
+    ``members``' (an ensemble; each must hold the same model at the same image size)."""
+    from graspformer_jax.inference import live as inference
+
+    step, cfg, params = final_parameters(train_dir, ema=not raw)
+    settings = inference.DecodeSettings(score_threshold=plan.eval.score_threshold,
+                                        nms_iou=plan.eval.nms_iou, max_grasps=None,
+                                        vote_iou=vote)
+    where = f"{train_dir / CHECKPOINTS_DIR} step {step}"
+    if not members:
+        return step, cfg, inference.from_params(cfg.model, params, cfg.data.image_size,
+                                                top_k=plan.eval.candidates, settings=settings,
+                                                description=where)
+    trees = [params]
+    for member in members:
+        _, other, member_params = final_parameters(member, ema=not raw)
+        if (other.model, other.data.image_size) != (cfg.model, cfg.data.image_size):
+            raise CVError(f"{member}: another model or image size than {train_dir}; an "
+                          "ensemble's members must be one model")
+        trees.append(member_params)
+    names = [str(train_dir), *map(str, members)]
+    return step, cfg, inference.ensemble_from_params(
+        cfg.model, trees, cfg.data.image_size, top_k=plan.eval.candidates, names=names,
+        settings=settings, description=f"ensemble of {len(trees)}: {where}, ...")
+
+
 def add_variants(record: dict, plan: CVPlan, fold: int, train_dir: Path,
-                 variants: Sequence[str]) -> bool:
-    """Evaluate the ``variants`` a fold record lacks (in place); True when any was added."""
+                 variants: Sequence[str], members: Sequence[Path] = ()) -> bool:
+    """Evaluate the ``variants`` a fold record lacks (in place); True when any was added.
+    ``members``: as in :func:`evaluate_fold`."""
     have = record.setdefault("variants", {})
     added = False
     for v in variants:
         if v not in have:
-            r = evaluate_fold(plan, fold, train_dir, None, v)
+            r = evaluate_fold(plan, fold, train_dir, None, v, members)
             have[v] = {k: r[k] for k in ("accuracy", "top_k_accuracy", "grid", "params", "tta",
                                          "vote_iou", "evaluated_step", "n_images")}
             added = True
@@ -574,6 +599,13 @@ def format_markdown(summary: dict) -> str:
              f"{' '.join(summary['overrides']) or 'none'}. Each fold trained from scratch and "
              "scored on its held-out images with its final parameters (latest checkpoint).",
              f"Folds finished: {summary['folds_done']} of {summary['n_folds']}.", ""]
+    if "ensemble" in summary:
+        e = summary["ensemble"]
+        lines += [f"**An ensemble**, scored in each fold by the final parameters of "
+                  f"{len(e['members'])} cross-validations of training seeds "
+                  f"{', '.join(map(str, e['training_seeds']))} ({e['combination']}); its "
+                  "training time a fold is the members' sum. Members: "
+                  + ", ".join(f"`{m}`" for m in e["members"]) + ".", ""]
     if "accuracy" in summary:
         a, t = summary["accuracy"], summary["top_k_accuracy"]
         lines += [f"**top-1 {100 * a['mean']:.1f} ± {100 * a['std']:.1f} %**, top-{k} "
@@ -660,11 +692,12 @@ def plot_folds(summary: dict, path: Path) -> Path:
     return save_figure(fig, path, dpi=100)
 
 
-def collect(plan: CVPlan, workdir: Path) -> dict:
-    """Aggregate the finished folds into cv.json, cv.md and cv.png; returns the summary."""
+def collect(plan: CVPlan, workdir: Path, extra: dict | None = None) -> dict:
+    """Aggregate the finished folds into cv.json, cv.md and cv.png; returns the summary
+    (``extra``: fields that replace or add to :func:`summarise`'s)."""
     records = [json.loads((workdir / f"fold{f.index}" / FOLD_FILENAME).read_text())
                for f in plan.folds if (workdir / f"fold{f.index}" / FOLD_FILENAME).is_file()]
-    summary = summarise(plan, records)
+    summary = summarise(plan, records) | (extra or {})
     atomic_write_text(workdir / CV_JSON, json.dumps(summary, indent=2) + "\n")
     atomic_write_text(workdir / CV_MD, format_markdown(summary))
     if records:

@@ -87,12 +87,12 @@ def load_summary(path: Path) -> dict:
     return summary
 
 
-def _other_overrides(summary: dict) -> list[str]:
+def other_overrides(summary: dict) -> list[str]:
     """A summary's overrides without ``loop.seed``."""
     return [o for o in summary["overrides"] if not _is_seed_override(o)]
 
 
-def _check_poolable(summaries: Sequence[dict], seeds: Sequence[int]) -> None:
+def check_poolable(summaries: Sequence[dict], seeds: Sequence[int]) -> None:
     """Same recipe, data, folds, evaluation and non-seed overrides; distinct training seeds
     (``seeds``, one per summary)."""
     if not summaries:
@@ -102,9 +102,9 @@ def _check_poolable(summaries: Sequence[dict], seeds: Sequence[int]) -> None:
         for key in SHARED_KEYS:
             if s[key] != first[key]:
                 raise CVError(f"cannot pool: {key} differs ({first[key]!r} vs {s[key]!r})")
-        if _other_overrides(s) != _other_overrides(first):
+        if other_overrides(s) != other_overrides(first):
             raise CVError(f"cannot pool: overrides other than {SEED_KEY} differ "
-                          f"({_other_overrides(first)} vs {_other_overrides(s)})")
+                          f"({other_overrides(first)} vs {other_overrides(s)})")
         if [f["test_objects"] for f in s["folds"]] != [f["test_objects"] for f in first["folds"]]:
             raise CVError("cannot pool: the folds hold different test objects")
     if len(set(seeds)) != len(seeds):
@@ -132,14 +132,14 @@ def pool_summaries(summaries: Sequence[dict]) -> dict:
     """seeds.json's content from finished CV summaries that differ only in the training seed
     (sorted by seed). Accuracies are fractions in [0, 1]."""
     seeds = [training_seed(s) for s in summaries]
-    _check_poolable(summaries, seeds)
+    check_poolable(summaries, seeds)
     seeds, summaries = zip(*sorted(zip(seeds, summaries, strict=True), key=lambda p: p[0]),
                            strict=True)
     first = summaries[0]
     by_seed = {key: _fold_values(summaries, key) for key in ("accuracy", "top_k_accuracy")}
     fold_means = np.mean(by_seed["accuracy"], axis=0)
     out = {key: first[key] for key in SHARED_KEYS}
-    out |= {"overrides": _other_overrides(first), "seeds": list(seeds),
+    out |= {"overrides": other_overrides(first), "seeds": list(seeds),
             "fold_runs": sum(len(s["folds"]) for s in summaries),
             "n_images": sum(s["pooled"]["n_images"] for s in summaries),
             "accuracy": _pool_values(by_seed["accuracy"]),
