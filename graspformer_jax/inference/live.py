@@ -30,48 +30,48 @@ from graspformer_jax.inference.predictor import (
     with_tta_spec,
 )
 from graspformer_jax.models.detector import GraspDetector
-from graspformer_jax.training.checkpoints import CheckpointError, open_for_inference
+from graspformer_jax.training.checkpoints import (
+    CheckpointError,
+    check_params_match,
+    open_for_inference,
+)
 
 
-def device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callable:
-    """``f(params, images) -> decode.device_outputs(...)`` for the live model (not jitted)."""
+def device_function(model_cfg, top_k: int = 100, refine: bool = True, *,
+                    ensemble: bool = False) -> Callable:
+    """``f(params, images) -> decode.device_outputs(...)`` for the live model (not jitted).
+    ``ensemble``: ``params`` holds M members' parameters (every leaf (M, ...),
+    :func:`stack_params`), whose raw head outputs (logits and regressions, per cell and level)
+    are averaged over the members and decoded once, as one model's are."""
     model = GraspDetector(model_cfg)
     anchor_scale = float(model_cfg.anchor_scale)
 
+    def heads(params, images):
+        return model.apply({"params": params}, images, train=False)
+
     def run(params, images):
-        outputs = model.apply({"params": params}, images, train=False)
+        if ensemble:
+            each = jax.vmap(heads, in_axes=(0, None))(params, images)
+            outputs = jax.tree.map(lambda x: x.mean(axis=0), each)
+        else:
+            outputs = heads(params, images)
         return decode.device_outputs(outputs, anchor_scale, int(top_k), bool(refine))
 
     return run
 
 
-def jitted_device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callable:
+def jitted_device_function(model_cfg, top_k: int = 100, refine: bool = True, *,
+                           ensemble: bool = False) -> Callable:
     """``jax.jit(device_function(...))``, one per (frozen) model config and decoding
     settings: the predictors of one model in a process (the folds of a cross-validation, an
     evaluation after training) share its traces and executables instead of re-tracing the
     model (seconds) for each."""
-    return _jitted_device_function(model_cfg, int(top_k), bool(refine))
+    return _jitted_device_function(model_cfg, int(top_k), bool(refine), bool(ensemble))
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted_device_function(model_cfg, top_k: int, refine: bool) -> Callable:
-    return jax.jit(device_function(model_cfg, top_k, refine))
-
-
-def ensemble_device_function(model_cfg, top_k: int = 100, refine: bool = True) -> Callable:
-    """``f(stacked, images) -> decode.device_outputs(...)`` of an ensemble of the live model:
-    ``stacked`` holds M members' parameters (every leaf (M, ...), :func:`stack_params`); their
-    raw head outputs (logits and regressions, per cell and level) are averaged over the
-    members and decoded once, as one model's are (not jitted)."""
-    model = GraspDetector(model_cfg)
-    anchor_scale = float(model_cfg.anchor_scale)
-
-    def run(stacked, images):
-        each = jax.vmap(lambda p: model.apply({"params": p}, images, train=False))(stacked)
-        mean = jax.tree.map(lambda x: x.mean(axis=0), each)
-        return decode.device_outputs(mean, anchor_scale, int(top_k), bool(refine))
-
-    return run
+def _jitted_device_function(model_cfg, top_k: int, refine: bool, ensemble: bool) -> Callable:
+    return jax.jit(device_function(model_cfg, top_k, refine, ensemble=ensemble))
 
 
 def stack_params(members: Sequence[Any], names: Sequence[str] | None = None) -> Any:
@@ -80,12 +80,13 @@ def stack_params(members: Sequence[Any], names: Sequence[str] | None = None) -> 
     if len(members) < 2:
         raise InferenceError(f"an ensemble needs 2 or more members, got {len(members)}")
     names = list(names or (f"member {i}" for i in range(len(members))))
-    first = jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), members[0])
     for name, other in zip(names[1:], members[1:], strict=True):
-        shapes = jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), other)
-        if shapes != first:
+        try:
+            check_params_match(other, members[0], name)
+        except CheckpointError as err:
             raise InferenceError(f"{name}: its parameters do not fit {names[0]}'s (another "
-                                 "model config); an ensemble's members must be one model")
+                                 f"model config); an ensemble's members must be one model "
+                                 f"({err})") from err
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *members)
 
 
@@ -94,18 +95,13 @@ def ensemble_from_params(model_cfg, members: Sequence[Any], image_size: int, *,
                          settings: DecodeSettings = DecodeSettings(), description: str = "",
                          **predictor_kwargs) -> Predictor:
     """A :class:`Predictor` over the ensemble of ``members`` (parameter trees of one model
-    config; :func:`ensemble_device_function`, jitted)."""
-    stacked = stack_params(members, names)
-    run = _jitted_ensemble_function(model_cfg, int(top_k), bool(refine))
-    return Predictor(run, stacked, image_size=image_size, settings=settings,
-                     n_classes=model_cfg.n_classes, class_names=class_names_for(model_cfg),
+    config; :func:`device_function` with ``ensemble=True``, jitted)."""
+    run = jitted_device_function(model_cfg, top_k, refine, ensemble=True)
+    return Predictor(run, stack_params(members, names), image_size=image_size,
+                     settings=settings, n_classes=model_cfg.n_classes,
+                     class_names=class_names_for(model_cfg),
                      description=description or f"ensemble of {len(members)}",
                      **predictor_kwargs)
-
-
-@functools.lru_cache(maxsize=4)
-def _jitted_ensemble_function(model_cfg, top_k: int, refine: bool) -> Callable:
-    return jax.jit(ensemble_device_function(model_cfg, top_k, refine))
 
 
 def from_params(model_cfg, params, image_size: int, *, top_k: int = 100, refine: bool = True,

@@ -47,10 +47,15 @@ def ensemble_record(dirs: Sequence[Path]) -> dict:
             "overrides": cv_seeds.other_overrides(summaries[0]), "combination": COMBINATION}
 
 
+def member_train_dirs(dirs: Sequence[Path], fold: int) -> list[Path]:
+    """Each member CV's training run of ``fold``."""
+    return [Path(d) / f"fold{fold}" / "train" for d in dirs]
+
+
 def fold_record(plan: CVPlan, fold: int, dirs: Sequence[Path], out_dir: Path | None) -> dict:
     """One fold's ``fold.json`` record: the ensemble's evaluation of the fold, with the
     members' training costs summed (time) or averaged (load)."""
-    train_dirs = [Path(d) / f"fold{fold}" / "train" for d in dirs]
+    train_dirs = member_train_dirs(dirs, fold)
     members = [json.loads((Path(d) / f"fold{fold}" / FOLD_FILENAME).read_text()) for d in dirs]
     t0 = time.perf_counter()
     result = evaluate_fold(plan, fold, train_dirs[0], out_dir, None, train_dirs[1:])
@@ -82,17 +87,14 @@ def run_ensemble(dirs: Sequence[Path], workdir: Path, *, variants: Sequence[str]
     if written.is_file() and json.loads(written.read_text()) != meta:
         raise CVError(f"{written}: an ensemble of other members is here; choose a new --workdir")
     atomic_write_text(written, json.dumps(meta, indent=2) + "\n")
-    train_dirs = {f.index: [Path(d) / f"fold{f.index}" / "train" for d in dirs]
-                  for f in plan.folds}
     for f in plan.folds:
         done = workdir / f"fold{f.index}" / FOLD_FILENAME
-        if done.is_file():
-            record = json.loads(done.read_text())
-        else:
-            record = fold_record(plan, f.index, dirs, workdir / f"fold{f.index}" / "eval")
-        members = train_dirs[f.index]
-        add_variants(record, plan, f.index, members[0], variants, members[1:])
-        atomic_write_text(done, json.dumps(record, indent=2) + "\n")
+        fresh = not done.is_file()
+        record = (fold_record(plan, f.index, dirs, workdir / f"fold{f.index}" / "eval")
+                  if fresh else json.loads(done.read_text()))
+        first, *others = member_train_dirs(dirs, f.index)
+        if add_variants(record, plan, f.index, first, variants, others) or fresh:
+            atomic_write_text(done, json.dumps(record, indent=2) + "\n")
         log(f"fold {f.index}: ensemble of {len(dirs)}: top-1 {record['accuracy']:.3f}, top-"
             f"{plan.eval.k} {record['top_k_accuracy']:.3f} on {record['n_images']} images")
     return collect(plan, workdir, _summary_fields(meta))

@@ -340,12 +340,17 @@ def final_losses(records: list[dict], window: int) -> dict:
     return {k: sum(float(r[k]) for r in tail) / len(tail) for k in keys}
 
 
+def _is_imported_encoder(path: Path) -> bool:
+    """True for an ``experiments.import_swin`` directory or its ``.npz`` (an encoder only)."""
+    return path.suffix == ".npz" or (path / import_weights.ENCODER_FILE).is_file()
+
+
 def _encoder_params_of(init_from: str) -> tuple[dict, str]:
     """``(encoder tree, what it is)`` of ``init_from``: an ``experiments.import_swin`` directory
     or its ``.npz``, or a training workdir / ``checkpoints/`` / step folder, whose final (latest)
     parameters' encoder is taken (pretraining on one dataset, fine-tuning on another)."""
     path = Path(init_from)
-    if path.suffix == ".npz" or (path / import_weights.ENCODER_FILE).is_file():
+    if _is_imported_encoder(path):
         return import_weights.load_encoder_params(path), "imported weights"
     try:
         found = open_for_inference(path, which="latest")
@@ -377,7 +382,7 @@ def _all_params_of(init_from: str, params: Any, log: Callable[[str], None]) -> A
     """The final (latest) parameters of the training run ``init_from``, in the dtypes of
     ``params``, whose every array they must match by path and shape."""
     path = Path(init_from)
-    if path.suffix == ".npz" or (path / import_weights.ENCODER_FILE).is_file():
+    if _is_imported_encoder(path):
         raise ConfigError(f"{path}: imported weights hold an encoder only; init_scope=all needs "
                           "a training workdir of the same model (or init_scope=encoder)")
     try:
