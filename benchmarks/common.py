@@ -28,28 +28,17 @@ def load_average() -> list[float]:
 
 
 def machine_info() -> dict[str, Any]:
-    """CPU model, core count, Python and library versions: what a reader needs to compare."""
-    info: dict[str, Any] = {
-        "python": platform.python_version(),
-        "cpu_count": os.cpu_count(),
-        "platform": platform.platform(),
-    }
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    info["cpu_model"] = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        import jax
+    """CPU model, core count, Python and library versions: what a reader needs to compare
+    (``graspformer_jax.environment.machine_record``, plus the CPU model under ``cpu_model``
+    and the devices)."""
+    from graspformer_jax import environment
 
-        info["jax"] = jax.__version__
-        info["backend"] = jax.default_backend()
-        info["devices"] = [str(d) for d in jax.devices()]
-    except ImportError:
-        pass
+    info: dict[str, Any] = {"platform": platform.platform(), **environment.machine_record()}
+    info["cpu_model"] = info["cpu"]["model"]
+    info["jax"] = info["libraries"]["jax"]
+    import jax
+
+    info["devices"] = [str(d) for d in jax.devices()]
     return info
 
 

@@ -13,6 +13,7 @@ from tiny import TINY_ONE_ROTATION, as_set_args
 
 from experiments import cv as cli
 from graspformer_jax import configs as C
+from graspformer_jax import environment
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers import cornell
 from graspformer_jax.data.readers.sample import DataError
@@ -160,6 +161,9 @@ def test_cv_runs_resumes_and_aggregates(tmp_path, capsys):
     assert summary["accuracy"]["std"] == pytest.approx(np.std(accs, ddof=1))
     assert (work / cv.CV_PNG).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "Cross-validation of `default`" in (work / cv.CV_MD).read_text()
+    here = environment.machine_label(environment.machine_record())
+    assert summary["machines"] == {here: ["fold 0", "fold 1"]}  # no pretraining in `default`
+    assert f"Trained on: {here} (fold 0, fold 1)." in (work / cv.CV_MD).read_text()
 
     capsys.readouterr()
     assert cli.main(argv) == 0  # finished folds are not redone

@@ -61,8 +61,20 @@ def test_pooled_statistics_match_hand_values():
     assert v["top_k_accuracy"]["std"] == pytest.approx(math.sqrt(4 * 0.125 ** 2 / 3))
     md = cv_seeds.format_markdown(pooled)
     assert "**top-1 62.5 ± 32.3 %**" in md
-    assert "| 1 | 50.0 ± 0.0 | 100.0 ± 0.0 | 75.0 / 25.0 |" in md
+    assert "| 1 | 50.0 ± 0.0 | 100.0 ± 0.0 | 75.0 / 25.0 | not recorded |" in md
     assert "| tta:flip | 50.0 ± 0.0 | 62.5 ± 14.4 | 50.0 / 50.0 |" in md
+
+
+def test_each_seed_row_names_the_machines_its_cv_trained_on():
+    """Runs on two kinds of machine are pooled (a seed is a seed), and the report says so."""
+    a, b = _summary(None, [0.5, 1.0]), _summary(1, [0.75, 0.25])
+    a["machines"] = {"CPU A": ["pretraining", "fold 0", "fold 1"]}
+    b["machines"] = {"CPU A": ["fold 0"], "CPU B": ["pretraining", "fold 1"]}
+    pooled = cv_seeds.pool_summaries([a, b])
+    assert [s["machines"] for s in pooled["per_seed"]] == [["CPU A"], ["CPU A", "CPU B"]]
+    md = cv_seeds.format_markdown(pooled)
+    assert "| 0 | 75.0 ± 0.0 | 100.0 ± 0.0 | 50.0 / 100.0 | CPU A |" in md
+    assert "| 1 | 50.0 ± 0.0 | 100.0 ± 0.0 | 75.0 / 25.0 | CPU A; CPU B |" in md
 
 
 def test_variants_without_per_fold_values_pool_their_means_only():

@@ -127,6 +127,15 @@ def test_sigkill_then_resume_reproduces_uninterrupted_losses(tmp_path, shards):
 
     result = json.loads((work / "result.json").read_text())
     assert result["steps"] == 10 and result["checkpoint"].endswith("checkpoints/10")
+    # Both starts recorded (the resume appended), one machine: the CPU /proc/cpuinfo names.
+    starts = json.loads((work / "machines.json").read_text())
+    assert [s["resumed"] for s in starts] == [False, True]
+    [machine] = result["machines"]
+    assert "started" not in machine and machine["cpu_count"] == os.cpu_count()
+    with open("/proc/cpuinfo") as f:
+        model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    assert machine["cpu"]["model"] == model
+    assert machine["libraries"]["jax"] == jax.__version__
 
 
 def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path, shards):

@@ -36,11 +36,13 @@ from typing import NamedTuple
 import numpy as np
 
 from graspformer_jax import configs as config_lib
+from graspformer_jax import environment
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.progress import format_duration
 from graspformer_jax.training.rundir import (
     CHECKPOINTS_DIR,
     CONFIG_FILE,
+    MACHINES_FILE,
     PRETRAIN_DIR,
     RESULT_FILE,
 )
@@ -499,6 +501,7 @@ def run_fold(plan: CVPlan, fold: int, workdir: Path, log: Callable[[str], None] 
                   round(time.perf_counter() - t0, 2), "resumed": resume,
                   "load_average": monitor.stop(), "cpu_count": os.cpu_count(),
                   "cpu_seconds": round(cpu_seconds() - cpu0, 1),
+                  "machines": environment.machines_of(train_dir / MACHINES_FILE),
                   "train_steps": trained["steps"], "final_losses": trained["final_losses"],
                   "monitor_val_accuracy": trained["val_accuracy"], **result}
         add_variants(record, plan, fold, train_dir, variants)
@@ -619,6 +622,9 @@ def format_markdown(summary: dict) -> str:
                   + (f"; CPU time / cores, the wall time when quiet, at most "
                      f"{summary['quiet_fold_minutes_estimate']:.1f} min a fold"
                      if "quiet_fold_minutes_estimate" in summary else "") + ".", ""]
+    if summary.get("machines"):
+        lines += ["Trained on: " + "; ".join(f"{label} ({', '.join(runs)})" for label, runs
+                                             in summary["machines"].items()) + ".", ""]
     if summary.get("variants"):
         lines += ["Other evaluations of the same final checkpoints (difference: variant minus "
                   "headline, per fold):", "",
@@ -692,12 +698,22 @@ def plot_folds(summary: dict, path: Path) -> Path:
     return save_figure(fig, path, dpi=100)
 
 
+def machines_used(workdir: Path, records: Sequence[dict]) -> dict[str, list[str]]:
+    """``{machine label: ["pretraining", "fold 0", ...]}``: the machines the shared
+    pretraining and each fold's training ran on (folds trained before machines were recorded
+    are left out)."""
+    runs = {"pretraining": environment.machines_of(workdir / PRETRAIN_DIR / MACHINES_FILE)}
+    runs |= {f"fold {r['fold']}": r.get("machines") or [] for r in records}
+    return environment.machines_by_label(runs)
+
+
 def collect(plan: CVPlan, workdir: Path, extra: dict | None = None) -> dict:
     """Aggregate the finished folds into cv.json, cv.md and cv.png; returns the summary
     (``extra``: fields that replace or add to :func:`summarise`'s)."""
     records = [json.loads((workdir / f"fold{f.index}" / FOLD_FILENAME).read_text())
                for f in plan.folds if (workdir / f"fold{f.index}" / FOLD_FILENAME).is_file()]
-    summary = summarise(plan, records) | (extra or {})
+    summary = summarise(plan, records) | {"machines": machines_used(workdir, records)}
+    summary |= extra or {}
     atomic_write_text(workdir / CV_JSON, json.dumps(summary, indent=2) + "\n")
     atomic_write_text(workdir / CV_MD, format_markdown(summary))
     if records:

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from graspformer_jax import environment
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.training import cv_seeds
 from graspformer_jax.training.cv import (
@@ -71,6 +72,8 @@ def fold_record(plan: CVPlan, fold: int, dirs: Sequence[Path], out_dir: Path | N
                              "samples": sum(x["samples"] for x in loads)},
             "cpu_count": members[0].get("cpu_count"),
             "cpu_seconds": sum(m.get("cpu_seconds") or 0.0 for m in members) or None,
+            "machines": environment.distinct_machines(
+                [x for m in members for x in m.get("machines") or []]),
             **result}
 
 

@@ -145,7 +145,8 @@ def pool_summaries(summaries: Sequence[dict]) -> dict:
             "accuracy": _pool_values(by_seed["accuracy"]),
             "top_k_accuracy": _pool_values(by_seed["top_k_accuracy"]),
             "per_seed": [{"seed": seed, "accuracy": s["accuracy"],
-                          "top_k_accuracy": s["top_k_accuracy"], "folds": folds}
+                          "top_k_accuracy": s["top_k_accuracy"], "folds": folds,
+                          "machines": list(s.get("machines") or {})}
                          for seed, s, folds in zip(seeds, summaries, by_seed["accuracy"],
                                                    strict=True)],
             "per_fold": [{"fold": f["fold"], "test_objects": f["test_objects"],
@@ -206,10 +207,12 @@ def format_markdown(pooled: dict) -> str:
              f"{_pct(a['seed_std'])} points"
              + (f"; a fold's std across seeds, mean over folds: {_pct(a['fold_seed_std'])} "
                 "points" if "fold_seed_std" in a else "") + ".", "",
-             f"| training seed | top-1 | top-{k} | top-1 per fold |", "|---|---|---|---|"]
+             f"| training seed | top-1 | top-{k} | top-1 per fold | trained on |",
+             "|---|---|---|---|---|"]
     for s in pooled["per_seed"]:
         lines.append(f"| {s['seed']} | {_pct_pm(s['accuracy'])} | {_pct_pm(s['top_k_accuracy'])} | "
-                     f"{' / '.join(_pct(v) for v in s['folds'])} |")
+                     f"{' / '.join(_pct(v) for v in s['folds'])} | "
+                     f"{'; '.join(s.get('machines') or ['not recorded'])} |")
     lines += ["", "| fold | test objects | top-1, mean over seeds |", "|---|---|---|"]
     lines += [f"| {f['fold']} | {', '.join(f['test_objects'])} | {_pct(f['accuracy'])} |"
               for f in pooled["per_fold"]]

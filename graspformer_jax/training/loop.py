@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from graspformer_jax import categories
+from graspformer_jax import categories, environment
 from graspformer_jax import configs as config_lib
 from graspformer_jax.configs import ConfigError, TrainConfig
 from graspformer_jax.data.iterator import ShardIterator
@@ -99,6 +99,7 @@ class TrainResult:
     final_losses: dict
     seconds: float
     curves: str | None
+    machines: list = dataclasses.field(default_factory=list)  # environment.distinct_machines
 
 
 @dataclasses.dataclass(frozen=True)
@@ -486,6 +487,8 @@ def _open_run_dir(cfg: TrainConfig, workdir, resume: bool, extend: bool = False)
     if jax.process_index() == 0 and not extend:
         config_lib.save_config(cfg, files.config)
         files.result.unlink(missing_ok=True)
+    if jax.process_index() == 0:
+        environment.record_start(files.machines, resumed=resume)
     return files
 
 
@@ -704,7 +707,8 @@ def finish(run: Run) -> TrainResult:
         # processes other than 0 keep no metrics file: their final_losses stay empty
         final_losses=(final_losses(read_jsonl(run.logger.path), run.cfg.loop.log_every)
                       if lead else {}),
-        seconds=round(time.perf_counter() - run.t_start, 2), curves=curves)
+        seconds=round(time.perf_counter() - run.t_start, 2), curves=curves,
+        machines=environment.machines_of(run.files.machines) if lead else [])
     if lead:
         atomic_write_text(run.files.result, json.dumps(dataclasses.asdict(result), indent=2))
     run.say(summary_line(result, run.val_it.shards.num_samples))

@@ -8,6 +8,8 @@
     <workdir>/pretrain/       the encoder's pretraining run, a run directory of its own
                               (when pretrain.source is set; training/pretraining.py)
     <workdir>/curves.png      loss terms and validation accuracy against the step
+    <workdir>/machines.json   the machine and library versions of each start and resume
+                              (graspformer_jax/environment.py)
     <workdir>/result.json     what the finished run reports (written last)
     <workdir>/diverged.json   a sweep's record of a run that stopped on a non-finite loss
 """
@@ -25,6 +27,7 @@ DATA_DIR = "data"
 PRETRAIN_DIR = "pretrain"
 CURVES_FILE = "curves.png"
 RESULT_FILE = "result.json"
+MACHINES_FILE = "machines.json"
 DIVERGED_FILE = "diverged.json"
 
 
@@ -68,3 +71,7 @@ class RunDir:
     @property
     def result(self) -> Path:
         return self.root / RESULT_FILE
+
+    @property
+    def machines(self) -> Path:
+        return self.root / MACHINES_FILE
