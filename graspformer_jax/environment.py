@@ -79,7 +79,8 @@ def machine_record() -> dict:
 
 def machine_label(record: dict) -> str:
     """One line naming a machine record: ``AMD EPYC (family 25, model 17, avx512f), 2 cores,
-    cpu; jax 0.10.2, numpy 2.4.6, opencv 5.1.0.95``."""
+    cpu; jax 0.10.2, numpy 2.4.6, opencv 5.1.0.95`` (then ``; XLA_FLAGS=...`` when set: a
+    flag such as ``--xla_cpu_max_isa=AVX2`` changes the code as another CPU would)."""
     cpu = record.get("cpu") or {}
     detail = ", ".join(str(x) for x in (
         cpu.get("family") and f"family {cpu['family']}",
@@ -88,7 +89,8 @@ def machine_label(record: dict) -> str:
     versions = ", ".join(f"{short} {libraries.get(name)}" for short, name in (
         ("jax", "jax"), ("numpy", "numpy"), ("opencv", "opencv-python-headless")))
     return (f"{cpu.get('model') or 'unknown CPU'}{f' ({detail})' if detail else ''}, "
-            f"{record.get('cpu_count')} cores, {record.get('backend')}; {versions}")
+            f"{record.get('cpu_count')} cores, {record.get('backend')}; {versions}"
+            + (f"; XLA_FLAGS={record['xla_flags']}" if record.get("xla_flags") else ""))
 
 
 def distinct_machines(starts: Sequence[dict]) -> list[dict]:

@@ -45,6 +45,10 @@ def test_ensemble_scores_every_fold_with_both_members(seed_cvs, tmp_path, capsys
         assert record["test_ids"] == alone[0][f]["test_ids"] and record["n_images"] == 10
         assert record["train_seconds"] == pytest.approx(
             alone[0][f]["train_seconds"] + alone[1][f]["train_seconds"])
+        loads = [a[f]["load_average"]["mean"] for a in alone]
+        assert record["load_average"]["mean"] == round((loads[0] + loads[1]) / 2, 2)
+        [machine] = record["machines"]  # both members trained here
+        assert machine == alone[0][f]["machines"][0] == alone[1][f]["machines"][0]
     capsys.readouterr()
     assert cli.main(["--ensemble", *map(str, members), "--workdir", str(work),
                      "--variant", "tta:flip"]) == 0  # done folds kept, the variant added

@@ -49,6 +49,9 @@ def test_machine_label_names_the_cpu_its_vector_unit_and_the_versions():
         "AMD EPYC (family 25, model 17, avx512f), 2 cores, cpu; jax 0.10.2, numpy 2.4.6, "
         "opencv 5.1.0.95")
     assert environment.machine_label({}).startswith("unknown CPU, None cores")
+    forced = {**_machine(), "xla_flags": "--xla_cpu_max_isa=AVX2"}
+    assert environment.machine_label(forced).endswith(
+        "opencv 5.1.0.95; XLA_FLAGS=--xla_cpu_max_isa=AVX2")
 
 
 def test_distinct_machines_ignore_when_and_whether_a_start_resumed():

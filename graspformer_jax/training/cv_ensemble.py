@@ -67,7 +67,7 @@ def fold_record(plan: CVPlan, fold: int, dirs: Sequence[Path], out_dir: Path | N
             "train_seconds": sum(m["train_seconds"] for m in members),
             "wall_seconds": sum(m["wall_seconds"] for m in members),
             "eval_seconds": round(time.perf_counter() - t0, 2),
-            "load_average": {"mean": statistics.fmean(x["mean"] for x in loads),
+            "load_average": {"mean": round(statistics.fmean(x["mean"] for x in loads), 2),
                              "max": max(x["max"] for x in loads),
                              "samples": sum(x["samples"] for x in loads)},
             "cpu_count": members[0].get("cpu_count"),
