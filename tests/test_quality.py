@@ -117,5 +117,66 @@ def test_objective_keys_reach_the_config():
                                      "objective.box_frame=grasp", "objective.size_weight=0.5"])
     assert (cfg.objective.conf_target, cfg.objective.box_frame, cfg.objective.size_weight) == (
         "iou_angle", "grasp", 0.5)
+    assert C.build_config("default", ["objective.conf_target=iou_any"]).objective.conf_target \
+        == "iou_any"
     with pytest.raises(C.ConfigError, match="conf_target"):
         C.build_config("default", ["objective.conf_target=quality"])
+
+
+def test_best_iou_any_grasp_against_shapely():
+    """Each cell's target, by hand in float64: shapely's IoU of the cell's box, turned to each
+    labelled grasp's angle, with every real grasp within 30 deg of the cell's best angle bin's
+    centre; the largest, or 0. Padded rows never count."""
+    rng = np.random.default_rng(1)
+    n_bins, n_cells, n_grasps = 18, 40, 6
+    grasps = np.column_stack([rng.uniform(30, 70, n_grasps), rng.uniform(30, 70, n_grasps),
+                              rng.uniform(8, 30, n_grasps), rng.uniform(4, 12, n_grasps),
+                              rng.uniform(-np.pi / 2, np.pi / 2, n_grasps)])
+    real = np.array([1, 1, 1, 1, 1, 0], np.float32)  # the last row is padding
+    source = grasps[rng.integers(0, n_grasps, n_cells)]
+    boxes = source[:, :4] + np.column_stack([rng.normal(0, 4, (n_cells, 2)),
+                                             rng.normal(0, 3, (n_cells, 2))])
+    boxes[:, 2:] = np.abs(boxes[:, 2:]) + 1.0
+    logits = rng.normal(0, 1, (n_cells, n_bins))
+    got = quality.best_iou_any_grasp(
+        jnp.asarray(boxes[None, None], jnp.float32), jnp.asarray(logits[None, None], jnp.float32),
+        jnp.asarray(grasps[None], jnp.float32), jnp.asarray(real[None]))[0, 0]
+    theta = geometry.bin_to_angle(np.argmax(logits, axis=-1), n_bins)
+    for c in range(n_cells):
+        best = 0.0
+        for g, is_real in zip(grasps, real, strict=True):
+            diff = abs((theta[c] - g[4] + np.pi / 2) % np.pi - np.pi / 2)
+            if is_real and diff < np.radians(30):
+                best = max(best, geometry.iou(np.append(boxes[c], g[4]), g))
+        assert float(got[c]) == pytest.approx(best, abs=1e-4), c
+    assert 0 < int((np.asarray(got) > 0).sum()) < n_cells  # both cases occur
+
+
+def test_iou_any_target_takes_the_best_fitting_grasp_of_the_image():
+    """The cell is assigned grasp A (its box has IoU 0.5 with A) but its box is grasp B: "iou"
+    teaches 0.5, "iou_any" 1; with B 90 deg from the predicted angle, "iou_any" is A's 0.5."""
+    a = [10.0, 10.0, 8.0, 4.0, 0.0]
+    b = [10.0, 10.0, 4.0, 4.0, 0.0]
+    outputs, targets = _case(b[:4], a)
+    outputs["s8"].confidence = jnp.asarray([[[2.0, -2.0]]])
+    angle = np.full((1, 1, 2, 18), -5.0, np.float32)
+    angle[..., 9] = 5.0  # best bin 9: centre +5 deg, within 30 deg of both grasps' 0
+    outputs["s8"].angle = jnp.asarray(angle)
+
+    def conf(target, b_theta):
+        image = jnp.asarray([[a, [*b[:4], b_theta], [0.0] * 5]], jnp.float32)
+        t = {"s8": targets["s8"].replace(image_grasps=image,
+                                         image_real=jnp.asarray([[1.0, 1.0, 0.0]]))}
+        return float(total_loss(outputs, t, ObjectiveConfig(conf_target=target),
+                                anchor_scale=1.0, decode_fn=_decode)[1]["conf"])
+
+    def bce(x, t):
+        return math.log1p(math.exp(-x)) * t + math.log1p(math.exp(x)) * (1 - t)
+
+    assert conf("iou", 0.0) == pytest.approx((bce(2, 0.5) + bce(-2, 0)) / 2, rel=1e-5)
+    assert conf("iou_any", 0.0) == pytest.approx((bce(2, 1.0) + bce(-2, 0)) / 2, rel=1e-5)
+    assert conf("iou_any", math.pi / 2) == pytest.approx((bce(2, 0.5) + bce(-2, 0)) / 2,
+                                                         rel=1e-5)
+    with pytest.raises(ValueError, match="iou_any.*needs the image's grasps"):
+        total_loss(outputs, targets, ObjectiveConfig(conf_target="iou_any"), anchor_scale=1.0,
+                   decode_fn=_decode)

@@ -141,3 +141,26 @@ def test_mask_on_the_real_model_tree(setup):
     assert not any(decay for nd, decay in flat.values() if nd < 2)  # biases, scales
     kernels = [k for k in flat if k.endswith("kernel") and "norm" not in k.lower()]
     assert kernels and all(flat[k][1] for k in kernels)
+
+
+def test_iou_any_confidence_target_trains_in_the_jitted_step(setup):
+    """conf_target="iou_any" through the real path (targets assigned inside the step, every
+    image's grasps reaching the loss): finite losses and a confidence term that differs from
+    the assigned-grasp "iou" target's on the same batch and parameters. (The total need not
+    fall in 8 steps: as boxes improve, a soft target's BCE floor, its entropy, rises.)"""
+    import dataclasses
+
+    model, tx, objective, _, state0 = setup
+    mesh = sharding.make_mesh()
+    init = programs.init_state(("test_step",), lambda rng: create_train_state(model, tx, rng, S),
+                               jax.random.PRNGKey(0), mesh)
+    optimizer = optimizer_at(OptimConfig(name="adamw", lr=3e-3, weight_decay=0.01,
+                                         schedule="constant", clip_norm=5.0))
+    conf = {}
+    for target in ("iou", "iou_any"):
+        cfg = dataclasses.replace(objective, conf_target=target)
+        step = jitted(make_train_step(model, optimizer, cfg), mesh, init.shardings, 3e-3)
+        _, losses, metrics = _run(step, _copy(state0), _batch(2), 8)
+        assert np.all(np.isfinite(losses)), (target, losses)
+        conf[target] = float(metrics["conf"])
+    assert conf["iou"] != conf["iou_any"]

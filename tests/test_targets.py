@@ -95,6 +95,9 @@ def test_padding_rows_and_invalid_images_are_ignored():
     far = [52.0, 52.0, 30.0, 30.0, 0.0]
     t = _assign([a, far], count=1, pos_radius=0.5)
     assert _positive_cells(t["s8"]) == {(2, 2)}
+    for level in t.values():  # every level sees all the image's grasps, padding marked
+        np.testing.assert_array_equal(np.asarray(level.image_grasps[0]), [a, far])
+        np.testing.assert_array_equal(np.asarray(level.image_real), [[1.0, 0.0]])
     t = _assign([a, far], valid=False, pos_radius=0.5)
     for level in t.values():
         assert float(level.positive.sum()) == 0.0 and float(level.cell_weight.sum()) == 0.0

@@ -41,8 +41,10 @@ class ObjectiveConfig:
         whose unreachable offset makes CIoU favour too-large boxes on neighbouring cells.
       conf_target: the confidence target of a positive cell: "binary" (1), "iou" (the
         grasp-frame IoU of its decoded box with its assigned grasp, stop-gradient: the score
-        then ranks candidates by box quality) or "iou_angle" (that IoU times the angle head's
-        probability of an angle within 30 deg). Negatives stay 0 (``objective/quality.py``).
+        then ranks candidates by box quality), "iou_angle" (that IoU times the angle head's
+        probability of an angle within 30 deg) or "iou_any" (the largest grasp-frame IoU over
+        every labelled grasp of the image within 30 deg of the cell's predicted angle: what
+        the rectangle metric asks). Negatives stay 0 (``objective/quality.py``).
       box_frame: "image" (CIoU on image-axis boxes, theta ignored: the paper's) or "grasp"
         (CIoU after rotating the centre offset into the assigned grasp's frame, so an offset
         along the jaws costs what it costs the rectangle metric).
@@ -68,7 +70,7 @@ class ObjectiveConfig:
     angle_label_smoothing: float = 0.0
     clip_box_centre: bool = False
     box_centre_margin: float = 0.05
-    conf_target: Literal["binary", "iou", "iou_angle"] = "binary"
+    conf_target: Literal["binary", "iou", "iou_angle", "iou_any"] = "binary"
     box_frame: Literal["image", "grasp"] = "image"
     size_weight: float = 0.0
     hard_negative_weight: float = 1.0

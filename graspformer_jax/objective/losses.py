@@ -92,7 +92,8 @@ def level_box_terms(pred_xywh, tgt, angle_logits, cfg: ObjectiveConfig):
         target = pos
     else:
         target = pos * quality.quality_target(pred_xywh, grasp, angle_logits, tgt.angle_bin,
-                                              cfg.conf_target)
+                                              cfg.conf_target, tgt.image_grasps,
+                                              tgt.image_real)
     return box, size, target
 
 

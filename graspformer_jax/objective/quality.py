@@ -62,10 +62,37 @@ def angle_hit_probability(angle_logits, angle_bin, tolerance_deg: float = 30.0):
     return jnp.sum(jnp.where(near, p, 0.0), axis=-1)
 
 
-def quality_target(pred_xywh, grasp, angle_logits, angle_bin, mode: str):
+def best_iou_any_grasp(pred_xywh, angle_logits, image_grasps, image_real,
+                       tolerance_deg: float = 30.0):
+    """The rectangle metric's question asked of every cell: the largest grasp-frame IoU of the
+    decoded box over the image's labelled grasps whose angle is within ``tolerance_deg`` of the
+    cell's predicted angle (its best bin's centre); 0 when none is. pred_xywh (B, h, w, 4),
+    angle_logits (B, h, w, n), image_grasps (B, G, 5), image_real (B, G) 1 for real rows
+    -> (B, h, w)."""
+    n = angle_logits.shape[-1]
+    theta = -jnp.pi / 2 + (jnp.argmax(angle_logits, axis=-1) + 0.5) * (jnp.pi / n)
+    grasps = image_grasps[:, None, None, :, :]  # (B, 1, 1, G, 5)
+    cells = pred_xywh.shape[:-1] + image_grasps.shape[1:2]  # (B, h, w, G)
+    pred, gt = grasp_frame(jnp.broadcast_to(pred_xywh[..., None, :], cells + (4,)),
+                           jnp.broadcast_to(grasps, cells + (5,)))
+    iou = aligned_iou(pred, gt)  # (B, h, w, G)
+    diff = jnp.abs(jnp.mod(theta[..., None] - grasps[..., 4] + jnp.pi / 2, jnp.pi) - jnp.pi / 2)
+    near = diff < jnp.deg2rad(tolerance_deg)
+    usable = near & (image_real[:, None, None, :] > 0)
+    return jnp.max(jnp.where(usable, iou, 0.0), axis=-1, initial=0.0)
+
+
+def quality_target(pred_xywh, grasp, angle_logits, angle_bin, mode: str, image_grasps=None,
+                   image_real=None):
     """The confidence target of positive cells (stop-gradient): ``"iou"`` the grasp-frame IoU
     of the decoded box with its assigned grasp, ``"iou_angle"`` that times the angle head's
-    probability of an angle within 30 deg (the rectangle metric's tolerance)."""
+    probability of an angle within 30 deg (the rectangle metric's tolerance), ``"iou_any"``
+    :func:`best_iou_any_grasp` over the image's grasps (``image_grasps``, ``image_real``)."""
+    if mode == "iou_any":
+        if image_grasps is None or image_real is None:
+            raise ValueError("conf_target='iou_any' needs the image's grasps in the targets")
+        q = best_iou_any_grasp(pred_xywh, angle_logits, image_grasps, image_real)
+        return jax.lax.stop_gradient(jnp.clip(q, 0.0, 1.0))
     pred, gt = grasp_frame(pred_xywh, grasp)
     q = aligned_iou(pred, gt)
     if mode == "iou_angle":

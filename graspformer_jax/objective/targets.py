@@ -46,6 +46,9 @@ class LevelTargets:
     hard_negative: (B, h, w) float32, 1 on counted negative cells claimed by a negative
         rectangle (weighted by ``hard_negative_weight`` in the confidence loss); None without
         negatives.
+    image_grasps: (B, G, 5) float32 every labelled grasp of the image, whatever its level (the
+        ``conf_target="iou_any"`` target asks about all of them); None when built by hand.
+    image_real: (B, G) float32, 1 for the real rows of ``image_grasps``.
     """
 
     positive: jnp.ndarray
@@ -56,6 +59,8 @@ class LevelTargets:
     grasp_index: jnp.ndarray
     grasp: jnp.ndarray | None = None
     hard_negative: jnp.ndarray | None = None
+    image_grasps: jnp.ndarray | None = None
+    image_real: jnp.ndarray | None = None
 
 
 def angle_to_bin_jnp(theta, n_bins: int):
@@ -201,6 +206,6 @@ def assign_targets(
         level_name(s): _level_targets(
             grasps, classes, real & levels[..., i], valid, image_hw, s, n_angle_bins, cfg,
             None if negatives is None else (neg_rects, neg_real & neg_levels[..., i]),
-        )
+        ).replace(image_grasps=grasps, image_real=real.astype(jnp.float32))
         for i, s in enumerate(strides)
     }
