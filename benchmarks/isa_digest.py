@@ -79,11 +79,13 @@ def main() -> None:
         print(json.dumps(child(args.recipe, args.batch)))
         return
     machine = machine_info()
-    cpuinfo = Path("/proc/cpuinfo")
-    flags = set(cpuinfo.read_text().split()) if cpuinfo.exists() else set()
+    from graspformer_jax.environment import VECTOR_UNITS
+
+    widest = machine["cpu"]["vector"]  # ceilings at or below the CPU's widest unit run
+    below = VECTOR_UNITS[VECTOR_UNITS.index(widest):] if widest in VECTOR_UNITS else ()
     rows = []
     for ceiling in CEILINGS:
-        if ceiling and NEEDS[ceiling] not in flags:
+        if ceiling and NEEDS[ceiling] not in below:
             continue
         rows.append(run_ceiling(ceiling, args.recipe, args.batch))
         default = rows[0]["digest"]

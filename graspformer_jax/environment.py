@@ -104,19 +104,23 @@ def distinct_machines(starts: Sequence[dict]) -> list[dict]:
     return seen
 
 
+def _read_starts(path: Path) -> list[dict]:
+    """The start records of ``path`` (a JSON list); MachineRecordError naming it otherwise."""
+    try:
+        starts = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        starts = err
+    if not isinstance(starts, list):
+        raise MachineRecordError(f"{path}: not a JSON list of machine records ({starts}); "
+                                 "remove it to resume without the earlier starts' record")
+    return starts
+
+
 def machines_of(path: str | Path) -> list[dict]:
     """:func:`distinct_machines` of the start records in ``path`` ([] when it does not exist:
     a run from before machines were recorded)."""
     path = Path(path)
-    if not path.is_file():
-        return []
-    try:
-        starts = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise MachineRecordError(f"{path}: not a JSON list of machine records ({err})") from err
-    if not isinstance(starts, list):
-        raise MachineRecordError(f"{path}: not a JSON list of machine records")
-    return distinct_machines(starts)
+    return distinct_machines(_read_starts(path)) if path.is_file() else []
 
 
 def machines_by_label(runs: dict[str, Sequence[dict]]) -> dict[str, list[str]]:
@@ -133,15 +137,7 @@ def record_start(path: str | Path, *, resumed: bool) -> list[dict]:
     """Add this process's machine to the start records of ``path`` (a JSON list, started
     afresh unless ``resumed``), written atomically; returns all records."""
     path = Path(path)
-    starts: list[dict] = []
-    if resumed and path.exists():
-        try:
-            starts = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            starts = err
-        if not isinstance(starts, list):
-            raise MachineRecordError(f"{path}: not a JSON list of machine records ({starts}); "
-                                     "remove it to resume without the earlier starts' record")
+    starts = _read_starts(path) if resumed and path.exists() else []
     now = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
     starts.append({"started": now, "resumed": resumed, **machine_record()})
     atomic_write_text(path, json.dumps(starts, indent=1) + "\n")

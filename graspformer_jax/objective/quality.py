@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from graspformer_jax.geometry import bin_to_angle
 
 EPS = 1e-7
 
@@ -70,7 +73,8 @@ def best_iou_any_grasp(pred_xywh, angle_logits, image_grasps, image_real,
     angle_logits (B, h, w, n), image_grasps (B, G, 5), image_real (B, G) 1 for real rows
     -> (B, h, w)."""
     n = angle_logits.shape[-1]
-    theta = -jnp.pi / 2 + (jnp.argmax(angle_logits, axis=-1) + 0.5) * (jnp.pi / n)
+    centres = jnp.asarray(bin_to_angle(np.arange(n), n), jnp.float32)
+    theta = centres[jnp.argmax(angle_logits, axis=-1)]
     grasps = image_grasps[:, None, None, :, :]  # (B, 1, 1, G, 5)
     cells = pred_xywh.shape[:-1] + image_grasps.shape[1:2]  # (B, h, w, G)
     pred, gt = grasp_frame(jnp.broadcast_to(pred_xywh[..., None, :], cells + (4,)),
