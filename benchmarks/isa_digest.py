@@ -22,6 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import machine_info, markdown_table, write_results  # noqa: E402
 
+from graspformer_jax.environment import VECTOR_UNITS  # noqa: E402
+
 CEILINGS = (None, "SSE4_2", "AVX", "AVX2", "AVX512")  # None: XLA's own choice for this CPU
 NEEDS = {"SSE4_2": "sse4_2", "AVX": "avx", "AVX2": "avx2", "AVX512": "avx512f"}
 
@@ -79,8 +81,6 @@ def main() -> None:
         print(json.dumps(child(args.recipe, args.batch)))
         return
     machine = machine_info()
-    from graspformer_jax.environment import VECTOR_UNITS
-
     widest = machine["cpu"]["vector"]  # ceilings at or below the CPU's widest unit run
     below = VECTOR_UNITS[VECTOR_UNITS.index(widest):] if widest in VECTOR_UNITS else ()
     rows = []

@@ -23,6 +23,11 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
+#: The rectangle metric's thresholds: a grasp is correct when its angle is within this many
+#: degrees of a labelled grasp's (folded mod 180) and their Jaccard index exceeds this.
+RECTANGLE_ANGLE_DEG = 30.0
+RECTANGLE_JACCARD = 0.25
+
 
 def wrap_angle(theta):
     """Wrap angles (radians, any shape) to ``[-pi/2, pi/2)``: the grasp angle is mod pi."""

@@ -17,7 +17,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from graspformer_jax.geometry import angle_difference, iou_matrix
+from graspformer_jax.geometry import (
+    RECTANGLE_ANGLE_DEG,
+    RECTANGLE_JACCARD,
+    angle_difference,
+    iou_matrix,
+)
 
 ANGLE_THRESHOLDS_DEG = (10, 15, 20, 25, 30)
 JACCARD_THRESHOLDS = (0.20, 0.25, 0.30, 0.35)
@@ -50,7 +55,8 @@ def _passes(ious, angles, angle_deg: float, jaccard: float) -> np.ndarray:
     return (angles < angle_deg - TOLERANCE) & (ious > jaccard + TOLERANCE)
 
 
-def rectangle_correct(pred, gts, angle_deg: float = 30.0, jaccard: float = 0.25) -> bool:
+def rectangle_correct(pred, gts, angle_deg: float = RECTANGLE_ANGLE_DEG,
+                      jaccard: float = RECTANGLE_JACCARD) -> bool:
     """Whether one predicted grasp (5,) or (7,) passes the rectangle metric against any single
     ground-truth grasp of ``gts`` (N, 5). ``N == 0`` gives False."""
     pred = np.asarray(pred, np.float64).reshape(-1)
@@ -110,7 +116,8 @@ def _failure_record(i, ids, n_pred, n_gt, ious, angles, angle_deg, jaccard) -> d
     return rec
 
 
-def rectangle_accuracy(preds, gts, k: int = 1, angle_deg: float = 30.0, jaccard: float = 0.25,
+def rectangle_accuracy(preds, gts, k: int = 1, angle_deg: float = RECTANGLE_ANGLE_DEG,
+                       jaccard: float = RECTANGLE_JACCARD,
                        ids=None) -> dict:
     """Rectangle-metric accuracy over images.
 
@@ -209,8 +216,8 @@ def _category_pr(entries, gt_by_image, n_pos, angle_deg, jaccard):
     return recall, precision, int(ctp[-1]) if len(ctp) else 0
 
 
-def mapg(preds, gt_grasps, gt_classes, gt_instances, angle_deg: float = 30.0,
-         jaccard: float = 0.25) -> dict:
+def mapg(preds, gt_grasps, gt_classes, gt_instances, angle_deg: float = RECTANGLE_ANGLE_DEG,
+         jaccard: float = RECTANGLE_JACCARD) -> dict:
     """Grasp-level mean average precision with categories (VMRD), see docs/evaluation.md.
 
     Per category c, all predicted grasps of class c over all images are ranked by score. A

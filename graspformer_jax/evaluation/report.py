@@ -437,7 +437,8 @@ def _status_notes(rows, gt, failure) -> list[str]:
                      "and < 30 deg on the same rectangle)")
         return [text]
     ious, angles = metrics._match_tables(rows[:1, :5], gt)
-    ok = metrics._passes(ious, angles, 30.0, 0.25)[0]
+    ok = metrics._passes(ious, angles, geometry.RECTANGLE_ANGLE_DEG,
+                          geometry.RECTANGLE_JACCARD)[0]
     j = int(np.argmax(np.where(ok, ious[0], -1.0)))
     return [f"top-1 correct: IoU {ious[0, j]:.2f} and {angles[0, j]:.0f} deg from a "
             f"ground-truth grasp (needs > 0.25 and < 30 deg)"]

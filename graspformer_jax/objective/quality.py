@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from graspformer_jax.geometry import bin_to_angle
+from graspformer_jax.geometry import RECTANGLE_ANGLE_DEG, bin_to_angle
 
 EPS = 1e-7
 
@@ -53,7 +53,7 @@ def log_size_l1(pred_xywh, gt_xywh, eps: float = EPS):
     return jnp.sum(jnp.abs(jnp.log(ratio)), axis=-1)
 
 
-def angle_hit_probability(angle_logits, angle_bin, tolerance_deg: float = 30.0):
+def angle_hit_probability(angle_logits, angle_bin, tolerance_deg: float = RECTANGLE_ANGLE_DEG):
     """Softmax mass of the bins whose centre is within ``tolerance_deg`` of the target bin's
     centre (circular over 180 deg): (..., n) logits, (...) int bins -> (...)."""
     n = angle_logits.shape[-1]
@@ -66,7 +66,7 @@ def angle_hit_probability(angle_logits, angle_bin, tolerance_deg: float = 30.0):
 
 
 def best_iou_any_grasp(pred_xywh, angle_logits, image_grasps, image_real,
-                       tolerance_deg: float = 30.0):
+                       tolerance_deg: float = RECTANGLE_ANGLE_DEG):
     """The rectangle metric's question asked of every cell: the largest grasp-frame IoU of the
     decoded box over the image's labelled grasps whose angle is within ``tolerance_deg`` of the
     cell's predicted angle (its best bin's centre); 0 when none is. pred_xywh (B, h, w, 4),

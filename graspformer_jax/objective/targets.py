@@ -195,6 +195,7 @@ def assign_targets(
     batch = grasps.shape[0]
     valid = jnp.ones((batch,), bool) if valid is None else jnp.asarray(valid, bool)
     real = _real_rows(grasps, count, valid)
+    image_real = real.astype(jnp.float32)  # every level's iou_any target sees all grasps
     levels = assign_levels(grasps, strides, anchor_scale, cfg.level_assignment)
     neg_levels = neg_rects = neg_real = None
     if negatives is not None:
@@ -206,6 +207,6 @@ def assign_targets(
         level_name(s): _level_targets(
             grasps, classes, real & levels[..., i], valid, image_hw, s, n_angle_bins, cfg,
             None if negatives is None else (neg_rects, neg_real & neg_levels[..., i]),
-        ).replace(image_grasps=grasps, image_real=real.astype(jnp.float32))
+        ).replace(image_grasps=grasps, image_real=image_real)
         for i, s in enumerate(strides)
     }
