@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -37,6 +36,7 @@ from jax.experimental import multihost_utils
 
 from graspformer_jax import categories, environment
 from graspformer_jax import configs as config_lib
+from graspformer_jax.compile_cache import enable_compilation_cache  # noqa: F401 (its old home)
 from graspformer_jax.configs import ConfigError, TrainConfig
 from graspformer_jax.data.iterator import ShardIterator
 from graspformer_jax.data.prepare import format_report, prepare_folder
@@ -72,7 +72,6 @@ from graspformer_jax.training.rundir import RunDir
 from graspformer_jax.training.state import create_train_state
 from graspformer_jax.training.step import step_inputs
 
-CACHE_ENV = "GRASPFORMER_JAX_CACHE"
 #: The config keys that set a run's length: the only ones ``extend`` lets a resume change.
 LENGTH_KEYS = ("loop.steps", "loop.epochs")
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -111,21 +110,6 @@ class TrainHooks:
 
     edit_batch: Callable[[int, dict], dict] | None = None
     after_step: Callable[[int], None] | None = None
-
-
-def enable_compilation_cache(path: str | None = None) -> str:
-    """Turn on JAX's persistent compilation cache (``$GRASPFORMER_JAX_CACHE``, else
-    ``$XDG_CACHE_HOME/graspformer_jax/jax``, else ``~/.cache/graspformer_jax/jax``)."""
-    if path is None:
-        path = os.environ.get(CACHE_ENV)
-    if path is None:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        path = os.path.join(base, "graspformer_jax", "jax")
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return path
 
 
 # ----------------------------------------------------------------------------- data
