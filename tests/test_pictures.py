@@ -109,3 +109,45 @@ def test_figure_without_heatmap_or_predictions(n):
     # the bottom row is as tall as the legend's lines (the inset, when there is one, is at
     # most half the figure's width: 80 px here), not as tall as the image
     assert fig.shape[1] == 160 and 28 + 400 + 100 < fig.shape[0] < 28 + 400 + 400
+
+
+LONG_NOTE = ("top-1 FAILED: jaccard (most overlapping ground truth: IoU 0.12, angle 3 deg off; "
+             "needs IoU > 0.25 and < 30 deg on the same rectangle)")
+
+
+def test_wrap_text_keeps_every_word_within_the_width():
+    lines = P.wrap_text(LONG_NOTE, 300, P.NOTE_SCALE)
+    assert len(lines) > 1 and " ".join(lines) == LONG_NOTE
+    assert all(P._text_size(line, P.NOTE_SCALE, 1)[0] <= 300 for line in lines)
+
+
+def test_long_status_line_stays_inside_the_figure():
+    # a Cornell-sized worst-case figure without a heatmap: the legend beside the inset is
+    # 320 px wide, far narrower than the status line (about 940 px at one line)
+    h, w = 480, 640
+    fig = P.detection_figure(np.full((h, w, 3), 255, np.uint8), ROWS[:, :5],
+                             ground_truth=ROWS[:1, :5] + [4, 2, 0, 0, 0.1], notes=[LONG_NOTE])
+    bottom = fig[28 + h:]
+    ink = bottom.min(axis=2) < 128  # black text on the white legend
+    assert not ink[:, -8:].any(), "legend text runs into the figure's right edge"
+    rows_with_ink = np.flatnonzero(ink[:, w // 2 + 12:].any(axis=1))
+    assert rows_with_ink.max() < bottom.shape[0] - 2  # and is not cut at the bottom either
+
+
+def test_long_title_is_set_to_fit():
+    # the title of a figure drawn on the model input enlarged to 480 px (no source images)
+    title = "cornell/01/pcd0103: top-1 failed (model input x5: source images not found)"
+    fig = P.detection_figure(np.full((480, 480, 3), 255, np.uint8), ROWS[:1], title=title)
+    bar = fig[:28]
+    assert (bar.min(axis=2) < 128).any() and not (bar[:, -4:].min(axis=2) < 128).any()
+
+
+def test_zoom_label_is_one_clean_caption_on_a_box():
+    # on a light image a black outline around white text reads as a doubled label; the
+    # caption sits on an opaque black box instead
+    light = np.full((300, 400, 3), 220, np.uint8)
+    inset = P.inset_panel(light, ROWS[:1, :5], (20, 30, 60), 240)
+    label_rows = inset[150:236, 4:40]
+    solid = np.flatnonzero((label_rows == 0).all(axis=(1, 2)))  # rows of black box only
+    assert len(solid) >= 4, "no solid black box behind the zoom label"
+    assert (label_rows[solid[0]: solid[0] + 3] == 0).all()  # its top margin, above the text

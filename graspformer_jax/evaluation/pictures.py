@@ -41,6 +41,7 @@ SCENE_GT_COLOUR = (255, 255, 255)  # RGB: ground-truth grasps in scenes (half tr
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 INSET_SIDE_MIN = 48              # source pixels: the smallest region an inset shows
 COLOUR_BAR_WIDTH = 80
+NOTE_SCALE = 0.5                 # font scale of the legend's status lines (wrapped to fit)
 
 
 #: Well separated RGB colours for categories (no greens: the ground truth is green).
@@ -70,6 +71,38 @@ def put_text(image, text: str, org, scale: float = 0.5, colour=(255, 255, 255),
     if outline is not None:
         cv2.putText(image, text, org, FONT, scale, outline, thickness + 2, cv2.LINE_AA)
     cv2.putText(image, text, org, FONT, scale, colour, thickness, cv2.LINE_AA)
+
+
+def wrap_text(text: str, width: int, scale: float, thickness: int = 1) -> list[str]:
+    """``text`` broken at spaces into lines no wider than ``width`` pixels in :data:`FONT`
+    at ``scale`` (a single word wider than that stays whole, on its own line)."""
+    lines: list[str] = []
+    for word in str(text).split():
+        joined = f"{lines[-1]} {word}" if lines else word
+        if lines and _text_size(joined, scale, thickness)[0] <= width:
+            lines[-1] = joined
+        else:
+            lines.append(word)
+    return lines or [""]
+
+
+def fit_scale(text: str, width: int, scale: float, thickness: int = 1,
+              smallest: float = 0.3) -> float:
+    """The largest font scale <= ``scale`` (steps of 0.05, not below ``smallest``) at which
+    ``text`` is at most ``width`` pixels wide."""
+    while scale > smallest and _text_size(text, scale, thickness)[0] > width:
+        scale = round(scale - 0.05, 2)
+    return max(scale, smallest)
+
+
+def boxed_text(image, text: str, org, scale: float = 0.5) -> None:
+    """White text on a filled black box (in place; ``org`` the box's top-left corner): one
+    clean rendering on any background (an outline alone reads as a doubled label on light
+    images)."""
+    tw, th, base = _text_size(text, scale, 1)
+    x, y = int(org[0]), int(org[1])
+    cv2.rectangle(image, (x, y), (x + tw + 6, y + th + base + 6), (0, 0, 0), -1)
+    put_text(image, text, (x + 3, y + th + 3), scale, outline=None)
 
 
 def _line(image, p, q, colour, thickness: int) -> None:
@@ -339,7 +372,9 @@ def inset_panel(image, rows, region, side_px: int, *, gt_grasps=None, boxes=None
         -1, np.shape(rows)[-1] if np.size(rows) else 7)), class_names=class_names,
         scale=max(1.0, min(f / 2, 2.0)), colours=colours)
     cv2.rectangle(big, (0, 0), (side_px - 1, side_px - 1), (255, 255, 255), 2)
-    put_text(big, f"zoom x{f:.1f}", (6, side_px - 8), 0.55)
+    label = f"zoom x{f:.1f}"
+    tw, th, base = _text_size(label, 0.55, 1)
+    boxed_text(big, label, (4, side_px - th - base - 10), 0.55)
     return big
 
 
@@ -351,66 +386,75 @@ def _legend_rect(panel, centre, colour, jaw, thickness=2, angle=0.0) -> None:
                    jaw_colour=jaw, thickness=thickness)
 
 
+def _legend_text(panel, text: str, x: int, y: int, scale: float = 0.45) -> int:
+    """``text`` in black at ``(x, y)`` (baseline), wrapped to the panel's width; returns the
+    baseline after its last line."""
+    lines = wrap_text(text, panel.shape[1] - x - 12, scale)
+    for k, line in enumerate(lines):
+        put_text(panel, line, (x, y + 20 * k), scale, (0, 0, 0), outline=None)
+    return y + 20 * (len(lines) - 1)
+
+
 def legend_panel(width: int, height: int, *, rows, class_names=None, gt_boxes=None,
                  box_classes=None, scene: bool = False, notes=(), colours=None,
                  ground_truth: bool = True) -> np.ndarray:
-    """White panel explaining the drawing: edge kinds, rank colours or category colours,
-    the ground truth (when ``ground_truth``); then ``notes`` (status lines)."""
-    panel = np.full((height, width, 3), 255, np.uint8)
-    black = (0, 0, 0)
-    y = 26
-    put_text(panel, "legend", (12, y), 0.6, black, outline=None, thickness=2)
-    y += 30
+    """White panel ``width`` wide explaining the drawing: edge kinds, rank colours or
+    category colours, the ground truth (when ``ground_truth``); then ``notes`` (status
+    lines). Every line is wrapped to the width; the panel is ``height`` tall, or taller
+    when its lines need it."""
+    panel = np.full((max(height, 2000), width, 3), 255, np.uint8)
+    put_text(panel, "legend", (12, 26), 0.6, (0, 0, 0), outline=None, thickness=2)
+    y = 56
     _legend_rect(panel, (40, y - 5), OTHER_COLOUR, JAW_COLOUR)
-    put_text(panel, "prediction: thick = jaw plates (fingers), thin = opening edges "
-             "(closing direction)", (70, y), 0.45, black, outline=None)
-    y += 28
+    y = _legend_text(panel, "prediction: thick = jaw plates (fingers), thin = opening "
+                     "edges (closing direction)", 70, y) + 28
     rows = np.asarray(rows, np.float64).reshape(-1, np.shape(rows)[-1] if np.size(rows) else 7)
     if class_names is None:
         _legend_rect(panel, (40, y - 5), TOP1_COLOUR, TOP1_COLOUR, thickness=3)
-        put_text(panel, "#1 top-ranked grasp (white halo); #2, #3 ... the next by score; "
-                 "labels: rank, score", (70, y), 0.45, black, outline=None)
-        y += 28
+        y = _legend_text(panel, "#1 top-ranked grasp (white halo); #2, #3 ... the next by "
+                         "score; labels: rank, score", 70, y) + 28
     else:
-        colours = colours or category_colours(rows[:, 5].astype(int) if len(rows) else [])
-        shown = sorted(colours)
-        put_text(panel, "colour = predicted category (labels: rank, category, score); "
-                 "#1 has a white halo:", (12, y), 0.45, black, outline=None)
-        y += 24
-        x = 14
-        for c in shown:
-            name = class_names[c] if c < len(class_names) else f"class {c}"
-            tw = _text_size(name, 0.45, 1)[0]
-            if x + tw + 40 > width:
-                x, y = 14, y + 22
-            cv2.rectangle(panel, (x, y - 11), (x + 16, y + 3), colours[c], -1)
-            put_text(panel, name, (x + 22, y), 0.45, black, outline=None)
-            x += tw + 44
-        y += 28
+        y = _category_chips(panel, y, rows, class_names, colours)
     if ground_truth:
         gt_colour = (150, 150, 150) if scene else GT_COLOUR
         _legend_rect(panel, (40, y - 5), gt_colour, gt_colour, thickness=1)
-        put_text(panel, "ground-truth grasp" + (" (every labelled grasp, faint)" if scene
-                                                else ""), (70, y), 0.45, black, outline=None)
-        y += 28
+        y = _legend_text(panel, "ground-truth grasp" + (" (every labelled grasp, faint)"
+                                                        if scene else ""), 70, y) + 28
     if gt_boxes is not None and len(gt_boxes):
         draw_dashed_box(panel, (22, y - 14, 58, y + 4), (90, 90, 90), 2, dash=5)
-        put_text(panel, "ground-truth object box, dashed in its category's colour",
-                 (70, y), 0.45, black, outline=None)
-        y += 28
+        y = _legend_text(panel, "ground-truth object box, dashed in its category's colour",
+                         70, y) + 28
     for note in notes:
-        y += 4
-        put_text(panel, str(note), (12, y), 0.5, black, outline=None)
-        y += 22
-    return panel
+        y = _legend_text(panel, str(note), 12, y + 4, NOTE_SCALE) + 22
+    return panel[: max(height, y)]
+
+
+def _category_chips(panel, y: int, rows, class_names, colours) -> int:
+    """The legend's category colours (a chip and a name each) from baseline ``y``; returns
+    the next line's baseline."""
+    colours = colours or category_colours(rows[:, 5].astype(int) if len(rows) else [])
+    y = _legend_text(panel, "colour = predicted category (labels: rank, category, score); "
+                     "#1 has a white halo:", 12, y) + 24
+    x, width = 14, panel.shape[1]
+    for c in sorted(colours):
+        name = class_names[c] if c < len(class_names) else f"class {c}"
+        tw = _text_size(name, 0.45, 1)[0]
+        if x + tw + 40 > width:
+            x, y = 14, y + 22
+        cv2.rectangle(panel, (x, y - 11), (x + 16, y + 3), colours[c], -1)
+        put_text(panel, name, (x + 22, y), 0.45, (0, 0, 0), outline=None)
+        x += tw + 44
+    return y + 28
 
 
 # ----------------------------------------------------------------------------- figure
 
 
 def _titled(image, text: str) -> np.ndarray:
+    """``image`` under a 28 px title bar; a long title is set smaller to fit the width."""
     bar = np.full((28, image.shape[1], 3), 255, np.uint8)
-    put_text(bar, text, (6, 20), 0.55, (0, 0, 0), outline=None)
+    put_text(bar, text, (6, 20), fit_scale(text, image.shape[1] - 12, 0.55), (0, 0, 0),
+             outline=None)
     return np.concatenate([bar, image], axis=0)
 
 
@@ -452,19 +496,16 @@ def detection_figure(image, rows, *, heatmap=None, crop_box=None, ground_truth=N
     top = np.concatenate(top, axis=1)
     h = image.shape[0]
     region = inset_region(shown, gt, gt_boxes, image.shape)
-    needed = 30 + 28 * (6 + len(notes) + (0 if class_names is None else 2))  # legend lines
     side = min(h, top.shape[1] // 2) if region is not None else 0
-    height = max(side, min(h, needed))
-    bottom = []
+    legend = legend_panel(max(top.shape[1] - side, 200), side, rows=shown,
+                          class_names=class_names, gt_boxes=gt_boxes,
+                          box_classes=gt_box_classes, scene=scene, notes=notes,
+                          colours=colours, ground_truth=len(gt) > 0)
+    bottom = [legend]
     if region is not None:
         inset = inset_panel(image, shown[:1] if scene else shown, region, side,
                             gt_grasps=gt, boxes=gt_boxes, box_classes=gt_box_classes,
                             class_names=class_names, scene=scene, colours=colours)
-        pad = np.full((height - side, side, 3), 255, np.uint8)
-        bottom.append(np.concatenate([inset, pad], axis=0))
-    used = sum(b.shape[1] for b in bottom)
-    bottom.append(legend_panel(max(top.shape[1] - used, 200), height, rows=shown,
-                               class_names=class_names, gt_boxes=gt_boxes,
-                               box_classes=gt_box_classes, scene=scene, notes=notes,
-                               colours=colours, ground_truth=len(gt) > 0))
+        pad = np.full((legend.shape[0] - side, side, 3), 255, np.uint8)
+        bottom.insert(0, np.concatenate([inset, pad], axis=0))
     return np.concatenate([top, _fit_width(np.concatenate(bottom, axis=1), top.shape[1])], axis=0)
