@@ -31,6 +31,8 @@ def base_parser(description: str, *, default_crop: str) -> argparse.ArgumentPars
     p.add_argument("--rebuild", action="store_true", help="rewrite even if complete")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--report-json", type=Path, default=None, help="also write the report here")
+    p.add_argument("--workers", type=int, default=1,
+                   help="preparation processes (default 1; the shards are the same bytes)")
     return p
 
 
@@ -38,7 +40,7 @@ def common_kwargs(args) -> dict:
     kwargs = dict(size=args.size, rotations=args.rotations, val_rotations=args.val_rotations,
                   val_fraction=args.val_fraction, seed=args.seed, fold=args.fold,
                   folds=args.folds, shard_size=args.shard_size, strict=args.strict,
-                  rebuild=args.rebuild, progress=not args.quiet)
+                  rebuild=args.rebuild, progress=not args.quiet, workers=args.workers)
     if args.crop is not None:
         kwargs["crop"] = args.crop
     return kwargs

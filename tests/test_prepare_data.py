@@ -51,3 +51,91 @@ def test_a_jacquard_folder_is_prepared_and_refuses_an_object_map(tmp_path):
     with pytest.raises(ValueError, match="object_map does not apply"):
         prepare_data(_config("default", JACQUARD, split="object", object_map="m.txt"),
                      tmp_path / "b", log=print)
+
+
+# ----------------------------------------------------------------------- parallel preparation
+
+
+def _set_bytes(root: Path) -> dict[str, bytes]:
+    """Every file of the shard sets under ``root`` (the manifests without their write time)."""
+    files = {}
+    for path in sorted(root.rglob("*")):
+        if not path.is_file() or path.name.startswith("."):
+            continue
+        data = path.read_bytes()
+        if path.name == "manifest.json":
+            manifest = json.loads(data)
+            manifest.pop("created")
+            data = json.dumps(manifest, sort_keys=True).encode()
+        files[str(path.relative_to(root))] = data
+    return files
+
+
+@pytest.fixture
+def flawed_cornell(tmp_path):
+    """Six embedded Cornell samples, one with a NaN rectangle (skipped, with a message) and
+    one without its image (skipped image): the reports the workers merge are not empty."""
+    import shutil
+
+    from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
+
+    folder = tmp_path / "cornell" / "01"
+    folder.mkdir(parents=True)
+    stems = sorted(EMBEDDED_CORNELL.rglob("pcd*cpos.txt"))[:6]
+    for cpos in stems:
+        for f in cpos.parent.glob(cpos.name.replace("cpos.txt", "*")):
+            shutil.copy(f, folder / f.name)
+    first = folder / stems[0].name
+    first.write_text(first.read_text() + "nan 1.0\n2.0 3.0\n4.0 5.0\n6.0 7.0\n")
+    (folder / stems[1].name.replace("cpos.txt", "r.png")).unlink()
+    return folder.parent
+
+
+def test_parallel_preparation_writes_the_serial_bytes(flawed_cornell, tmp_path):
+    """data_prep --workers 2 (spawned worker processes) writes byte-identical shards and the
+    same report as the serial path, skips and their messages included."""
+    from data_prep import cornell as cornell_cli
+    from graspformer_jax.data.prepare import prepare_cornell
+
+    serial = prepare_cornell(flawed_cornell, tmp_path / "serial", size=32, rotations=3,
+                             val_fraction=0.34, shard_size=4, progress=False)
+    readers = [serial["splits"][name]["reader"] for name in ("train", "val")]
+    assert any(r["skipped_images"] for r in readers)
+    assert any(r["skipped_rectangles"] for r in readers)
+    assert cornell_cli.main(["--src", str(flawed_cornell), "--out", str(tmp_path / "two"),
+                             "--size", "32", "--rotations", "3", "--val-fraction", "0.34",
+                             "--shard-size", "4", "--quiet", "--workers", "2"]) == 0
+    one, two = _set_bytes(tmp_path / "serial"), _set_bytes(tmp_path / "two")
+    assert sorted(one) == sorted(two) and len(one) > 20
+    assert [k for k in one if one[k] != two[k]] == []
+    messages = [m for name in ("train", "val") for m in
+                json.loads(one[f"{name}/manifest.json"])["report"]["reader"]["messages"]]
+    assert any("r.png" in m for m in messages) and any("cpos.txt" in m for m in messages)
+
+
+def test_parallel_vmrd_preparation_and_its_resume_match_the_serial_bytes(tmp_path):
+    """Object boxes too; an interrupted set (manifest and last shard record gone) resumed by
+    two workers equals an uninterrupted serial one."""
+    from graspformer_jax.data.prepare import prepare_vmrd
+
+    kwargs = dict(size=32, rotations=4, shard_size=3, progress=False)
+    prepare_vmrd(FIXTURES / "vmrd", tmp_path / "serial", **kwargs)
+    prepare_vmrd(FIXTURES / "vmrd", tmp_path / "two", workers=2, **kwargs)
+    assert _set_bytes(tmp_path / "serial") == _set_bytes(tmp_path / "two")
+    train = tmp_path / "two" / "train"
+    records = sorted(train.glob("shard-*.json"))
+    assert len(records) >= 2
+    (train / "manifest.json").unlink()
+    records[-1].unlink()
+    report = prepare_vmrd(FIXTURES / "vmrd", tmp_path / "two", workers=2, **kwargs)
+    assert report["splits"]["train"]["resumed_shards"] == len(records) - 1
+    assert _set_bytes(tmp_path / "serial") == _set_bytes(tmp_path / "two")
+
+
+def test_a_strict_error_in_a_worker_names_the_file(flawed_cornell, tmp_path):
+    from graspformer_jax.data.prepare import prepare_cornell
+    from graspformer_jax.data.readers.sample import DataError
+
+    with pytest.raises(DataError, match=r"pcd\d{4}(cpos\.txt|r\.png)"):
+        prepare_cornell(flawed_cornell, tmp_path / "out", size=32, rotations=2, strict=True,
+                        val_fraction=0.0, progress=False, workers=2)

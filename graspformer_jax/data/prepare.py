@@ -9,9 +9,14 @@ an interrupted run resumes after its last complete shard; other arguments rebuil
 
 from __future__ import annotations
 
+import concurrent.futures
+import dataclasses
+import functools
 import hashlib
+import multiprocessing
 import time
-from collections.abc import Callable, Sequence
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +51,7 @@ def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str
                 read: Callable[[object, ReadReport], Sample], crop, size: int, rotations: int,
                 config: dict, strict: bool = False, shard_size: int = 256,
                 with_boxes: bool = False, progress: bool = True, rebuild: bool = False,
-                source_root=None, with_negatives: bool = False) -> dict:
+                source_root=None, with_negatives: bool = False, workers: int = 1) -> dict:
     """Write one shard set from ``items`` (source handles, in order) read by ``read``.
 
     Every source gives ``rotations`` samples (angles ``k * 360 / rotations``); a sample with no
@@ -73,7 +78,7 @@ def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str
     try:
         stats = _write_sources(writer, items=items, read=read, crop=crop, size=size,
                                rotations=rotations, strict=strict, progress=progress,
-                               desc=f"{config.get('dataset', 'data')} {name}")
+                               desc=f"{config.get('dataset', 'data')} {name}", workers=workers)
         manifest = writer.finish(stats)
     finally:
         writer.release()  # no-op after finish; frees the directory lock on errors
@@ -83,56 +88,145 @@ def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str
             "seconds": round(time.perf_counter() - start, 3)}
 
 
+@dataclasses.dataclass
+class SourceOutputs:
+    """What one source gives: its reader report (this source only, ``ReadReport.as_dict``),
+    its ``"WxH"`` size (None when skipped), the transformed samples kept, and the counts of
+    grasps and samples the transform dropped. ``error``: a strict run's ``(message, reason)``
+    DataError, raised by the writing process (exceptions do not always cross processes)."""
+
+    report: dict
+    size: str | None = None
+    outputs: list = dataclasses.field(default_factory=list)
+    dropped_outside: int = 0
+    dropped_no_grasp: int = 0
+    error: tuple[str, str] | None = None
+
+
+def transform_source(item, *, read, crop, size: int, angles: Sequence[float],
+                     strict: bool) -> SourceOutputs:
+    """Read one source and make its rotated samples (a pure function of its arguments, run in
+    the writing process or in a worker)."""
+    report = ReadReport(images_read=1)
+    result = SourceOutputs(report={})
+    try:
+        sample = read(item, report)
+    except DataError as err:
+        if strict:
+            return SourceOutputs(report=report.as_dict(), error=(str(err), err.reason))
+        report.skip_image(err.reason, str(err))
+        sample = None
+    if sample is not None:
+        report.images_kept += 1
+        report.grasps_kept += len(sample.grasps)
+        report.negatives_kept += 0 if sample.negatives is None else len(sample.negatives)
+        h, w = sample.image.shape[:2]
+        result.size = transforms.size_key(w, h)
+        box = transforms.resolve_crop(crop, w, h)
+        resized = transforms.crop_and_resize(sample.image, box, size)
+        for degrees in angles:
+            t = transforms.transform_sample(sample, box, size, degrees, resized=resized)
+            result.dropped_outside += t.dropped_grasps
+            if len(t.grasps) == 0:
+                result.dropped_no_grasp += 1
+                if strict:
+                    result.error = (f"{sample.source_id}: no grasp centre inside the crop "
+                                    f"{box} at rotation {degrees} deg", "no_grasp_left")
+                    break
+                continue
+            result.outputs.append(t)
+    result.report = report.as_dict()
+    return result
+
+
+def _merge_report(total: dict, part: dict) -> dict:
+    """``total`` (``ReadReport.as_dict``) with one source's ``part`` added, as if one report
+    had read both in order (counts added, messages appended up to the cap)."""
+    merged = ReadReport.from_dict(total)
+    for key in ("images_read", "images_kept", "grasps_kept", "negatives_kept"):
+        setattr(merged, key, getattr(merged, key) + part[key])
+    merged.skipped_rectangles.update(part["skipped_rectangles"])
+    merged.skipped_images.update(part["skipped_images"])
+    room = max(0, merged.max_messages - len(merged.messages))
+    merged.messages.extend(part["messages"][:room])
+    return merged.as_dict()
+
+
+def _quiet_worker() -> None:
+    """Worker start-up: OpenCV on one thread (the workers are the parallelism)."""
+    import cv2  # already imported by transforms; here only to set its thread count
+
+    cv2.setNumThreads(1)
+
+
+def source_outputs(items: Sequence, job: Callable, workers: int) -> Iterator[SourceOutputs]:
+    """``job(item)`` for every item, in order: in this process (``workers`` <= 1) or in
+    ``workers`` spawned processes with at most ``2 * workers`` sources in flight (bounded
+    memory). Spawned, not forked: the caller may hold JAX's threads."""
+    if workers <= 1 or len(items) < 2:
+        yield from map(job, items)
+        return
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context,
+                                                initializer=_quiet_worker) as pool:
+        pending: deque = deque()
+        queued = iter(items)
+        try:
+            for item in queued:
+                pending.append(pool.submit(job, item))
+                if len(pending) >= 2 * workers:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for future in pending:
+                future.cancel()
+
+
 def _write_sources(writer: shards.ShardWriter, *, items, read, crop, size: int,
-                   rotations: int, strict: bool, progress: bool, desc: str) -> dict:
-    """Read, transform and add every source from the writer's resume cursor on; returns the
-    statistics (reader report and transform counts)."""
+                   rotations: int, strict: bool, progress: bool, desc: str,
+                   workers: int = 1) -> dict:
+    """Read, transform and add every source from the writer's resume cursor on (in
+    ``workers`` processes when > 1); returns the statistics (reader report and transform
+    counts)."""
     stats = writer.state if writer.state is not None else _new_stats()
     first, skip = writer.cursor
-    angles = transforms.rotation_angles(rotations)
+    job = functools.partial(transform_source, read=read, crop=crop, size=size,
+                            angles=transforms.rotation_angles(rotations), strict=strict)
     bar = Progress(len(items), desc, unit="img", enabled=progress)
     bar.update(first)
-    for position in range(first, len(items)):
+    for position, result in enumerate(source_outputs(items[first:], job, workers), first):
         writer.begin_source(stats)
-        report = ReadReport.from_dict(stats["reader"])
-        report.images_read += 1
-        sample = None
-        try:
-            sample = read(items[position], report)
-        except DataError as err:
-            if strict:
-                raise
-            report.skip_image(err.reason, str(err))
-        if sample is not None:
-            report.images_kept += 1
-            report.grasps_kept += len(sample.grasps)
-            report.negatives_kept += 0 if sample.negatives is None else len(sample.negatives)
-            h, w = sample.image.shape[:2]
+        stats["reader"] = _merge_report(stats["reader"], result.report)
+        if result.error is not None:
+            raise DataError(*result.error)
+        if result.size is not None:
             sizes = stats.setdefault("source_sizes", {})  # {"WxH": source images}
-            sizes[transforms.size_key(w, h)] = sizes.get(transforms.size_key(w, h), 0) + 1
-            box = transforms.resolve_crop(crop, w, h)
-            resized = transforms.crop_and_resize(sample.image, box, size)
-            outputs = []
-            for degrees in angles:
-                t = transforms.transform_sample(sample, box, size, degrees, resized=resized)
-                stats["grasps_dropped_outside"] += t.dropped_grasps
-                if len(t.grasps) == 0:
-                    stats["samples_dropped_no_grasp"] += 1
-                    if strict:
-                        raise DataError(f"{sample.source_id}: no grasp centre inside the "
-                                        f"crop {box} at rotation {degrees} deg", "no_grasp_left")
-                    continue
-                outputs.append(t)
-            for j, t in enumerate(outputs):
-                stats["samples_written"] += 1
-                stats["grasps_written"] += len(t.grasps)
-                if position == first and j < skip:
-                    continue  # already in a shard written before the interruption
-                writer.add(t, position, j)
-        stats["reader"] = report.as_dict()
+            sizes[result.size] = sizes.get(result.size, 0) + 1
+        stats["grasps_dropped_outside"] += result.dropped_outside
+        stats["samples_dropped_no_grasp"] += result.dropped_no_grasp
+        for j, t in enumerate(result.outputs):
+            stats["samples_written"] += 1
+            stats["grasps_written"] += len(t.grasps)
+            if position == first and j < skip:
+                continue  # already in a shard written before the interruption
+            writer.add(t, position, j)
         bar.update(1)
     bar.close()
     return stats
+
+
+def _read_cornell(stem, report, *, strict: bool) -> Sample:
+    return cornell.read_cornell_sample(stem, report=report, strict=strict)
+
+
+def _read_vmrd(root, image_id, report, *, strict: bool, include_difficult: bool) -> Sample:
+    return vmrd.read_vmrd_sample(root, image_id, report=report, strict=strict,
+                                 include_difficult=include_difficult)
+
+
+def _read_jacquard(view, report, *, strict: bool) -> Sample:
+    return jacquard.read_jacquard_sample(view, report=report, strict=strict)
 
 
 def choose_split(n: int, *, method: str, val_fraction: float, seed: int, fold: int | None,
@@ -154,7 +248,8 @@ def choose_split(n: int, *, method: str, val_fraction: float, seed: int, fold: i
 
 def _write_train_val(out, *, dataset: str, items, source_ids, read, train_idx, val_idx, crop,
                      size, rotations, val_rotations, config, strict, shard_size, with_boxes,
-                     progress, rebuild, source_root=None, with_negatives=False) -> dict:
+                     progress, rebuild, source_root=None, with_negatives=False,
+                     workers: int = 1) -> dict:
     out = Path(out)
     start = time.perf_counter()
     result = {"dataset": dataset, "out": str(out), "config": config,
@@ -169,7 +264,7 @@ def _write_train_val(out, *, dataset: str, items, source_ids, read, train_idx, v
             source_ids=[source_ids[i] for i in idx], read=read, crop=crop, size=size,
             rotations=rots, config={**config, "dataset": dataset}, strict=strict,
             shard_size=shard_size, with_boxes=with_boxes, progress=progress, rebuild=rebuild,
-            source_root=source_root, with_negatives=with_negatives)
+            source_root=source_root, with_negatives=with_negatives, workers=workers)
     result["seconds"] = round(time.perf_counter() - start, 3)
     return result
 
@@ -199,7 +294,7 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
                     fold: int | None = None, folds: int = 5, crop=cornell.CORNELL_CROP,
                     object_map=None, strict: bool = False, shard_size: int = 256,
                     val_rotations: int = 1, with_depth: bool = False, progress: bool = True,
-                    rebuild: bool = False) -> dict:
+                    rebuild: bool = False, workers: int = 1) -> dict:
     """Cornell folder(s) -> ``out/train`` (rotated ``rotations`` times) and ``out/val``
     (unrotated) shard sets, each sample with its ``cneg`` negative rectangles; returns the
     report.
@@ -209,6 +304,7 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
     image; otherwise ``split="object"`` raises ``DataError`` (no guessing from image ids).
     ``fold`` (0..folds-1) picks a seeded k-fold split instead of ``val_fraction``.
     ``crop`` is the label-free crop box ``(x0, y0, side)`` or ``"centre"``/``"pad"``.
+    ``workers`` > 1: that many preparation processes (the same bytes as one).
     """
     del with_depth  # shards hold RGB only (the paper's model); readers can return depth
     stems = cornell.find_cornell_stems(src)
@@ -227,15 +323,13 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
               "folds": folds, "strict": strict, "object_ids": group_source,
               "sources": _fingerprint(files), "negatives": True}
 
-    def read(stem, report):
-        return cornell.read_cornell_sample(stem, report=report, strict=strict)
-
+    read = functools.partial(_read_cornell, strict=strict)
     result = _write_train_val(out, dataset="cornell", items=stems, source_ids=source_ids,
                               read=read, train_idx=train_idx, val_idx=val_idx, crop=crop,
                               size=size, rotations=rotations, val_rotations=val_rotations,
                               config=config, strict=strict, shard_size=shard_size,
                               with_boxes=False, progress=progress, rebuild=rebuild,
-                              source_root=src, with_negatives=True)
+                              source_root=src, with_negatives=True, workers=workers)
     result["src"] = str(src)
     return result
 
@@ -245,7 +339,7 @@ def prepare_vmrd(src, out, *, size: int = 224, rotations: int = 18, split: str =
                  folds: int = 5, crop="pad", include_difficult: bool = True,
                  strict: bool = False, shard_size: int = 256, val_rotations: int = 1,
                  progress: bool = True, rebuild: bool = False, pool: str = "all",
-                 scene_map=None) -> dict:
+                 scene_map=None, workers: int = 1) -> dict:
     """VMRD -> ``out/train`` and ``out/val`` shard sets with object boxes.
 
     ``split="official"``: train = ``ImageSets/Main/trainval.txt``, val = ``test.txt``;
@@ -254,7 +348,8 @@ def prepare_vmrd(src, out, *, size: int = 224, rotations: int = 18, split: str =
     (``<image id> <scene id>`` lines; without one each image is its own scene, as in
     jacquard_scenes). ``pool="trainval"`` splits only ``trainval.txt`` (``test.txt`` stays out
     of both parts); ``"all"`` every annotated image. The default crop ``"pad"`` letterboxes
-    the whole image into a square (multi-object scenes fill the frame).
+    the whole image into a square (multi-object scenes fill the frame). ``workers``: as in
+    :func:`prepare_cornell`.
     """
     root = Path(src)
     scenes = None
@@ -284,16 +379,15 @@ def prepare_vmrd(src, out, *, size: int = 224, rotations: int = 18, split: str =
     if split == "scene" or pool != "all":
         config.update(pool=pool, scenes=scenes)
 
-    def read(image_id, report):
-        return vmrd.read_vmrd_sample(root, image_id, report=report, strict=strict,
-                                     include_difficult=include_difficult)
-
+    read = functools.partial(_read_vmrd, root, strict=strict,
+                             include_difficult=include_difficult)
     result = _write_train_val(out, dataset="vmrd", items=ids,
                               source_ids=[f"vmrd/{i}" for i in ids], read=read,
                               train_idx=train_idx, val_idx=val_idx, crop=crop, size=size,
                               rotations=rotations, val_rotations=val_rotations, config=config,
                               strict=strict, shard_size=shard_size, with_boxes=True,
-                              progress=progress, rebuild=rebuild, source_root=src)
+                              progress=progress, rebuild=rebuild, source_root=src,
+                              workers=workers)
     result["src"] = str(src)
     return result
 
@@ -302,9 +396,10 @@ def prepare_jacquard(src, out, *, size: int = 224, rotations: int = 18,
                      val_fraction: float = 0.2, seed: int = 0, split: str = "image",
                      fold: int | None = None, folds: int = 5, crop="full",
                      strict: bool = False, shard_size: int = 256, val_rotations: int = 1,
-                     progress: bool = True, rebuild: bool = False) -> dict:
+                     progress: bool = True, rebuild: bool = False, workers: int = 1) -> dict:
     """Jacquard -> ``out/train`` and ``out/val`` shard sets. ``split="object"`` keeps all
-    views of one object (its folder) on one side. Default crop: the whole 1024x1024 image."""
+    views of one object (its folder) on one side. Default crop: the whole 1024x1024 image.
+    ``workers``: as in :func:`prepare_cornell`."""
     views = jacquard.find_jacquard_views(src)
     if not views:
         raise DataError(f"{src}: no Jacquard views (*_grasps.txt / *_RGB.png) found",
@@ -316,16 +411,14 @@ def prepare_jacquard(src, out, *, size: int = 224, rotations: int = 18,
     config = {"split": split, "val_fraction": val_fraction, "seed": seed, "fold": fold,
               "folds": folds, "strict": strict, "sources": _fingerprint(files)}
 
-    def read(view, report):
-        return jacquard.read_jacquard_sample(view, report=report, strict=strict)
-
+    read = functools.partial(_read_jacquard, strict=strict)
     result = _write_train_val(out, dataset="jacquard", items=views,
                               source_ids=[jacquard.jacquard_source_id(v) for v in views],
                               read=read, train_idx=train_idx, val_idx=val_idx, crop=crop,
                               size=size, rotations=rotations, val_rotations=val_rotations,
                               config=config, strict=strict, shard_size=shard_size,
                               with_boxes=False, progress=progress, rebuild=rebuild,
-                              source_root=src)
+                              source_root=src, workers=workers)
     result["src"] = str(src)
     return result
 
