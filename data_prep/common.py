@@ -5,34 +5,51 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
-from graspformer_jax.cli import crop_arg
+from graspformer_jax.cli import HelpFormatter, crop_arg
 from graspformer_jax.data.prepare import format_report
 from graspformer_jax.fileio import atomic_write_json
 
 
-def base_parser(description: str, *, default_crop: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=description)
-    p.add_argument("--src", required=True, type=Path, help="dataset folder")
-    p.add_argument("--out", required=True, type=Path, help="output folder (train/ and val/)")
-    p.add_argument("--size", type=int, default=224, help="model input size S (default 224)")
+def base_parser(prog: str, description: str, *, default_crop: str) -> argparse.ArgumentParser:
+    """The options every ``data_prep`` CLI shares; ``prog`` is its usage name
+    (``python -m data_prep.cornell``)."""
+    p = argparse.ArgumentParser(prog=prog, description=description,
+                                formatter_class=HelpFormatter)
+    p.add_argument("--data", "--src", dest="src", required=True, type=Path, metavar="DIR",
+                   help="the raw dataset folder (required; --src is the old spelling)")
+    p.add_argument("--out", required=True, type=Path, metavar="DIR",
+                   help="output folder: writes DIR/train and DIR/val shard sets (required)")
+    p.add_argument("--size", type=int, default=224, help="model input size S in pixels")
     p.add_argument("--rotations", type=int, default=18,
-                   help="training rotations k*360/R degrees (default 18: 20 deg steps)")
-    p.add_argument("--val-rotations", type=int, default=1, help="validation rotations (1)")
-    p.add_argument("--val-fraction", type=float, default=0.2)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--fold", type=int, default=None, help="k-fold: validation fold number")
-    p.add_argument("--folds", type=int, default=5, help="k-fold: number of folds (5)")
+                   help="training rotations, k*360/R degrees each (18: 20 deg steps)")
+    p.add_argument("--val-rotations", type=int, default=1,
+                   help="validation rotations (1: unrotated)")
+    p.add_argument("--val-fraction", type=float, default=0.2,
+                   help="fraction of the images (or objects, scenes) held out for validation "
+                        "by a random split")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random split")
+    p.add_argument("--fold", type=int, default=None,
+                   help="k-fold: the validation fold number, 0..folds-1 (default: no k-fold, "
+                        "a --val-fraction split)")
+    p.add_argument("--folds", type=int, default=5, help="k-fold: the number of folds")
     p.add_argument("--crop", type=crop_arg, default=None,
-                   help=f"label-free crop 'x0,y0,side' or centre/pad/full (default {default_crop})")
-    p.add_argument("--shard-size", type=int, default=256, help="samples per shard (256)")
-    p.add_argument("--strict", action="store_true", help="turn every skip into an error")
-    p.add_argument("--rebuild", action="store_true", help="rewrite even if complete")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
-    p.add_argument("--report-json", type=Path, default=None, help="also write the report here")
+                   help=f"label-free crop 'x0,y0,side' or centre/pad/full "
+                        f"(default: {default_crop})")
+    p.add_argument("--shard-size", type=int, default=256, help="samples per shard file")
+    p.add_argument("--strict", action="store_true",
+                   help="turn every skip (NaN rectangle, malformed label file, missing image) "
+                        "into an error (default: skip and count)")
+    p.add_argument("--rebuild", action="store_true",
+                   help="rewrite the shards even if they are complete (default: keep them)")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress line (default: a progress line with rate and ETA)")
+    p.add_argument("--report-json", type=Path, default=None, metavar="FILE",
+                   help="also write the closing report as JSON here (default: not written)")
     p.add_argument("--workers", type=int, default=1,
-                   help="preparation processes (default 1; the shards are the same bytes)")
+                   help="preparation processes (the shards are the same bytes)")
     return p
 
 
@@ -51,6 +68,29 @@ def run(prepare, args, **kwargs) -> int:
     wrapped in ``cli.command``, which turns expected errors into one line and exit code 2)."""
     report = prepare(args.src, args.out, **kwargs)
     print(format_report(report))
+    for line in empty_split_warnings(report):
+        print(line, file=sys.stderr)
     if args.report_json is not None:
         atomic_write_json(args.report_json, json.loads(json.dumps(report, default=str)))
     return 0
+
+
+def empty_split_warnings(report: dict) -> list[str]:
+    """One ``warning:`` line for each split that was asked for but holds no sample (every
+    image of it skipped, or dropped for want of a grasp): a run trained on the folder would
+    have nothing there. A split that was not asked for (``none``) is no warning."""
+    lines = []
+    for name, split in report["splits"].items():
+        if split is None or split["num_samples"] > 0:
+            continue
+        reader = split["reader"]
+        why = ", ".join(f"{k} {v}" for k, v in sorted(reader["skipped_images"].items()))
+        dropped = split.get("samples_dropped_no_grasp", 0)
+        lines.append(
+            f"warning: {Path(report['out']) / name}: 0 samples: of {report.get('src', '?')}'s "
+            f"{reader['images_read']} {name} image(s), {reader['images_kept']} kept"
+            + (f" (skipped: {why})" if why else "")
+            + (f", {dropped} dropped with no grasp left in the crop" if dropped else "")
+            + f"; a run trained on {report['out']} has no {name} data: fix the files named "
+              "above, or run with --strict to stop at the first")
+    return lines

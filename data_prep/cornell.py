@@ -1,4 +1,4 @@
-"""Cornell -> shards: ``python -m data_prep.cornell --src DIR --out DIR [options]``.
+"""Cornell -> shards: ``python -m data_prep.cornell --data DIR --out DIR [options]``.
 
 Writes ``OUT/train`` (every training image rotated ``--rotations`` times) and ``OUT/val``
 (unrotated), after the label-free crop (default 140,60,360) and a resize to ``--size``.
@@ -14,14 +14,22 @@ from graspformer_jax.cli import command
 from graspformer_jax.data.prepare import prepare_cornell
 
 
+def build_parser():
+    p = base_parser("python -m data_prep.cornell",
+                    "Cornell grasping dataset -> train/val shard sets",
+                    default_crop="140,60,360")
+    p.add_argument("--split", choices=("image", "object"), default="image",
+                   help="what the validation split holds out: images, or objects (every "
+                        "image of one object on one side)")
+    p.add_argument("--object-map", type=Path, default=None, metavar="FILE",
+                   help="--split object: '<image id> <object id>' lines (default: runs of "
+                        "consecutive image ids taken as one object)")
+    return p
+
+
 @command
 def main(argv=None) -> int:
-    p = base_parser("Cornell grasping dataset -> train/val shard sets",
-                    default_crop="140,60,360")
-    p.add_argument("--split", choices=("image", "object"), default="image")
-    p.add_argument("--object-map", type=Path, default=None,
-                   help="file of '<image id> <object id>' lines for --split object")
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     return run(prepare_cornell, args, split=args.split, object_map=args.object_map,
                **common_kwargs(args))
 

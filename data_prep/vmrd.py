@@ -1,4 +1,4 @@
-"""VMRD -> shards: ``python -m data_prep.vmrd --src DIR --out DIR [options]``.
+"""VMRD -> shards: ``python -m data_prep.vmrd --data DIR --out DIR [options]``.
 
 ``--split official`` (default): train = ImageSets/Main/trainval.txt, val = test.txt.
 ``--split image`` / ``--split scene``: a seeded random split (``--val-fraction``, ``--fold``);
@@ -16,17 +16,26 @@ from graspformer_jax.cli import command
 from graspformer_jax.data.prepare import prepare_vmrd
 
 
+def build_parser():
+    p = base_parser("python -m data_prep.vmrd",
+                    "VMRD -> train/val shard sets (with object boxes)", default_crop="pad")
+    p.add_argument("--split", choices=("official", "image", "scene"), default="official",
+                   help="official: train = trainval.txt, val = test.txt; image / scene: a "
+                        "seeded random split by image or by scene")
+    p.add_argument("--pool", choices=("all", "trainval"), default="all",
+                   help="images a random split draws from: all annotated images, or "
+                        "trainval.txt only (test.txt stays untouched)")
+    p.add_argument("--scene-map", default=None, metavar="FILE",
+                   help="--split scene: '<image id> <scene id>' lines (default: one scene "
+                        "per image)")
+    p.add_argument("--skip-difficult", action="store_true",
+                   help="drop objects marked difficult and their grasps (default: keep them)")
+    return p
+
+
 @command
 def main(argv=None) -> int:
-    p = base_parser("VMRD -> train/val shard sets (with object boxes)", default_crop="pad")
-    p.add_argument("--split", choices=("official", "image", "scene"), default="official")
-    p.add_argument("--pool", choices=("all", "trainval"), default="all",
-                   help="images a random split draws from (default: all annotated images)")
-    p.add_argument("--scene-map", default=None, metavar="FILE",
-                   help="--split scene: '<image id> <scene id>' lines")
-    p.add_argument("--skip-difficult", action="store_true",
-                   help="drop objects marked difficult (and their grasps)")
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     return run(prepare_vmrd, args, split=args.split, pool=args.pool, scene_map=args.scene_map,
                include_difficult=not args.skip_difficult, **common_kwargs(args))
 

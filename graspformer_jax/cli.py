@@ -5,7 +5,8 @@ a bad config, data folder, shard set, checkpoint or bundle; and ``OSError``: a f
 be read or written) into one ``error: ...`` line on stderr and the error's exit code (2, or 3
 for a diverged training run); anything else is a bug and keeps its traceback. ``crop_arg`` is
 the argparse type of every ``--crop`` option, ``rank_decay_arg`` of every ``--rank-decay``;
-``add_vote_iou_argument`` adds the ``--vote-iou`` option.
+``add_vote_iou_argument`` adds the ``--vote-iou`` option. ``HelpFormatter`` is every parser's
+``formatter_class``: the description as written, and each option's default in its help.
 """
 
 from __future__ import annotations
@@ -19,6 +20,20 @@ from collections.abc import Callable
 from graspformer_jax.data.transforms import parse_crop
 from graspformer_jax.errors import EXIT_BAD_INPUT, ConfigError, GraspformerError
 from graspformer_jax.library_logs import drop_library_noise
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The description and epilog as written; an option that takes a value and has a default
+    gets ``(default: X)`` after its help, unless the help already says what its default is
+    (options whose default is None must say it in words: ``(default: runs/<recipe>)``)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        takes_value = action.nargs != 0
+        if (takes_value and action.default not in (None, argparse.SUPPRESS)
+                and "default" not in text.lower() and not action.required):
+            text += " (default: %(default)s)"
+        return text
 
 
 def command(main: Callable[..., int]) -> Callable[..., int]:
