@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from tiny import TINY_ONE_ROTATION, as_set_args
 
 from experiments import train as T
 from graspformer_jax import configs as C
@@ -139,3 +140,34 @@ def test_no_argument_default_run_in_a_fresh_directory(tmp_path):
     assert result["val_accuracy"] == pytest.approx(float(done.group(2)), abs=5e-4)
     assert any((work / "tensorboard").iterdir())
     assert (work / "data" / "train").is_dir()  # prepared on first use inside the workdir
+
+
+def test_training_without_validation_is_said_and_keeps_final_parameters(tmp_path):
+    """``data.val_fraction=0``: every image trains, no validation runs (said at start and in
+    the summary), ``result.json`` has no accuracy, and the final checkpoint is written."""
+    run = _cli(["--workdir", str(tmp_path / "w"), *as_set_args(TINY_ONE_ROTATION),
+                "--set", "data.val_fraction=0"], cwd=tmp_path)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    assert "validation: none (data.val_fraction=0)" in run.stdout
+    assert "val step" not in run.stdout
+    assert re.search(r"^done: 10 steps .*; no validation; checkpoint ", run.stdout, re.M)
+    assert "20 train / 0 val samples" in run.stdout  # all 20 embedded images, one rotation
+    result = json.loads((tmp_path / "w" / "result.json").read_text())
+    assert result["val_accuracy"] is None and result["steps"] == 10
+    assert (tmp_path / "w" / "checkpoints" / "10").is_dir()
+
+
+def test_empty_validation_split_is_one_error_line(tmp_path):
+    """Shards whose validation split lost every image (its labels were all skipped): one
+    ``error:`` line that names the split and both ways out, before anything compiles."""
+    shards = tmp_path / "shards"
+    prepare_cornell(EMBEDDED_CORNELL, shards, size=64, rotations=1, val_fraction=0.0,
+                    progress=False)
+    run = _cli(["--data", str(shards), "--workdir", str(tmp_path / "w"),
+                "--set", "model=swin_test", "--set", "data.image_size=64"], cwd=tmp_path,
+               timeout=300)
+    assert run.returncode == 2, run.stdout[-2000:] + run.stderr[-2000:]
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
+    assert lines[0].startswith(f"error: {shards / 'val'}: the validation split is missing")
+    assert "data.val_fraction=0" in lines[0]

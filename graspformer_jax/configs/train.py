@@ -73,8 +73,11 @@ class PretrainConfig:
     extra_train: tuple[str, ...] = ()
     extra_rotations: int | None = None
     steps: int | None = None
+    val_fraction: float = 0.2  # of ``source``, held out to monitor the pretraining
 
     def __post_init__(self):
+        require(0.0 <= self.val_fraction < 1.0,
+                f"PretrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
         require(self.steps is None or self.steps >= 1,
                 f"PretrainConfig.steps must be >= 1 or None, got {self.steps}")
         require(self.source is not None or (not self.extra_train and self.steps is None),

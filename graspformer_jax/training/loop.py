@@ -42,7 +42,7 @@ from graspformer_jax.data.iterator import ShardIterator
 from graspformer_jax.data.prepare import format_report, prepare_folder
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.data.readers.sample import DataError
-from graspformer_jax.data.shards import ShardError, ShardSet, source_record
+from graspformer_jax.data.shards import MANIFEST, ShardError, ShardSet, source_record
 from graspformer_jax.errors import EXIT_DIVERGED, GraspformerError
 from graspformer_jax.evaluation import validation as val_lib
 from graspformer_jax.evaluation.decode import decode_grasps
@@ -128,15 +128,14 @@ def resolve_source(source: str | None) -> Path:
 
 
 def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> Path:
-    """The directory holding ``train/`` and ``val/`` shard sets (prepared on first use)."""
+    """The directory holding the ``train/`` (and, unless the run has no validation, ``val/``)
+    shard sets, prepared on first use."""
     data = cfg.data
     if data.shards is not None:
         root = Path(data.shards).expanduser()
-        for split in ("train", "val"):
-            if not (root / split).is_dir():
-                raise ShardError(
-                    f"{root}: expected shard sets {root / 'train'} and {root / 'val'} "
-                    f"(from data_prep), {root / split} is missing")
+        if not (root / "train").is_dir():
+            raise ShardError(f"{root}: expected the shard set {root / 'train'} (from data_prep); "
+                             "it is missing")
         return root
     src, out = resolve_source(data.source), RunDir(workdir).data
     t0 = time.perf_counter()
@@ -150,10 +149,24 @@ def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) ->
     else:
         log(f"data: {out} up to date ({report['train_images']} train / "
             f"{report['val_images']} val images, {time.perf_counter() - t0:.1f} s)")
-    if report["splits"].get("val") is None:
-        raise DataError(f"{src}: the split left no validation images (val_fraction "
-                        f"{data.val_fraction})", "no_validation_images")
     return out
+
+
+def validation_dir(cfg: TrainConfig, data_dir: Path, log: Callable[[str], None]) -> Path | None:
+    """``data_dir/val`` when it holds samples; None (said) for a run without validation
+    (``data.val_fraction=0``). DataError when validation was asked for and there is none."""
+    val = data_dir / "val"
+    n = ShardSet(val, verify=False).num_samples if (val / MANIFEST).is_file() else 0
+    if n:
+        return val
+    if cfg.data.val_fraction == 0 and cfg.data.fold is None:
+        log("validation: none (data.val_fraction=0): training on every image; the run's result "
+            "is its final parameters")
+        return None
+    why = "has 0 samples" if val.is_dir() else "is missing"
+    raise DataError(f"{val}: the validation split {why} (every validation image may have been "
+                    "skipped: see the data preparation report); fix the labels, or train without "
+                    "validation with --set data.val_fraction=0", "no_validation_images")
 
 
 def fit_image_size(cfg: TrainConfig, data_dir: Path,
@@ -162,8 +175,8 @@ def fit_image_size(cfg: TrainConfig, data_dir: Path,
     manifests record it), said in one line when it differs from the config's; ConfigError
     when the train and val sets disagree."""
     sizes = {split: ShardSet(data_dir / split, verify=False).image_size
-             for split in ("train", "val")}
-    if sizes["train"] != sizes["val"]:
+             for split in ("train", "val") if (data_dir / split / MANIFEST).is_file()}
+    if sizes.get("val", sizes["train"]) != sizes["train"]:
         raise ConfigError(f"{data_dir}: train images are {sizes['train']} px, val images "
                           f"{sizes['val']} px; prepare both at one --size")
     size = sizes["train"]
@@ -218,10 +231,11 @@ def check_batch_layout(cfg: TrainConfig, mesh) -> None:
 
 
 def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
-                   process_count: int = 1, extra: list[Path] = ()):
+                   process_count: int = 1, extra: list[Path] = (),
+                   val_dir: Path | None = None):
     """Train iterator (this process's share: ``batch_size / process_count`` rows; ``extra``
-    training shard sets mixed in) and the whole validation split (every process evaluates
-    all of it)."""
+    training shard sets mixed in) and the whole validation split ``val_dir`` (every process
+    evaluates all of it; None without validation)."""
     train_source = MixedShardSet([data_dir / "train", *extra]) if extra else data_dir / "train"
     negatives = cfg.objective.uses_negatives
     train_it = ShardIterator(
@@ -229,9 +243,9 @@ def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
         seed=cfg.loop.seed, drop_remainder=True, process_index=process_index,
         process_count=process_count, prefetch=cfg.data.prefetch, augment=cfg.data.augment,
         include_negatives=negatives)
-    val_it = ShardIterator(data_dir / "val", cfg.data.eval_batch_size, shuffle=False,
-                           drop_remainder=False, prefetch=0, augment=None,
-                           include_negatives=negatives)
+    val_it = None if val_dir is None else ShardIterator(
+        val_dir, cfg.data.eval_batch_size, shuffle=False, drop_remainder=False, prefetch=0,
+        augment=None, include_negatives=negatives)
     return train_it, val_it
 
 
@@ -413,13 +427,13 @@ class Run:
     say: Callable[[str], None]
     hooks: TrainHooks
     train_it: ShardIterator
-    val_it: ShardIterator
+    val_it: ShardIterator | None  # None: a run without validation
     total: int
     train_step: Callable
     learning_rates: np.ndarray  # float32 (total,): the learning rate of each step (0-based)
     to_device: Callable[[dict], Any]
     step_key: Any
-    evaluate: Callable[[Any], dict]
+    evaluate: Callable[[Any], dict] | None
     checkpointer: Checkpointer
     logger: Any
     progress: ProgressLine
@@ -532,7 +546,7 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
         config_lib.save_config(cfg, files.config)
     extra = shared_extra(cfg, files.root, say)
     train_it, val_it = make_iterators(cfg, data_dir, jax.process_index(), jax.process_count(),
-                                      extra)
+                                      extra, validation_dir(cfg, data_dir, say))
     total = total_steps_of(cfg, train_it.steps_per_epoch)
     if warmup_note(cfg.optim, total):
         say(warmup_note(cfg.optim, total))
@@ -556,7 +570,7 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
             files.result.unlink(missing_ok=True)
     start = 0 if meta is None else int(meta["step"])
     say(f"model: {count_params(state.params):,} parameters; data: {train_it.shards.num_samples} "
-        f"train / {val_it.shards.num_samples} val samples, {train_it.steps_per_epoch} "
+        f"train / {n_val_samples(val_it)} val samples, {train_it.steps_per_epoch} "
         f"steps/epoch, {total} steps; mesh {dict(mesh.shape)} over {jax.process_count()} "
         f"process(es), {cfg.model.dtype} compute, {cfg.loop.microbatches} micro-batch(es)")
     logger = (MetricLogger(files.root, tensorboard=cfg.loop.tensorboard,
@@ -571,7 +585,7 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
                                            total_steps=total),
         to_device=lambda batch: sharding.global_batch_from_process_local(step_inputs(batch),
                                                                          mesh),
-        step_key=step_key, evaluate=make_evaluator(model, cfg, val_it),
+        step_key=step_key, evaluate=None if val_it is None else make_evaluator(model, cfg, val_it),
         checkpointer=checkpointer, logger=logger,
         progress=ProgressLine(total, start_step=start), state=state, step=start,
         saved_step=None if not meta else start,
@@ -658,7 +672,8 @@ def run_steps(run: Run) -> None:
         log_step(run, train_one_step(run))
         t_side = time.perf_counter()
         acc = None
-        if _due(run.step, loop.eval_every, run.steps_per_epoch, run.total):
+        if run.evaluate is not None and _due(run.step, loop.eval_every, run.steps_per_epoch,
+                                             run.total):
             acc = validate(run)
         if _due(run.step, loop.checkpoint_every, run.steps_per_epoch, run.total):
             save_checkpoint(run, acc)
@@ -695,7 +710,7 @@ def finish(run: Run) -> TrainResult:
         machines=environment.machines_of(run.files.machines) if lead else [])
     if lead:
         atomic_write_text(run.files.result, json.dumps(dataclasses.asdict(result), indent=2))
-    run.say(summary_line(result, run.val_it.shards.num_samples))
+    run.say(summary_line(result, n_val_samples(run.val_it)))
     return result
 
 
@@ -705,9 +720,14 @@ def summary_line(result: TrainResult, n_val_images: int) -> str:
     acc = "n/a" if result.val_accuracy is None else f"{result.val_accuracy:.3f}"
     best = ("n/a" if result.best_val_accuracy is None
             else f"{result.best_val_accuracy:.3f} at step {result.best_step}")
+    val = (f"val accuracy {acc} (top-1, {n_val_images} images; best {best})" if n_val_images
+           else "no validation")
     return (f"done: {result.steps} steps ({result.epochs:.1f} epochs) in "
-            f"{format_duration(result.seconds)}; val accuracy {acc} (top-1, {n_val_images} "
-            f"images; best {best}); checkpoint {result.checkpoint}")
+            f"{format_duration(result.seconds)}; {val}; checkpoint {result.checkpoint}")
+
+
+def n_val_samples(val_it: ShardIterator | None) -> int:
+    return 0 if val_it is None else val_it.shards.num_samples
 
 
 def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend: bool = False,

@@ -22,15 +22,17 @@ from graspformer_jax.training.rundir import RunDir
 def pretraining_config(cfg: TrainConfig) -> TrainConfig | None:
     """The pretraining run of ``cfg``: its own config on ``pretrain.source`` (plus
     ``pretrain.extra_train`` with ``pretrain.extra_rotations``), an image-wise split of that
-    folder for monitoring, ``pretrain.steps`` long (None: as long as ``cfg``), with no
-    pretraining, ``init_from`` or ``init_scope`` of its own. None when ``cfg`` pretrains nothing (no
-    ``pretrain.source``, or an explicit ``init_from``, which wins)."""
+    folder holding out ``pretrain.val_fraction`` for monitoring (whatever the run's own
+    ``data.val_fraction``: a final run on every image keeps the same pretraining),
+    ``pretrain.steps`` long (None: as long as ``cfg``), with no pretraining, ``init_from`` or
+    ``init_scope`` of its own. None when ``cfg`` pretrains nothing (no ``pretrain.source``, or
+    an explicit ``init_from``, which wins)."""
     pre = cfg.pretrain
     if pre.source is None or cfg.init_from:
         return None
     data = dataclasses.replace(cfg.data, source=pre.source, shards=None, split="image",
-                               fold=None, object_map=None, extra_train=pre.extra_train,
-                               extra_rotations=pre.extra_rotations)
+                               val_fraction=pre.val_fraction, fold=None, object_map=None,
+                               extra_train=pre.extra_train, extra_rotations=pre.extra_rotations)
     loop = cfg.loop if pre.steps is None else dataclasses.replace(cfg.loop, steps=pre.steps)
     return dataclasses.replace(cfg, data=data, loop=loop, init_from=None, init_scope="encoder",
                                pretrain=PretrainConfig())
