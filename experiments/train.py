@@ -8,6 +8,12 @@
     python -m experiments.train --workdir runs/x --resume   # continue an interrupted run
     python -m experiments.train --workdir runs/x --resume --extend --set loop.steps=600
     python -m experiments.train --set loop.steps=24 --workdir runs/try   # a short try
+    python -m experiments.train --data path/to/cornell   # a raw folder: prepared on first use
+
+``--data DIR`` takes shards from ``data_prep`` (``DIR/train``, ``DIR/val``) or a raw Cornell,
+VMRD or Jacquard folder, which is prepared into ``<workdir>/data`` on first use (VMRD: its
+official trainval / test split, unless ``--set data.split=...``); anything else stops with one
+``error:`` line saying how to run ``data_prep``.
 
 Prints the resolved config, writes it to ``<workdir>/config.json``, then trains with periodic
 progress lines, validation, checkpoints (``<workdir>/checkpoints``), ``metrics.jsonl``,
@@ -32,7 +38,9 @@ from pathlib import Path
 import jax
 
 from graspformer_jax import configs as config_lib
-from graspformer_jax.cli import command, quiet_libraries
+from graspformer_jax.cli import HelpFormatter, command, quiet_libraries
+from graspformer_jax.data.prepare import folder_layout
+from graspformer_jax.data.readers.sample import DataError
 from graspformer_jax.host_memory import retain_freed_memory
 from graspformer_jax.training import loop, sharding
 from graspformer_jax.training.rundir import RunDir
@@ -43,24 +51,29 @@ DEFAULT_WORKDIR = "runs/default"
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.train", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
         epilog="recipes: " + ", ".join(config_lib.RECIPES)
         + ". Keys for --set: python -m experiments.train --list-keys")
     parser.add_argument("--recipe", default=None,
                         help="named recipe (default: 'default', or the saved config on --resume)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="override a config field (dotted path); "
-                        "repeatable, applied in order")
-    parser.add_argument("--workdir", default=None,
-                        help=f"run directory (default: {DEFAULT_WORKDIR}, or runs/<recipe>)")
+                        "repeatable, applied in order (default: none)")
+    parser.add_argument("--workdir", default=None, metavar="DIR",
+                        help=f"run directory (default: {DEFAULT_WORKDIR} for the default "
+                             "recipe, else runs/<recipe>)")
     parser.add_argument("--data", default=None, metavar="DIR",
-                        help="shards from data_prep (DIR/train, DIR/val): sets data.shards")
+                        help="shards from data_prep (DIR/train, DIR/val: sets data.shards) or "
+                             "a raw Cornell / VMRD / Jacquard folder (sets data.source, "
+                             "prepared into <workdir>/data) (default: the recipe's own data)")
     parser.add_argument("--init-from", default=None, metavar="DIR",
                         help="start the encoder from imported Swin weights (experiments."
                              "import_swin output) or from another training run's final "
-                             "parameters (a workdir: pretraining)")
+                             "parameters (a workdir: pretraining) (default: from scratch, "
+                             "or the recipe's init_from)")
     parser.add_argument("--resume", action="store_true",
-                        help="continue from the workdir's latest checkpoint")
+                        help="continue from the workdir's latest checkpoint (default: a new "
+                             "run; an existing finished run is refused)")
     parser.add_argument("--extend", action="store_true",
                         help="with --resume: train a (finished) run for longer, e.g. --set "
                         "loop.steps=N; a cosine schedule is re-planned over the new length")
@@ -70,6 +83,31 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def data_overrides(data: str, overrides: list[str]) -> list[str]:
+    """The ``--set`` values that ``--data DATA`` stands for: ``data.shards`` for shards from
+    data_prep (a folder with ``train/``), ``data.source`` for a raw dataset folder (and, for
+    a VMRD folder without a ``data.split`` override, its official split). DataError naming
+    the folder and the data_prep command for anything else."""
+    root = Path(data).expanduser()
+    if not root.is_dir():
+        raise DataError(f"{root}: no such folder (--data: shards from data_prep or a raw "
+                        "Cornell, VMRD or Jacquard folder)", "missing_source")
+    if (root / "train").is_dir() or (root / "manifest.json").is_file():
+        return [f"data.shards={data}"]  # shards (the loop checks train/ and val/)
+    try:
+        layout = folder_layout(root)
+    except DataError:
+        raise DataError(
+            f"{root}: --data takes shards from data_prep ({root / 'train'}, {root / 'val'}) "
+            "or a raw Cornell, VMRD or Jacquard folder, and this is neither; prepare it with "
+            f"python -m data_prep.cornell --data RAW_FOLDER --out {root} (or data_prep.vmrd, "
+            "data_prep.jacquard)", "missing_source") from None
+    found = [f"data.source={data}"]
+    if layout == "vmrd" and not any(o.startswith("data.split=") for o in overrides):
+        found.append("data.split=official")
+    return found
+
+
 def resolve_config(args) -> tuple[config_lib.TrainConfig, Path]:
     """The run's config and workdir from the CLI arguments (on ``--resume`` without a
     recipe: the saved config with the ``--set`` values on top)."""
@@ -77,7 +115,7 @@ def resolve_config(args) -> tuple[config_lib.TrainConfig, Path]:
     workdir = Path(args.workdir or (DEFAULT_WORKDIR if recipe == "default" else f"runs/{recipe}"))
     overrides = list(args.overrides)
     if args.data is not None:
-        overrides.append(f"data.shards={args.data}")
+        overrides += data_overrides(args.data, overrides)
     if args.init_from is not None:
         overrides.append(f"init_from={args.init_from}")
     saved = RunDir(workdir).config

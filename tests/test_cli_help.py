@@ -1,0 +1,66 @@
+"""Every CLI speaks one vocabulary and explains itself: each option and positional has help
+text, the help of everything that takes a value states its default (or says it is required),
+and the usage line reads ``python -m ...``."""
+
+import argparse
+import importlib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CLIS = ["experiments.train", "experiments.cv", "experiments.sweep", "experiments.eval",
+        "experiments.predict", "experiments.export", "experiments.import_swin",
+        "data_prep.cornell", "data_prep.vmrd", "data_prep.jacquard"]
+if (ROOT / "experiments" / "serve.py").exists():
+    CLIS.append("experiments.serve")
+
+
+def parser_of(module_name: str) -> argparse.ArgumentParser:
+    module = importlib.import_module(module_name)
+    assert hasattr(module, "build_parser"), f"{module_name} has no build_parser()"
+    return module.build_parser()
+
+
+def help_text(parser: argparse.ArgumentParser, action: argparse.Action) -> str:
+    """The action's help as ``--help`` prints it (the formatter's additions included)."""
+    return parser._get_formatter()._expand_help(action)
+
+
+@pytest.mark.parametrize("module_name", CLIS)
+def test_usage_reads_python_dash_m(module_name):
+    parser = parser_of(module_name)
+    assert parser.prog == f"python -m {module_name}"
+    assert parser.format_usage().startswith(f"usage: python -m {module_name}")
+
+
+@pytest.mark.parametrize("module_name", CLIS)
+def test_every_option_has_help_that_states_its_default(module_name):
+    parser = parser_of(module_name)
+    missing, no_default = [], []
+    for action in parser._actions:
+        if isinstance(action, argparse._HelpAction):
+            continue
+        name = "/".join(action.option_strings) or action.dest
+        if not action.help or action.help == argparse.SUPPRESS:
+            missing.append(name)
+            continue
+        takes_value = action.nargs != 0  # flags (store_true, ...) are off unless given
+        if takes_value and not action.required:
+            text = help_text(parser, action).lower()
+            if "default" not in text:
+                no_default.append(f"{name}: {text!r}")
+    assert not missing, f"{module_name}: no help for {missing}"
+    assert not no_default, f"{module_name}: help without its default: {no_default}"
+
+
+@pytest.mark.parametrize("module_name", CLIS)
+def test_old_spellings_are_aliases_of_the_shared_vocabulary(module_name):
+    # an input folder is --data, a run directory --workdir, a run or bundle --checkpoint and
+    # outputs --out; where a CLI still accepts --src it is the same option as --data (or, for
+    # import_swin's weights file, --checkpoint)
+    parser = parser_of(module_name)
+    for action in parser._actions:
+        if "--src" in action.option_strings:
+            assert {"--data", "--checkpoint"} & set(action.option_strings), (
+                f"{module_name}: --src is not an alias of --data / --checkpoint")
