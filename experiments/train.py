@@ -89,11 +89,8 @@ def data_overrides(data: str, overrides: list[str]) -> list[str]:
     a VMRD folder without a ``data.split`` override, its official split). DataError naming
     the folder and the data_prep command for anything else."""
     root = Path(data).expanduser()
-    if not root.is_dir():
-        raise DataError(f"{root}: no such folder (--data: shards from data_prep or a raw "
-                        "Cornell, VMRD or Jacquard folder)", "missing_source")
-    if (root / "train").is_dir() or (root / "manifest.json").is_file():
-        return [f"data.shards={data}"]  # shards (the loop checks train/ and val/)
+    if not root.exists() or (root / "train").is_dir() or (root / "manifest.json").is_file():
+        return [f"data.shards={data}"]  # shards: the loop checks train/ and val/ at start
     try:
         layout = folder_layout(root)
     except DataError:

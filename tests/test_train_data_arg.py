@@ -45,5 +45,8 @@ def test_a_folder_of_neither_kind_is_one_error_line_naming_data_prep(tmp_path, c
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ")
     assert str(tmp_path / "photos") in err[0] and "python -m data_prep.cornell" in err[0]
-    assert train.main(["--data", str(tmp_path / "nowhere"), "--print-config"]) == 2
-    assert "no such folder" in capsys.readouterr().err
+
+
+def test_a_missing_folder_is_taken_as_shards_and_checked_when_training_starts(tmp_path, capsys):
+    assert printed_data(capsys, ["--data", str(tmp_path / "nowhere")])["shards"] == str(
+        tmp_path / "nowhere")
