@@ -1,9 +1,12 @@
-"""Evaluate a checkpoint (or an exported bundle) on shards or a raw dataset folder.
+"""Evaluate a shipped model, a checkpoint or an exported bundle on shards or a raw dataset folder.
 
+    python -m experiments.eval --model scenes --data ../shared/data/jacquard_scenes
     python -m experiments.eval --checkpoint runs/default --data runs/default/data
     python -m experiments.eval --checkpoint runs/cornell --data /data/cornell_test --out eval/
     python -m experiments.eval --checkpoint bundle/ --data shards/vmrd --split val
 
+Without ``--checkpoint`` the shipped ``cornell`` model is scored (``--model NAME``: another);
+the decoding settings are the model's own (a bundle stores them) unless a flag changes one.
 ``--data`` is a shard set (``manifest.json``), a folder of shard sets (``--split`` picks one,
 default ``val``), or a raw Cornell / VMRD / Jacquard folder (label-free crop, predictions mapped
 back to the source image; every image in the folder is evaluated). No test-time augmentation
@@ -29,6 +32,7 @@ per category or a rank decay, per-category or class-agnostic NMS). Exit status: 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -43,43 +47,53 @@ from graspformer_jax.cli import (
 from graspformer_jax.evaluation import category_report
 from graspformer_jax.evaluation import report as report_lib
 from graspformer_jax.evaluation.tta import SPEC_HELP
-from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE, MAPG_RANK_DECAY
+from graspformer_jax.evaluation.validation import MAPG_RANK_DECAY
 from graspformer_jax.fileio import atomic_write_text
-from graspformer_jax.inference.live import open_predictor
-from graspformer_jax.inference.predictor import DecodeSettings, describe_origin
+from graspformer_jax.inference.live import model_line, open_cli_model
+from graspformer_jax.inference.options import add_model_arguments
+from graspformer_jax.inference.predictor import DecodeSettings
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.eval",
                                 description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True, metavar="DIR",
-                   help="training workdir, its checkpoints/ or a step folder, or an export bundle")
-    p.add_argument("--data", required=True, metavar="DIR", help="shards or a raw dataset folder")
+    add_model_arguments(p)
+    p.add_argument("--data", required=True, metavar="DIR",
+                   help="shards or a raw dataset folder (required)")
     p.add_argument("--split", default="val", help="shard split under --data (default: val)")
     p.add_argument("--out", default=None, metavar="DIR",
-                   help="report folder (default: <checkpoint>/eval-<data folder name>)")
-    p.add_argument("--which", default="latest", choices=("best", "latest"),
-                   help="checkpoint step of a workdir (default: latest; 'best' was chosen on "
-                        "the validation split, so report it only on other, held-out data)")
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--k", type=int, default=5, help="top-k accuracy (default: 5)")
-    p.add_argument("--score-threshold", type=float, default=0.0)
-    p.add_argument("--nms-iou", type=float, default=0.5)
-    add_vote_iou_argument(p)
-    p.add_argument("--top-k", type=int, default=100, help="candidates per image before NMS")
-    p.add_argument("--max-grasps", type=_optional_int, default=MAPG_KEEP_PER_IMAGE,
-                   help="grasps kept per image after NMS (default: %(default)s; 'all')")
+                   help="report folder (default: <checkpoint>/eval-<data folder name>; for a "
+                        "shipped model eval/<model>-<data folder name>)")
+    p.add_argument("--batch-size", type=int, default=8,
+                   help="images per model call (default: %(default)s)")
+    p.add_argument("--accuracy-k", "--k", dest="accuracy_k", type=int, default=5, metavar="K",
+                   help="top-K accuracy: correct when any of the K best grasps is (default: "
+                        "%(default)s; --k is the old spelling)")
+    p.add_argument("--candidates", "--top-k", dest="candidates", type=int, default=100,
+                   metavar="N", help="candidate grasps per image before NMS, for a checkpoint "
+                                     "(a bundle's is fixed at export) (default: %(default)s; "
+                                     "--top-k is the old spelling)")
+    p.add_argument("--score-threshold", type=float, default=None,
+                   help="drop grasps scoring below this (default: the model's; 0)")
+    p.add_argument("--nms-iou", type=float, default=None,
+                   help="rotated NMS overlap (default: the model's; 0.5)")
+    add_vote_iou_argument(p, " unless the model stores one")
+    p.add_argument("--max-grasps", type=_optional_int, default=None,
+                   help="grasps kept per image after NMS: N or 'all' (default: the model's: a "
+                        f"bundle's stored value, else {DecodeSettings.max_grasps})")
     p.add_argument("--max-per-class", type=_optional_int, default=None,
-                   help="grasps kept per predicted category per image: N or 'all' (default)")
+                   help="grasps kept per predicted category per image: N or 'all' (default: "
+                        "the model's; all)")
     p.add_argument("--rank-decay", type=_decay, default="auto",
                    help="score each predicted category's r-th grasp x DECAY**r: a number in "
-                        "(0, 1], 'none', or 'auto' (default: "
+                        "(0, 1], 'none', or 'auto' (default: the model's, else "
                         f"{MAPG_RANK_DECAY} when the data and the model have categories)")
-    p.add_argument("--nms", choices=("per-category", "class-agnostic"), default="per-category",
-                   help="NMS among grasps of one predicted category, or among all")
+    p.add_argument("--nms", choices=("per-category", "class-agnostic"), default=None,
+                   help="NMS among grasps of one predicted category, or among all (default: "
+                        "the model's; per-category)")
     p.add_argument("--no-sensitivity", action="store_true",
-                   help="skip the mAPg-against-decoding-settings table")
+                   help="skip the mAPg-against-decoding-settings table (default: written)")
     p.add_argument("--crop", type=crop_arg, default=None,
                    help="label-free crop for raw folders: centre, pad, full or x0,y0,side "
                         "(default: the dataset's: Cornell 140,60,360, VMRD pad, Jacquard full)")
@@ -87,16 +101,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"{SPEC_HELP} (default: a bundle's own, else a single pass)")
     p.add_argument("--exclude-train", action="store_true",
                    help="drop the images that trained the model (by source id, as recorded in "
-                        "the checkpoint or bundle)")
-    p.add_argument("--limit", type=int, default=None, help="evaluate only the first N images")
-    p.add_argument("--pictures", type=int, default=3, help="best and worst PNGs (default: 3)")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
+                        "the checkpoint or bundle) (default: keep them, with a warning)")
+    p.add_argument("--limit", type=int, default=None,
+                   help="evaluate only the first N images (default: all)")
+    p.add_argument("--pictures", type=int, default=3,
+                   help="best and worst PNGs each (default: %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no progress line (default: shown)")
     return p
+
+
+_ALL = "all"  # --max-grasps / --max-per-class 'all': no cap (None is "not given")
 
 
 def _optional_int(text: str):
     if text.lower() in ("all", "none"):
-        return None
+        return _ALL
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer or 'all', got {text!r}")
@@ -111,35 +130,57 @@ def _decay(text: str):
 
 
 def decode_settings(args, source, predictor) -> DecodeSettings:
-    """The decoding settings of the command line; ``--rank-decay auto``: ``MAPG_RANK_DECAY``
-    when both the data and the model have categories, else none."""
+    """The model's decoding settings with the command line's changes; ``--rank-decay auto``:
+    the model's when it stores one, else ``MAPG_RANK_DECAY`` when both the data and the
+    model have categories, else none."""
+    base = predictor.settings
     decay = args.rank_decay
     if decay == "auto":
-        decay = MAPG_RANK_DECAY if source.has_categories and predictor.n_classes > 1 else None
-    return DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
-                          max_grasps=args.max_grasps, class_aware=args.nms == "per-category",
-                          max_per_class=args.max_per_class, rank_decay=decay,
-                          vote_iou=args.vote_iou)
+        decay = base.rank_decay
+        if decay is None and source.has_categories and predictor.n_classes > 1:
+            decay = MAPG_RANK_DECAY
+    given = {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
+             "vote_iou": args.vote_iou, "max_grasps": args.max_grasps,
+             "max_per_class": args.max_per_class,
+             "class_aware": None if args.nms is None else args.nms == "per-category"}
+    changes = {k: (None if v == _ALL else v) for k, v in given.items() if v is not None}
+    return dataclasses.replace(base, rank_decay=decay, **changes)
 
 
-def check_overlap(source, predictor, args):
-    """``(source, overlap record)``: warns on stderr about images of ``source`` that trained
-    the model and drops them with ``--exclude-train``."""
+def check_overlap(source, predictor, args, where):
+    """``(source, overlap record)``: drops the images of ``source`` that trained the model
+    with ``--exclude-train`` (the warning about those kept comes with the summary, counted
+    over the images evaluated: :func:`recount_overlap`)."""
     overlap = report_lib.training_overlap(source, predictor.train_data.get("source_ids"))
     overlap["excluded"] = False
     if not overlap["checked"]:
-        print(f"note: {args.checkpoint} does not record its training images; overlap with "
+        print(f"note: {where} does not record its training images; overlap with "
               f"{args.data} not checked", file=sys.stderr)
     elif overlap["n_images"] and args.exclude_train:
         source = report_lib.without_ids(source, overlap["ids"])
         overlap["excluded"] = True
         print(f"excluded {overlap['n_images']} of {overlap['n_eval_images']} images that "
               f"trained the model; evaluating the other {len(source)}", file=sys.stderr)
-    elif overlap["n_images"]:
-        print(f"warning: {overlap['n_images']} of {overlap['n_eval_images']} images in "
-              f"{args.data} trained this model (e.g. {overlap['ids'][0]}): an accuracy on them "
-              "is not a held-out result; --exclude-train drops them", file=sys.stderr)
     return source, overlap
+
+
+def recount_overlap(overlap: dict, evaluated_ids) -> dict:
+    """``overlap`` counted over the images actually evaluated (a skipped image, unreadable,
+    or one past ``--limit``, is not among them)."""
+    if not overlap["checked"] or overlap["excluded"]:
+        return overlap
+    evaluated = set(evaluated_ids)
+    ids = [i for i in overlap["ids"] if i in evaluated]
+    return {**overlap, "n_images": len(ids), "n_eval_images": len(evaluated), "ids": ids}
+
+
+def default_out(args, where: str) -> Path:
+    """``--out``'s default: beside the checkpoint, or ``eval/<model>-<data>`` for a shipped
+    model (never inside the package)."""
+    data_name = Path(args.data).resolve().name
+    if args.checkpoint is None:
+        return Path("eval") / f"{where}-{data_name}"
+    return Path(args.checkpoint) / f"eval-{data_name}"
 
 
 @command
@@ -147,35 +188,42 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     quiet_libraries()
     source = report_lib.open_source(args.data, split=args.split, crop=args.crop)
-    predictor = open_predictor(args.checkpoint, which=args.which, top_k=args.top_k,
-                               tta=args.tta)
-    print(f"model: {describe_origin(predictor.origin)} of {args.checkpoint}", file=sys.stderr)
-    source, overlap = check_overlap(source, predictor, args)
+    predictor, where = open_cli_model(args.checkpoint, args.model, which=args.which,
+                                      top_k=args.candidates, tta=args.tta)
+    print(model_line(predictor, where), file=sys.stderr)
+    source, overlap = check_overlap(source, predictor, args, where)
     settings = predictor.settings = decode_settings(args, source, predictor)
-    out = Path(args.out) if args.out else Path(args.checkpoint) / (
-        f"eval-{Path(args.data).resolve().name}")
+    out = Path(args.out) if args.out else default_out(args, where)
     print(f"evaluating {predictor.description} on {source.layout} {args.data} "
           f"({len(source)} images)", file=sys.stderr)
-    result = report_lib.evaluate(predictor, source, batch_size=args.batch_size, k=args.k,
-                                 limit=args.limit, progress=not args.quiet,
+    result = report_lib.evaluate(predictor, source, batch_size=args.batch_size,
+                                 k=args.accuracy_k, limit=args.limit, progress=not args.quiet,
                                  n_pictures=args.pictures, pictures_dir=out,
                                  class_names=predictor.class_names,
                                  sensitivity=not args.no_sensitivity)
-    result = {"checkpoint": str(args.checkpoint), "which": args.which,
+    overlap = recount_overlap(overlap, [r["id"] for r in result["per_image"]])
+    result = {"checkpoint": str(where), "which": args.which,
               "origin": predictor.origin, "train_overlap": overlap,
-              "model": predictor.description, "tta": predictor.tta,
-              "settings": {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
-                           "candidates": args.top_k, "max_grasps": args.max_grasps,
-                           "max_per_class": settings.max_per_class,
-                           "rank_decay": settings.rank_decay, "nms": args.nms,
-                           "vote_iou": settings.vote_iou,
+              "model": predictor.description, "record": predictor.record or None,
+              "tta": predictor.tta,
+              "settings": {**settings.select_kwargs(), "candidates": args.candidates,
+                           "nms": "per-category" if settings.class_aware else
+                           "class-agnostic",
                            "crop": source.crop
                            if hasattr(source, "crop") else "from the shards"}, **result}
     result["category_files"] = category_report.write_category_files(
         result, out, title=f"per-category AP: {Path(args.data).name} ({result['n_images']} "
                            f"images)")
     atomic_write_text(out / "report.json", json.dumps(result, indent=2) + "\n")
+    print_summary(result, predictor, out)
+    return 0
+
+
+def print_summary(result: dict, predictor, out: Path) -> None:
+    """The console summary, each skipped image with its reason, and the files written."""
     print(report_lib.format_summary(result))
+    for skip in result["skipped"]:
+        print(f"skipped {skip['id']}: {skip['reason']}")
     if predictor.tta:
         print(f"(these accuracies use test-time augmentation {predictor.tta}: not single-pass)")
     print(f"report: {out / 'report.json'}")
@@ -184,7 +232,6 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{kind}: {path}")
     for kind, path in result["category_files"].items():
         print(f"per-category {kind}: {path}")
-    return 0
 
 
 if __name__ == "__main__":

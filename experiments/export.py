@@ -1,6 +1,13 @@
 """Export a checkpoint as a self-contained inference bundle.
 
     python -m experiments.export --checkpoint runs/default --out bundles/default
+    python -m experiments.export --checkpoint runs/cornell --name cornell \
+        --accuracy "60/70 top-1 (5-fold CV)" --accuracy-source docs/results/cv/cv.md
+
+``--name NAME`` writes a shipped model into the package (``graspformer_jax/assets/models/NAME``,
+opened by ``inference.load("NAME")`` and ``predict --model NAME``): the bundle without the
+orbax copy of the parameters, plus ``record.json`` with the recipe, the training images' ids,
+the commands and commit that reproduce it and the accuracy given with ``--accuracy``.
 
 Exports the latest (final) parameters unless ``--which best``; prints and records in
 ``bundle.json`` which step it holds (``origin``: step, best/latest, EMA or raw) and the
@@ -21,7 +28,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
+from pathlib import Path
 
 from graspformer_jax.cli import (
     add_vote_iou_argument,
@@ -30,11 +39,12 @@ from graspformer_jax.cli import (
     quiet_libraries,
     rank_decay_arg,
 )
-from graspformer_jax.errors import EXIT_NOT_REPRODUCED
+from graspformer_jax.errors import EXIT_NOT_REPRODUCED, ConfigError
 from graspformer_jax.evaluation.tta import SPEC_HELP
-from graspformer_jax.inference.export import export_bundle
-from graspformer_jax.inference.live import training_crop
+from graspformer_jax.inference.export import REPO_ROOT, export_bundle, shipped_record
+from graspformer_jax.inference.live import class_names_for, training_crop, training_manifest
 from graspformer_jax.inference.predictor import DecodeSettings, describe_origin
+from graspformer_jax.inference.shipped import MODELS_DIR
 from graspformer_jax.training.checkpoints import open_for_inference
 
 
@@ -43,35 +53,79 @@ def build_parser() -> argparse.ArgumentParser:
                                 description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, metavar="DIR",
-                   help="training workdir, its checkpoints/ or a step folder")
-    p.add_argument("--out", required=True, metavar="DIR")
+                   help="training workdir, its checkpoints/ or a step folder (required)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="bundle folder to write (default: with --name, the package's "
+                        f"{MODELS_DIR.relative_to(REPO_ROOT)}/NAME; required without --name)")
+    p.add_argument("--name", default=None, metavar="NAME",
+                   help="write a shipped model: NAME (e.g. cornell, scenes) with its "
+                        "record.json, without the orbax copy of the parameters (default: a "
+                        "plain bundle)")
+    p.add_argument("--accuracy", default="", metavar="TEXT",
+                   help="with --name: the measured accuracy, as a reader should see it, e.g. "
+                        "'84.9 %% top-1 (5-fold CV, 70 images)' (default: 'not measured')")
+    p.add_argument("--accuracy-source", default="", metavar="PATH",
+                   help="with --name: the report that measured --accuracy (default: none)")
+    p.add_argument("--training-data", default="", metavar="TEXT",
+                   help="with --name: how to describe the training images (default: their "
+                        "count and folder, from the checkpoint's records)")
+    p.add_argument("--train-command", default="", metavar="TEXT",
+                   help="with --name: the command that trained the checkpoint (default: "
+                        "rebuilt from its config and recipe)")
     p.add_argument("--which", default="latest", choices=("best", "latest"),
                    help="checkpoint step of a workdir (default: latest, the final parameters; "
                         "'best' was chosen on the validation split)")
-    p.add_argument("--top-k", type=int, default=100, help="candidates per image (default: 100)")
+    p.add_argument("--candidates", "--top-k", dest="candidates", type=int, default=100,
+                   metavar="N", help="candidate grasps per image the device function returns, "
+                                     "before NMS (default: 100; --top-k is the old spelling)")
     p.add_argument("--crop", type=crop_arg, default=None,
                    help="crop policy stored in the bundle (default: the training data's, else "
                    "centre)")
-    p.add_argument("--max-grasps", type=int, default=10, help="decode default stored")
+    p.add_argument("--max-grasps", type=int, default=DecodeSettings.max_grasps,
+                   help="grasps kept per image after NMS, stored as the bundle's default "
+                        "(default: %(default)s)")
     p.add_argument("--max-per-class", type=int, default=None,
                    help="grasps kept per predicted category, stored (default: no cap)")
     p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
                    help="each predicted category's r-th grasp scored x DECAY**r, stored "
                         "(default: off)")
-    p.add_argument("--score-threshold", type=float, default=0.0)
-    p.add_argument("--nms-iou", type=float, default=0.5)
+    p.add_argument("--score-threshold", type=float, default=DecodeSettings.score_threshold,
+                   help="drop grasps scoring below this, stored (default: %(default)s)")
+    p.add_argument("--nms-iou", type=float, default=DecodeSettings.nms_iou,
+                   help="rotated NMS overlap, stored (default: %(default)s)")
     add_vote_iou_argument(p, "; stored")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP}; recorded in bundle.json and applied when the bundle is "
                         "loaded (default: none)")
-    p.add_argument("--fixed-batch", action="store_true", help="export for batch 1 only")
-    p.add_argument("--force", action="store_true", help="replace an existing OUT")
+    p.add_argument("--fixed-batch", action="store_true",
+                   help="export for batch 1 only (default: any batch size)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing OUT (default: refuse)")
     return p
+
+
+def record_for(args, found, argv) -> dict | None:
+    """The shipped model's record (``--name``), or None for a plain bundle."""
+    if not args.name:
+        return None
+    cfg = found.cfg
+    names = class_names_for(cfg.model, training_manifest(cfg, args.checkpoint))
+    workdir = Path(found.origin.get("checkpoint", args.checkpoint)).parents[1] \
+        if found.origin.get("checkpoint") else Path(args.checkpoint)
+    return shipped_record(
+        args.name, cfg, found.train_data, names, accuracy=args.accuracy,
+        accuracy_source=args.accuracy_source, training_description=args.training_data,
+        workdir=str(workdir), origin=found.origin, train_command=args.train_command,
+        export_command=shlex.join(["python", "-m", "experiments.export",
+                                   *(sys.argv[1:] if argv is None else argv)]))
 
 
 @command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.out is None and args.name is None:
+        raise ConfigError("--out DIR is required (or --name NAME for a shipped model)")
+    out = Path(args.out) if args.out else MODELS_DIR / args.name
     quiet_libraries()
     found = open_for_inference(args.checkpoint, which=args.which)
     print(f"exporting {describe_origin(found.origin)} of {args.checkpoint}", file=sys.stderr)
@@ -80,19 +134,26 @@ def main(argv: list[str] | None = None) -> int:
     settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
                               max_grasps=args.max_grasps, max_per_class=args.max_per_class,
                               rank_decay=args.rank_decay, vote_iou=args.vote_iou)
-    meta = export_bundle(cfg, found.params, args.out, top_k=args.top_k, crop=crop,
+    meta = export_bundle(cfg, found.params, out, top_k=args.candidates, crop=crop,
                          settings=settings, symbolic_batch=not args.fixed_batch,
                          source=str(args.checkpoint), origin=found.origin,
-                         train_data=found.train_data, tta=args.tta, overwrite=args.force)
+                         train_data=found.train_data, tta=args.tta, overwrite=args.force,
+                         orbax=not args.name, record=record_for(args, found, argv))
     diff = meta["verification"]["max_abs_diff"]
-    print(json.dumps({"out": args.out, "step": meta["step"], "origin": found.origin,
+    print(json.dumps({"out": str(out), "step": meta["step"], "origin": found.origin,
                       "image_size": meta["image_size"], "tta": meta["tta"],
                       "crop": meta["crop"], "symbolic_batch": meta["symbolic_batch"],
-                      "platforms": meta["platforms"], "max_abs_diff_vs_live": diff}, indent=1))
+                      "platforms": meta["platforms"], "megabytes": bundle_megabytes(out),
+                      "max_abs_diff_vs_live": diff}, indent=1))
     if max(diff.values()) > 1e-4:
         print("error: the exported function does not reproduce the live model", file=sys.stderr)
         return EXIT_NOT_REPRODUCED
     return 0
+
+
+def bundle_megabytes(directory: Path) -> float:
+    """The bundle's size on disk, MB (10**6 bytes)."""
+    return round(sum(p.stat().st_size for p in directory.rglob("*") if p.is_file()) / 1e6, 2)
 
 
 if __name__ == "__main__":

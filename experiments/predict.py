@@ -1,79 +1,76 @@
-"""Detect grasps in images with a checkpoint or an exported bundle.
+"""Detect grasps in images with a shipped model, a checkpoint or an exported bundle.
 
-    python -m experiments.predict --checkpoint runs/default pcd0100r.png
-    python -m experiments.predict --checkpoint bundle/ a.png b.jpg --viz out/ --max-grasps 5
+    python -m experiments.predict pcd0100r.png                     # the shipped cornell model
+    python -m experiments.predict --model scenes scene.png
+    python -m experiments.predict --checkpoint runs/default images/ --viz out/
+    python -m experiments.predict --frames run.mp4                 # or --frames a_folder/
 
-Images are read as RGB (``data.readers.sample.read_rgb``, as ``Predictor.predict`` reads a
-path). The latest (final) parameters of a workdir are used unless ``--which best``; the step
-is printed on stderr and recorded per image (``checkpoint``: step, best/latest, EMA or raw). A
-fixed crop box that does not fit an image, or that was chosen for training images of another
-size (e.g. Cornell's 640x480 box on a 1024x1024 Jacquard view), is replaced by the centre crop
-with a printed note (recorded as ``crop_note``), or refused with ``--foreign-crop error``.
-``--tta flip,rot90`` runs test-time augmentation (a bundle exported with ``--tta`` runs its
-own unless ``--tta none``); each entry records it (``tta``).
+Without ``--checkpoint`` the shipped ``cornell`` model is used (``--model scenes``: the other);
+a line on stderr names the model, its training data and its accuracy. A folder among the
+images stands for every image file in it. Images are read as RGB
+(``data.readers.sample.read_rgb``, as ``Predictor.predict`` reads a path). The latest (final)
+parameters of a workdir are used unless ``--which best``; the step is recorded per image
+(``checkpoint``: step, best/latest, EMA or raw). A fixed crop box that does not fit an image,
+or that was chosen for training images of another size (e.g. Cornell's 640x480 box on a
+1024x1024 Jacquard view), is replaced by the centre crop with a printed note (recorded as
+``crop_note``), or refused with ``--foreign-crop error``. ``--tta flip,rot90`` runs test-time
+augmentation (a bundle exported with ``--tta`` runs its own unless ``--tta none``). The
+decoding settings (grasps kept, threshold, NMS, ...) are the model's own (a bundle stores
+them; ``DecodeSettings``' defaults otherwise) unless a flag sets one.
 
 Prints JSON: per image its path, the label-free crop box ``[x0, y0, side]`` and the grasps
 ranked by score, in the image's own pixels: ``x, y`` centre, ``w`` opening, ``h`` jaw size,
 ``theta_deg`` counter-clockwise on screen in [-90, 90), ``class`` and ``score``. With
-``--viz OUT_DIR`` it writes ``<image stem>_grasps.png`` at the image's own resolution: the
-ranked grasps (jaw plates thick, opening edges thin; the top-1 orange with a white halo, the
-others blue, or every grasp in its predicted category's colour; labels with rank, category
-and score outside the rectangles; the crop outlined in white), the graspable-score heatmap
-with a colour bar, a zoomed inset around the top-1 grasp and a legend
-(``evaluation.pictures.detection_figure``, as in ``experiments.eval``).
+``--viz OUT_DIR`` it writes ``<image stem>_grasps.png`` at the image's own resolution
+(``evaluation.pictures.detection_figure``, as in ``experiments.eval``). ``--frames`` streams a
+video file (OpenCV) or a folder of images, one frame at a time as a robot's loop would, and
+prints one JSON line per frame (its grasps and milliseconds) and the frames per second.
 Exit status: 0 done, 2 bad arguments, checkpoint or image (one ``error:`` line).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 from graspformer_jax import viz
-from graspformer_jax.cli import (
-    add_vote_iou_argument,
-    command,
-    crop_arg,
-    quiet_libraries,
-    rank_decay_arg,
-)
+from graspformer_jax.cli import command, crop_arg, quiet_libraries
 from graspformer_jax.data.readers.sample import read_rgb
+from graspformer_jax.errors import ConfigError
 from graspformer_jax.evaluation.pictures import detection_figure
 from graspformer_jax.evaluation.tta import SPEC_HELP
-from graspformer_jax.inference.live import open_predictor
-from graspformer_jax.inference.predictor import (
-    FOREIGN_CROP_POLICIES,
-    DecodeSettings,
-    describe_origin,
+from graspformer_jax.inference.frames import expand_images, iter_frames
+from graspformer_jax.inference.live import model_line, open_cli_model
+from graspformer_jax.inference.options import (
+    add_decode_arguments,
+    add_model_arguments,
+    decode_overrides,
 )
+from graspformer_jax.inference.predictor import FOREIGN_CROP_POLICIES
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.predict",
                                 description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True, metavar="DIR",
-                   help="training workdir, its checkpoints/ or a step folder, or an export bundle")
-    p.add_argument("images", nargs="+", metavar="IMAGE")
-    p.add_argument("--viz", default=None, metavar="OUT_DIR", help="write detection PNGs here")
+    p.add_argument("images", nargs="*", metavar="IMAGE",
+                   help="image files or folders of images (required unless --frames)")
+    add_model_arguments(p)
+    p.add_argument("--frames", default=None, metavar="VIDEO_OR_DIR",
+                   help="stream a video file or a folder of images frame by frame; prints "
+                        "grasps per frame and frames per second (default: off)")
+    p.add_argument("--viz", default=None, metavar="OUT_DIR",
+                   help="write detection PNGs here (default: none)")
     p.add_argument("--crop", type=crop_arg, default=None,
                    help="centre, pad, full or x0,y0,side (default: the bundle's, or the crop "
                         "the training data was prepared with, else centre)")
-    p.add_argument("--max-grasps", type=int, default=5, help="grasps kept per image (5)")
-    p.add_argument("--max-per-class", type=int, default=None,
-                   help="grasps kept per predicted category (default: no cap)")
-    p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
-                   help="score each predicted category's r-th grasp x DECAY**r, so each "
-                        "category's best grasp comes first (default: off)")
-    p.add_argument("--score-threshold", type=float, default=0.0)
+    add_decode_arguments(p)
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP} (default: a bundle's own, else a single pass)")
-    p.add_argument("--nms-iou", type=float, default=0.5)
-    add_vote_iou_argument(p)
-    p.add_argument("--which", default="latest", choices=("best", "latest"),
-                   help="checkpoint step of a workdir (default: latest, the final parameters)")
     p.add_argument("--foreign-crop", default="centre", choices=FOREIGN_CROP_POLICIES,
                    help="a fixed crop that does not suit an image: use the centre crop and "
                         "say so (default), or stop with an error")
@@ -83,33 +80,53 @@ def build_parser() -> argparse.ArgumentParser:
 @command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if not args.images and args.frames is None:
+        raise ConfigError("give IMAGE files or folders, or --frames VIDEO_OR_DIR")
     quiet_libraries()
-    images = [read_rgb(p) for p in args.images]
-    settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
-                              max_grasps=args.max_grasps,
-                              max_per_class=args.max_per_class, rank_decay=args.rank_decay,
-                              vote_iou=args.vote_iou)
-    predictor = open_predictor(args.checkpoint, settings=settings, which=args.which,
-                               foreign_crop=args.foreign_crop, tta=args.tta)
-    print(f"model: {describe_origin(predictor.origin)} of {args.checkpoint}", file=sys.stderr)
-    predictor.settings = settings
+    paths = expand_images(args.images)
+    images = [read_rgb(p) for p in paths]
+    predictor, where = open_cli_model(args.checkpoint, args.model, which=args.which,
+                                      foreign_crop=args.foreign_crop, tta=args.tta)
+    print(model_line(predictor, where), file=sys.stderr)
+    predictor.settings = dataclasses.replace(predictor.settings, **decode_overrides(args))
+    if args.frames is not None:
+        return stream_frames(predictor, args.frames, args.crop)
     results = predictor.predict_arrays(images, crop=args.crop)  # a given --crop: as it is
-    out = []
-    for path, image, res in zip(args.images, images, results, strict=True):
-        entry = {"image": str(path), "crop_box": list(res.crop_box),
-                 **({"crop_note": res.crop_note} if res.crop_note else {}),
-                 "checkpoint": predictor.origin, "tta": predictor.tta,
-                 "grasps": res.records(predictor.class_names)}
-        if args.viz:
-            png = Path(args.viz) / f"{Path(path).stem}_grasps.png"
-            panel = detection_figure(image, res.grasps, heatmap=res.heatmap,
-                                     crop_box=res.crop_box, class_names=predictor.class_names,
-                                     title=f"{Path(path).name}: {len(res.grasps)} grasps "
-                                           f"(crop {list(res.crop_box)})",
-                                     top_n=len(res.grasps))
-            entry["viz"] = str(viz.save_png(png, panel))
-        out.append(entry)
+    out = [entry_of(predictor, path, image, res, args.viz)
+           for path, image, res in zip(paths, images, results, strict=True)]
     print(format_predictions(out))
+    return 0
+
+
+def entry_of(predictor, path: Path, image, res, viz_dir) -> dict:
+    """One image's JSON entry (and its detection PNG under ``viz_dir``, if given)."""
+    entry = {"image": str(path), "crop_box": list(res.crop_box),
+             **({"crop_note": res.crop_note} if res.crop_note else {}),
+             "checkpoint": predictor.origin, "tta": predictor.tta,
+             "grasps": res.records(predictor.class_names)}
+    if viz_dir:
+        png = Path(viz_dir) / f"{Path(path).stem}_grasps.png"
+        panel = detection_figure(image, res.grasps, heatmap=res.heatmap,
+                                 crop_box=res.crop_box, class_names=predictor.class_names,
+                                 title=f"{Path(path).name}: {len(res.grasps)} grasps "
+                                       f"(crop {list(res.crop_box)})",
+                                 top_n=len(res.grasps))
+        entry["viz"] = str(viz.save_png(png, panel))
+    return entry
+
+
+def stream_frames(predictor, source, crop) -> int:
+    """Predict frame by frame: one JSON line per frame, then the frames per second."""
+    t0, n = time.perf_counter(), 0
+    for label, rgb in iter_frames(source):
+        t1 = time.perf_counter()
+        grasps = predictor.predict(rgb, crop)
+        ms = 1000 * (time.perf_counter() - t1)
+        n += 1
+        print(json.dumps({"frame": label, "ms": round(ms, 1), "grasps": grasps}), flush=True)
+    seconds = time.perf_counter() - t0
+    print(f"frames: {n} in {seconds:.2f} s: {n / seconds:.1f} frames/s (reading, model and "
+          "decoding)", file=sys.stderr)
     return 0
 
 

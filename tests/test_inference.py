@@ -251,3 +251,141 @@ def test_an_ensemble_decodes_its_members_mean_raw_outputs(random_params):
                                                                                "runs/b"])
     with pytest.raises(inference.InferenceError, match="2 or more members"):
         ensemble_from_params(cfg, [a], SIZE)
+
+
+# ----------------------------------------------------------------------------- first call
+
+COMPILE_PROBE = """
+import json, sys
+import jax
+counts = {}
+def count(event, **kwargs):
+    counts[event] = counts.get(event, 0) + 1
+jax.monitoring.register_event_listener(count)
+from graspformer_jax.inference import predictor
+b = predictor.load(sys.argv[1], precompile=sys.argv[2] == "1")
+loaded = counts.get("/jax/compilation_cache/compile_requests_use_cache", 0)
+b.predict(sys.argv[3])
+print(json.dumps({"at_load": loaded,
+                  "hits": counts.get("/jax/compilation_cache/cache_hits", 0),
+                  "misses": counts.get("/jax/compilation_cache/cache_misses", 0)}))
+"""
+
+
+def _probe(bundle_dir, image, cache, precompile=True) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(JAX_PLATFORMS="cpu", GRASPFORMER_JAX_CACHE=str(cache),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    done = subprocess.run([sys.executable, "-c", COMPILE_PROBE, str(bundle_dir),
+                           "1" if precompile else "0", str(image)],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_load_compiles_and_a_second_process_reads_the_compiled_model_from_the_cache(
+        bundle_dir, tmp_path):
+    """load() compiles at load (precompile, the default) into the per-user cache
+    ($GRASPFORMER_JAX_CACHE here); a second process finds the program there (cache hits, no
+    miss, no new entry) instead of compiling it; precompile=False compiles nothing at load."""
+    import cv2
+
+    image = tmp_path / "img.png"
+    cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 256, (50, 70, 3), np.uint8))
+    cache = tmp_path / "cache"
+    first = _probe(bundle_dir, image, cache)
+    assert first["at_load"] >= 1 and first["misses"] >= 1 and first["hits"] == 0
+    entries = sorted(p.name for p in cache.iterdir())
+    assert entries  # the compiled program was written
+    second = _probe(bundle_dir, image, cache)
+    assert second["at_load"] >= 1 and second["hits"] >= 1 and second["misses"] == 0
+    assert sorted(p.name for p in cache.iterdir()) == entries
+    lazy = _probe(bundle_dir, image, cache, precompile=False)
+    assert lazy["at_load"] == 0 and lazy["hits"] >= 1
+
+
+# ----------------------------------------------------------------------------- shipped names
+
+
+def test_load_opens_a_shipped_model_by_name(bundle_dir, tmp_path, monkeypatch):
+    from graspformer_jax.inference import shipped
+
+    models = tmp_path / "models"
+    shutil.copytree(bundle_dir, models / "demo")
+    record = {"name": "demo", "recipe": "default", "image_size": SIZE,
+              "training_data": {"description": "two images", "n_images": 2,
+                                "source_ids": ["a", "b"]},
+              "accuracy": {"text": "1/2 top-1", "source": "docs/x.md"}}
+    (models / "demo" / shipped.RECORD_FILE).write_text(json.dumps(record))
+    monkeypatch.setattr(shipped, "MODELS_DIR", models)
+    assert shipped.available() == ["demo"]
+    by_name = inference.load("demo", precompile=False)
+    assert by_name.record == record and inference.load(bundle_dir).record == {}
+    assert shipped.describe(record) == ("model: demo (default), trained on two images; "
+                                        "accuracy 1/2 top-1 (docs/x.md)")
+    with pytest.raises(inference.InferenceError, match="cornell: a shipped model whose "
+                                                       "bundle is not installed.*demo"):
+        inference.load("cornell")
+    with pytest.raises(inference.InferenceError, match="nothing: no such bundle directory "
+                                                       "or shipped model"):
+        open_predictor("nothing")
+
+
+# ----------------------------------------------------------------------------- one default
+
+
+def test_one_decoding_default_honoured_by_every_entry_point(bundle_dir, tmp_path, capsys):
+    """The bundle stores max_grasps=4: load().predict, predict (no flag) and eval use it; a
+    flag overrides it; without a stored value the default is DecodeSettings' (the mAPg
+    protocol's count)."""
+    from experiments import eval as eval_cli
+    from experiments import predict as predict_cli
+    from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
+    from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE
+
+    assert inference.DecodeSettings().max_grasps == MAPG_KEEP_PER_IMAGE
+    bundle = inference.load(bundle_dir)
+    assert bundle.settings.max_grasps == 4
+    image = EMBEDDED_CORNELL / "01" / "pcd0105r.png"
+    n = len(bundle.predict(image))
+    assert 1 <= n <= 4
+    capsys.readouterr()
+    assert predict_cli.main(["--checkpoint", str(bundle_dir), str(image)]) == 0
+    assert len(json.loads(capsys.readouterr().out)[0]["grasps"]) == n
+    assert predict_cli.main(["--checkpoint", str(bundle_dir), str(image),
+                             "--max-grasps", "1"]) == 0
+    assert len(json.loads(capsys.readouterr().out)[0]["grasps"]) == 1
+    out = tmp_path / "eval"
+    assert eval_cli.main(["--checkpoint", str(bundle_dir), "--data", str(EMBEDDED_CORNELL),
+                          "--limit", "2", "--out", str(out), "--quiet", "--pictures", "0",
+                          "--no-sensitivity"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["settings"]["max_grasps"] == 4 and report["decode"]["max_grasps"] == 4
+
+
+def test_eval_says_why_an_image_was_skipped_and_counts_only_evaluated_overlap(
+        bundle_dir, tmp_path, capsys):
+    """Two training images, one of them unreadable: eval names the skipped image and its
+    reason, and warns about 1 of 1 evaluated training image, not 2 of 2."""
+    from experiments import eval as eval_cli
+    from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
+
+    data = tmp_path / "cornell" / "01"
+    data.mkdir(parents=True)
+    for stem in ("pcd0105", "pcd0110"):
+        for suffix in ("r.png", "cpos.txt", "cneg.txt"):
+            shutil.copy(EMBEDDED_CORNELL / "01" / f"{stem}{suffix}", data)
+    (data / "pcd0110r.png").write_bytes(b"not a png")
+    bundle = broken_copy(bundle_dir, tmp_path, "trained")
+    meta = json.loads((bundle / "bundle.json").read_text())
+    meta["train_data"] = {"source_ids": ["cornell/01/pcd0105", "cornell/01/pcd0110"]}
+    (bundle / "bundle.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert eval_cli.main(["--checkpoint", str(bundle), "--data", str(data.parent), "--out",
+                          str(tmp_path / "eval"), "--quiet", "--pictures", "0"]) == 0
+    printed = capsys.readouterr().out
+    assert "skipped cornell/01/pcd0110: " in printed and "cannot be decoded" in printed
+    assert "warning: 1 of 1 images trained the model" in printed
+    report = json.loads((tmp_path / "eval" / "report.json").read_text())
+    assert report["train_overlap"]["ids"] == ["cornell/01/pcd0105"]

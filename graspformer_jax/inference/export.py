@@ -1,6 +1,8 @@
 """Export a checkpoint's model as a self-contained inference bundle (``predictor.load`` opens
 it): a serialized ``jax.export`` of ``f(params, images) -> device outputs``, the parameters
-(msgpack and orbax), the training config and ``bundle.json`` (layout in ``predictor.py``)."""
+(msgpack, and orbax unless left out), the training config and ``bundle.json`` (layout in
+``predictor.py``); a shipped model also gets its ``record.json`` (:func:`shipped_record`,
+layout in ``inference/shipped.py``)."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import dataclasses
 import json
 import os
 import shutil
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -19,7 +22,14 @@ import orbax.checkpoint as ocp
 from flax import serialization
 from jax import export
 
-from graspformer_jax.configs import save_config, to_dict
+from graspformer_jax.configs import (
+    ConfigError,
+    apply_overrides,
+    build_config,
+    config_diff,
+    save_config,
+    to_dict,
+)
 from graspformer_jax.evaluation import tta as tta_lib
 from graspformer_jax.inference.live import (
     class_names_for,
@@ -36,7 +46,10 @@ from graspformer_jax.inference.predictor import (
     DecodeSettings,
     InferenceError,
 )
+from graspformer_jax.inference.shipped import RECORD_FILE
 from graspformer_jax.training.rundir import CONFIG_FILE
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def export_function(model_cfg, params, image_size: int, *, top_k: int = 100,
@@ -83,14 +96,17 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
                   symbolic_batch: bool = True, source: str = "", step: int | None = None,
                   origin: dict | None = None, train_data: dict | None = None,
                   tta: str | None = None, verify: bool = True,
-                  overwrite: bool = False) -> dict:
+                  overwrite: bool = False, orbax: bool = True,
+                  record: dict | None = None) -> dict:
     """Write an inference bundle for ``train_cfg.model`` at ``train_cfg.data.image_size``.
 
     ``origin`` (``step``, ``which``, ``params``: ema / raw) and ``train_data`` (the training
     images' ``source_ids`` and ``source_sizes``) are recorded in ``bundle.json``, and so is
     ``tta`` (a test-time augmentation spec that ``inference.load`` applies; None: one pass)
     (``training.checkpoints.open_for_inference`` gives both); ``step`` alone is the older
-    form of ``origin``.
+    form of ``origin``. ``orbax=False`` leaves out the orbax copy of the parameters (a
+    shipped model: half the size); ``record`` (:func:`shipped_record`) is written as
+    ``record.json``.
 
     The folder is assembled under a temporary name beside ``out_dir`` and renamed at the end
     (an existing ``out_dir`` is replaced only with ``overwrite``). With ``verify`` the
@@ -121,10 +137,13 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
     try:
         (tmp / EXPORTED_FILE).write_bytes(exported.serialize())
         (tmp / PARAMS_FILE).write_bytes(serialization.msgpack_serialize(params))
-        ckpt = ocp.StandardCheckpointer()
-        ckpt.save(tmp / ORBAX_DIR, params)
-        ckpt.wait_until_finished()
-        ckpt.close()
+        if orbax:
+            ckpt = ocp.StandardCheckpointer()
+            ckpt.save(tmp / ORBAX_DIR, params)
+            ckpt.wait_until_finished()
+            ckpt.close()
+        if record is not None:
+            (tmp / RECORD_FILE).write_text(json.dumps(record, indent=1) + "\n")
         save_config(train_cfg, tmp / CONFIG_FILE)
         meta = {
             "format": BUNDLE_FORMAT, "format_version": BUNDLE_VERSION,
@@ -132,7 +151,8 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
             "n_classes": int(model_cfg.n_classes), "n_angle_bins": int(model_cfg.n_angle_bins),
             "anchor_scale": float(model_cfg.anchor_scale), "top_k": int(top_k),
             "refine_angle": bool(refine), "decode": dataclasses.asdict(settings), "tta": tta,
-            "exported": EXPORTED_FILE, "params": PARAMS_FILE, "params_orbax": ORBAX_DIR,
+            "exported": EXPORTED_FILE, "params": PARAMS_FILE,
+            "params_orbax": ORBAX_DIR if orbax else None,
             "class_names": class_names_for(
                 model_cfg, training_manifest(train_cfg, source or None)),
             "config": CONFIG_FILE, "inputs": "params (pytree), images (B, S, S, 3) uint8 RGB",
@@ -156,3 +176,96 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return meta
+
+
+# ----------------------------------------------------------------------------- shipped models
+
+
+def _set_text(value) -> str:
+    """A config value as ``--set`` reads it back."""
+    if isinstance(value, str):
+        return value
+    return json.dumps(value)
+
+
+def training_command(train_cfg, workdir) -> str:
+    """``python -m experiments.train --recipe R --workdir W --set k=v ...``: the recipe and
+    every key where ``train_cfg`` differs from it (a config the recipe cannot name, or that
+    the ``--set`` values do not rebuild, says to pass the bundle's ``config.json``)."""
+    recipe = train_cfg.recipe
+    try:
+        base = build_config(recipe)
+    except ConfigError:
+        recipe, base = "default", build_config("default")
+    flat = {}
+
+    def walk(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+            else:
+                flat[prefix + k] = v
+
+    walk(to_dict(train_cfg))
+    keys = [k for k in config_diff(train_cfg, base) if k != "recipe"]
+    sets = [f"{k}={_set_text(flat[k])}" for k in keys if k in flat]
+    try:
+        rebuilt = apply_overrides(base, sets)
+        exact = not [k for k in config_diff(rebuilt, train_cfg) if k != "recipe"]
+    except ConfigError:
+        exact = False
+    words = ["python -m experiments.train", f"--recipe {recipe}", f"--workdir {workdir}",
+             *(f"--set {s}" for s in sets)]
+    text = " ".join(words)
+    return text if exact else f"{text}  (approximate: see the bundle's config.json)"
+
+
+def repo_commit(root: Path = REPO_ROOT) -> str | None:
+    """The git commit of the source tree (``+dirty`` when it has uncommitted changes), or
+    None outside a git checkout."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                              text=True, timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=root, capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def describe_training_data(train_cfg, train_data: dict) -> str:
+    """``"70 images of ../shared/data/cornell_sample (pretrained on ...)"``."""
+    ids = list(train_data.get("source_ids") or ())
+    data = train_cfg.data
+    text = f"{len(ids)} images of {data.shards or data.source or 'the embedded Cornell sample'}"
+    if train_cfg.data.extra_train:
+        text += f" + {', '.join(map(str, train_cfg.data.extra_train))}"
+    pre = train_cfg.pretrain
+    if pre.source:
+        text += f" (encoder pretrained on {', '.join([pre.source, *pre.extra_train])})"
+    elif train_cfg.init_from:
+        text += f" (started from {train_cfg.init_from})"
+    return text
+
+
+def shipped_record(name: str, train_cfg, train_data: dict, categories, *, accuracy: str = "",
+                   accuracy_source: str = "", training_description: str = "",
+                   workdir: str = "", origin: dict | None = None,
+                   export_command: str = "", train_command: str = "") -> dict:
+    """The ``record.json`` of a shipped model (layout in ``inference/shipped.py``)."""
+    ids = list(train_data.get("source_ids") or ())
+    return {
+        "name": name, "recipe": train_cfg.recipe,
+        "training_data": {"description": training_description
+                          or describe_training_data(train_cfg, train_data),
+                          "n_images": len(ids), "source_ids": ids,
+                          "source_sizes": dict(train_data.get("source_sizes") or {})},
+        "reproduce": {"train": train_command or training_command(train_cfg, workdir),
+                      "export": export_command, "commit": repo_commit(),
+                      "checkpoint": dict(origin or {})},
+        "accuracy": {"text": accuracy or "not measured", "source": accuracy_source or None},
+        "categories": list(categories) if categories else None,
+        "image_size": int(train_cfg.data.image_size),
+    }

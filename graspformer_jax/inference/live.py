@@ -21,10 +21,12 @@ from graspformer_jax.data.readers.vmrd import VMRD_CLASSES
 from graspformer_jax.data.shards import MANIFEST
 from graspformer_jax.data.transforms import parse_crop
 from graspformer_jax.evaluation import decode
+from graspformer_jax.inference import shipped
 from graspformer_jax.inference.predictor import (
     DecodeSettings,
     InferenceError,
     Predictor,
+    describe_origin,
     is_bundle,
     load,
     with_tta_spec,
@@ -179,15 +181,39 @@ def from_checkpoint(checkpoint_dir, *, which: str = "latest", top_k: int = 100, 
 
 def open_predictor(path, *, crop=None, settings: DecodeSettings | None = None,
                    which: str = "latest", top_k: int = 100,
-                   foreign_crop: str = "centre", tta: str | None = None) -> Predictor:
-    """A bundle directory (has ``bundle.json``) or a training checkpoint (``which`` step:
-    latest by default), as a Predictor; its ``origin`` records the step it holds. ``tta``: a
-    test-time augmentation spec, ``"none"``, or None (a bundle's own; one pass for a
-    checkpoint)."""
-    if is_bundle(path):
-        return load(path, crop=crop, settings=settings, foreign_crop=foreign_crop, tta=tta)
+                   foreign_crop: str = "centre", tta: str | None = None,
+                   precompile: bool = True) -> Predictor:
+    """A bundle directory (has ``bundle.json``), a shipped model's name (``"cornell"``:
+    ``inference.shipped``) or a training checkpoint (``which`` step: latest by default), as a
+    Predictor; its ``origin`` records the step it holds. ``tta``: a test-time augmentation
+    spec, ``"none"``, or None (a bundle's own; one pass for a checkpoint). A bundle is
+    compiled at load unless ``precompile`` is False (``predictor.load``)."""
+    directory = shipped.bundle_dir(path)
+    if is_bundle(directory):
+        return load(directory, crop=crop, settings=settings, foreign_crop=foreign_crop,
+                    tta=tta, precompile=precompile)
     if not Path(path).exists():
-        raise InferenceError(f"{path}: no such checkpoint or bundle directory")
+        hint = shipped.missing_text(path) if shipped.is_model_name(str(path)) else \
+            "no such checkpoint or bundle directory"
+        raise InferenceError(f"{path}: {hint}")
     pred, _ = from_checkpoint(path, which=which, top_k=top_k, crop=crop,
                               settings=settings or DecodeSettings(), foreign_crop=foreign_crop)
     return with_tta_spec(pred, tta)
+
+
+def open_cli_model(checkpoint=None, model=None, **kwargs) -> tuple[Predictor, str]:
+    """``(Predictor, what to call it)`` for the CLIs' ``--checkpoint PATH`` / ``--model NAME``
+    (neither: the default shipped model, ``shipped.DEFAULT_MODEL``); ``kwargs`` go to
+    :func:`open_predictor`."""
+    if checkpoint is not None and model is not None:
+        raise InferenceError(f"--checkpoint {checkpoint} and --model {model}: give one of them")
+    where = checkpoint if checkpoint is not None else (model or shipped.DEFAULT_MODEL)
+    return open_predictor(where, **kwargs), str(where)
+
+
+def model_line(predictor, where) -> str:
+    """One line naming the model: a shipped model's name, training data and accuracy
+    (``shipped.describe``), else the step it holds and where it came from."""
+    if getattr(predictor, "record", None):
+        return shipped.describe(predictor.record, str(where))
+    return f"model: {describe_origin(predictor.origin)} of {where}"

@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -47,9 +48,12 @@ import numpy as np
 from flax import serialization
 from jax import export
 
+from graspformer_jax import compile_cache
 from graspformer_jax.data import transforms
 from graspformer_jax.errors import GraspformerError
 from graspformer_jax.evaluation import decode
+from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE
+from graspformer_jax.inference import shipped
 
 BUNDLE_FORMAT = "graspformer-bundle"
 BUNDLE_VERSION = 1
@@ -114,11 +118,13 @@ class DecodeSettings:
     (None: off; ``decode.decay_by_class_rank``), at most ``max_per_class`` of one class (None:
     no cap) and ``max_grasps`` per image (None: all); with ``vote_iou`` each kept grasp's box
     is the score-weighted mean of the candidates overlapping it by IoU > ``vote_iou``
-    (``decode.vote_boxes``; None: off)."""
+    (``decode.vote_boxes``; None: off). ``max_grasps`` defaults to the count the mAPg
+    protocol scores (``MAPG_KEEP_PER_IMAGE``): one default for every entry point (a bundle
+    stores its own, which ``load``, ``predict``, ``eval`` and ``serve`` honour)."""
 
     score_threshold: float = 0.0
     nms_iou: float = 0.5
-    max_grasps: int | None = 10
+    max_grasps: int | None = MAPG_KEEP_PER_IMAGE
     class_aware: bool = True
     max_per_class: int | None = None
     rank_decay: float | None = None
@@ -182,7 +188,17 @@ class Predictor:
         self.origin = dict(origin or {})
         self.train_data = dict(train_data or {})
         self.foreign_crop = foreign_crop
+        self.record: dict = {}  # a shipped model's record.json (inference.shipped); {}: none
         self._noted: set = set()  # crop fallbacks already printed (once each)
+
+    def warm_up(self, batch_sizes=(1,)) -> float:
+        """Compile (or load from the persistent cache) the device function for each batch
+        size by running it on black images; returns the seconds it took."""
+        t0 = time.perf_counter()
+        s = self.image_size
+        for b in batch_sizes:
+            self.run_batch(np.zeros((int(b), s, s, 3), np.uint8))
+        return time.perf_counter() - t0
 
     def run_batch(self, images: np.ndarray) -> dict[str, np.ndarray]:
         """Device outputs for (B, S, S, 3) uint8 images (padded to the fixed batch if any)."""
@@ -257,10 +273,11 @@ class Predictor:
 # ----------------------------------------------------------------------------- bundles
 
 
-def _read_bundle_json(directory: Path) -> dict:
+def _read_bundle_json(directory: Path, asked=None) -> dict:
     path = directory / BUNDLE_JSON
     if not directory.is_dir():
-        raise InferenceError(f"{directory}: no such bundle directory")
+        raise InferenceError(f"{asked or directory}: "
+                             f"{shipped.missing_text(asked or directory)}")
     if not path.is_file():
         raise InferenceError(f"{directory}: not an inference bundle (no {BUNDLE_JSON}; write one "
                              "with python -m experiments.export)")
@@ -288,16 +305,31 @@ def _check_params_fit(params, exported, where: str) -> None:
 
 
 def load(directory, *, crop=None, settings: DecodeSettings | None = None,
-         foreign_crop: str = "centre", tta: str | None = None) -> Predictor:
-    """Open an exported bundle as a :class:`Predictor` (needs only jax, flax.serialization,
+         foreign_crop: str = "centre", tta: str | None = None, precompile: bool = True,
+         cache: bool | str = True) -> Predictor:
+    """Open an exported bundle, or a shipped model by name (``"cornell"``, ``"scenes"``:
+    ``inference.shipped``), as a :class:`Predictor` (needs only jax, flax.serialization,
     NumPy, OpenCV and shapely). ``crop`` / ``settings`` override the bundle's defaults;
     ``foreign_crop`` is the Predictor's policy for a fixed crop that does not suit an image.
     ``tta``: a test-time augmentation spec (``evaluation.tta``), ``"none"`` for one pass, or
-    None for the bundle's own (``bundle.json`` ``"tta"``, recorded by ``export --tta``)."""
-    directory = Path(directory)
-    meta = _read_bundle_json(directory)
-    return with_tta_spec(_load_single(directory, meta, crop, settings, foreign_crop),
-                         meta.get("tta") if tta is None else tta)
+    None for the bundle's own (``bundle.json`` ``"tta"``, recorded by ``export --tta``).
+
+    ``precompile`` (default): compile the model for one image now (``Predictor.warm_up``), so
+    the first ``predict`` is as fast as the rest. ``cache``: JAX's persistent compilation
+    cache (``compile_cache``): True uses the folder already set, else the per-user one; a
+    path uses that folder; False leaves jax's settings alone. With the cache, a second process
+    loads the compiled program instead of compiling it again."""
+    asked = directory
+    directory = shipped.bundle_dir(directory)
+    meta = _read_bundle_json(directory, asked=asked)
+    if cache:
+        compile_cache.ensure_compilation_cache(None if cache is True else str(cache))
+    single = _load_single(directory, meta, crop, settings, foreign_crop)
+    if precompile:
+        single.warm_up()
+    predictor = with_tta_spec(single, meta.get("tta") if tta is None else tta)
+    predictor.record = shipped.read_record(directory)
+    return predictor
 
 
 def with_tta_spec(predictor: Predictor, spec: str | None):

@@ -1,0 +1,122 @@
+"""Serve grasps over HTTP: a shipped model or any bundle or checkpoint.
+
+    pip install -e '.[serve]'
+    python -m experiments.serve                         # the shipped cornell model, port 8080
+    python -m experiments.serve --model scenes --port 9000
+    curl --data-binary @pcd0100r.png http://127.0.0.1:8080/predict
+
+``POST /predict`` takes a PNG or JPEG body and answers JSON grasps in the image's own pixels
+(``x, y, w, h``, ``theta_deg``, ``class``, ``class_name``, ``score``) and the model's name;
+``?draw=1`` adds the drawn grasps as a base64 PNG, ``?max_grasps=N`` keeps fewer.
+``GET /health`` and ``GET /model`` (recipe, input size, categories, accuracy record). The
+model is compiled for every batch size it will run at before the service listens, so the
+first request is as fast as the rest; ``ready: http://HOST:PORT`` is printed then (a
+persistent compilation cache makes the next start fast). Concurrent requests are batched into
+one model call. Bad input (not an image, empty, a wrong content type, over ``--max-pixels``)
+gets a 4xx with a JSON error; grayscale, 16-bit and RGBA images are converted (said in the
+response). SIGTERM or Ctrl-C stops it cleanly (exit 0). Details: ``inference/service.py``.
+Exit status: 0 stopped, 2 bad arguments, checkpoint, or the server library missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import signal
+import sys
+
+from graspformer_jax.cli import command, quiet_libraries
+from graspformer_jax.errors import ConfigError
+from graspformer_jax.evaluation.tta import SPEC_HELP
+from graspformer_jax.inference.live import model_line, open_cli_model
+from graspformer_jax.inference.options import (
+    add_decode_arguments,
+    add_model_arguments,
+    decode_overrides,
+)
+
+DEFAULT_PORT = 8080
+DEFAULT_MAX_BATCH = 8
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.serve",
+                                description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_model_arguments(p)
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default: %(default)s, this machine only; "
+                        "0.0.0.0 for every interface)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT,
+                   help="port (default: %(default)s; 0 picks a free one, printed)")
+    p.add_argument("--max-batch", type=int, default=DEFAULT_MAX_BATCH,
+                   help="most concurrent requests run in one model call (default: "
+                        "%(default)s; 1 turns batching off)")
+    p.add_argument("--max-pixels", type=int, default=None,
+                   help="refuse images with more pixels than this, read from the header "
+                        "(default: 50,000,000)")
+    p.add_argument("--max-body-mb", type=float, default=None,
+                   help="refuse request bodies larger than this many MiB (default: 64)")
+    add_decode_arguments(p)
+    p.add_argument("--tta", default=None, metavar="SPEC",
+                   help=f"{SPEC_HELP} (default: a bundle's own, else a single pass)")
+    return p
+
+
+def service_module():
+    """``inference.service``, or a ConfigError saying how to install the server library."""
+    try:  # aiohttp is the optional extra 'serve': imported only when serving
+        from graspformer_jax.inference import service
+    except ImportError as err:
+        raise ConfigError(f"the service needs aiohttp ({err}); install it with "
+                          "pip install -e '.[serve]'") from err
+    return service
+
+
+@command
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.max_batch < 1:
+        raise ConfigError(f"--max-batch {args.max_batch}: expected 1 or more")
+    service = service_module()
+    quiet_libraries()
+    predictor, where = open_cli_model(args.checkpoint, args.model, which=args.which,
+                                      tta=args.tta, precompile=False)
+    predictor.settings = dataclasses.replace(predictor.settings, **decode_overrides(args))
+    print(model_line(predictor, where), flush=True)
+    record = getattr(predictor, "record", None) or {}
+    stats = service.Stats()
+    batcher = service.Batcher(predictor, args.max_batch, stats)
+    print(f"compiling for batch sizes {list(batcher.buckets)} ...", flush=True)
+    seconds = batcher.warm_up()
+    print(f"compiled in {seconds:.1f} s", flush=True)
+    svc = service.Service(predictor, record.get("name") or str(where), batcher, stats,
+                          max_pixels=args.max_pixels or service.MAX_PIXELS)
+    body = int(args.max_body_mb * 2**20) if args.max_body_mb else service.MAX_BODY_BYTES
+    asyncio.run(run_until_stopped(service.make_app(svc, body), args.host, args.port))
+    print(f"stopped: {stats.requests} requests, {stats.errors} refused or failed", flush=True)
+    return 0
+
+
+async def run_until_stopped(app, host: str, port: int) -> None:
+    """Listen on ``host:port``, print ``ready: URL``, and serve until SIGTERM or SIGINT."""
+    from aiohttp import web  # the optional extra 'serve' (service_module checked it)
+
+    runner = web.AppRunner(app, handle_signals=False, access_log=None)
+    await runner.setup()
+    site = web.TCPSite(runner, host, port)
+    await site.start()
+    bound = runner.addresses[0][1]  # the port given, or the free one picked for 0
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    print(f"ready: http://{host}:{bound}", flush=True)
+    await stop.wait()
+    print("stopping ...", flush=True)
+    await runner.cleanup()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,48 @@
+"""The command-line options of the CLIs over a predictor (``experiments.predict``, ``eval``,
+``serve``): which model (``--checkpoint`` / ``--model`` / ``--which``) and the decoding flags,
+each of which defaults to the model's own setting (a bundle stores its ``DecodeSettings``)."""
+
+from __future__ import annotations
+
+import argparse
+
+from graspformer_jax.cli import add_vote_iou_argument, rank_decay_arg
+from graspformer_jax.inference.predictor import DecodeSettings
+from graspformer_jax.inference.shipped import DEFAULT_MODEL, SHIPPED
+
+
+def add_model_arguments(p: argparse.ArgumentParser) -> None:
+    """``--checkpoint`` / ``--model`` / ``--which``, as predict, eval and serve read them."""
+    p.add_argument("--checkpoint", default=None, metavar="DIR",
+                   help="training workdir, its checkpoints/ or a step folder, or an export "
+                        "bundle (default: the shipped model --model names)")
+    p.add_argument("--model", default=None, metavar="NAME",
+                   help=f"a shipped model: {', '.join(SHIPPED)} (default: {DEFAULT_MODEL} "
+                        "when no --checkpoint is given)")
+    p.add_argument("--which", default="latest", choices=("best", "latest"),
+                   help="checkpoint step of a workdir (default: latest, the final parameters)")
+
+
+def add_decode_arguments(p: argparse.ArgumentParser) -> None:
+    """The decoding flags; each defaults to the model's own setting (None here)."""
+    p.add_argument("--max-grasps", type=int, default=None,
+                   help="grasps kept per image (default: the model's: a bundle's stored "
+                        f"value, else {DecodeSettings.max_grasps})")
+    p.add_argument("--max-per-class", type=int, default=None,
+                   help="grasps kept per predicted category (default: the model's; no cap)")
+    p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
+                   help="score each predicted category's r-th grasp x DECAY**r, so each "
+                        "category's best grasp comes first (default: the model's; off)")
+    p.add_argument("--score-threshold", type=float, default=None,
+                   help="drop grasps scoring below this (default: the model's; 0)")
+    p.add_argument("--nms-iou", type=float, default=None,
+                   help="rotated NMS overlap (default: the model's; 0.5)")
+    add_vote_iou_argument(p, " unless the model stores one")
+
+
+def decode_overrides(args) -> dict:
+    """The ``DecodeSettings`` fields the command line sets (the rest stay the model's)."""
+    given = {"max_grasps": args.max_grasps, "max_per_class": args.max_per_class,
+             "rank_decay": args.rank_decay, "score_threshold": args.score_threshold,
+             "nms_iou": args.nms_iou, "vote_iou": args.vote_iou}
+    return {k: v for k, v in given.items() if v is not None}

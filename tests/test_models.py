@@ -1,0 +1,58 @@
+"""The shipped models (graspformer_jax/assets/models/<name>): each loads by name, predicts
+finite grasps inside a real image, and matches its record. A missing bundle fails here, loudly:
+the package promises these models."""
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from graspformer_jax import inference
+from graspformer_jax.data.readers.sample import read_rgb
+from graspformer_jax.inference import shipped
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ROOT.parent / "shared" / "data" / "jacquard_scenes" / "JPEGImages"
+# One real image per model, of the kind it was trained on.
+IMAGES = {"cornell": ROOT / "graspformer_jax" / "assets" / "cornell_mini" / "01" /
+          "pcd0105r.png",
+          "scenes": next(iter(sorted(SCENES.glob("*.jpg"))), SCENES / "missing.jpg")}
+MAX_MEGABYTES = 15
+
+
+@pytest.mark.parametrize("name", shipped.SHIPPED)
+def test_a_shipped_model_loads_predicts_and_matches_its_record(name):
+    directory = shipped.MODELS_DIR / name
+    assert (directory / shipped.RECORD_FILE).is_file(), (
+        f"shipped model {name!r} is missing from {directory}: export it with "
+        f"python -m experiments.export --checkpoint RUN --name {name} (see its record)")
+    record = shipped.read_record(directory)
+    bundle = json.loads((directory / "bundle.json").read_text())
+    config = json.loads((directory / bundle["config"]).read_text())
+    size_mb = sum(p.stat().st_size for p in directory.rglob("*") if p.is_file()) / 1e6
+    assert size_mb < MAX_MEGABYTES, f"{name}: {size_mb:.1f} MB"
+
+    predictor = inference.load(name)
+    assert predictor.record == record and record["name"] == name
+    assert record["image_size"] == predictor.image_size == bundle["image_size"]
+    assert record["recipe"] == config["recipe"]
+    assert record["categories"] == predictor.class_names
+    data = record["training_data"]
+    assert data["n_images"] == len(data["source_ids"]) > 0
+    assert sorted(data["source_ids"]) == sorted(bundle["train_data"]["source_ids"])
+    assert record["accuracy"]["text"] and record["accuracy"]["source"]
+    assert record["reproduce"]["train"].startswith("python -m experiments.train")
+
+    image = IMAGES[name]
+    assert image.is_file(), f"{image}: the test image is missing"
+    rgb = read_rgb(image)
+    h, w = rgb.shape[:2]
+    grasps = predictor.predict(rgb)
+    assert grasps, f"{name}: no grasp on {image.name}"
+    for g in grasps:
+        assert all(math.isfinite(g[k]) for k in ("x", "y", "w", "h", "theta_deg", "score"))
+        assert 0 <= g["x"] < w and 0 <= g["y"] < h and g["w"] > 0 and g["h"] > 0
+        assert -90 <= g["theta_deg"] < 90 and 0 <= g["score"] <= 1
+        if record["categories"]:
+            assert g["class_name"] in record["categories"]
