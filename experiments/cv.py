@@ -33,61 +33,73 @@ import sys
 import time
 from pathlib import Path
 
-from graspformer_jax.cli import quiet_libraries
+from graspformer_jax import configs as config_lib
+from graspformer_jax.cli import HelpFormatter, quiet_libraries
+from graspformer_jax.compile_cache import enable_compilation_cache
+from graspformer_jax.data.readers.sample import DataError
+from graspformer_jax.studies import cv, ensemble
+from graspformer_jax.studies import seeds as seed_pools
+from graspformer_jax.training.loop import TrainingDiverged
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.cv",
                                 description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--recipe", default="cornell_sample_cpu",
-                   help="recipe to cross-validate (default: cornell_sample_cpu)")
+                                formatter_class=HelpFormatter)
+    p.add_argument("--recipe", default="cornell_sample_cpu", help="recipe to cross-validate")
     p.add_argument("--set", dest="overrides", action="append", default=[],
-                   metavar="KEY=VALUE", help="config override for every fold (repeatable)")
-    p.add_argument("--folds", type=int, default=5, help="number of folds (default: 5)")
+                   metavar="KEY=VALUE",
+                   help="config override for every fold (repeatable; default: none)")
+    p.add_argument("--folds", type=int, default=5, help="number of folds")
     p.add_argument("--split", choices=("object", "image"), default="object",
-                   help="object-wise (default: no object in train and test) or image-wise")
-    p.add_argument("--seed", type=int, default=0, help="fold-assignment seed (default: 0)")
-    p.add_argument("--src", default=None, metavar="DIR",
-                   help="Cornell-layout folder (default: ../shared/data/cornell_sample)")
+                   help="object-wise (no object in train and test) or image-wise folds")
+    p.add_argument("--seed", type=int, default=0, help="fold-assignment seed")
+    p.add_argument("--data", "--src", dest="data", default=None, metavar="DIR",
+                   help=f"the Cornell-layout folder to cross-validate (default: "
+                        f"{cv.DEFAULT_SOURCE}; --src is the old spelling)")
     p.add_argument("--object-map", default=None, metavar="FILE",
                    help="'<image id> <object id>' lines (default: the packaged map)")
-    p.add_argument("--workdir", required=True, metavar="DIR", help="where folds and results go")
+    p.add_argument("--workdir", required=True, metavar="DIR",
+                   help="the cross-validation's directory: folds, plan and results")
     p.add_argument("--fold", type=int, action="append", default=None, metavar="I",
-                   help="run only this fold (repeatable); others are left alone")
+                   help="run only this fold (repeatable); others are left alone "
+                        "(default: every fold)")
     p.add_argument("--jobs", type=int, default=1,
-                   help="folds run at once, each in its own process (default: 1)")
+                   help="folds run at once, each in its own process")
     p.add_argument("--collect", action="store_true",
                    help="only aggregate the finished folds of --workdir's plan")
-    p.add_argument("--k", type=int, default=5, help="top-k accuracy (default: 5)")
+    p.add_argument("--top-k-accuracy", "--k", dest="top_k_accuracy", type=int, default=5,
+                   metavar="K",
+                   help="K of the reported top-K accuracy: an image counts when one of its K "
+                        "best grasps matches (--k is the old spelling)")
     p.add_argument("--variant", action="append", default=[], metavar="V",
                    help="also score the same final checkpoints as: raw (raw parameters of a "
                         "run with an EMA), tta:SPEC, vote:IOU (box voting), or parts joined "
                         "by / (raw/tta:SPEC); reported beside the headline (repeatable; "
-                        "added to finished folds without retraining)")
+                        "added to finished folds without retraining; default: none)")
     p.add_argument("--train-seeds", default=None, metavar="S,S,...",
                    help="run the CV once per training seed (loop.seed), in <workdir>/seed<S>, "
                         "and pool them into <workdir>/seeds.json|md|png (with --collect: only "
-                        "pool the finished ones)")
+                        "pool the finished ones; default: one CV of the recipe's seed)")
     p.add_argument("--pool", nargs="+", default=None, metavar="DIR",
                    help="only pool these finished CVs (workdirs or cv.json files of one recipe "
-                        "that differ only in loop.seed) into --workdir/seeds.json|md|png")
+                        "that differ only in loop.seed) into --workdir/seeds.json|md|png "
+                        "(default: none)")
     p.add_argument("--ensemble", nargs="+", default=None, metavar="DIR",
                    help="train nothing: score each fold by the ensemble of these finished CVs' "
                         "final parameters (workdirs of one recipe that differ only in "
-                        "loop.seed; head outputs averaged), as a CV in --workdir")
+                        "loop.seed; head outputs averaged), as a CV in --workdir (default: none)")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help="test-time augmentation for the held-out scoring (see experiments.eval "
-                        "--tta); reported instead of single-pass accuracy, so use its own workdir")
+                        "--tta); reported instead of single-pass accuracy, so use its own "
+                        "workdir (default: none, one pass)")
     return p
 
 
 def _plan_from_args(args, overrides=None):
-    from graspformer_jax.training import cv
-
-    opts = cv.EvalOptions(k=args.k, tta=args.tta)
+    opts = cv.EvalOptions(k=args.top_k_accuracy, tta=args.tta)
     overrides = args.overrides if overrides is None else overrides
-    return cv.make_plan(args.recipe, overrides, src=args.src or cv.DEFAULT_SOURCE,
+    return cv.make_plan(args.recipe, overrides, src=args.data or cv.DEFAULT_SOURCE,
                         split=args.split, n_folds=args.folds, seed=args.seed,
                         object_map=args.object_map, eval_options=opts)
 
@@ -111,8 +123,6 @@ def _child_argv(argv: list[str], fold: int) -> list[str]:
 def run_parallel(plan, workdir: Path, argv: list[str], jobs: int, folds) -> int:
     """Run the pending folds as child processes, ``jobs`` at a time (logs in
     ``<workdir>/fold<i>/log.txt``); returns the number of failed folds."""
-    from graspformer_jax.training import cv
-
     cv.save_or_check_plan(plan, workdir)
     cv.shared_pretraining(plan, workdir, lambda t: print(t, flush=True))  # once, before the folds
     pending = [f for f in folds if cv.fold_status(plan, f, workdir) not in ("done", "running")]
@@ -152,8 +162,6 @@ def _announce(plan, workdir: Path) -> None:
 
 def _run_plan(args, argv: list[str], plan, workdir: Path, folds) -> tuple[dict, int]:
     """Run one plan's folds; returns (summary, failed folds)."""
-    from graspformer_jax.training import cv
-
     _announce(plan, workdir)
     if args.jobs > 1:
         failed = run_parallel(plan, workdir, argv, args.jobs, folds)
@@ -164,16 +172,14 @@ def _run_plan(args, argv: list[str], plan, workdir: Path, folds) -> tuple[dict, 
 
 def _run_seeds(args, workdir: Path) -> dict:
     """--train-seeds: one CV per training seed in <workdir>/seed<S>; returns the pooled report."""
-    from graspformer_jax.training import cv, cv_seeds
-
-    seeds = cv_seeds.parse_seeds(args.train_seeds)
+    seeds = seed_pools.parse_seeds(args.train_seeds)
     if args.jobs > 1 or args.fold is not None:
         raise cv.CVError("--train-seeds runs every fold of every seed in this process; "
                          "drop --jobs / --fold (or run one seed's CV per command)")
     summaries = []
     for i, seed in enumerate(seeds):
-        overrides = cv_seeds.seed_overrides(args.overrides, seed)
-        seed_dir = cv_seeds.seed_workdir(workdir, seed)
+        overrides = seed_pools.seed_overrides(args.overrides, seed)
+        seed_dir = seed_pools.seed_workdir(workdir, seed)
         print(f"cv: training seed {seed} ({i + 1} of {len(seeds)})", flush=True)
         if args.collect:
             summary = cv.collect(cv.load_plan(seed_dir), seed_dir)
@@ -189,22 +195,18 @@ def _run_seeds(args, workdir: Path) -> dict:
                   if not summary["complete"]]
     if unfinished:
         raise cv.CVError(f"training seeds {unfinished} have unfinished folds; nothing pooled")
-    return cv_seeds.write_report(summaries, workdir)
+    return seed_pools.write_report(summaries, workdir)
 
 
 def _print_pooled(pooled: dict, workdir: Path) -> int:
-    from graspformer_jax.training import cv_seeds
-
-    print(cv_seeds.format_markdown(pooled), flush=True)
-    print(f"results: {workdir / cv_seeds.SEEDS_JSON} (also {cv_seeds.SEEDS_MD}, "
-          f"{cv_seeds.SEEDS_PNG})")
+    print(seed_pools.format_markdown(pooled), flush=True)
+    print(f"results: {workdir / seed_pools.SEEDS_JSON} (also {seed_pools.SEEDS_MD}, "
+          f"{seed_pools.SEEDS_PNG})")
     return 0
 
 
 def _run_folds(args, argv: list[str], workdir: Path) -> tuple[dict, int]:
     """The plain CV of the arguments (``--fold`` / ``--jobs`` as given)."""
-    from graspformer_jax.training import cv
-
     plan = _plan_from_args(args)
     folds = args.fold if args.fold is not None else list(range(plan.n_folds))
     if [f for f in folds if not 0 <= f < plan.n_folds] or args.jobs < 1:
@@ -215,31 +217,20 @@ def _run_folds(args, argv: list[str], workdir: Path) -> tuple[dict, int]:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    from graspformer_jax import configs as config_lib
-    from graspformer_jax.data.readers.sample import DataError
-    from graspformer_jax.training import cv
-    from graspformer_jax.training.loop import TrainingDiverged, enable_compilation_cache
-
     workdir = Path(args.workdir)
     errors = (cv.CVError, config_lib.ConfigError, DataError, FileExistsError,
               FileNotFoundError, ValueError)
     try:
         if args.pool:
-            from graspformer_jax.training import cv_seeds
-
-            summaries = [cv_seeds.load_summary(Path(d)) for d in args.pool]
-            return _print_pooled(cv_seeds.write_report(summaries, workdir), workdir)
+            summaries = [seed_pools.load_summary(Path(d)) for d in args.pool]
+            return _print_pooled(seed_pools.write_report(summaries, workdir), workdir)
         if args.collect and args.train_seeds is None:
-            from graspformer_jax.training import cv_ensemble
-
-            print(cv.format_markdown(cv_ensemble.collect_workdir(workdir)))
+            print(cv.format_markdown(ensemble.collect_workdir(workdir)))
             return 0
         quiet_libraries()
         enable_compilation_cache()
         if args.ensemble:
-            from graspformer_jax.training import cv_ensemble
-
-            summary, failed = cv_ensemble.run_ensemble(
+            summary, failed = ensemble.run_ensemble(
                 [Path(d) for d in args.ensemble], workdir, variants=args.variant,
                 log=lambda t: print(t, flush=True)), 0
         elif args.train_seeds is not None:

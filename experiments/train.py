@@ -42,6 +42,7 @@ from graspformer_jax.cli import HelpFormatter, command, quiet_libraries
 from graspformer_jax.data.prepare import folder_layout
 from graspformer_jax.data.readers.sample import DataError
 from graspformer_jax.host_memory import retain_freed_memory
+from graspformer_jax.studies import pretrain
 from graspformer_jax.training import loop, sharding
 from graspformer_jax.training.rundir import RunDir
 
@@ -143,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
               f"saved as {RunDir(workdir).config}):")
         print(config_lib.format_config(cfg), flush=True)
         print(f"compilation cache: {cache}", flush=True)
-    loop.train(cfg, workdir, resume=args.resume, extend=args.extend)
+    pretrain.train(cfg, workdir, resume=args.resume, extend=args.extend)  # pretraining first
     return 0
 
 

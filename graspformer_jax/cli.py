@@ -75,6 +75,7 @@ def rank_decay_arg(text: str) -> float:
 
 def _vote_iou_arg(text: str) -> float:
     """``--vote-iou`` values: ``decode.check_vote_iou``'s rule, as an argparse error."""
+    # here, not at the top: evaluation.decode imports jax (seconds), which data_prep never needs
     from graspformer_jax.evaluation.decode import check_vote_iou
 
     try:

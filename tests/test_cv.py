@@ -17,8 +17,9 @@ from graspformer_jax import environment
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers import cornell
 from graspformer_jax.data.readers.sample import DataError
+from graspformer_jax.studies import cv
+from graspformer_jax.studies.cv import report as cv_report
 from graspformer_jax.training import checkpoints as ck
-from graspformer_jax.training import cv
 from graspformer_jax.training.optim import make_optimizer
 from graspformer_jax.training.state import TrainState
 
@@ -108,12 +109,12 @@ def test_variants_keep_their_per_fold_values_and_pair_them_with_the_headline():
                 "variants": {"tta:flip": {"params": "raw", "tta": "flip", "accuracy": t,
                                           "top_k_accuracy": 1.0}}}
                for f, h, t in zip((2, 0, 1), heads, tta, strict=True)]
-    v = cv.summarise_variants(records)["tta:flip"]
+    v = cv_report.summarise_variants(records)["tta:flip"]
     assert v["folds"] == [{"fold": f, "accuracy": t, "top_k_accuracy": 1.0}
                           for f, t in zip((2, 0, 1), tta, strict=True)]
     assert v["accuracy"]["diff_mean"] == pytest.approx(1 / 6)
     assert v["accuracy"]["diff_std"] == pytest.approx(np.std([0.25, -0.25, 0.5], ddof=1))
-    assert cv._variant_top1_by_fold({"variants": {"tta:flip": v}}) == {
+    assert cv_report._variant_top1_by_fold({"variants": {"tta:flip": v}}) == {
         "tta:flip": {2: 0.75, 0: 0.5, 1: 0.75}}
 
 

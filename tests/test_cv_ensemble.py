@@ -9,7 +9,8 @@ from tiny import TINY_ONE_ROTATION, as_set_args
 
 from experiments import cv as cli
 from graspformer_jax.data.readers import cornell
-from graspformer_jax.training import cv, cv_ensemble
+from graspformer_jax.studies import cv
+from graspformer_jax.studies import ensemble as cv_ensemble
 
 CV_TINY = [*TINY_ONE_ROTATION, "loop.eval_every=0"]
 BASE = ["--recipe", "default", "--src", str(cornell.EMBEDDED_CORNELL), "--folds", "2",

@@ -1,4 +1,4 @@
-"""Pooling cross-validations over training seeds (training/cv_seeds.py, experiments.cv
+"""Pooling cross-validations over training seeds (studies/seeds.py, experiments.cv
 --train-seeds / --pool): the pooled statistics against values worked by hand, the refusals, and
 the CLI wiring (one CV per seed in its own workdir, then the pooled report)."""
 
@@ -9,7 +9,8 @@ import pytest
 
 from experiments import cv as cli
 from graspformer_jax.data.readers import cornell
-from graspformer_jax.training import cv, cv_seeds
+from graspformer_jax.studies import cv
+from graspformer_jax.studies import seeds as cv_seeds
 
 
 def _summary(seed_override, fold_acc, *, recipe="default", extra=(), complete=True):

@@ -12,7 +12,7 @@ from graspformer_jax.data.iterator import ShardIterator
 from graspformer_jax.data.prepare import prepare_cornell, prepare_jacquard
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.data.shards import ShardSet
-from graspformer_jax.training.extra_data import MixedShardSet, prepare_extra
+from graspformer_jax.data.sources import MixedShardSet, prepare_extra
 
 JACQUARD = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "jacquard_sample"
 needs_jacquard = pytest.mark.skipif(not JACQUARD.is_dir(), reason="no shared Jacquard sample")
@@ -57,11 +57,11 @@ def test_prepare_extra_from_the_config(tmp_path, jacquard_two):
                                      "data.extra_rotations=3"])
     assert cfg.data.extra_train == (str(jacquard_two),)
     messages = []
-    dirs = prepare_extra(cfg, tmp_path, messages.append)
+    dirs = prepare_extra(cfg.data, tmp_path, messages.append)
     assert [d.parent.name for d in dirs] == [f"0-{jacquard_two.name}"]
     extra = ShardSet(dirs[0])
     assert extra.num_samples == 2 * 3 and extra.image_size == 32
     assert all(sid.startswith("jacquard/") for sid in extra.all_source_ids())
     assert "written" in messages[0]
-    assert "up to date" in (prepare_extra(cfg, tmp_path, messages.append) and messages[-1])
-    assert prepare_extra(C.build_config("default", []), tmp_path, messages.append) == []
+    assert "up to date" in (prepare_extra(cfg.data, tmp_path, messages.append) and messages[-1])
+    assert prepare_extra(C.build_config("default", []).data, tmp_path, messages.append) == []

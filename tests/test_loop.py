@@ -32,7 +32,7 @@ from graspformer_jax.data.shards import ShardError
 from graspformer_jax.models.detector import GraspDetector
 from graspformer_jax.models.import_weights import WeightImportError
 from graspformer_jax.training import checkpoints as ck
-from graspformer_jax.training import loop
+from graspformer_jax.training import init_from, loop
 from graspformer_jax.training.logging import read_jsonl
 from graspformer_jax.training.state import TrainState, init_params
 
@@ -226,14 +226,14 @@ def test_init_from_merges_the_imported_encoder(tmp_path):
     (tmp_path / "w").mkdir()
     np.savez(tmp_path / "w" / import_weights.ENCODER_FILE, **import_weights.flatten(encoder))
     messages = []
-    merged = loop._init_params_from(str(tmp_path / "w"), params, messages.append)
+    merged = init_from.params_from(str(tmp_path / "w"), params, messages.append)
     assert all(np.all(np.asarray(x) == 0.5) for x in jax.tree.leaves(merged["encoder"]))
     others = {k: v for k, v in merged.items() if k != "encoder"}
     assert others and all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(others))
     assert messages and f"from {tmp_path / 'w'}" in messages[0]
     with pytest.raises(import_weights.WeightImportError,
                        match="no imported encoder here .* and no training run's checkpoint"):
-        loop._init_params_from(str(tmp_path), params, messages.append)
+        init_from.params_from(str(tmp_path), params, messages.append)
 
 
 # ------------------------------------------------------------------------------------------
@@ -284,7 +284,7 @@ def test_init_from_a_training_run_takes_its_final_encoder(option_runs):
     shapes = ck.abstract_params(C.resolve_model("swin_test"), 64)
     fresh = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
     messages = []
-    merged = loop._init_params_from(str(workdir), fresh, messages.append)
+    merged = init_from.params_from(str(workdir), fresh, messages.append)
     for got, want in zip(jax.tree.leaves(merged["encoder"]), jax.tree.leaves(trained["encoder"]),
                          strict=True):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
@@ -296,7 +296,7 @@ def test_init_from_a_training_run_takes_its_final_encoder(option_runs):
     wider = ck.abstract_params(C.apply_override(C.build_config("default", ["model=swin_test"]),
                                                 "model.encoder.embed_dim=32").model, 64)
     with pytest.raises(WeightImportError, match=f"{workdir}: merge_encoder_params: shape mismatch"):
-        loop._init_params_from(str(workdir), jax.tree.map(
+        init_from.params_from(str(workdir), jax.tree.map(
             lambda s: np.zeros(s.shape, s.dtype), wider), messages.append)
 
 
@@ -326,11 +326,11 @@ def test_init_scope_all_starts_the_run_from_every_final_parameter(option_runs, s
     wider = ck.abstract_params(C.apply_override(C.build_config("default", ["model=swin_test"]),
                                                 "model.encoder.embed_dim=32").model, 64)
     with pytest.raises(ck.CheckpointError, match="init_scope=all: .* do not fit the model"):
-        loop._init_params_from(str(workdir), wider, lines.append, scope="all")
+        init_from.params_from(str(workdir), wider, lines.append, scope="all")
     (tmp_path / "w").mkdir()
     np.savez(tmp_path / "w" / "encoder_params.npz", x=np.zeros(1))
     with pytest.raises(C.ConfigError, match="imported weights hold an encoder only"):
-        loop._init_params_from(str(tmp_path / "w"), trained, lines.append, scope="all")
+        init_from.params_from(str(tmp_path / "w"), trained, lines.append, scope="all")
 
 
 def test_microbatches_give_the_update_of_one_whole_batch(option_runs):

@@ -1,5 +1,6 @@
-"""The training loop prepares every raw layout that a recipe can name (Cornell, VMRD scenes,
-Jacquard) through one call, with each layout's own split and grouping keywords."""
+"""A run's data source (``data.sources.prepare_source``) prepares every raw layout that a
+recipe can name (Cornell, VMRD scenes, Jacquard) through one call, with each layout's own split
+and grouping keywords."""
 
 import dataclasses
 import json
@@ -8,7 +9,14 @@ from pathlib import Path
 import pytest
 
 from graspformer_jax.configs import build_config
-from graspformer_jax.training.loop import prepare_data
+from graspformer_jax.data.sources import prepare_source
+from graspformer_jax.training.rundir import RunDir
+
+
+def prepare_data(cfg, workdir, log):
+    """What a run's setup prepares: ``cfg.data`` into ``<workdir>/data``."""
+    return prepare_source(cfg.data, RunDir(workdir).data, log)
+
 
 FIXTURES = Path(__file__).parent / "fixtures"
 JACQUARD = Path(__file__).parents[1].parent / "shared" / "data" / "jacquard_sample"

@@ -1,4 +1,4 @@
-"""Pretraining before a run (``pretrain.*``, training/pretraining.py): the pretraining run is
+"""Pretraining before a run (``pretrain.*``, studies/pretrain.py): the pretraining run is
 the run's own config on the other data; one command trains it and starts the run from its
 final encoder; a finished pretraining is reused and one of other settings refused; a
 cross-validation's folds share one pretraining made from the recipe, never from a fold."""
@@ -13,8 +13,10 @@ from tiny import TINY_ONE_ROTATION
 
 from graspformer_jax import configs as C
 from graspformer_jax.data.readers import cornell
+from graspformer_jax.studies import cv
+from graspformer_jax.studies import pretrain as pretraining
 from graspformer_jax.training import checkpoints as ck
-from graspformer_jax.training import cv, loop, pretraining
+from graspformer_jax.training import loop
 
 JACQUARD = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
             / "jacquard_sample").resolve()
@@ -55,7 +57,7 @@ def test_pretraining_config_is_the_run_on_the_other_data():
 def test_one_command_pretrains_then_starts_from_its_final_encoder(tmp_path):
     cfg = C.build_config("default", [*TINY_ONE_ROTATION, f"pretrain.source={JACQUARD}"])
     work, lines = tmp_path / "run", []
-    run = loop.setup(cfg, work, log=lines.append)
+    run = loop.setup(pretraining.before_run(cfg, work, lines.append), work, log=lines.append)
     run.close()
     pre_dir = work / "pretrain"
     assert json.loads((pre_dir / "result.json").read_text())["steps"] == 10

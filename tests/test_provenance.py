@@ -8,6 +8,7 @@ import json
 import pytest
 
 from graspformer_jax import configs as C
+from graspformer_jax.data import sources
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.data.shards import ShardSet
@@ -61,7 +62,7 @@ def test_train_and_val_shards_of_different_sizes_are_refused(shards, tmp_path):
     (mixed / "val").symlink_to(tmp_path / "s96" / "val")
     cfg = C.build_config("default", [*TINY, f"data.shards={mixed}"])
     with pytest.raises(C.ConfigError, match="train images are 64 px, val images 96 px"):
-        loop.fit_image_size(cfg, mixed, print)
+        sources.fit_image_size(cfg.data, mixed, print)
 
 
 def test_checkpoint_records_the_training_images_and_its_origin(workdir, shards):

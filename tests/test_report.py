@@ -143,8 +143,8 @@ def test_the_last_smaller_batch_is_padded_and_its_padding_not_scored(shard_dir):
 
 def test_tta_is_what_eval_runs(shard_dir):
     """A TTA wrapper's run_batch is its base's single view: eval must call its detect_batch."""
-    from graspformer_jax.evaluation.tta import with_tta
     from graspformer_jax.inference import DecodeSettings
+    from graspformer_jax.inference.tta import with_tta
 
     class Base(Oracle):
         seen = []

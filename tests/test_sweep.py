@@ -14,7 +14,7 @@ from experiments import sweep as cli
 from graspformer_jax import configs as C
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
-from graspformer_jax.training import sweep as S
+from graspformer_jax.studies import sweep as S
 from graspformer_jax.training.loop import enable_compilation_cache
 
 
@@ -129,7 +129,7 @@ def test_sweep_skips_finished_and_resumes_interrupted(tmp_path):
 
     # The same directory with other values is refused, not silently mixed.
     other = S.SweepSpec("default", spec.overrides + ("loop.steps=11",), seed=3, n_seeds=2)
-    with pytest.raises(C.ConfigError, match="another --out"):
+    with pytest.raises(C.ConfigError, match="another --workdir"):
         S.sweep(other, runs, out, log=messages.append)
 
 

@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from graspformer_jax import geometry
-from graspformer_jax.evaluation import tta
-from graspformer_jax.inference import DecodeSettings
+from graspformer_jax.inference import DecodeSettings, tta
 
 S = 32
 

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from graspformer_jax.categories import category_record
 from graspformer_jax.errors import GraspformerError
 from graspformer_jax.fileio import atomic_write_json
 
@@ -266,8 +267,6 @@ class ShardWriter:
         """``{"categories": ...}`` (names, count, largest and present ids) when names are set."""
         if self.category_names is None:
             return {}
-        from graspformer_jax.categories import category_record
-
         ids = [i for s in self.shards for i in s.get("category_ids", [])]
         return {"categories": category_record(self.category_names, ids)}
 

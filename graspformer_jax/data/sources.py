@@ -1,22 +1,112 @@
-"""Extra training data: raw Jacquard folders added to the training split of a run (never to its
-validation split), e.g. ``data.extra_train=../shared/data/jacquard_sample,...``.
+"""Where a run's data comes from: a dataset folder or prepared shards, and extra training data.
 
-Each folder is prepared once into ``<workdir>/data_extra/<i>-<name>/train`` at the run's image
-size, with ``data.extra_rotations`` rotated copies (default ``data.rotations``) and the
-label-free crop ``data.extra_crop`` (default the central 640 px of a 1024 px Jacquard view, which
-brings Jacquard's median opening, 58 px, to ~15 px at 160 px input: Cornell's scale). The
-training iterator then reads the Cornell shards and these as one set (:class:`MixedShardSet`),
-shuffled together.
+* :func:`resolve_source`: a configured ``data.source`` -> the raw folder (the embedded Cornell
+  sample when None; a relative path from the working directory, then the repository root).
+* :func:`prepare_source`: a :class:`~graspformer_jax.configs.DataConfig` -> the directory of its
+  ``train/`` (and ``val/``) shard sets: ``data.shards`` as given, or ``data.source`` prepared
+  (Cornell, VMRD or Jacquard, by the folder's layout) on first use; :func:`validation_dir`
+  (its validation set, or none when the run trains on every image) and
+  :func:`fit_image_size` (the image size the shards hold).
+* Extra training data: raw Jacquard folders added to the training split of a run (never to its
+  validation split), e.g. ``data.extra_train=../shared/data/jacquard_sample,...``. Each folder
+  is prepared once into ``<workdir>/data_extra/<i>-<name>/train`` at the run's image size, with
+  ``data.extra_rotations`` rotated copies (default ``data.rotations``) and the label-free crop
+  ``data.extra_crop`` (default the central 640 px of a 1024 px Jacquard view, which brings
+  Jacquard's median opening, 58 px, to ~15 px at 160 px input: Cornell's scale)
+  (:func:`prepare_extra`). The training iterator then reads the run's shards and these as one
+  set (:class:`MixedShardSet`), shuffled together.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from graspformer_jax.data.shards import ShardSet
+from graspformer_jax.configs import ConfigError, DataConfig
+from graspformer_jax.data.prepare import format_report, prepare_folder, prepare_jacquard
+from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
+from graspformer_jax.data.readers.sample import DataError
+from graspformer_jax.data.shards import MANIFEST, ShardError, ShardSet
+
+#: The repository checkout holding this package (relative sources are also tried from here).
+REPO_ROOT = Path(__file__).resolve().parents[2]
+#: Where a run's extra training sets are prepared, inside its workdir.
+EXTRA_DIR = "data_extra"
+
+
+def resolve_source(source: str | None) -> Path:
+    """The raw dataset folder: the embedded Cornell sample when None; a relative path is tried
+    from the working directory, then from the repository root."""
+    if source is None:
+        return EMBEDDED_CORNELL
+    path = Path(source).expanduser()
+    if path.exists() or path.is_absolute():
+        return path
+    candidate = (REPO_ROOT / path).resolve()
+    return candidate if candidate.exists() else path
+
+
+def prepare_source(data: DataConfig, out: Path, log: Callable[[str], None]) -> Path:
+    """The directory holding the ``train/`` (and, unless the run has no validation, ``val/``)
+    shard sets of ``data``: ``data.shards`` (checked), or ``data.source`` prepared into
+    ``out`` on first use (said in one line when it was up to date)."""
+    if data.shards is not None:
+        root = Path(data.shards).expanduser()
+        if not (root / "train").is_dir():
+            raise ShardError(f"{root}: expected the shard set {root / 'train'} (from data_prep); "
+                             "it is missing")
+        return root
+    src, t0 = resolve_source(data.source), time.perf_counter()
+    report = prepare_folder(  # Cornell, VMRD or Jacquard, by the folder's layout
+        src, out, size=data.image_size, rotations=data.rotations,
+        val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
+        fold=data.fold, folds=data.folds, val_rotations=data.val_rotations,
+        object_map=data.object_map, progress=False)
+    if not all((s or {}).get("up_to_date") for s in report["splits"].values()):
+        log(format_report(report))
+    else:
+        log(f"data: {out} up to date ({report['train_images']} train / "
+            f"{report['val_images']} val images, {time.perf_counter() - t0:.1f} s)")
+    return out
+
+
+def validation_dir(data: DataConfig, data_dir: Path, log: Callable[[str], None]) -> Path | None:
+    """``data_dir/val`` when it holds samples; None (said) for a run without validation
+    (``data.val_fraction=0``). DataError when validation was asked for and there is none."""
+    val = data_dir / "val"
+    n = ShardSet(val, verify=False).num_samples if (val / MANIFEST).is_file() else 0
+    if n:
+        return val
+    if data.val_fraction == 0 and data.fold is None:
+        log("validation: none (data.val_fraction=0): training on every image; the run's result "
+            "is its final parameters")
+        return None
+    why = "has 0 samples" if val.is_dir() else "is missing"
+    raise DataError(f"{val}: the validation split {why} (every validation image may have been "
+                    "skipped: see the data preparation report); fix the labels, or train without "
+                    "validation with --set data.val_fraction=0", "no_validation_images")
+
+
+def fit_image_size(data: DataConfig, data_dir: Path,
+                   log: Callable[[str], None]) -> DataConfig:
+    """``data`` with ``image_size`` taken from the shard sets in ``data_dir`` (their
+    manifests record it), said in one line when it differs from the config's; ConfigError
+    when the train and val sets disagree."""
+    sizes = {split: ShardSet(data_dir / split, verify=False).image_size
+             for split in ("train", "val") if (data_dir / split / MANIFEST).is_file()}
+    if sizes.get("val", sizes["train"]) != sizes["train"]:
+        raise ConfigError(f"{data_dir}: train images are {sizes['train']} px, val images "
+                          f"{sizes['val']} px; prepare both at one --size")
+    size = sizes["train"]
+    if size != data.image_size:
+        log(f"data: the shards in {data_dir} hold {size} px images: training at {size} px "
+            f"(data.image_size was {data.image_size}; config.json records {size})")
+        data = dataclasses.replace(data, image_size=size)
+    return data
 
 
 class MixedShardSet:
@@ -95,22 +185,14 @@ class MixedShardSet:
         return out
 
 
-def resolve_extra(source: str) -> Path:
-    from graspformer_jax.training.loop import resolve_source
-
-    return resolve_source(source)
-
-
-def prepare_extra(cfg, workdir: Path, log: Callable[[str], None]) -> list[Path]:
-    """Prepare ``cfg.data.extra_train`` (raw Jacquard folders) once; returns their training
-    shard-set directories (empty when there is none)."""
-    from graspformer_jax.data.prepare import prepare_jacquard
-
-    data = cfg.data
+def prepare_extra(data: DataConfig, workdir: Path, log: Callable[[str], None]) -> list[Path]:
+    """Prepare ``data.extra_train`` (raw Jacquard folders) once under
+    ``<workdir>/data_extra``; returns their training shard-set directories (empty when there
+    is none)."""
     dirs = []
     for i, source in enumerate(data.extra_train):
-        root = resolve_extra(source)
-        out = Path(workdir) / "data_extra" / f"{i}-{root.name}"
+        root = resolve_source(source)
+        out = Path(workdir) / EXTRA_DIR / f"{i}-{root.name}"
         report = prepare_jacquard(root, out, size=data.image_size,
                                   rotations=data.extra_rotations or data.rotations,
                                   val_fraction=0.0, crop=tuple(data.extra_crop), progress=False)

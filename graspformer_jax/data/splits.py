@@ -14,7 +14,11 @@ All functions return ``(train, val)``: sorted int64 index arrays into the item l
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+
+from graspformer_jax.data.readers.sample import DataError
 
 
 def _rng(seed: int) -> np.random.Generator:
@@ -117,10 +121,6 @@ def scene_groups(image_ids, scene_map=None) -> tuple[list[str], str]:
     """One scene id per image id, and where they came from. ``scene_map`` is a file of
     ``<image id> <scene id>`` lines (``#`` comments); it must cover every image. Without one
     every image is its own scene (a scene set such as jacquard_scenes, one view per scene)."""
-    from pathlib import Path
-
-    from graspformer_jax.data.readers.sample import DataError
-
     ids = [str(i) for i in image_ids]
     if scene_map is None:
         return ids, "one scene per image (no scene map)"

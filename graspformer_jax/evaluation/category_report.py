@@ -4,12 +4,15 @@ category, per-category or class-agnostic NMS)."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from graspformer_jax.evaluation import decode, metrics
+from graspformer_jax.fileio import atomic_write_text
+from graspformer_jax.viz import save_figure
 
 #: Grasps kept per image in the sensitivity table (after NMS, in rank order).
 KEEP_VALUES = (1, 2, 3, 5, 10, 20, 50, 100)
@@ -58,12 +61,10 @@ def category_markdown(rows: list[dict], mapg: float, *, title: str, notes: Seque
 
 def plot_category_ap(rows: list[dict], mapg: float, path, *, title: str = "") -> Path:
     """Horizontal bars of AP per category (with the object count), a line at mAPg; PNG."""
-    import matplotlib
+    import matplotlib  # here, not at the top: pyplot takes 1-3 s to import and picks a backend
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
-
-    from graspformer_jax.viz import save_figure
 
     if not rows:
         raise ValueError("plot_category_ap: no categories to plot")
@@ -178,13 +179,9 @@ def format_sensitivity(rows: list[dict]) -> str:
 def write_category_files(report: dict, out_dir, *, title: str) -> dict:
     """``per_category.json``, ``per_category.md`` and ``per_category_ap.png`` in ``out_dir``
     for a report with ``per_category`` rows; returns their paths (empty without rows)."""
-    from graspformer_jax.fileio import atomic_write_text
-
     rows = report.get("per_category")
     if not rows:
         return {}
-    import json
-
     out_dir = Path(out_dir)
     mapg = report["mapg"]["mapg"]
     notes = [f"data: {report.get('data')} ({report.get('n_images')} images, compared in "

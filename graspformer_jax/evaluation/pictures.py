@@ -31,7 +31,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from graspformer_jax.geometry import grasps_to_rectangles
+from graspformer_jax.geometry import grasps_to_rectangles, transform_grasps
+from graspformer_jax.viz import heatmap_in_source, heatmap_overlay
 
 TOP1_COLOUR = (255, 140, 0)      # RGB: the top-ranked grasp of a one-class model
 OTHER_COLOUR = (30, 110, 255)    # RGB: the other grasps of a one-class model
@@ -274,8 +275,6 @@ def heatmap_panel(image, heatmap, crop_box=None) -> tuple[np.ndarray, np.ndarray
     """(the JET heatmap blended over ``image``, a colour bar of the same height). A faint
     map (max < 0.5) is stretched to its maximum; the colour bar's ticks give true scores.
     ``crop_box`` places a heatmap of that crop into the source image."""
-    from graspformer_jax.viz import heatmap_in_source, heatmap_overlay
-
     h, w = image.shape[:2]
     hm = np.asarray(heatmap, np.float32)
     if crop_box is not None:
@@ -345,8 +344,6 @@ def inset_panel(image, rows, region, side_px: int, *, gt_grasps=None, boxes=None
                 colours=None) -> np.ndarray:
     """The ``region`` ``(x0, y0, side)`` of the source ``image`` enlarged to ``side_px`` and
     drawn afresh at that size (sharp lines and labels): ground truth, then predictions."""
-    from graspformer_jax.geometry import transform_grasps
-
     x, y, s = region
     crop = np.zeros((s, s, 3), np.uint8)
     part = image[max(y, 0): y + s, max(x, 0): x + s]

@@ -34,6 +34,8 @@ from graspformer_jax.data.shards import MANIFEST, ShardError, ShardSet
 from graspformer_jax.errors import GraspformerError
 from graspformer_jax.evaluation import category_report, decode, metrics
 from graspformer_jax.evaluation.decode import grasp_records
+from graspformer_jax.evaluation.pictures import detection_figure
+from graspformer_jax.inference import DecodeSettings
 from graspformer_jax.progress import Progress
 
 
@@ -385,8 +387,6 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
 def _settings(settings):
     """The decoding settings (``inference.DecodeSettings``), the defaults when None."""
     if settings is None:
-        from graspformer_jax.inference import DecodeSettings
-
         return DecodeSettings(max_grasps=None)
     return settings
 
@@ -446,8 +446,6 @@ def _status_notes(rows, gt, failure) -> list[str]:
 
 def _figure_of(source, i: int, rows, heatmap, size: int, class_names, failure) -> np.ndarray:
     """The detection figure of source item ``i`` with its input-pixel ``rows``."""
-    from graspformer_jax.evaluation.pictures import detection_figure
-
     item = source.item(i, size)
     sample = source.source_sample(i)
     title = f"{item.source_id}: top-1 {'failed' if failure is not None else 'correct'}"

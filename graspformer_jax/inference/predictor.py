@@ -54,6 +54,7 @@ from graspformer_jax.errors import GraspformerError
 from graspformer_jax.evaluation import decode
 from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE
 from graspformer_jax.inference import shipped
+from graspformer_jax.inference import tta as tta_lib
 
 BUNDLE_FORMAT = "graspformer-bundle"
 BUNDLE_VERSION = 1
@@ -163,7 +164,7 @@ class Predictor:
     ``params``: ema / raw); ``train_data`` the training images (``source_ids``,
     ``source_sizes`` ``{"WxH": count}``; empty when unknown). ``foreign_crop`` (one of
     ``FOREIGN_CROP_POLICIES``) is what a fixed crop that does not suit an image gives.
-    ``tta``: the test-time augmentation spec applied (None: one pass; ``evaluation.tta``).
+    ``tta``: the test-time augmentation spec applied (None: one pass; ``inference.tta``).
     """
 
     tta: str | None = None
@@ -250,15 +251,16 @@ class Predictor:
         box = transforms.resolve_crop(spec, w, h)
         return transforms.crop_and_resize(image, box, self.image_size), box, note
 
-    def predict_arrays(self, images_rgb, crop=None,
-                       settings: DecodeSettings | None = None) -> list[Prediction]:
+    def predict_arrays(self, images_rgb, crop=None, settings: DecodeSettings | None = None,
+                       detect: Callable | None = None) -> list[Prediction]:
         """Source images (file paths, read as RGB, or (H, W, 3) uint8 **RGB** arrays, any
-        size) -> one :class:`Prediction` each."""
+        size) -> one :class:`Prediction` each. ``detect``: what runs on the model inputs
+        instead of :meth:`detect_batch` (a TTA wrapper's, ``inference.tta``)."""
         prepared = [self.prepare(im, crop) for im in images_rgb]
         if not prepared:
             return []
         inputs = np.stack([p[0] for p in prepared])
-        rows, heatmaps = self.detect_batch(inputs, settings)
+        rows, heatmaps = (detect or self.detect_batch)(inputs, settings)
         return [Prediction(grasps=transforms.to_original(r, box, self.image_size),
                            input_grasps=r, heatmap=hm, input_image=inp, crop_box=box,
                            crop_note=note)
@@ -311,7 +313,7 @@ def load(directory, *, crop=None, settings: DecodeSettings | None = None,
     ``inference.shipped``), as a :class:`Predictor` (needs only jax, flax.serialization,
     NumPy, OpenCV and shapely). ``crop`` / ``settings`` override the bundle's defaults;
     ``foreign_crop`` is the Predictor's policy for a fixed crop that does not suit an image.
-    ``tta``: a test-time augmentation spec (``evaluation.tta``), ``"none"`` for one pass, or
+    ``tta``: a test-time augmentation spec (``inference.tta``), ``"none"`` for one pass, or
     None for the bundle's own (``bundle.json`` ``"tta"``, recorded by ``export --tta``).
 
     ``precompile`` (default): compile the model for one image now (``Predictor.warm_up``), so
@@ -333,14 +335,12 @@ def load(directory, *, crop=None, settings: DecodeSettings | None = None,
 
 
 def with_tta_spec(predictor: Predictor, spec: str | None):
-    """``evaluation.tta.with_tta`` (None, ``""`` or ``"none"``: ``predictor`` itself); a bad
+    """``inference.tta.with_tta`` (None, ``""`` or ``"none"``: ``predictor`` itself); a bad
     spec is an InferenceError."""
     if not spec:
         return predictor
-    from graspformer_jax.evaluation import tta  # NumPy/OpenCV only, loaded when asked for
-
     try:
-        return tta.with_tta(predictor, spec)
+        return tta_lib.with_tta(predictor, spec)
     except ValueError as err:
         raise InferenceError(str(err)) from err
 

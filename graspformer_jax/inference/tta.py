@@ -1,8 +1,9 @@
 """Test-time augmentation: run the model on transformed copies of each input, map every view's
 candidates back to the input's pixels and fuse them.
 
-Spec strings (``experiments.eval --tta``, ``experiments.cv --variant tta:...``): a comma list of
-view groups whose product is run, then optional ``+`` options::
+Spec strings (``experiments.eval --tta``, ``inference.load(tta=...)``, ``experiments.cv
+--variant tta:...``): a comma list of view groups whose product is run, then optional ``+``
+options::
 
     flip          identity and the horizontal flip (2 views)
     vflip         identity and the vertical flip (2 views)
@@ -150,8 +151,9 @@ def _mean_of_matches(g: np.ndarray, members: np.ndarray, weights: np.ndarray,
 
 
 class TTAPredictor:
-    """Wraps a ``Predictor`` (live model or bundle): same ``detect_batch`` / ``predict``
-    interface, each batch run once per view. ``per_view`` candidates per view are fused.
+    """Wraps a ``Predictor`` (live model or bundle) and is used as one: same ``detect_batch``
+    / ``predict_arrays`` / ``predict`` interface, each batch run once per view (the base's
+    ``run_batch``). ``per_view`` candidates per view are fused.
     ``run_batch`` is the base's single view, not what this predicts (``device_candidates``
     False: evaluation must call ``detect_batch``)."""
 
@@ -204,9 +206,9 @@ class TTAPredictor:
         return self.base.run_batch(images)
 
     def predict_arrays(self, images_rgb, crop=None, settings=None):
-        from graspformer_jax import inference
-
-        return inference.Predictor.predict_arrays(self, images_rgb, crop, settings)
+        """As ``Predictor.predict_arrays``: the base prepares each source image and maps the
+        grasps back; the detection in between is this wrapper's (every view, fused)."""
+        return self.base.predict_arrays(images_rgb, crop, settings, detect=self.detect_batch)
 
     def prepare(self, image_rgb, crop=None):
         return self.base.prepare(image_rgb, crop)

@@ -69,7 +69,7 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
         raise WeightImportError(f"{path}: no such checkpoint file")
     suffix = path.suffix.lower()
     if suffix == ".safetensors":
-        from safetensors.numpy import load_file
+        from safetensors.numpy import load_file  # here: 0.5 s to import, only for this format
 
         raw = load_file(str(path))
     elif suffix == ".npz":

@@ -1,11 +1,13 @@
-"""Pretraining of the encoder on other data before a run (``TrainConfig.pretrain``).
+"""Pretrain, then train: the encoder's pretraining on other data before a run
+(``TrainConfig.pretrain``), composed above the training loop.
 
 A run whose config sets ``pretrain.source`` (and no ``init_from``) first trains the pretraining
 run of :func:`pretraining_config` in ``<workdir>/pretrain``, then starts from its final encoder
 (``init_from=<workdir>/pretrain``; the decoder and head start fresh unless ``init_scope`` is
-``"all"``, which takes every parameter). One command therefore
-trains both, and the saved ``config.json`` names the encoder it started from. A finished
-pretraining is reused, an interrupted one resumed; one of other settings is refused.
+``"all"``, which takes every parameter): :func:`train`, what ``experiments.train`` and the
+sweeps call. One command therefore trains both, and the saved ``config.json`` names the
+encoder it started from. A finished pretraining is reused, an interrupted one resumed; one of
+other settings is refused.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from pathlib import Path
 
 from graspformer_jax import configs as config_lib
 from graspformer_jax.configs import ConfigError, PretrainConfig, TrainConfig
+from graspformer_jax.training import loop
 from graspformer_jax.training.rundir import RunDir
 
 
@@ -56,8 +59,6 @@ def ensure_pretrained(pre: TrainConfig, directory: str | Path,
     """Train ``pre`` in ``directory`` unless a finished run of the same config is there
     (reused); an interrupted one is resumed. Returns ``directory``. Raises ConfigError when
     ``directory`` holds a pretraining of other settings."""
-    from graspformer_jax.training import loop
-
     files = RunDir(Path(directory))
     if files.result.exists():
         saved = config_lib.load_config(files.config)
@@ -72,3 +73,25 @@ def ensure_pretrained(pre: TrainConfig, directory: str | Path,
         f"(+ {', '.join(pre.data.extra_train) or 'nothing'}) in {files.root}")
     loop.train(pre, files.root, resume=resume, log=lambda text: log(f"pretrain {text}"))
     return files.root
+
+
+def before_run(cfg: TrainConfig, workdir: str | Path,
+               log: Callable[[str], None] | None = None) -> TrainConfig:
+    """The config to train in ``workdir``: ``cfg`` itself, or, when it pretrains
+    (:func:`planned`), ``cfg`` starting from ``<workdir>/pretrain``, trained there first
+    (:func:`ensure_pretrained`) unless the run already holds checkpoints (it then resumes
+    from them, not from the encoder). ``log`` as ``loop.train``'s (process 0 only)."""
+    run_cfg, pre = planned(cfg, workdir)
+    files = RunDir(Path(workdir))
+    if pre is not None and not files.has_checkpoints():
+        ensure_pretrained(pre, files.pretrain, loop.lead_log(log))
+    return run_cfg
+
+
+def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend: bool = False,
+          log: Callable[[str], None] | None = None,
+          hooks: loop.TrainHooks | None = None) -> loop.TrainResult:
+    """``loop.train`` of ``cfg`` in ``workdir`` after its pretraining (:func:`before_run`);
+    the same arguments and result."""
+    return loop.train(before_run(cfg, workdir, log), workdir, resume=resume, extend=extend,
+                      log=log, hooks=hooks)

@@ -35,7 +35,10 @@ from graspformer_jax import configs as config_lib
 from graspformer_jax.errors import GraspformerError
 from graspformer_jax.library_logs import drop_library_noise
 from graspformer_jax.models.detector import GraspDetector
+from graspformer_jax.training.ema import find_ema
+from graspformer_jax.training.optim import make_optimizer
 from graspformer_jax.training.rundir import CHECKPOINTS_DIR
+from graspformer_jax.training.state import create_train_state
 
 FORMAT_VERSION = 1
 _METRIC = "val_accuracy"
@@ -372,8 +375,6 @@ def open_for_inference(
         params = ckpt.restore_params(step, target)
         use_ema = bool(ema and getattr(cfg.optim, "ema_decay", 0.0) > 0)
         if use_ema:
-            from graspformer_jax.training.ema import restore_ema_params
-
             params = restore_ema_params(ckpt, step, cfg)
     finally:
         ckpt.close()
@@ -381,3 +382,18 @@ def open_for_inference(
     origin = {"step": int(step), "which": picked, "params": "ema" if use_ema else "raw",
               "checkpoint": where}
     return InferenceCheckpoint(cfg, params, origin, dict(meta.get("train_data") or {}))
+
+
+def restore_ema_params(checkpointer, step: int, cfg) -> Any:
+    """The EMA parameters of checkpoint ``step`` of a run trained with ``cfg`` (restores the
+    whole train state against an abstract target built from the config)."""
+    model = GraspDetector(cfg.model)
+    total = int(cfg.loop.steps or 1)
+    tx = make_optimizer(cfg.optim, steps_per_epoch=1, total_steps=total)
+    abstract = jax.eval_shape(
+        lambda key: create_train_state(model, tx, key, cfg.data.image_size), jax.random.key(0))
+    state, _, _ = checkpointer.restore(step, abstract)
+    found = find_ema(state.opt_state)
+    if found is None:
+        raise ValueError(f"checkpoint step {step}: the optimiser state holds no EMA")
+    return found.ema

@@ -5,7 +5,8 @@ and every update also moves ``ema <- d * ema + (1 - d) * new_params`` with the p
 the update, ``d = min(decay, (1 + t) / (10 + t))`` at update ``t`` (the usual warm-up, so the
 first updates are not dominated by the random initialisation). The train step and the
 checkpoints need no change: the EMA lives in ``opt_state`` and is saved, restored and resumed
-with it. :func:`ema_params` picks it out for validation, evaluation and export.
+with it. :func:`ema_params` picks it out for validation, evaluation and export
+(``checkpoints.restore_ema_params`` from a saved checkpoint).
 """
 
 from __future__ import annotations
@@ -72,22 +73,3 @@ def ema_params(state) -> Any:
     the raw ``state.params``."""
     found = find_ema(state.opt_state)
     return state.params if found is None else found.ema
-
-
-def restore_ema_params(checkpointer, step: int, cfg) -> Any:
-    """The EMA parameters of checkpoint ``step`` of a run trained with ``cfg`` (restores the
-    whole train state against an abstract target built from the config)."""
-    from graspformer_jax.models.detector import GraspDetector
-    from graspformer_jax.training.optim import make_optimizer
-    from graspformer_jax.training.state import create_train_state
-
-    model = GraspDetector(cfg.model)
-    total = int(cfg.loop.steps or 1)
-    tx = make_optimizer(cfg.optim, steps_per_epoch=1, total_steps=total)
-    abstract = jax.eval_shape(
-        lambda key: create_train_state(model, tx, key, cfg.data.image_size), jax.random.key(0))
-    state, _, _ = checkpointer.restore(step, abstract)
-    found = find_ema(state.opt_state)
-    if found is None:
-        raise ValueError(f"checkpoint step {step}: the optimiser state holds no EMA")
-    return found.ema

@@ -89,6 +89,47 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def final_losses(records: list[dict], window: int) -> dict:
+    """Mean of each train metric over the last ``window`` logged steps."""
+    train = [r for r in records if r.get("kind") == "train"]
+    if not train:
+        return {}
+    last = train[-1]["step"]
+    tail = [r for r in train if r["step"] > last - max(window, 1)]
+    keys = [k for k in tail[-1] if k not in ("kind", "step", "time")]
+    return {k: sum(float(r[k]) for r in tail) / len(tail) for k in keys}
+
+
+class NullLogger:
+    """Stands in for MetricLogger on processes other than 0 (they write no logs)."""
+
+    path = None
+
+    def write(self, *args, **kwargs) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def summary_line(result, n_val_images: int) -> str:
+    """``done: 288 steps (8.0 epochs) in 2:06; val accuracy 0.750 (top-1, 4 images; best 0.750
+    at step 72); checkpoint <path>`` of a ``loop.TrainResult``: the final accuracy leads (the
+    best is optimistic)."""
+    acc = "n/a" if result.val_accuracy is None else f"{result.val_accuracy:.3f}"
+    best = ("n/a" if result.best_val_accuracy is None
+            else f"{result.best_val_accuracy:.3f} at step {result.best_step}")
+    val = (f"val accuracy {acc} (top-1, {n_val_images} images; best {best})" if n_val_images
+           else "no validation")
+    return (f"done: {result.steps} steps ({result.epochs:.1f} epochs) in "
+            f"{format_duration(result.seconds)}; {val}; checkpoint {result.checkpoint}")
+
+
+def n_val_samples(val_it) -> int:
+    """The samples of a validation iterator (0 for None: a run without validation)."""
+    return 0 if val_it is None else val_it.shards.num_samples
+
+
 class MetricLogger:
     """JSONL + TensorBoard sink for a run's scalars.
 

@@ -32,49 +32,36 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental import multihost_utils
 
-from graspformer_jax import categories, environment
 from graspformer_jax import configs as config_lib
+from graspformer_jax import environment
 from graspformer_jax.compile_cache import enable_compilation_cache  # noqa: F401 (its old home)
-from graspformer_jax.configs import ConfigError, TrainConfig
+from graspformer_jax.configs import ConfigError, LoopConfig, TrainConfig
 from graspformer_jax.data.iterator import ShardIterator
-from graspformer_jax.data.prepare import format_report, prepare_folder
-from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
-from graspformer_jax.data.readers.sample import DataError
-from graspformer_jax.data.shards import MANIFEST, ShardError, ShardSet, source_record
+from graspformer_jax.data.shards import source_record
 from graspformer_jax.errors import EXIT_DIVERGED, GraspformerError
-from graspformer_jax.evaluation import validation as val_lib
-from graspformer_jax.evaluation.decode import decode_grasps
 from graspformer_jax.fileio import atomic_write_text
-from graspformer_jax.models import import_weights
 from graspformer_jax.models.detector import GraspDetector, count_params
-from graspformer_jax.progress import format_duration
-from graspformer_jax.training import pretraining, programs, sharding
-from graspformer_jax.training.checkpoints import (
-    Checkpointer,
-    CheckpointError,
-    check_params_match,
-    open_for_inference,
-)
+from graspformer_jax.training import init_from, programs, sharding
+from graspformer_jax.training.checkpoints import Checkpointer, CheckpointError
 from graspformer_jax.training.curves import plot_run
 from graspformer_jax.training.divergence import likely_cause
 from graspformer_jax.training.ema import ema_params
-from graspformer_jax.training.extra_data import MixedShardSet, prepare_extra
-from graspformer_jax.training.logging import MetricLogger, ProgressLine, read_jsonl
-from graspformer_jax.training.optim import (
-    learning_rate_table,
-    make_schedule,
-    optimizer_at,
-    warmup_note,
+from graspformer_jax.training.logging import (
+    MetricLogger,
+    NullLogger,
+    ProgressLine,
+    final_losses,
+    n_val_samples,
+    read_jsonl,
+    summary_line,
 )
+from graspformer_jax.training.optim import learning_rate_table, optimizer_at, warmup_note
+from graspformer_jax.training.resume import check_extension, check_resume_config, resume_view
+from graspformer_jax.training.run_data import run_data
 from graspformer_jax.training.rundir import RunDir
 from graspformer_jax.training.state import create_train_state
 from graspformer_jax.training.step import step_inputs
-
-#: The config keys that set a run's length: the only ones ``extend`` lets a resume change.
-LENGTH_KEYS = ("loop.steps", "loop.epochs")
-REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 class TrainingDiverged(GraspformerError, RuntimeError):
@@ -112,175 +99,16 @@ class TrainHooks:
     after_step: Callable[[int], None] | None = None
 
 
-# ----------------------------------------------------------------------------- data
-
-
-def resolve_source(source: str | None) -> Path:
-    """The raw dataset folder: the embedded Cornell sample when None; a relative path is tried
-    from the working directory, then from the repository root."""
-    if source is None:
-        return EMBEDDED_CORNELL
-    path = Path(source).expanduser()
-    if path.exists() or path.is_absolute():
-        return path
-    candidate = (REPO_ROOT / path).resolve()
-    return candidate if candidate.exists() else path
-
-
-def prepare_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> Path:
-    """The directory holding the ``train/`` (and, unless the run has no validation, ``val/``)
-    shard sets, prepared on first use."""
-    data = cfg.data
-    if data.shards is not None:
-        root = Path(data.shards).expanduser()
-        if not (root / "train").is_dir():
-            raise ShardError(f"{root}: expected the shard set {root / 'train'} (from data_prep); "
-                             "it is missing")
-        return root
-    src, out = resolve_source(data.source), RunDir(workdir).data
-    t0 = time.perf_counter()
-    report = prepare_folder(  # Cornell, VMRD or Jacquard, by the folder's layout
-        src, out, size=data.image_size, rotations=data.rotations,
-        val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
-        fold=data.fold, folds=data.folds, val_rotations=data.val_rotations,
-        object_map=data.object_map, progress=False)
-    if not all((s or {}).get("up_to_date") for s in report["splits"].values()):
-        log(format_report(report))
-    else:
-        log(f"data: {out} up to date ({report['train_images']} train / "
-            f"{report['val_images']} val images, {time.perf_counter() - t0:.1f} s)")
-    return out
-
-
-def validation_dir(cfg: TrainConfig, data_dir: Path, log: Callable[[str], None]) -> Path | None:
-    """``data_dir/val`` when it holds samples; None (said) for a run without validation
-    (``data.val_fraction=0``). DataError when validation was asked for and there is none."""
-    val = data_dir / "val"
-    n = ShardSet(val, verify=False).num_samples if (val / MANIFEST).is_file() else 0
-    if n:
-        return val
-    if cfg.data.val_fraction == 0 and cfg.data.fold is None:
-        log("validation: none (data.val_fraction=0): training on every image; the run's result "
-            "is its final parameters")
-        return None
-    why = "has 0 samples" if val.is_dir() else "is missing"
-    raise DataError(f"{val}: the validation split {why} (every validation image may have been "
-                    "skipped: see the data preparation report); fix the labels, or train without "
-                    "validation with --set data.val_fraction=0", "no_validation_images")
-
-
-def fit_image_size(cfg: TrainConfig, data_dir: Path,
-                   log: Callable[[str], None]) -> TrainConfig:
-    """``cfg`` with ``data.image_size`` taken from the shard sets in ``data_dir`` (their
-    manifests record it), said in one line when it differs from the config's; ConfigError
-    when the train and val sets disagree."""
-    sizes = {split: ShardSet(data_dir / split, verify=False).image_size
-             for split in ("train", "val") if (data_dir / split / MANIFEST).is_file()}
-    if sizes.get("val", sizes["train"]) != sizes["train"]:
-        raise ConfigError(f"{data_dir}: train images are {sizes['train']} px, val images "
-                          f"{sizes['val']} px; prepare both at one --size")
-    size = sizes["train"]
-    if size != cfg.data.image_size:
-        log(f"data: the shards in {data_dir} hold {size} px images: training at {size} px "
-            f"(data.image_size was {cfg.data.image_size}; config.json records {size})")
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, image_size=size))
-    return cfg
-
-
-def resume_view(saved: TrainConfig, cfg: TrainConfig) -> TrainConfig:
-    """``cfg`` as setup will fit it to the data ``saved`` was fitted to (for the resume
-    check): an unset ``model.n_classes`` and, over shards, ``data.image_size`` take the
-    saved values."""
-    cfg = categories.resume_view(saved, cfg)
-    if cfg.data.shards is None or cfg.data.shards != saved.data.shards:
-        return cfg
-    return dataclasses.replace(cfg, data=dataclasses.replace(
-        cfg.data, image_size=saved.data.image_size))
-
-
-def lead_first(barrier: str, lead: Callable[[], Any], others: Callable[[], Any]) -> Any:
-    """``lead()`` on process 0 while the others wait at ``barrier``, then ``others()`` on them."""
-    result = lead() if jax.process_index() == 0 else None
-    if jax.process_count() > 1:
-        multihost_utils.sync_global_devices(barrier)
-    return result if jax.process_index() == 0 else others()
-
-
-def shared_data(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> Path:
-    """:func:`prepare_data` on process 0 while the others wait, then its directory for all."""
-    return lead_first("graspformer_prepare_data", lambda: prepare_data(cfg, workdir, log),
-                      lambda: (prepare_data(cfg, workdir, log) if cfg.data.shards
-                               else RunDir(workdir).data))
-
-
-def shared_extra(cfg: TrainConfig, workdir: Path, log: Callable[[str], None]) -> list[Path]:
-    """``data.extra_train``'s training shard sets (``extra_data.prepare_extra``): prepared by
-    process 0 while the others wait, then only checked by them."""
-    prepare = lambda: prepare_extra(cfg, workdir, log)  # noqa: E731
-    return lead_first("graspformer_prepare_extra", prepare, prepare)
-
-
-def check_batch_layout(cfg: TrainConfig, mesh) -> None:
-    """The global batch must split evenly over the devices, and so must each micro-batch."""
-    devices, k, batch = mesh.devices.size, cfg.loop.microbatches, cfg.data.batch_size
-    if batch % (devices * k):
-        raise ConfigError(
-            f"data.batch_size={batch} must be divisible by the {devices} device(s) times "
-            f"loop.microbatches={k} (data parallel over {jax.process_count()} process(es)); "
-            f"set data.batch_size to a multiple of {devices * k}")
-
-
-def make_iterators(cfg: TrainConfig, data_dir: Path, process_index: int = 0,
-                   process_count: int = 1, extra: list[Path] = (),
-                   val_dir: Path | None = None):
-    """Train iterator (this process's share: ``batch_size / process_count`` rows; ``extra``
-    training shard sets mixed in) and the whole validation split ``val_dir`` (every process
-    evaluates all of it; None without validation)."""
-    train_source = MixedShardSet([data_dir / "train", *extra]) if extra else data_dir / "train"
-    negatives = cfg.objective.uses_negatives
-    train_it = ShardIterator(
-        train_source, cfg.data.batch_size // process_count, shuffle=True,
-        seed=cfg.loop.seed, drop_remainder=True, process_index=process_index,
-        process_count=process_count, prefetch=cfg.data.prefetch, augment=cfg.data.augment,
-        include_negatives=negatives)
-    val_it = None if val_dir is None else ShardIterator(
-        val_dir, cfg.data.eval_batch_size, shuffle=False, drop_remainder=False, prefetch=0,
-        augment=None, include_negatives=negatives)
-    return train_it, val_it
-
-
-def make_evaluator(model, cfg: TrainConfig, val_it) -> Callable[[Any], dict]:
-    """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"[, "mapg", "ap/<name>"]}
-    over the whole val split (``evaluation.validation``: mAPg when the data has categories)."""
-    eval_step = programs.eval_step(model)
-    loop = cfg.loop
-    validation = val_lib.Validation(val_it.shards.dir, cfg.model.n_classes, k=loop.eval_top_k)
-    keep, decay = validation.decoding()
-
-    def evaluate(params) -> dict:
-        images = []
-        for position in range(val_it.steps_per_epoch):
-            batch = val_it.batch_at(0, position)
-            outputs = eval_step(params, batch["image"])
-            rows = decode_grasps(outputs, cfg.model, score_threshold=loop.eval_score_threshold,
-                                 top_k=loop.eval_candidates, nms_iou=loop.eval_nms_iou,
-                                 max_grasps=keep, rank_decay=decay)
-            images.extend(val_lib.image_rows(batch, rows))
-        return validation.metrics(*(list(column) for column in zip(*images, strict=True)))
-
-    evaluate.mapg_text = validation.mapg_text
-    return evaluate
-
-
 # ----------------------------------------------------------------------------- helpers
 
 
-def total_steps_of(cfg: TrainConfig, steps_per_epoch: int) -> int:
-    if cfg.loop.steps is not None:
-        return int(cfg.loop.steps)
-    if cfg.loop.epochs is None:
+def total_steps_of(loop: LoopConfig, steps_per_epoch: int) -> int:
+    """The run's length in steps: ``loop.steps``, else ``loop.epochs`` epochs."""
+    if loop.steps is not None:
+        return int(loop.steps)
+    if loop.epochs is None:
         raise ConfigError("set loop.epochs or loop.steps")
-    return int(cfg.loop.epochs) * steps_per_epoch
+    return int(loop.epochs) * steps_per_epoch
 
 
 def _due(step: int, every: int, steps_per_epoch: int, total: int) -> bool:
@@ -288,131 +116,11 @@ def _due(step: int, every: int, steps_per_epoch: int, total: int) -> bool:
     return step % interval == 0 or step == total
 
 
-def check_resume_config(saved: TrainConfig, cfg: TrainConfig, where: Path,
-                        extend: bool = False) -> None:
-    """A resumed run must keep its saved config; ``extend`` lets only its length change."""
-    diff = [k for k in config_lib.config_diff(saved, cfg) if not (extend and k in LENGTH_KEYS)]
-    if not diff:
-        return
-    if all(k in LENGTH_KEYS for k in diff):
-        raise ConfigError(
-            f"{where}: --resume with another run length ({', '.join(diff)}) than the saved "
-            f"run's (loop.steps={saved.loop.steps}, loop.epochs={saved.loop.epochs}); to train "
-            "it for longer add --extend (python -m experiments.train --workdir "
-            f"{where.parent} --resume --extend --set loop.steps=N)")
-    raise ConfigError(
-        f"{where}: --resume with a config that differs from the run's saved config at "
-        f"{', '.join(diff)}; resume with the same recipe and --set values (or none: the "
-        "saved config is used), or start a new --workdir")
-
-
-def check_extension(cfg: TrainConfig, meta: dict | None, total: int, steps_per_epoch: int,
-                    say: Callable[[str], None]) -> None:
-    """An extended run (``--extend``) must end after its checkpoint's step; says how the
-    learning-rate schedule goes on: a cosine is re-planned over the new total (the rate at the
-    resumed step jumps to the longer schedule's), step and constant schedules depend on the
-    step alone and continue."""
-    if meta is None:
-        return
-    start, planned = int(meta["step"]), int(meta.get("total_steps") or total)
-    if total <= start:
-        raise ConfigError(f"--extend: the run is at step {start} and would end at step {total}; "
-                          f"set loop.steps above {start} (or loop.epochs to more epochs)")
-    if total == planned:
-        return
-    old, new = (float(make_schedule(cfg.optim, steps_per_epoch=steps_per_epoch,
-                                    total_steps=n)(start)) for n in (planned, total))
-    how = (f"re-planned over {total} steps: the learning rate at step {start} goes from "
-           f"{old:.3g} to {new:.3g}" if cfg.optim.schedule == "cosine"
-           else f"a function of the step alone, continues ({new:.3g} at step {start})")
-    say(f"extend: {planned} -> {total} steps; the {cfg.optim.schedule} schedule is {how}")
-
-
-def final_losses(records: list[dict], window: int) -> dict:
-    """Mean of each train metric over the last ``window`` logged steps."""
-    train = [r for r in records if r.get("kind") == "train"]
-    if not train:
-        return {}
-    last = train[-1]["step"]
-    tail = [r for r in train if r["step"] > last - max(window, 1)]
-    keys = [k for k in tail[-1] if k not in ("kind", "step", "time")]
-    return {k: sum(float(r[k]) for r in tail) / len(tail) for k in keys}
-
-
-def _is_imported_encoder(path: Path) -> bool:
-    """True for an ``experiments.import_swin`` directory or its ``.npz`` (an encoder only)."""
-    return path.suffix == ".npz" or (path / import_weights.ENCODER_FILE).is_file()
-
-
-def _encoder_params_of(init_from: str) -> tuple[dict, str]:
-    """``(encoder tree, what it is)`` of ``init_from``: an ``experiments.import_swin`` directory
-    or its ``.npz``, or a training workdir / ``checkpoints/`` / step folder, whose final (latest)
-    parameters' encoder is taken (pretraining on one dataset, fine-tuning on another)."""
-    path = Path(init_from)
-    if _is_imported_encoder(path):
-        return import_weights.load_encoder_params(path), "imported weights"
-    try:
-        found = open_for_inference(path, which="latest")
-    except CheckpointError as err:
-        raise import_weights.WeightImportError(
-            f"{path}: no imported encoder here ({import_weights.ENCODER_FILE}; run python -m "
-            "experiments.import_swin --src CKPT --config NAME --out DIR) and no training "
-            f"run's checkpoint either ({err})") from err
-    encoder = jax.tree.map(np.asarray, found.params["encoder"])
-    return encoder, f"the {found.origin['params']} parameters of step {found.origin['step']}"
-
-
-def _init_params_from(init_from: str, params: Any, log: Callable[[str], None], *,
-                      scope: str = "encoder") -> Any:
-    """``params`` with the encoder subtree of ``init_from`` (:func:`_encoder_params_of`), or
-    (``scope="all"``) all of its final parameters (:func:`_all_params_of`)."""
-    if scope == "all":
-        return _all_params_of(init_from, params, log)
-    encoder, what = _encoder_params_of(init_from)
-    try:
-        merged = import_weights.merge_encoder_params(params, encoder)
-    except import_weights.WeightImportError as err:
-        raise import_weights.WeightImportError(f"{init_from}: {err}") from err
-    log(f"init: {len(jax.tree.leaves(encoder))} encoder arrays from {init_from} ({what})")
-    return merged
-
-
-def _all_params_of(init_from: str, params: Any, log: Callable[[str], None]) -> Any:
-    """The final (latest) parameters of the training run ``init_from``, in the dtypes of
-    ``params``, whose every array they must match by path and shape."""
-    path = Path(init_from)
-    if _is_imported_encoder(path):
-        raise ConfigError(f"{path}: imported weights hold an encoder only; init_scope=all needs "
-                          "a training workdir of the same model (or init_scope=encoder)")
-    try:
-        found = open_for_inference(path, which="latest")
-        check_params_match(found.params, params, f"{path} (init_scope=all)")
-    except CheckpointError as err:
-        raise CheckpointError(f"init_scope=all: {err}") from err
-    loaded = jax.tree.map(lambda new, old: jnp.asarray(new, dtype=old.dtype),
-                          found.params, params)
-    log(f"init: all {len(jax.tree.leaves(loaded))} arrays from {init_from} (the "
-        f"{found.origin['params']} parameters of step {found.origin['step']})")
-    return loaded
-
-
 @jax.jit
 def _all_finite(tree) -> jax.Array:
     leaves = [jnp.isfinite(x).all() for x in jax.tree.leaves(tree)
               if jnp.issubdtype(x.dtype, jnp.inexact)]
     return jnp.stack(leaves).all() if leaves else jnp.asarray(True)
-
-
-class _NullLogger:
-    """Stands in for MetricLogger on processes other than 0 (they write no logs)."""
-
-    path = None
-
-    def write(self, *args, **kwargs) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 # ----------------------------------------------------------------------------- setup
@@ -467,12 +175,6 @@ class Run:
             self.checkpointer.close()
 
 
-def _has_checkpoints(files: RunDir) -> bool:
-    """Whether the run directory holds a checkpoint step folder (not a cut save's leftover)."""
-    return files.checkpoints.is_dir() and any(p.is_dir() and p.name.isdigit()
-                                              for p in files.checkpoints.iterdir())
-
-
 def _open_run_dir(cfg: TrainConfig, workdir, resume: bool, extend: bool = False) -> RunDir:
     """The run directory, created; ``config.json`` written (checked against on resume) and an
     old ``result.json`` removed (process 0; with ``extend`` only once the extension is checked,
@@ -490,13 +192,13 @@ def _open_run_dir(cfg: TrainConfig, workdir, resume: bool, extend: bool = False)
     return files
 
 
-def _starting_state(cfg, checkpointer, train_it, init, init_key, resume,
+def _starting_state(cfg: TrainConfig, checkpointer, train_it, init, init_key, resumed: bool,
                     say) -> tuple[Any, dict | None]:
-    """``(state, meta)``: the latest checkpoint's (``resume``; the iterator moves to its
+    """``(state, meta)``: the latest checkpoint's (``resumed``; the iterator moves to its
     position) or a fresh state with ``cfg.init_from``'s encoder (meta None), in the mesh layout.
     ``init``: the run's ``programs.InitProgram``. Refuses to start afresh over an earlier
     run's checkpoints."""
-    latest = checkpointer.latest_step() if resume else None
+    latest = checkpointer.latest_step() if resumed else None
     if latest is not None:
         state, it_state, meta = checkpointer.restore(latest, init.abstract)
         if it_state.get("process_count") == train_it.process_count:
@@ -507,7 +209,7 @@ def _starting_state(cfg, checkpointer, train_it, init, init_key, resume,
         say(f"resume: step {meta['step']} from {checkpointer.step_dir(latest)} "
             f"(epoch {it_state['epoch']}, batch {it_state['position']})")
         return state, meta
-    if resume:
+    if resumed:
         say(f"resume: no checkpoint in {checkpointer.directory}, starting from scratch")
     if checkpointer.all_steps():
         raise CheckpointError(
@@ -516,38 +218,30 @@ def _starting_state(cfg, checkpointer, train_it, init, init_key, resume,
             "choose a new --workdir")
     state = init.jitted(init_key)
     if cfg.init_from:
-        params = _init_params_from(cfg.init_from, state.params, say, scope=cfg.init_scope)
+        params = init_from.params_from(cfg.init_from, state.params, say, scope=cfg.init_scope)
         state = state.replace(params=jax.device_put(params, init.shardings.params))
     return state, None
+
+
+def lead_log(log: Callable[[str], None] | None) -> Callable[[str], None]:
+    """``log`` (default: print, flushed) on process 0; a no-op on the other processes."""
+    out = log or (lambda text: print(text, flush=True))
+    return out if jax.process_index() == 0 else (lambda text: None)
 
 
 def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend: bool = False,
           log: Callable[[str], None] | None = None, hooks: TrainHooks | None = None) -> Run:
     """Everything a run needs before its first step: the run directory, the mesh, the data,
     the model and optimiser, the (fresh or restored) state, the jitted step and the logs.
-    ``extend`` (with ``resume``): the run may be longer than its checkpoint's plan."""
-    lead = jax.process_index() == 0
-
-    def say(text: str) -> None:
-        if lead:
-            (log or (lambda t: print(t, flush=True)))(text)
-
-    t_start = time.perf_counter()
-    cfg, pretrain_cfg = pretraining.planned(cfg, workdir)
+    ``extend`` (with ``resume``): the run may be longer than its checkpoint's plan. A config
+    that pretrains (``pretrain.source``) is trained by ``studies.pretrain.train``."""
+    say, t_start = lead_log(log), time.perf_counter()
+    init_from.check_start(cfg)
     files = _open_run_dir(cfg, workdir, resume, extend)
-    if pretrain_cfg is not None and not _has_checkpoints(files):  # a fresh start needs it
-        pretraining.ensure_pretrained(pretrain_cfg, files.pretrain, say)
     mesh = sharding.make_mesh(cfg.loop.fsdp)
-    check_batch_layout(cfg, mesh)
-    data_dir = shared_data(cfg, files.root, say)
-    cfg = fit_image_size(cfg, data_dir, say)  # the image size of the shards
-    cfg = categories.fit_model_to_data(cfg, data_dir, say)  # n_classes from the manifest
-    if lead and not extend:
-        config_lib.save_config(cfg, files.config)
-    extra = shared_extra(cfg, files.root, say)
-    train_it, val_it = make_iterators(cfg, data_dir, jax.process_index(), jax.process_count(),
-                                      extra, validation_dir(cfg, data_dir, say))
-    total = total_steps_of(cfg, train_it.steps_per_epoch)
+    sharding.check_batch_layout(cfg.data.batch_size, cfg.loop.microbatches, mesh)
+    cfg, train_it, val_it = run_data(cfg, files, extend, say)
+    total = total_steps_of(cfg.loop, train_it.steps_per_epoch)
     if warmup_note(cfg.optim, total):
         say(warmup_note(cfg.optim, total))
     model = GraspDetector(cfg.model)
@@ -564,8 +258,8 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
                                 async_save=cfg.loop.async_checkpoints)
     state, meta = _starting_state(cfg, checkpointer, train_it, init, init_key, resume, say)
     if extend:  # the config is written only now: a refused extension leaves the run as it was
-        check_extension(cfg, meta, total, train_it.steps_per_epoch, say)
-        if lead:
+        check_extension(cfg.optim, meta, total, train_it.steps_per_epoch, say)
+        if jax.process_index() == 0:
             config_lib.save_config(cfg, files.config)
             files.result.unlink(missing_ok=True)
     start = 0 if meta is None else int(meta["step"])
@@ -575,7 +269,7 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
         f"process(es), {cfg.model.dtype} compute, {cfg.loop.microbatches} micro-batch(es)")
     logger = (MetricLogger(files.root, tensorboard=cfg.loop.tensorboard,
                            resume_step=None if meta is None else start, log=say)
-              if lead else _NullLogger())
+              if jax.process_index() == 0 else NullLogger())
     meta = meta or {}
     return Run(
         cfg=cfg, files=files, say=say, hooks=hooks or TrainHooks(), train_it=train_it,
@@ -585,7 +279,8 @@ def setup(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend
                                            total_steps=total),
         to_device=lambda batch: sharding.global_batch_from_process_local(step_inputs(batch),
                                                                          mesh),
-        step_key=step_key, evaluate=None if val_it is None else make_evaluator(model, cfg, val_it),
+        step_key=step_key,
+        evaluate=None if val_it is None else programs.make_evaluator(model, cfg.loop, val_it),
         checkpointer=checkpointer, logger=logger,
         progress=ProgressLine(total, start_step=start), state=state, step=start,
         saved_step=None if not meta else start,
@@ -712,22 +407,6 @@ def finish(run: Run) -> TrainResult:
         atomic_write_text(run.files.result, json.dumps(dataclasses.asdict(result), indent=2))
     run.say(summary_line(result, n_val_samples(run.val_it)))
     return result
-
-
-def summary_line(result: TrainResult, n_val_images: int) -> str:
-    """``done: 288 steps (8.0 epochs) in 2:06; val accuracy 0.750 (top-1, 4 images; best 0.750
-    at step 72); checkpoint <path>``: the final accuracy leads (the best is optimistic)."""
-    acc = "n/a" if result.val_accuracy is None else f"{result.val_accuracy:.3f}"
-    best = ("n/a" if result.best_val_accuracy is None
-            else f"{result.best_val_accuracy:.3f} at step {result.best_step}")
-    val = (f"val accuracy {acc} (top-1, {n_val_images} images; best {best})" if n_val_images
-           else "no validation")
-    return (f"done: {result.steps} steps ({result.epochs:.1f} epochs) in "
-            f"{format_duration(result.seconds)}; {val}; checkpoint {result.checkpoint}")
-
-
-def n_val_samples(val_it: ShardIterator | None) -> int:
-    return 0 if val_it is None else val_it.shards.num_samples
 
 
 def train(cfg: TrainConfig, workdir: str | Path, *, resume: bool = False, extend: bool = False,

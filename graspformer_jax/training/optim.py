@@ -10,6 +10,7 @@ import numpy as np
 import optax
 
 from graspformer_jax.configs.optim import NO_DECAY_PATTERNS, OptimConfig
+from graspformer_jax.training.ema import with_ema
 
 #: A warm-up that does not fit the run (``warmup_steps >= total_steps``, e.g. a 24-step try of
 #: a recipe that warms up for 100) is cut to this fraction of the run.
@@ -164,7 +165,5 @@ def _transformation(cfg: OptimConfig, schedule: optax.Schedule,
         )
     tx = optax.chain(*parts)
     if cfg.ema_decay > 0:
-        from graspformer_jax.training.ema import with_ema
-
         tx = with_ema(tx, cfg.ema_decay)
     return tx

@@ -7,7 +7,8 @@ return the same jitted function for the same program key: the configs that enter
 program (model, objective, the optimiser less its learning-rate schedule), the micro-batch
 count, the image size and the device mesh. The learning rate is an input of the step
 (``optim.learning_rate_table``), so the schedule and the run's length do not split the cache;
-neither do data, seeds and logging settings.
+neither do data, seeds and logging settings. :func:`make_evaluator` is the validation of a
+run over its eval program.
 """
 
 from __future__ import annotations
@@ -19,7 +20,10 @@ from typing import Any, NamedTuple
 
 import jax
 
-from graspformer_jax.configs import OptimConfig, TrainConfig
+from graspformer_jax.configs import LoopConfig, OptimConfig, TrainConfig
+from graspformer_jax.evaluation import validation as val_lib
+from graspformer_jax.evaluation.decode import decode_grasps
+from graspformer_jax.models.detector import GraspDetector
 from graspformer_jax.training import sharding
 from graspformer_jax.training.step import make_eval_step, make_train_step
 
@@ -93,3 +97,26 @@ def eval_step(model) -> Callable:
 def clear() -> None:
     """Forget every shared program (their executables are freed with the last reference)."""
     _PROGRAMS.clear()
+
+
+def make_evaluator(model: GraspDetector, loop: LoopConfig, val_it) -> Callable[[Any], dict]:
+    """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"[, "mapg", "ap/<name>"]}
+    over the whole val split (``evaluation.validation``: mAPg when the data has categories),
+    decoded as ``loop.eval_*`` say."""
+    program = eval_step(model)
+    validation = val_lib.Validation(val_it.shards.dir, model.config.n_classes, k=loop.eval_top_k)
+    keep, decay = validation.decoding()
+
+    def evaluate(params) -> dict:
+        images = []
+        for position in range(val_it.steps_per_epoch):
+            batch = val_it.batch_at(0, position)
+            outputs = program(params, batch["image"])
+            rows = decode_grasps(outputs, model.config, score_threshold=loop.eval_score_threshold,
+                                 top_k=loop.eval_candidates, nms_iou=loop.eval_nms_iou,
+                                 max_grasps=keep, rank_decay=decay)
+            images.extend(val_lib.image_rows(batch, rows))
+        return validation.metrics(*(list(column) for column in zip(*images, strict=True)))
+
+    evaluate.mapg_text = validation.mapg_text
+    return evaluate

@@ -5,8 +5,9 @@
     <workdir>/tensorboard/    TensorBoard event files
     <workdir>/checkpoints/    orbax checkpoints, one folder per step
     <workdir>/data/           the shards prepared on first use (when data.shards is None)
+    <workdir>/data_extra/     the extra training sets (data.extra_train; data/sources.py)
     <workdir>/pretrain/       the encoder's pretraining run, a run directory of its own
-                              (when pretrain.source is set; training/pretraining.py)
+                              (when pretrain.source is set; studies/pretrain.py)
     <workdir>/curves.png      loss terms and validation accuracy against the step
     <workdir>/machines.json   the machine and library versions of each start and resume
                               (graspformer_jax/environment.py)
@@ -75,3 +76,8 @@ class RunDir:
     @property
     def machines(self) -> Path:
         return self.root / MACHINES_FILE
+
+    def has_checkpoints(self) -> bool:
+        """Whether ``checkpoints/`` holds a step folder (not a cut save's leftover)."""
+        return self.checkpoints.is_dir() and any(p.is_dir() and p.name.isdigit()
+                                                 for p in self.checkpoints.iterdir())

@@ -205,3 +205,13 @@ def split_microbatches(batch: Any, num_microbatches: int, mesh: Mesh | None = No
         return x
 
     return jax.tree.map(split, batch)
+
+
+def check_batch_layout(batch: int, microbatches: int, mesh) -> None:
+    """The global batch must split evenly over the devices, and so must each micro-batch."""
+    devices, k = mesh.devices.size, microbatches
+    if batch % (devices * k):
+        raise ConfigError(
+            f"data.batch_size={batch} must be divisible by the {devices} device(s) times "
+            f"loop.microbatches={k} (data parallel over {jax.process_count()} process(es)); "
+            f"set data.batch_size to a multiple of {devices * k}")

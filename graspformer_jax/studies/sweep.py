@@ -6,7 +6,7 @@ cross-validated, and one results table that compares like with like.
   (unless ``loop.seed`` is itself swept), so two points differ only by their values.
 * A point's replicates: one training run per seed (``<out>/runs/<NNN>-<name>/seed<S>``, scored
   by its final validation accuracy on the recipe's own split), or with ``cv_folds = K`` one
-  K-fold cross-validation per seed (``.../cv-seed<S>``, ``training.cv``: every fold scored with
+  K-fold cross-validation per seed (``.../cv-seed<S>``, ``studies.cv``: every fold scored with
   its final parameters on its held-out images).
 * Bookkeeping: a finished replicate is skipped, an interrupted one resumed from its last
   checkpoint (or redone when it had none), a diverged one recorded; the tables are rewritten
@@ -24,16 +24,23 @@ import io
 import itertools
 import json
 import re
-import statistics
+import textwrap
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from graspformer_jax import configs as config_lib
 from graspformer_jax.configs import LOSS_TERMS
 from graspformer_jax.fileio import atomic_write_text
+from graspformer_jax.studies import cv, pretrain
+from graspformer_jax.studies.stats import mean_std, pct_pm
+from graspformer_jax.training import loop
+from graspformer_jax.training.logging import read_jsonl
 from graspformer_jax.training.rundir import CONFIG_FILE, DIVERGED_FILE, METRICS_FILE, RESULT_FILE
+from graspformer_jax.viz import save_figure
 
 SWEEP_FILENAME = "sweep.json"
 
@@ -153,7 +160,7 @@ def run_status(workdir: Path, cfg: config_lib.TrainConfig) -> str:
     if diff:
         raise config_lib.ConfigError(
             f"{workdir}: an earlier sweep ran this run with other values at {', '.join(diff)}; "
-            "use another --out for a different sweep")
+            "use another --workdir for a different sweep")
     if (workdir / RESULT_FILE).exists():
         return "finished"
     if (workdir / DIVERGED_FILE).exists():
@@ -162,22 +169,19 @@ def run_status(workdir: Path, cfg: config_lib.TrainConfig) -> str:
 
 
 def _last_val(workdir: Path) -> dict:
-    from graspformer_jax.training.logging import read_jsonl
-
     vals = [r for r in read_jsonl(workdir / METRICS_FILE) if r.get("kind") == "val"]
     return vals[-1] if vals else {}
 
 
 def train_replicate(cfg, workdir: Path, log: Callable[[str], None]) -> list[dict]:
     """Train (skip, resume) one seed; returns one value record: the **final** validation
-    top-1 / top-k and the final unweighted loss terms (or the divergence message)."""
-    from graspformer_jax.training import loop
-
+    top-1 / top-k and the final unweighted loss terms (or the divergence message); a config
+    that pretrains trains its pretraining first (``studies.pretrain.train``)."""
     status = run_status(workdir, cfg)
     if status == "new" or status == "interrupted":
         t0 = time.perf_counter()
         try:
-            loop.train(cfg, workdir, resume=status == "interrupted", log=log)
+            pretrain.train(cfg, workdir, resume=status == "interrupted", log=log)
             status = "finished"
         except loop.TrainingDiverged as err:
             status = "diverged"
@@ -198,9 +202,7 @@ def train_replicate(cfg, workdir: Path, log: Callable[[str], None]) -> list[dict
 
 def cv_replicate(spec: SweepSpec, run: SweepRun, seed: int, workdir: Path,
                  log: Callable[[str], None]) -> list[dict]:
-    """Cross-validate one seed (``training.cv``); one value record per fold."""
-    from graspformer_jax.training import cv
-
+    """Cross-validate one seed (``studies.cv``); one value record per fold."""
     plan = cv.make_plan(spec.recipe, point_overrides(spec, run, seed),
                         src=spec.cv_src or cv.DEFAULT_SOURCE, split=spec.cv_split,
                         n_folds=spec.cv_folds, seed=0)
@@ -217,13 +219,6 @@ def cv_replicate(spec: SweepSpec, run: SweepRun, seed: int, workdir: Path,
 # ----------------------------------------------------------------------------- tables
 
 
-def _mean_std(values) -> tuple[float | None, float | None]:
-    values = [float(v) for v in values if v is not None]
-    if not values:
-        return None, None
-    return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
-
-
 def point_row(run: SweepRun, values: list[dict], n_expected: int) -> dict:
     """One table row: the swept values, n, mean +- std of top-1 / top-k, mean loss terms."""
     ok = [v for v in values if v["status"] == "finished"]
@@ -231,9 +226,9 @@ def point_row(run: SweepRun, values: list[dict], n_expected: int) -> dict:
            "status": ("diverged" if any(v["status"] == "diverged" for v in values) else
                       "finished" if len(ok) == n_expected else "partial")}
     for key in ("accuracy", "top_k_accuracy"):
-        row[f"{key}_mean"], row[f"{key}_std"] = _mean_std(v.get(key) for v in ok)
+        row[f"{key}_mean"], row[f"{key}_std"] = mean_std(v.get(key) for v in ok)
     for key in LOSS_TERMS + ("seconds",):
-        row[key] = _mean_std(v.get(key) for v in ok)[0]
+        row[key] = mean_std(v.get(key) for v in ok)[0]
     messages = [v["message"] for v in values if v["status"] == "diverged"]
     if messages:
         row["message"] = messages[0]
@@ -249,10 +244,6 @@ def _fmt(value) -> str:
     if value is None:
         return ""
     return f"{value:.4g}" if isinstance(value, float) else str(value)
-
-
-def _pct(mean, std) -> str:
-    return "" if mean is None else f"{100 * mean:.1f} ± {100 * std:.1f}"
 
 
 def write_tables(out: Path, rows: list[dict], swept_keys: list[str], title: str,
@@ -274,17 +265,64 @@ def write_tables(out: Path, rows: list[dict], swept_keys: list[str], title: str,
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["run"], r["status"], *(r.get(k, "") for k in swept_keys), r["n"],
-                 _pct(r["accuracy_mean"], r["accuracy_std"]),
-                 _pct(r["top_k_accuracy_mean"], r["top_k_accuracy_std"]),
+                 pct_pm(r["accuracy_mean"], r["accuracy_std"]),
+                 pct_pm(r["top_k_accuracy_mean"], r["top_k_accuracy_std"]),
                  *(_fmt(r.get(t)) for t in LOSS_TERMS), _fmt(r.get("seconds"))]
         lines.append("| " + " | ".join(str(c).replace("|", "/") for c in cells) + " |")
     atomic_write_text(out / "results.md", "\n".join(lines) + "\n")
-
-    from graspformer_jax.training.curves import plot_sweep
-
     plot_sweep([r["run"] for r in rows], [r["accuracy_mean"] for r in rows],
                [r["accuracy_std"] for r in rows], out / "results.png", title=title,
                values=[r["values"] for r in rows], ylabel=protocol.split(":")[0])
+
+
+def plot_sweep(labels: Sequence[str], means: Sequence[float | None],
+               stds: Sequence[float | None], png_path: str | Path, *, title: str = "",
+               values: Sequence[Sequence[float]] | None = None,
+               ylabel: str = "top-1 rectangle accuracy") -> Path:
+    """One bar per sweep point: the mean accuracy with a +-std error bar and the replicates
+    as dots. A point without a value is a hatched outline labelled "n/a"; a zero-accuracy bar
+    is drawn as an outlined sliver labelled "0.0" so that it stays visible. Long labels and the
+    title are wrapped, never clipped."""
+    import matplotlib  # here, not at the top: pyplot takes 1-3 s to import and picks a backend
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    n = len(labels)
+    if n == 0:
+        raise ValueError("plot_sweep: no runs to plot")
+    x = np.arange(n)
+    wrapped = ["\n".join(textwrap.wrap(label, 18)) or label for label in labels]
+    lines = max(label.count("\n") + 1 for label in wrapped)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.0 + 1.1 * n), 4.0 + 0.16 * lines))
+    heights = [0.0 if m is None else 100.0 * m for m in means]
+    errors = [0.0 if s is None else 100.0 * s for s in stds]
+    bars = ax.bar(x, [max(h, 0.8) for h in heights], width=0.6, yerr=errors, capsize=4,
+                  color="C0", edgecolor="black", linewidth=0.8, label="mean ± std")
+    for bar, m, h, e in zip(bars, means, heights, errors, strict=True):
+        if m is None:
+            bar.set_facecolor("none")
+            bar.set_hatch("//")
+        ax.annotate("n/a" if m is None else f"{h:.1f}", (bar.get_x() + bar.get_width() / 2,
+                    bar.get_height() + e), xytext=(0, 3), textcoords="offset points",
+                    ha="center", va="bottom", fontsize=8)
+    labelled = False
+    for i, vs in enumerate(values or []):
+        if vs:
+            ax.plot(np.full(len(vs), x[i]) + np.linspace(-0.15, 0.15, len(vs)),
+                    [100.0 * v for v in vs], "o", color="black", markersize=3,
+                    label=None if labelled else "replicates")
+            labelled = True
+    ax.set_xticks(x, wrapped, fontsize=8)
+    ax.set_ylabel("\n".join(textwrap.wrap(ylabel + " (%)", 40)), fontsize=9)
+    ax.set_ylim(0, 122)
+    ax.set_yticks(range(0, 101, 20))
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8, loc="upper right", ncol=2)
+    if title:
+        ax.set_title("\n".join(textwrap.wrap(title, 70)), fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, png_path)
 
 
 def protocol_text(spec: SweepSpec) -> str:

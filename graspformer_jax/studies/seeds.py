@@ -3,8 +3,9 @@
 On 14 images a fold, two training seeds of the same recipe and folds differ by up to two
 images a fold (docs/accuracy.md, "The headline's seed noise"), as much as the levers that were
 compared with single-seed runs. This module pools finished cross-validations
-(``cv.json`` summaries, :func:`training.cv.summarise`) that share the recipe, the overrides other
-than ``loop.seed``, the data, the folds and the evaluation, and differ only in the training seed:
+(``cv.json`` summaries, :func:`.cv.report.summarise`) that share the recipe, the overrides
+other than ``loop.seed``, the data, the folds and the evaluation, and differ only in the
+training seed:
 
 * ``accuracy``: mean and sample std over all fold-runs (folds x seeds), the std of the
   per-seed means (``seed_std``), and the mean over folds of each fold's std across seeds
@@ -28,7 +29,9 @@ import numpy as np
 
 from graspformer_jax import configs as config_lib
 from graspformer_jax.fileio import atomic_write_json, atomic_write_text
-from graspformer_jax.training.cv import CV_JSON, CVError, mean_std
+from graspformer_jax.studies.cv.plan import CV_JSON, CVError
+from graspformer_jax.studies.stats import mean_std, pct, pct_pm_of
+from graspformer_jax.viz import save_figure
 
 SEEDS_JSON, SEEDS_MD, SEEDS_PNG = "seeds.json", "seeds.md", "seeds.png"
 SEED_KEY = "loop.seed"
@@ -176,21 +179,12 @@ def _pool_variant(entries: Sequence[dict]) -> dict:
 def _variant_row(name: str, v: dict) -> str:
     """One row of seeds.md's variant table: pooled top-1, pooled top-k, per-seed top-1."""
     if v["std"] is None:
-        top1 = f"{_pct(v['mean'])} (per-fold values not kept in every summary)"
+        top1 = f"{pct(v['mean'])} (per-fold values not kept in every summary)"
     else:
-        top1 = _pct_pm(v)
+        top1 = pct_pm_of(v)
     t = v.get("top_k_accuracy")
-    top_k = _pct_pm(t) if t else "not kept"
-    return f"| {name} | {top1} | {top_k} | {' / '.join(_pct(m) for m in v['seed_means'])} |"
-
-
-def _pct(x: float) -> str:
-    return f"{100 * x:.1f}"
-
-
-def _pct_pm(stat: dict) -> str:
-    """``{"mean": 0.871, "std": 0.098}`` -> ``"87.1 ± 9.8"`` (percent)."""
-    return f"{_pct(stat['mean'])} ± {_pct(stat['std'])}"
+    top_k = pct_pm_of(t) if t else "not kept"
+    return f"| {name} | {top1} | {top_k} | {' / '.join(pct(m) for m in v['seed_means'])} |"
 
 
 def format_markdown(pooled: dict) -> str:
@@ -201,20 +195,21 @@ def format_markdown(pooled: dict) -> str:
              f"{pooled['n_folds']}-fold {pooled['split']}-wise on `{pooled['src']}` (fold seed "
              f"{pooled['seed']}); overrides besides {SEED_KEY}: "
              f"{' '.join(pooled['overrides']) or 'none'}; final parameters.", "",
-             f"**top-1 {_pct_pm(a)} %** (mean ± sample std over "
+             f"**top-1 {pct_pm_of(a)} %** (mean ± sample std over "
              f"{pooled['fold_runs']} fold-runs, {pooled['n_images']} image evaluations), "
-             f"top-{k} {_pct_pm(t)} %. Std of the per-seed means: "
-             f"{_pct(a['seed_std'])} points"
-             + (f"; a fold's std across seeds, mean over folds: {_pct(a['fold_seed_std'])} "
+             f"top-{k} {pct_pm_of(t)} %. Std of the per-seed means: "
+             f"{pct(a['seed_std'])} points"
+             + (f"; a fold's std across seeds, mean over folds: {pct(a['fold_seed_std'])} "
                 "points" if "fold_seed_std" in a else "") + ".", "",
              f"| training seed | top-1 | top-{k} | top-1 per fold | trained on |",
              "|---|---|---|---|---|"]
     for s in pooled["per_seed"]:
-        lines.append(f"| {s['seed']} | {_pct_pm(s['accuracy'])} | {_pct_pm(s['top_k_accuracy'])} | "
-                     f"{' / '.join(_pct(v) for v in s['folds'])} | "
+        lines.append(f"| {s['seed']} | {pct_pm_of(s['accuracy'])} | "
+                     f"{pct_pm_of(s['top_k_accuracy'])} | "
+                     f"{' / '.join(pct(v) for v in s['folds'])} | "
                      f"{'; '.join(s.get('machines') or ['not recorded'])} |")
     lines += ["", "| fold | test objects | top-1, mean over seeds |", "|---|---|---|"]
-    lines += [f"| {f['fold']} | {', '.join(f['test_objects'])} | {_pct(f['accuracy'])} |"
+    lines += [f"| {f['fold']} | {', '.join(f['test_objects'])} | {pct(f['accuracy'])} |"
               for f in pooled["per_fold"]]
     if pooled["variants"]:
         lines += ["", f"| variant | top-1 over fold-runs | top-{k} over fold-runs | "
@@ -226,12 +221,10 @@ def format_markdown(pooled: dict) -> str:
 def plot_seeds(pooled: dict, path: Path) -> Path:
     """seeds.png: per fold, each seed's top-1 as a marker and the mean over seeds as a bar,
     with the pooled mean +- std band."""
-    import matplotlib
+    import matplotlib  # here, not at the top: pyplot takes 1-3 s to import and picks a backend
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
-
-    from graspformer_jax.viz import save_figure
 
     folds = pooled["per_fold"]
     x = np.arange(len(folds))
@@ -243,7 +236,7 @@ def plot_seeds(pooled: dict, path: Path) -> Path:
         dx = (j - (n - 1) / 2) * 0.12
         ax.plot(x + dx, [100 * v for v in s["folds"]], marker, color=f"C{j + 1}",
                 linestyle="none", markersize=7, markeredgecolor="black",
-                label=f"seed {s['seed']}: {_pct(s['accuracy']['mean'])} %")
+                label=f"seed {s['seed']}: {pct(s['accuracy']['mean'])} %")
     m, sd = 100 * pooled["accuracy"]["mean"], 100 * pooled["accuracy"]["std"]
     ax.axhline(m, color="C0", linestyle="--", linewidth=1)
     ax.axhspan(m - sd, m + sd, color="C0", alpha=0.1, label=f"mean ± std {m:.1f} ± {sd:.1f} %")

@@ -1,7 +1,7 @@
 """Cross-validation of an ensemble (``experiments.cv --ensemble DIR DIR ...``).
 
 The members are finished cross-validations of one recipe, data, folds and evaluation that
-differ only in the training seed (checked as :mod:`cv_seeds` checks what it pools). Each fold is
+differ only in the training seed (checked as :mod:`.seeds` checks what it pools). Each fold is
 scored on its held-out images by the ensemble of the members' final parameters of that fold
 (``inference.live.ensemble_from_params``: the raw head outputs averaged cell by cell, then
 decoded once); nothing is trained. Written like one cross-validation, in its own workdir:
@@ -19,18 +19,16 @@ from pathlib import Path
 
 from graspformer_jax import environment
 from graspformer_jax.fileio import atomic_write_text
-from graspformer_jax.training import cv_seeds
-from graspformer_jax.training.cv import (
+from graspformer_jax.studies import seeds as seed_pools
+from graspformer_jax.studies.cv.plan import (
     FOLD_FILENAME,
     CVError,
     CVPlan,
-    add_variants,
-    collect,
-    evaluate_fold,
     load_plan,
-    parse_variant,
     save_or_check_plan,
 )
+from graspformer_jax.studies.cv.report import collect
+from graspformer_jax.studies.cv.score import add_variants, evaluate_fold, parse_variant
 
 ENSEMBLE_JSON = "ensemble.json"
 COMBINATION = "raw head outputs averaged cell by cell, decoded once"
@@ -41,11 +39,11 @@ def ensemble_record(dirs: Sequence[Path]) -> dict:
     training seed; CVError otherwise), their training seeds and how they are combined."""
     if len(dirs) < 2:
         raise CVError(f"--ensemble needs 2 or more finished cross-validations, got {len(dirs)}")
-    summaries = [cv_seeds.load_summary(Path(d)) for d in dirs]
-    seeds = [cv_seeds.training_seed(s) for s in summaries]
-    cv_seeds.check_poolable(summaries, seeds)
+    summaries = [seed_pools.load_summary(Path(d)) for d in dirs]
+    seeds = [seed_pools.training_seed(s) for s in summaries]
+    seed_pools.check_poolable(summaries, seeds)
     return {"members": [str(d) for d in dirs], "training_seeds": seeds,
-            "overrides": cv_seeds.other_overrides(summaries[0]), "combination": COMBINATION}
+            "overrides": seed_pools.other_overrides(summaries[0]), "combination": COMBINATION}
 
 
 def member_train_dirs(dirs: Sequence[Path], fold: int) -> list[Path]:
@@ -104,12 +102,12 @@ def run_ensemble(dirs: Sequence[Path], workdir: Path, *, variants: Sequence[str]
 
 
 def _summary_fields(meta: dict) -> dict:
-    """What an ensemble's cv.json says beyond :func:`cv.summarise`'s fields."""
+    """What an ensemble's cv.json says beyond :func:`.cv.report.summarise`'s fields."""
     return {"ensemble": meta, "overrides": meta["overrides"]}
 
 
 def collect_workdir(workdir: Path) -> dict:
-    """``cv.collect`` of ``workdir``'s plan, keeping its ensemble record when it holds one
+    """``cv.report.collect`` of ``workdir``'s plan, keeping its ensemble record when it holds one
     (``experiments.cv --collect``)."""
     written = Path(workdir) / ENSEMBLE_JSON
     extra = _summary_fields(json.loads(written.read_text())) if written.is_file() else None
