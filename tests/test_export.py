@@ -72,3 +72,48 @@ def test_existing_output_is_not_replaced_silently(run):
     cfg, params, out, _ = run
     with pytest.raises(inference.InferenceError, match="exists"):
         export_bundle(cfg, params, out)
+
+
+def test_export_name_writes_a_shipped_bundle_with_its_record(tmp_path, random_params):
+    """--name: the bundle without the orbax copy, and record.json with the recipe, the
+    checkpoint's training ids, a training command that rebuilds its config, the export
+    command, the accuracy given and the input size; inference.load attaches the record."""
+    import optax
+
+    from experiments import export as export_cli
+    from graspformer_jax.inference import shipped
+    from graspformer_jax.training import checkpoints as ck
+    from graspformer_jax.training.state import TrainState
+
+    cfg = config_lib.build_config("cornell_sample_cpu", ["model=swin_test", "data.image_size=64",
+                                                          "data.val_fraction=0"])
+    params = random_params(cfg.model, SIZE)
+    state = TrainState(step=np.array(3, np.int32), params=params,
+                       opt_state=optax.sgd(0.1).init(params))
+    work = tmp_path / "run"
+    ckpt = ck.Checkpointer(work / "checkpoints", async_save=False)
+    ckpt.save(3, state, iterator_state={}, val_accuracy=None,
+              meta={"config": config_lib.to_dict(cfg), "train_data": TRAIN_DATA})
+    ckpt.close()
+    out = tmp_path / "demo"
+    argv = ["--checkpoint", str(work), "--name", "demo", "--out", str(out), "--accuracy",
+            "3/4 top-1", "--accuracy-source", "docs/x.md", "--fixed-batch"]
+    assert export_cli.main(argv) == 0
+    assert not (out / predictor.ORBAX_DIR).exists()
+    meta = json.loads((out / predictor.BUNDLE_JSON).read_text())
+    assert meta["params_orbax"] is None and meta["decode"]["max_grasps"] == 20
+    record = shipped.read_record(out)
+    assert record["name"] == "demo" and record["recipe"] == "cornell_sample_cpu"
+    assert record["training_data"]["source_ids"] == TRAIN_DATA["source_ids"]
+    assert record["training_data"]["n_images"] == 2 and record["image_size"] == SIZE
+    assert record["accuracy"] == {"text": "3/4 top-1", "source": "docs/x.md"}
+    assert record["categories"] is None and record["reproduce"]["checkpoint"]["step"] == 3
+    assert record["reproduce"]["export"] == "python -m experiments.export " + " ".join(
+        a if " " not in a else f"'{a}'" for a in argv)
+    words = record["reproduce"]["train"].split()
+    assert words[:5] == ["python", "-m", "experiments.train", "--recipe", "cornell_sample_cpu"]
+    sets = [words[i + 1] for i, w in enumerate(words) if w == "--set"]
+    assert "data.val_fraction=0.0" in sets
+    assert config_lib.build_config("cornell_sample_cpu", sets) == cfg  # it rebuilds the run
+    loaded = inference.load(out, precompile=False)
+    assert loaded.record == record and loaded.settings.max_grasps == 20

@@ -389,3 +389,47 @@ def test_eval_says_why_an_image_was_skipped_and_counts_only_evaluated_overlap(
     assert "warning: 1 of 1 images trained the model" in printed
     report = json.loads((tmp_path / "eval" / "report.json").read_text())
     assert report["train_overlap"]["ids"] == ["cornell/01/pcd0105"]
+
+
+# ----------------------------------------------------------------------------- folders, frames
+
+
+def test_predict_a_folder_and_stream_frames_of_a_video(bundle_dir, tmp_path, capsys):
+    """predict DIR predicts every image in it; --frames streams a video written here by
+    cv2.VideoWriter (and a folder), one JSON line per frame, then the frames per second."""
+    import cv2
+
+    from experiments import predict as predict_cli
+
+    rng = np.random.default_rng(2)
+    frames = [rng.integers(0, 256, (48, 64, 3), np.uint8) for _ in range(3)]
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"f{i}.png"), f)
+    (folder / "notes.txt").write_text("not an image")
+    capsys.readouterr()
+    assert predict_cli.main(["--checkpoint", str(bundle_dir), str(folder)]) == 0
+    entries = json.loads(capsys.readouterr().out)
+    assert [Path(e["image"]).name for e in entries] == ["f0.png", "f1.png", "f2.png"]
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (64, 48))
+    assert writer.isOpened()
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    bundle = inference.load(bundle_dir)
+    for source, labels in ((video, ["frame 0", "frame 1", "frame 2"]),
+                           (folder, ["f0.png", "f1.png", "f2.png"])):
+        assert predict_cli.main(["--checkpoint", str(bundle_dir), "--frames",
+                                 str(source)]) == 0
+        captured = capsys.readouterr()
+        lines = [json.loads(line) for line in captured.out.splitlines()]
+        assert [ln["frame"] for ln in lines] == labels
+        assert all(ln["grasps"] and ln["ms"] > 0 for ln in lines)
+        assert "frames: 3 in" in captured.err and "frames/s" in captured.err
+    # the folder's frames are its images, read as RGB: the library's grasps on them
+    assert lines[0]["grasps"] == bundle.predict(folder / "f0.png")
+    assert predict_cli.main(["--checkpoint", str(bundle_dir), "--frames",
+                             str(tmp_path / "none.avi")]) == 2
+    assert "no such video file or image folder" in capsys.readouterr().err

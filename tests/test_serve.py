@@ -94,8 +94,8 @@ class SlowPredictor:
 
 
 def test_concurrent_requests_are_batched_in_one_model_call():
-    """Five requests at once: the first runs alone, the four that queued behind it run in one
-    call (padded to the bucket of 4); each gets its own image's grasp back."""
+    """One request, then four more while its model call runs: the four that queued behind it
+    run in one call; each gets its own image's grasp back."""
     fake = SlowPredictor()
     stats = service.Stats()
 
@@ -103,7 +103,10 @@ def test_concurrent_requests_are_batched_in_one_model_call():
         batcher = service.Batcher(fake, 4, stats)
         task = asyncio.create_task(batcher.run())
         images = [np.full((8, 8, 3), v, np.uint8) for v in (10, 20, 30, 40, 50)]
-        rows = await asyncio.gather(*(batcher.detect(im) for im in images))
+        first = asyncio.create_task(batcher.detect(images[0]))
+        await asyncio.sleep(0.1)  # the first model call (0.3 s) is running now
+        rest = [asyncio.create_task(batcher.detect(im)) for im in images[1:]]
+        rows = await asyncio.gather(first, *rest)
         task.cancel()
         return rows
 

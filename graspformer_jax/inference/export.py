@@ -91,6 +91,31 @@ def _checked_tta(spec: str | None) -> str | None:
         raise InferenceError(str(err)) from err
 
 
+def _verify(exported, info, model_cfg, params, size, top_k, refine) -> dict:
+    """The deserialized function against the live model on random images."""
+    restored = export.deserialize(exported.serialize())
+    n = 2 if info["symbolic_batch"] else 1
+    images = np.random.default_rng(0).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+    got = restored.call(params, images)
+    want = jitted_device_function(model_cfg, top_k, refine)(params, images)
+    return {"images": n, "max_abs_diff": _max_abs_diff(got, want)}
+
+
+def _write_files(folder: Path, exported, params, train_cfg, orbax: bool, record) -> None:
+    """The bundle's files but bundle.json: the function, the parameters, the config, the
+    record."""
+    (folder / EXPORTED_FILE).write_bytes(exported.serialize())
+    (folder / PARAMS_FILE).write_bytes(serialization.msgpack_serialize(params))
+    if orbax:
+        ckpt = ocp.StandardCheckpointer()
+        ckpt.save(folder / ORBAX_DIR, params)
+        ckpt.wait_until_finished()
+        ckpt.close()
+    if record is not None:
+        (folder / RECORD_FILE).write_text(json.dumps(record, indent=1) + "\n")
+    save_config(train_cfg, folder / CONFIG_FILE)
+
+
 def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre",
                   settings: DecodeSettings = DecodeSettings(), refine: bool = True,
                   symbolic_batch: bool = True, source: str = "", step: int | None = None,
@@ -123,28 +148,13 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
     exported, info = export_function(model_cfg, params, size, top_k=top_k, refine=refine,
                                      symbolic_batch=symbolic_batch)
     export_s = time.perf_counter() - t0
-    verification = None
-    if verify:
-        restored = export.deserialize(exported.serialize())
-        n = 2 if info["symbolic_batch"] else 1
-        images = np.random.default_rng(0).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
-        got = restored.call(params, images)
-        want = jitted_device_function(model_cfg, top_k, refine)(params, images)
-        verification = {"images": n, "max_abs_diff": _max_abs_diff(got, want)}
+    verification = _verify(exported, info, model_cfg, params, size, top_k, refine) \
+        if verify else None
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     os.chmod(tmp, 0o755)  # mkdtemp makes it private
     try:
-        (tmp / EXPORTED_FILE).write_bytes(exported.serialize())
-        (tmp / PARAMS_FILE).write_bytes(serialization.msgpack_serialize(params))
-        if orbax:
-            ckpt = ocp.StandardCheckpointer()
-            ckpt.save(tmp / ORBAX_DIR, params)
-            ckpt.wait_until_finished()
-            ckpt.close()
-        if record is not None:
-            (tmp / RECORD_FILE).write_text(json.dumps(record, indent=1) + "\n")
-        save_config(train_cfg, tmp / CONFIG_FILE)
+        _write_files(tmp, exported, params, train_cfg, orbax, record)
         meta = {
             "format": BUNDLE_FORMAT, "format_version": BUNDLE_VERSION,
             "image_size": size, "crop": crop if isinstance(crop, str) else list(crop),

@@ -50,6 +50,7 @@ from jax import export
 
 from graspformer_jax import compile_cache
 from graspformer_jax.data import transforms
+from graspformer_jax.data.readers.sample import read_rgb
 from graspformer_jax.errors import GraspformerError
 from graspformer_jax.evaluation import decode
 from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE
@@ -102,8 +103,6 @@ def describe_origin(origin: dict) -> str:
 def as_rgb_image(image) -> np.ndarray:
     """An (H, W, 3) uint8 RGB array from a file path (``read_rgb``) or an RGB array."""
     if isinstance(image, (str, Path)):
-        from graspformer_jax.data.readers.sample import read_rgb
-
         return read_rgb(image)
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
