@@ -67,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "shipped model eval/<model>-<data folder name>)")
     p.add_argument("--batch-size", type=int, default=8,
                    help="images per model call (default: %(default)s)")
-    p.add_argument("--accuracy-k", "--k", dest="accuracy_k", type=int, default=5, metavar="K",
+    p.add_argument("--top-k-accuracy", "--k", dest="top_k_accuracy", type=int, default=5,
+                   metavar="K",
                    help="top-K accuracy: correct when any of the K best grasps is (default: "
                         "%(default)s; --k is the old spelling)")
     p.add_argument("--candidates", "--top-k", dest="candidates", type=int, default=100,
@@ -197,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"evaluating {predictor.description} on {source.layout} {args.data} "
           f"({len(source)} images)", file=sys.stderr)
     result = report_lib.evaluate(predictor, source, batch_size=args.batch_size,
-                                 k=args.accuracy_k, limit=args.limit, progress=not args.quiet,
+                                 k=args.top_k_accuracy, limit=args.limit, progress=not args.quiet,
                                  n_pictures=args.pictures, pictures_dir=out,
                                  class_names=predictor.class_names,
                                  sensitivity=not args.no_sensitivity)
