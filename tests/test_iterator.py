@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import cv2
@@ -210,3 +211,93 @@ def test_colour_jitter_keeps_geometry_and_matches_a_float_reference(data):
     expected = np.clip(np.round(x), 0, 255)
     got = cv2.transform(image, m).astype(np.float64)
     assert np.abs(got - expected).max() <= 1.0
+
+
+# ----------------------------------------------------------------------------- online rotation
+
+
+def _angle_gap(a, b):
+    """|a - b| for grasp angles, which repeat every pi."""
+    d = np.mod(np.asarray(a) - np.asarray(b) + np.pi / 2, np.pi) - np.pi / 2
+    return np.abs(d)
+
+
+@pytest.fixture(scope="module")
+def offline_and_online(tmp_path_factory):
+    """The embedded sample prepared with 4 offline rotations, and with 1 (for online)."""
+    root = tmp_path_factory.mktemp("rot")
+    reports = [prepare_cornell(cornell.EMBEDDED_CORNELL, root / name, size=64, rotations=r,
+                               val_fraction=0.25, shard_size=9, progress=False)
+               for name, r in (("offline", 4), ("online", 1))]
+    assert reports[0]["splits"]["train"]["samples_dropped_no_grasp"] == 0
+    return root / "offline" / "train", root / "online" / "train"
+
+
+def test_online_rotation_gives_the_offline_samples(offline_and_online):
+    """Sample i of the online mode is the offline set's sample i: the same pixel bytes, the
+    same grasps (to float rounding; angles modulo pi) and negatives."""
+    offline, online = offline_and_online
+    want = ShardIterator(offline, 5, shuffle=False, drop_remainder=False, prefetch=0,
+                         include_negatives=True, epochs=1)
+    got = ShardIterator(online, 5, shuffle=False, drop_remainder=False, prefetch=0,
+                        include_negatives=True, epochs=1, rotations=4)
+    assert got.num_samples == want.num_samples == 60 and got.steps_per_epoch == 12
+    for a, b in zip(want, got, strict=True):
+        np.testing.assert_array_equal(a["index"], b["index"])
+        np.testing.assert_array_equal(a["image"], b["image"])
+        np.testing.assert_array_equal(a["count"], b["count"])
+        np.testing.assert_array_equal(a["neg_count"], b["neg_count"])
+        for key, count in (("grasps", "count"), ("negatives", "neg_count")):
+            for row in range(len(a["index"])):
+                x, y = a[key][row, :a[count][row]], b[key][row, :b[count][row]]
+                np.testing.assert_allclose(x[:, :4], y[:, :4], atol=2e-3, err_msg=key)
+                assert _angle_gap(x[:, 4], y[:, 4]).max(initial=0) < 1e-4
+
+
+def test_online_rotation_moves_boxes_and_keeps_unrotatable_copies(tmp_path):
+    """A box turns with the image (its corners' axis-aligned box); a copy whose only grasp
+    would leave the image stays unrotated."""
+    size = 64
+    image = np.zeros((size, size, 3), np.uint8)
+    image[10:20, 40:60] = 255
+    grasps = np.array([[50.0, 15.0, 12.0, 6.0, 0.0]])
+    sample = transforms.TransformedSample(
+        image=image, grasps=grasps, classes=np.array([3], np.int32),
+        instances=np.array([1], np.int32), source_id="s/0", crop_box=(0, 0, size), size=size,
+        rotation=0.0, boxes=np.array([[40.0, 10.0, 59.0, 19.0]]),
+        box_classes=np.array([3], np.int32), box_instances=np.array([1], np.int32))
+    corner = dataclasses.replace(sample, grasps=np.array([[62.0, 1.0, 4.0, 2.0, 0.0]]),
+                                 source_id="s/1")
+    writer = shards.ShardWriter(tmp_path, config={"size": size}, source_ids=["s/0", "s/1"],
+                                split="train", with_boxes=True)
+    writer.add(sample, 0, 0)
+    writer.add(corner, 1, 0)
+    writer.finish()
+    it = ShardIterator(tmp_path, 16, shuffle=False, drop_remainder=False, prefetch=0,
+                       include_boxes=True, rotations=8)
+    batch = next(it)
+    quarter = transforms.rotation_matrix(90.0, size)  # sample 2: stored 0 turned 2 x 45 deg
+    turned, keep = transforms.transform_boxes(np.array([[40.0, 10.0, 59.0, 19.0]]), quarter, size)
+    assert keep.all()
+    np.testing.assert_allclose(batch["boxes"][2, 0], turned[0], atol=1e-4)
+    np.testing.assert_array_equal(batch["image"][2], transforms.rotate_image(image, 90.0))
+    np.testing.assert_allclose(batch["grasps"][2, 0, :2],
+                               geometry.transform_grasps(grasps, quarter)[0, :2], atol=1e-4)
+    # stored sample 1's grasp sits in a corner: odd multiples of 45 deg take it out of the
+    # image (those copies stay unrotated), quarter turns take it to another corner
+    for k in (9, 11, 13, 15):
+        np.testing.assert_array_equal(batch["image"][k], batch["image"][8])
+        np.testing.assert_allclose(batch["grasps"][k, 0], [62.0, 1.0, 4.0, 2.0, 0.0])
+    assert not np.array_equal(batch["image"][10], batch["image"][8])
+
+
+def test_online_rotation_is_part_of_the_state(offline_and_online):
+    _, online = offline_and_online
+    it = ShardIterator(online, 4, seed=1, rotations=4, augment=Augment())
+    _take(it, 3)
+    state = json.loads(json.dumps(it.get_state()))
+    again = ShardIterator(online, 4, seed=1, rotations=4, augment=Augment())
+    again.set_state(state)
+    _same(next(it), next(again))
+    with pytest.raises(ValueError, match="rotations"):
+        ShardIterator(online, 4, seed=1, rotations=2).set_state(state)

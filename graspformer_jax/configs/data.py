@@ -62,7 +62,11 @@ class DataConfig:
     lists raw Jacquard folders added to the training split only (``training/extra_data.py``),
     with ``extra_rotations`` rotated copies (None: as ``rotations``) and the label-free crop
     ``extra_crop`` ``(x0, y0, side)``. ``batch_size`` is the global batch (over all devices
-    and processes).
+    and processes). ``rotation_mode``: ``"offline"`` writes the ``rotations`` copies into the
+    shards (the disk times ``rotations``); ``"online"`` writes one and the iterator turns each
+    sample into its ``rotations`` copies as it reads (``data/iterator.py``; the same pixels,
+    1 / ``rotations`` of the disk: full Jacquard at 18 rotations needs about 110 GiB offline,
+    8 GiB online, ``benchmarks/README.md``).
     """
 
     shards: str | None = None
@@ -71,6 +75,7 @@ class DataConfig:
     rotations: int = 18
     val_rotations: int = 1
     val_fraction: float = 0.2
+    rotation_mode: Literal["offline", "online"] = "offline"
     split: Literal["image", "object", "official", "scene"] = "image"
     split_seed: int = 0
     fold: int | None = None
@@ -83,6 +88,16 @@ class DataConfig:
     eval_batch_size: int = 8
     augment: Augment | None = field(default_factory=Augment)
     prefetch: int = 2
+
+    @property
+    def stored_rotations(self) -> int:
+        """Rotated copies of each training image written into the shards."""
+        return self.rotations if self.rotation_mode == "offline" else 1
+
+    @property
+    def online_rotations(self) -> int:
+        """Rotated copies the iterator makes of each stored training sample (1: none)."""
+        return self.rotations if self.rotation_mode == "online" else 1
 
     def __post_init__(self):
         check_choices(self)

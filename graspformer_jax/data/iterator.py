@@ -11,6 +11,14 @@ Epoch ``e`` visits the samples in the order ``permutation(SeedSequence([seed, e]
 ``p`` of ``P`` takes every ``P``-th sample of that order starting at ``p``, so processes are
 disjoint and step in lock step. Augmentation draws from ``SeedSequence([seed, e, index])``, so
 the stream depends only on ``(seed, epoch, position)`` and ``set_state`` reproduces it exactly.
+
+Online rotation (``rotations`` R > 1, ``data.rotation_mode="online"``): a set written with one
+rotation stands for R times as many samples; sample ``i`` is stored sample ``i // R`` turned
+by ``(i % R) * 360 / R`` degrees about the centre (``transforms.rotate_image``, the offline
+path's own rotation of the resized crop, so the pixels are the same bytes), its grasps, boxes
+and negatives moved with it. Where the offline format drops a rotated copy whose grasp
+centres all left the image, the online one keeps that copy unrotated. The disk is 1 / R of
+the offline format's.
 """
 
 from __future__ import annotations
@@ -24,7 +32,9 @@ import threading
 
 import numpy as np
 
+from graspformer_jax import geometry
 from graspformer_jax.configs import Augment
+from graspformer_jax.data import transforms
 from graspformer_jax.data.augment import augment_sample
 from graspformer_jax.data.shards import BOX_FIELDS, NEGATIVE_FIELDS, ShardError, ShardSet
 
@@ -42,14 +52,16 @@ class ShardIterator:
     shards have them (VMRD). ``include_negatives`` adds ``negatives``/``neg_count`` (Cornell
     ``cneg`` rectangles, moved with the augmentation; zeros for sets without them); a set
     where no part has negatives raises. ``verify`` checks the shard checksums on opening
-    (``"lazy"``: each shard when first read; ``False``: never).
+    (``"lazy"``: each shard when first read; ``False``: never). ``rotations`` > 1: online
+    rotation (module docstring), ``num_samples`` is then R times the stored count.
     """
 
     def __init__(self, path, batch_size: int, *, shuffle: bool = True, seed: int = 0,
                  drop_remainder: bool = True, process_index: int = 0, process_count: int = 1,
                  prefetch: int = 2, augment=None, epochs: int | None = None,
                  max_grasps: int | None = None, include_boxes: bool = False,
-                 include_negatives: bool = False, verify: bool | str = True):
+                 include_negatives: bool = False, verify: bool | str = True,
+                 rotations: int = 1):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if not 0 <= process_index < process_count:
@@ -67,6 +79,9 @@ class ShardIterator:
         self.process_count = process_count
         self.prefetch = int(prefetch)
         self.augment = Augment.from_any(augment)
+        if rotations < 1:
+            raise ValueError(f"rotations must be >= 1, got {rotations}")
+        self.rotations = int(rotations)
         self.epochs = epochs
         self.max_grasps = self.shards.max_grasps if max_grasps is None else int(max_grasps)
         self.include_boxes = include_boxes and self.shards.has_boxes
@@ -77,7 +92,7 @@ class ShardIterator:
                                  "(written before they were stored, or not Cornell); "
                                  "re-run the data preparation")
             self.max_negatives = max(1, self.shards.max_negatives)
-        n = self.shards.num_samples
+        n = self.num_samples
         if drop_remainder:
             self.per_process = n // process_count
             self.steps_per_epoch = self.per_process // batch_size
@@ -95,13 +110,18 @@ class ShardIterator:
         self._queue: queue.Queue | None = None
         self._stop: threading.Event | None = None
 
+    @property
+    def num_samples(self) -> int:
+        """Samples in an epoch over all processes: the stored ones times ``rotations``."""
+        return self.shards.num_samples * self.rotations
+
     # -- order and batches (pure functions of seed, epoch, position) ---------------------------
     def epoch_order(self, epoch: int) -> np.ndarray:
         """This process's sample indices for ``epoch`` (padded with -1 when not dropping)."""
         cache = self._order_cache  # read once: the prefetch thread may replace it
         if cache is not None and cache[0] == epoch:
             return cache[1]
-        n = self.shards.num_samples
+        n = self.num_samples
         if self.shuffle:
             order = np.random.default_rng(np.random.SeedSequence([self.seed, epoch])).permutation(n)
         else:
@@ -118,9 +138,12 @@ class ShardIterator:
         """The batch number ``position`` of ``epoch`` (no state change)."""
         idx = self.epoch_order(epoch)[position * self.batch_size: (position + 1) * self.batch_size]
         valid = idx >= 0
-        batch = self.shards.gather(np.where(valid, idx, 0), max_grasps=self.max_grasps,
+        stored = np.where(valid, idx, 0) // self.rotations
+        batch = self.shards.gather(stored, max_grasps=self.max_grasps,
                                    with_boxes=self.include_boxes,
                                    max_negatives=self.max_negatives)
+        if self.rotations > 1:
+            self._rotate_batch(batch, idx, valid)
         if self.augment is not None:
             self._augment_batch(batch, idx, valid, epoch)
         if not valid.all():
@@ -134,6 +157,36 @@ class ShardIterator:
         out["valid"] = valid
         out["index"] = idx
         return out
+
+    def _rotate_batch(self, batch: dict, idx: np.ndarray, valid: np.ndarray) -> None:
+        """Online rotation: turn row ``r`` by ``(idx[r] % R) * 360 / R`` degrees in place."""
+        size = batch["image"].shape[1]
+        for row in np.nonzero(valid & (idx % self.rotations != 0))[0]:
+            degrees = float(idx[row] % self.rotations) * 360.0 / self.rotations
+            matrix = transforms.rotation_matrix(degrees, size)
+            n = int(batch["count"][row])
+            moved = geometry.transform_grasps(batch["grasps"][row, :n].astype(np.float64), matrix)
+            keep = transforms.centres_inside(moved, size)
+            if not keep.any():
+                continue  # as the augmentation: the copy stays unrotated
+            batch["image"][row] = transforms.rotate_image(batch["image"][row], degrees)
+            _set_rows(batch, row, {"grasps": moved[keep],
+                                   "classes": batch["classes"][row, :n][keep],
+                                   "instances": batch["instances"][row, :n][keep]}, "count")
+            if "boxes" in batch and batch["box_count"][row]:
+                m = int(batch["box_count"][row])
+                boxes, box_keep = transforms.transform_boxes(batch["boxes"][row, :m], matrix,
+                                                             size)
+                _set_rows(batch, row, {"boxes": boxes[box_keep],
+                                       "box_classes": batch["box_classes"][row, :m][box_keep],
+                                       "box_instances": batch["box_instances"][row, :m][box_keep]},
+                          "box_count")
+            if "negatives" in batch and batch["neg_count"][row]:
+                k = int(batch["neg_count"][row])
+                negatives = geometry.transform_grasps(
+                    batch["negatives"][row, :k].astype(np.float64), matrix)
+                _set_rows(batch, row, {"negatives": negatives[transforms.centres_inside(
+                    negatives, size)]}, "neg_count")
 
     def _augment_batch(self, batch: dict, idx: np.ndarray, valid: np.ndarray, epoch: int) -> None:
         g = self.max_grasps
@@ -244,7 +297,8 @@ class ShardIterator:
         """JSON-able state: the next batch to be returned is ``(epoch, position)``."""
         return {"version": STATE_VERSION, "epoch": self.epoch, "position": self.position,
                 "seed": self.seed, "shuffle": self.shuffle, "batch_size": self.batch_size,
-                "num_samples": self.shards.num_samples, "process_index": self.process_index,
+                "num_samples": self.num_samples, "rotations": self.rotations,
+                "process_index": self.process_index,
                 "process_count": self.process_count, "drop_remainder": self.drop_remainder,
                 "augment": None if self.augment is None else dataclasses.asdict(self.augment)}
 
@@ -252,7 +306,7 @@ class ShardIterator:
         """Continue from a ``get_state()`` dict; it must come from the same data and settings
         (checked: seed, batch size, sample count, process layout), else ValueError."""
         mismatched = [k for k in ("seed", "batch_size", "num_samples", "process_index",
-                                  "process_count", "drop_remainder", "shuffle")
+                                  "process_count", "drop_remainder", "shuffle", "rotations")
                       if k in state and state[k] != self.get_state()[k]]
         if mismatched:
             raise ValueError("iterator state does not match this iterator: " + ", ".join(
@@ -264,3 +318,12 @@ class ShardIterator:
         self.close()
         self.epoch = int(state["epoch"])
         self.position = position
+
+
+def _set_rows(batch: dict, row: int, values: dict, count_key: str) -> None:
+    """Write padded per-row fields (``values``: name -> (k, ...) array) and their count."""
+    k = len(next(iter(values.values())))
+    for name, value in values.items():
+        batch[name][row] = 0
+        batch[name][row, :k] = value
+    batch[count_key][row] = k
