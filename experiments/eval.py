@@ -11,7 +11,7 @@ the decoding settings are the model's own (a bundle stores them) unless a flag c
 default ``val``), or a raw Cornell / VMRD / Jacquard folder (label-free crop, predictions mapped
 back to the source image; every image in the folder is evaluated). No test-time augmentation
 unless ``--tta`` asks for it (e.g. ``--tta flip,rot90``: 8 views fused by voting, see
-``graspformer_jax.evaluation.tta``) or the bundle was exported with one (``--tta none``: one
+``graspformer_jax.inference.tta``) or the bundle was exported with one (``--tta none``: one
 pass); the report then says so, and its accuracy is a TTA accuracy,
 not a single-pass one.
 
@@ -46,12 +46,12 @@ from graspformer_jax.cli import (
 )
 from graspformer_jax.evaluation import category_report
 from graspformer_jax.evaluation import report as report_lib
-from graspformer_jax.evaluation.tta import SPEC_HELP
 from graspformer_jax.evaluation.validation import MAPG_RANK_DECAY
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.inference.live import model_line, open_cli_model
 from graspformer_jax.inference.options import add_model_arguments
 from graspformer_jax.inference.predictor import DecodeSettings
+from graspformer_jax.inference.tta import SPEC_HELP
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -42,7 +42,6 @@ from graspformer_jax.cli import command, crop_arg, quiet_libraries
 from graspformer_jax.data.readers.sample import read_rgb
 from graspformer_jax.errors import ConfigError
 from graspformer_jax.evaluation.pictures import detection_figure
-from graspformer_jax.evaluation.tta import SPEC_HELP
 from graspformer_jax.inference.frames import expand_images, iter_frames
 from graspformer_jax.inference.live import model_line, open_cli_model
 from graspformer_jax.inference.options import (
@@ -51,6 +50,7 @@ from graspformer_jax.inference.options import (
     decode_overrides,
 )
 from graspformer_jax.inference.predictor import FOREIGN_CROP_POLICIES
+from graspformer_jax.inference.tta import SPEC_HELP
 
 
 def build_parser() -> argparse.ArgumentParser:

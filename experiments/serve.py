@@ -28,13 +28,13 @@ import sys
 
 from graspformer_jax.cli import command, quiet_libraries
 from graspformer_jax.errors import ConfigError
-from graspformer_jax.evaluation.tta import SPEC_HELP
 from graspformer_jax.inference.live import model_line, open_cli_model
 from graspformer_jax.inference.options import (
     add_decode_arguments,
     add_model_arguments,
     decode_overrides,
 )
+from graspformer_jax.inference.tta import SPEC_HELP
 
 DEFAULT_PORT = 8080
 DEFAULT_MAX_BATCH = 8

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from graspformer_jax.categories import dataset_category_names
 from graspformer_jax.data import shards, splits, transforms
 from graspformer_jax.data.readers import cornell, jacquard, vmrd
 from graspformer_jax.data.readers.sample import DataError, ReadReport, Sample
@@ -60,8 +61,6 @@ def write_split(out_dir, *, name: str, items: Sequence, source_ids: Sequence[str
     pictures find the source images); ``with_negatives`` stores each sample's negative
     rectangles (Cornell ``cneg``). Returns the split's report.
     """
-    from graspformer_jax.categories import dataset_category_names
-
     start = time.perf_counter()
     crop = transforms.parse_crop(crop)
     config = {**config, "size": size, "rotations": rotations, "split_name": name,

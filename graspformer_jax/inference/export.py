@@ -30,7 +30,7 @@ from graspformer_jax.configs import (
     save_config,
     to_dict,
 )
-from graspformer_jax.evaluation import tta as tta_lib
+from graspformer_jax.inference import tta as tta_lib
 from graspformer_jax.inference.live import (
     class_names_for,
     jitted_device_function,
