@@ -59,7 +59,7 @@ class DataConfig:
     ``"scene"``, a seeded split keeping a scene's views together); ``object_map`` is the
     object-id file of an object-wise split (None: the packaged map, which covers the shared 70
     samples). ``augment`` is the iterator's online augmentation (None: off). ``extra_train``
-    lists raw Jacquard folders added to the training split only (``training/extra_data.py``),
+    lists raw Jacquard folders added to the training split only (``data/sources.py``),
     with ``extra_rotations`` rotated copies (None: as ``rotations``) and the label-free crop
     ``extra_crop`` ``(x0, y0, side)``. ``batch_size`` is the global batch (over all devices
     and processes). ``rotation_mode``: ``"offline"`` writes the ``rotations`` copies into the

@@ -59,7 +59,7 @@ class LoopConfig:
 @dataclass(frozen=True)
 class PretrainConfig:
     """Pretraining of the encoder on other data, before the run, when ``source`` is set and
-    ``init_from`` is not (``training/pretraining.py``).
+    ``init_from`` is not (``studies/pretrain.py``).
 
     The pretraining run is the run's own config with ``data.source``, ``data.extra_train`` and
     ``data.extra_rotations`` replaced by these fields (``steps``: its ``loop.steps``; None: the
