@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tiny import TINY_QUIET, as_set_args
 
 from experiments import train as train_cli
-from tiny import TINY_QUIET, as_set_args
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
