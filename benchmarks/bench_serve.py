@@ -12,9 +12,11 @@ next request. Reports per level: p50 / p95 / p99 latency, requests/s, errors (an
 batch sizes (``/health``). Before the load, with the service idle, it times the in-process
 predictor (``inference.load`` of the same bundle) on the decoded image (``predict``) and on
 the encoded file (decode + ``predict``), so that the service's overhead is measured in the
-same run. Writes ``benchmarks/results/serve.json`` and ``serve.md`` (``--out`` elsewhere).
+same run. After the load it times a new process's first grasps (``inference.load`` +
+``predict``) with an empty compilation cache and then with the cache that run filled.
+Writes ``benchmarks/results/serve.json`` and ``serve.md`` (``--out`` elsewhere).
 Goals (issue): 0 errors, flat memory, 1-client overhead <= 15 %, 16-client throughput
->= 1.5x 1-client, p99 <= 3x p50.
+>= 1.5x 1-client, p99 <= 3x p50, a second process's first grasps <= 2 s.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -107,6 +110,32 @@ def percentiles(ms: list[float]) -> dict:
     return {f"p{q}_ms": round(float(np.percentile(a, q)), 1) for q in (50, 95, 99)}
 
 
+FIRST_CALL = """
+import sys, time
+t0 = time.perf_counter()
+from graspformer_jax import inference
+model = inference.load(sys.argv[1])
+grasps = model.predict(sys.argv[2])
+print(len(grasps), round(time.perf_counter() - t0, 3))
+"""
+
+
+def first_call(target: str, image: Path, cache: Path) -> dict:
+    """Seconds from starting a Python process to its first grasps (``inference.load`` +
+    ``predict``), with an empty compilation cache, then again with the cache it filled."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(GRASPFORMER_JAX_CACHE=str(cache), PYTHONPATH=str(ROOT))
+    out = {}
+    for name in ("empty_cache", "filled_cache"):
+        t0 = time.perf_counter()
+        done = subprocess.run([sys.executable, "-c", FIRST_CALL, target, str(image)],
+                              capture_output=True, text=True, env=env, cwd=ROOT, check=True)
+        n, inside = done.stdout.split()[-2:]
+        out[name] = {"process_s": round(time.perf_counter() - t0, 2),
+                     "after_interpreter_start_s": float(inside), "grasps": int(n)}
+    return out
+
+
 def in_process(target: str, image: Path, calls: int) -> dict:
     """Latency of the in-process predictor on the decoded image and on the file's bytes."""
     predictor = inference.load(target)
@@ -177,18 +206,25 @@ def run(args) -> dict:
         levels = []
         for clients in (int(c) for c in args.clients.split(",")):
             before = rss_mb(proc.pid)
+            calls = asyncio.run(get_json(f"{url}/health"))["batches"]
             level = asyncio.run(load_level(url, data, clients, args.seconds, args.requests))
+            after = asyncio.run(get_json(f"{url}/health"))["batches"]
             level.update(rss_before_mb=before, rss_after_mb=rss_mb(proc.pid),
-                         batches=asyncio.run(get_json(f"{url}/health"))["batches"])
+                         batches={k: v - calls.get(k, 0) for k, v in after.items()
+                                  if v > calls.get(k, 0)})  # this level's model calls
             levels.append(level)
             print(level, flush=True)
         model = asyncio.run(get_json(f"{url}/model"))
     finally:
         proc.terminate()
         proc.wait(timeout=120)
+    with tempfile.TemporaryDirectory(prefix="bench-serve-cache-") as cache:
+        first = first_call(args.checkpoint or args.model, image, Path(cache))
     return {"service": {"url": url, "startup": startup, "rss_start_mb": rss_start,
                         "exit_code": proc.returncode, "model": model},
-            "in_process": local, "levels": levels, "goals": goals(local, levels),
+            "in_process": local, "first_call": first, "levels": levels,
+            "goals": {**goals(local, levels),
+                      "second_process_first_grasps_s": first["filled_cache"]["process_s"]},
             "load_average_after": load_average(), "machine": machine_info(),
             "bounds": {"seconds": args.seconds, "requests": args.requests}}
 
@@ -227,7 +263,8 @@ def table(payload: dict) -> str:
             + markdown_table(rows, cols)
             + f"\nGoals: errors {g['errors']}; RSS growth {g['rss_growth_mb']} MiB; 1-client "
               f"overhead {g.get('overhead_1_client')}; 16/1 throughput "
-              f"{g.get('throughput_16_over_1')}; p99/p50 at 16 {g.get('p99_over_p50_16')}. "
+              f"{g.get('throughput_16_over_1')}; p99/p50 at 16 {g.get('p99_over_p50_16')}; "
+              f"a second process's first grasps {g['second_process_first_grasps_s']} s. "
               f"Load average after: {payload['load_average_after']}.\n")
 
 
