@@ -203,6 +203,10 @@ def main(argv: list[str] | None = None) -> int:
                                  class_names=predictor.class_names,
                                  sensitivity=not args.no_sensitivity)
     overlap = recount_overlap(overlap, [r["id"] for r in result["per_image"]])
+    if overlap["checked"] and overlap["n_images"] and not overlap["excluded"]:
+        print(f"warning: {overlap['n_images']} of {overlap['n_eval_images']} images in "
+              f"{args.data} trained this model (e.g. {overlap['ids'][0]}): an accuracy on them "
+              "is not a held-out result; --exclude-train drops them", file=sys.stderr)
     result = {"checkpoint": str(where), "which": args.which,
               "origin": predictor.origin, "train_overlap": overlap,
               "model": predictor.description, "record": predictor.record or None,

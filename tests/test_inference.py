@@ -384,9 +384,11 @@ def test_eval_says_why_an_image_was_skipped_and_counts_only_evaluated_overlap(
     capsys.readouterr()
     assert eval_cli.main(["--checkpoint", str(bundle), "--data", str(data.parent), "--out",
                           str(tmp_path / "eval"), "--quiet", "--pictures", "0"]) == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "skipped cornell/01/pcd0110: " in printed and "cannot be decoded" in printed
     assert "warning: 1 of 1 images trained the model" in printed
+    assert "warning: 1 of 1 images in" in captured.err
     report = json.loads((tmp_path / "eval" / "report.json").read_text())
     assert report["train_overlap"]["ids"] == ["cornell/01/pcd0105"]
 
