@@ -20,7 +20,10 @@ side's thread count). ``--compile`` wraps the model in ``torch.compile`` (induct
 mode); the optimiser step stays eager.
 
 Usage: started by ``bench_model.py`` as a worker (``--serve``, JSON lines on stdin/stdout, see
-``alternate.py``), or ``--profile OUT.json`` for a ``torch.profiler`` table of the train step.
+``alternate.py``), ``--profile OUT.json`` for a ``torch.profiler`` table of the train step, or
+``--device-check OUT.json`` (started by ``device_check.py``): on ``--device`` (cuda or cpu) the
+train step at ``--train-batch`` under AMP bf16 and the forward at ``--forward-batch`` in
+float32 (TF32 matmuls allowed, as XLA does on GPUs), each timed for ``--budget`` seconds.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from alternate import Case, serve  # noqa: E402
+from common import time_budgeted, write_atomic  # noqa: E402
 
 MODEL = "swin_tiny_patch4_window7_224"
 SIZE = 224
@@ -145,6 +149,65 @@ def profile(out: str, calls: int) -> None:
     os.replace(tmp, out)
 
 
+def _synchronizer(device: torch.device):
+    """A ``block`` for ``time_budgeted``: waits for the device's queued kernels."""
+    if device.type == "cuda":
+        return lambda _: torch.cuda.synchronize(device)
+    return lambda _: None
+
+
+def device_train_step(device: torch.device, batch: int, budget_s: float, max_calls: int) -> dict:
+    """The encoder train step (toy loss, SGD momentum) under AMP bf16 on ``device``."""
+    model, _ = build_model(False)
+    model = model.to(device).train()
+    opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9)
+    x = images(batch).to(device)
+
+    def call():
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast(device.type, dtype=torch.bfloat16):
+            loss = sum(o.float().square().mean() for o in model(x))
+        loss.backward()
+        opt.step()
+
+    timing = time_budgeted(call, budget_s=budget_s, max_calls=max_calls,
+                           block=_synchronizer(device))
+    return {"batch": batch, "precision": "amp_bfloat16",
+            "images_per_s": batch / timing["median_s"], **timing}
+
+
+def device_forward(device: torch.device, batch: int, budget_s: float, max_calls: int) -> dict:
+    """The encoder forward in float32 (``inference_mode``, eval) on ``device``."""
+    model, _ = build_model(False)
+    model = model.to(device).eval()
+    x = images(batch).to(device)
+
+    def call():
+        with torch.inference_mode():
+            return model(x)
+
+    timing = time_budgeted(call, budget_s=budget_s, max_calls=max_calls,
+                           block=_synchronizer(device))
+    return {"batch": batch, "precision": "float32 (tf32 matmuls allowed)",
+            "images_per_s": batch / timing["median_s"], **timing}
+
+
+def device_check(out: str, device_name: str, train_batch: int, forward_batch: int,
+                 budget_s: float, max_calls: int) -> None:
+    """timm's figures for ``device_check.py``, written to ``out`` as JSON."""
+    device = torch.device(device_name)
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+    result = {**info(False), "device": device_name,
+              "device_name": (torch.cuda.get_device_name(device) if device.type == "cuda"
+                              else "cpu")}
+    result["train"] = device_train_step(device, train_batch, budget_s / 2, max_calls)
+    result["forward"] = device_forward(device, forward_batch, budget_s / 2, max_calls)
+    if device.type == "cuda":
+        result["peak_memory_bytes"] = int(torch.cuda.max_memory_allocated(device))
+    write_atomic(Path(out), json.dumps(result, indent=1) + "\n")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=os.cpu_count())
@@ -152,15 +215,27 @@ def main() -> None:
     parser.add_argument("--serve", action="store_true", help="run as a benchmark worker")
     parser.add_argument("--profile", metavar="OUT_JSON", help="profile the eager train step")
     parser.add_argument("--calls", type=int, default=3)
+    parser.add_argument("--device-check", metavar="OUT_JSON",
+                        help="time the device check's cases and write them here")
+    parser.add_argument("--device", default="cuda", help="--device-check: torch device (cuda)")
+    parser.add_argument("--train-batch", type=int, default=64, help="--device-check: 64")
+    parser.add_argument("--forward-batch", type=int, default=1, help="--device-check: 1")
+    parser.add_argument("--budget", type=float, default=40.0,
+                        help="--device-check: seconds for both cases (40)")
+    parser.add_argument("--max-calls", type=int, default=200,
+                        help="--device-check: timed calls per case at most (200)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    if args.profile:
+    if args.device_check:
+        device_check(args.device_check, args.device, args.train_batch, args.forward_batch,
+                     args.budget, args.max_calls)
+    elif args.profile:
         profile(args.profile, args.calls)
     elif args.serve:
         serve(builders(args.compile), lambda: info(args.compile))
     else:
-        parser.error("give --serve or --profile OUT_JSON")
+        parser.error("give --serve, --profile OUT_JSON or --device-check OUT_JSON")
 
 
 if __name__ == "__main__":

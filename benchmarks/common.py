@@ -68,6 +68,30 @@ def time_calls(
     }
 
 
+def time_budgeted(fn: Callable[[], Any], *, budget_s: float, max_calls: int,
+                  min_calls: int = 3, warmup: int = 2, block: Callable[[Any], Any] = None) -> dict:
+    """Seconds per call of ``fn`` after ``warmup`` calls, for up to ``max_calls`` calls or until
+    ``budget_s`` seconds have passed (at least ``min_calls``): median, p99, min, the count and
+    whether the budget stopped it. ``block`` as in :func:`time_calls`."""
+    if block is None:
+        import jax
+
+        block = jax.block_until_ready
+    start = time.perf_counter()
+    for _ in range(warmup):
+        block(fn())
+    times: list[float] = []
+    while len(times) < max_calls and (len(times) < min_calls
+                                      or time.perf_counter() - start < budget_s):
+        t0 = time.perf_counter()
+        block(fn())
+        times.append(time.perf_counter() - t0)
+    ordered = sorted(times)
+    p99 = ordered[min(len(ordered) - 1, int(round(0.99 * (len(ordered) - 1))))]
+    return {"median_s": statistics.median(times), "p99_s": p99, "min_s": ordered[0],
+            "calls": len(times), "stopped_by_budget": len(times) < max_calls}
+
+
 def measure_matmul_limit(n: int = 2048, repeats: int = 9, dtype: str = "float32") -> dict:
     """FLOP/s of an ``n x n`` jitted matmul on the default device: the machine's practical limit.
 

@@ -126,38 +126,47 @@ def in_benchmarked_tree(module) -> bool:
     return Path(module.__file__).resolve().is_relative_to(package)
 
 
-def _encoder_and_images(batch: int):
+def _encoder_and_images(batch: int, name: str = "swin_t", size: int = SIZE):
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from graspformer_jax.models.swin import SwinEncoder
 
-    encoder = SwinEncoder(_swin_config("swin_t"))
-    x = np.random.default_rng(0).normal(size=(batch, SIZE, SIZE, 3)).astype(np.float32)
-    params = jax.jit(lambda: encoder.init(jax.random.PRNGKey(0), jnp.zeros((1, SIZE, SIZE, 3))))()
+    encoder = SwinEncoder(_swin_config(name))
+    x = np.random.default_rng(0).normal(size=(batch, size, size, 3)).astype(np.float32)
+    params = jax.jit(lambda: encoder.init(jax.random.PRNGKey(0), jnp.zeros((1, size, size, 3))))()
     return encoder, params["params"], jnp.asarray(x)
 
 
-def encoder_forward_fn(batch: int):
-    encoder, params, x = _encoder_and_images(batch)
+def encoder_forward_fn(batch: int, name: str = "swin_t", size: int = SIZE):
+    encoder, params, x = _encoder_and_images(batch, name, size)
     return (lambda p, x: encoder.apply({"params": p}, x)), (params, x), False
 
 
-def encoder_train_fn(batch: int):
+def encoder_train_fn(batch: int, dtype: str = "float32", name: str = "swin_t",
+                     size: int = SIZE):
+    """The toy-loss encoder train step that timm's worker also runs; ``dtype`` bfloat16: the
+    project's mixed-precision policy (``training.precision``: float32 parameters and update,
+    bf16 forward and backward), the counterpart of timm under AMP bf16."""
     import jax
     import jax.numpy as jnp
     import optax
 
-    encoder, params, x = _encoder_and_images(batch)
+    encoder, params, x = _encoder_and_images(batch, name, size)
     tx = optax.sgd(1e-3, momentum=0.9)
     rng = jax.random.PRNGKey(1)
+    apply = encoder.apply
+    if dtype != "float32":
+        from graspformer_jax.training.precision import mixed_precision_apply
+
+        apply = mixed_precision_apply(encoder.apply, dtype)
 
     def step(carry, x, rng):
         p, opt = carry
 
         def loss_fn(p):
-            out = encoder.apply({"params": p}, x, train=True, rngs={"drop_path": rng})
+            out = apply({"params": p}, x, train=True, rngs={"drop_path": rng})
             return sum(jnp.mean(jnp.square(o)) for o in out.values())
 
         grads = jax.grad(loss_fn)(p)
