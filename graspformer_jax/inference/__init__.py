@@ -1,7 +1,12 @@
 """Inference: ``predictor`` (what a robot loads: an exported bundle -> grasps; light),
-``live`` (a Predictor over a training checkpoint's model), ``export`` (checkpoint -> bundle).
+``shipped`` (the trained models inside the package, by name), ``tta`` (test-time
+augmentation around a predictor), ``frames`` (image folders and videos), ``live`` (a
+Predictor over a training checkpoint's model), ``export`` (checkpoint -> bundle),
+``service`` (the HTTP service; needs the optional extra ``serve``), ``options`` (the CLIs'
+model and decoding flags).
 
-Importing this package loads only the light part: ``inference.load(bundle_dir)``.
+Importing this package loads only the light part: ``inference.load("cornell")`` or
+``inference.load(bundle_dir)``.
 """
 
 from graspformer_jax.inference.predictor import (
