@@ -71,12 +71,13 @@ CASES = {
 # ------------------------------------------------------------------------------ builders
 
 
-def model_config(name: str, remat: bool = False, dtype: str = "float32"):
-    """The named detector config, with Swin-block rematerialisation when the model has it."""
+def model_config(name, remat: bool = False, dtype: str = "float32"):
+    """The named detector config (or a DetectorConfig itself), with Swin-block
+    rematerialisation when the model has it."""
     from graspformer_jax.configs import SwinConfig, detector_config
 
     names = {f.name for f in dataclasses.fields(SwinConfig)}
-    cfg = detector_config(name)
+    cfg = detector_config(name) if isinstance(name, str) else name
     if remat:
         if "remat" not in names:
             raise SystemExit("this model has no SwinConfig.remat field: cannot remat")

@@ -85,7 +85,7 @@ class SkipPart(Exception):
 class Sizes:
     """What a run measures. ``budgets``: seconds per part; ``total_s``: the whole run's."""
 
-    model: str = "swin_t"
+    model: str = "swin_t"  # a detector_config name, or "smoke" (smoke_model)
     image_size: int = 224
     train_batch: int = 64
     throughput_batch: int = 32
@@ -98,8 +98,19 @@ class Sizes:
         "environment": 20, "matmul": 15, "train_bfloat16": 60, "train_float32": 50,
         "bundle": 60, "jax_encoder": 35, "timm": 50, "paper_run": 200})
 
+    def detector(self):
+        """The model as ``bench_model`` and ``jax_cases`` take it: a name or a config."""
+        return smoke_model() if self.model == "smoke" else self.model
 
-SMOKE = Sizes(model="swin_test", image_size=64, train_batch=4, throughput_batch=4, matmul_n=256,
+
+def smoke_model():
+    """The smoke run's detector: ``swin_test`` with one block a stage (half its compile)."""
+    from graspformer_jax.configs import detector_config, swin_config
+
+    return detector_config("swin_test", encoder=swin_config("swin_test", depths=(1, 1, 1, 1)))
+
+
+SMOKE = Sizes(model="smoke", image_size=64, train_batch=4, throughput_batch=4, matmul_n=256,
               max_calls=8, paper_rotations=2, paper_eval_batch=4, total_s=240.0,
               budgets={"environment": 20, "matmul": 5, "train_bfloat16": 20,
                        "train_float32": 20, "bundle": 30, "jax_encoder": 20, "timm": 30,
@@ -245,7 +256,7 @@ def part_train(dtype: str):
 
         t0 = time.perf_counter()
         s = check.sizes
-        jitted, state, batch, rng = detector_train(s.model, s.image_size, s.train_batch,
+        jitted, state, batch, rng = detector_train(s.detector(), s.image_size, s.train_batch,
                                                    dtype=dtype)
         batch = jax.device_put(batch)
         lowered = jitted.lower(state, batch, rng)
@@ -296,7 +307,7 @@ def part_bundle(check: Check, budget: float) -> dict:
 
     t0, s = time.perf_counter(), check.sizes
     cfg = get_recipe("paper")
-    cfg = dataclasses.replace(cfg, model=model_config(s.model),
+    cfg = dataclasses.replace(cfg, model=model_config(s.detector()),
                               data=dataclasses.replace(cfg.data, image_size=s.image_size))
     model = GraspDetector(cfg.model)
     params = jax.jit(lambda: init_params(model, jax.random.PRNGKey(0), s.image_size))()
@@ -337,7 +348,8 @@ def part_jax_encoder(check: Check, budget: float) -> dict:
     for key, make, batch, dtype in (
             ("train_b64_bf16", jax_cases.encoder_train_fn, s.train_batch, "bfloat16"),
             ("forward_b1", jax_cases.encoder_forward_fn, 1, "float32")):
-        args = (batch, dtype, s.model) if key.startswith("train") else (batch, s.model)
+        model = s.detector()
+        args = (batch, dtype, model) if key.startswith("train") else (batch, model)
         case = jax_cases._prepared(*make(*args, size=s.image_size))
         share = max(1.0, (budget - (time.perf_counter() - t0)) / (2 if not out else 1) - 1)
         timing = time_budgeted(case.call, budget_s=share, max_calls=s.max_calls,
@@ -387,7 +399,7 @@ def paper_config(check: Check, shards: Path, epochs: int):
 
     s, cfg = check.sizes, get_recipe("paper")
     return dataclasses.replace(
-        cfg, model=dataclasses.replace(model_config(s.model), dtype="bfloat16"),
+        cfg, model=dataclasses.replace(model_config(s.detector()), dtype="bfloat16"),
         data=dataclasses.replace(cfg.data, shards=str(shards), image_size=s.image_size,
                                  rotations=s.paper_rotations, batch_size=s.train_batch,
                                  eval_batch_size=s.paper_eval_batch),

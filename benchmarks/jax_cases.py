@@ -105,10 +105,13 @@ def matmul_fn():
     return jnp.matmul, (a, b), False
 
 
-def _swin_config(name: str):
+def _swin_config(name):
     """The named SwinConfig of the benchmarked tree: ``graspformer_jax.configs`` since the
     package restructure, ``graspformer_jax.models.swin`` in older trees (such as the pre-speed
-    tree used as ``--variant base,TREE,``; only the encoder cases run there)."""
+    tree used as ``--variant base,TREE,``; only the encoder cases run there). A detector
+    config gives its encoder."""
+    if not isinstance(name, str):
+        return name.encoder
     try:
         from graspformer_jax.models.swin import swin_config
     except ImportError:
