@@ -166,7 +166,9 @@ class Batcher:
 
     def __init__(self, predictor, max_batch: int, stats: Stats):
         self.predictor, self.stats = predictor, stats
-        self.buckets = batch_buckets(max_batch)
+        self.single = getattr(predictor, "base", predictor)  # under a TTA wrapper, if any
+        fixed = getattr(self.single, "batch", None)  # a bundle exported for one batch size
+        self.buckets = (int(fixed),) if fixed else batch_buckets(max_batch)
         self.queue: asyncio.Queue = asyncio.Queue()
         self.device = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="model")
 
@@ -208,7 +210,7 @@ class Batcher:
 
     def warm_up(self) -> float:
         """Compile every batch size (before the service listens); returns the seconds."""
-        return self.predictor.warm_up(self.buckets)
+        return self.single.warm_up(self.buckets)  # TTA views run at the same shapes
 
 
 # ----------------------------------------------------------------------------- the app
