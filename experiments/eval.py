@@ -209,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
               "is not a held-out result; --exclude-train drops them", file=sys.stderr)
     result = {"checkpoint": str(where), "which": args.which,
               "origin": predictor.origin, "train_overlap": overlap,
-              "model": predictor.description, "record": predictor.record or None,
+              "model": predictor.description,
+              "record": getattr(predictor, "record", None) or None,  # a checkpoint's TTA: none
               "tta": predictor.tta,
               "settings": {**settings.select_kwargs(), "candidates": args.candidates,
                            "nms": "per-category" if settings.class_aware else
