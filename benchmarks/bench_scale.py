@@ -240,12 +240,28 @@ def iterate_all(work: Path, batches: int) -> list[dict]:
 
 
 def step_flops_per_image() -> tuple[float, str]:
-    """The ``paper`` train step's FLOPs per image (XLA's cost analysis of the lowered swin_t
-    step at batch 8, bf16), without compiling it."""
-    from bench_model import detector_train
+    """The ``paper`` train step's FLOPs per image: XLA's cost analysis of the swin_t step at
+    batch 8 in bf16, lowered on abstract shapes (nothing is initialised or compiled)."""
+    import dataclasses
 
-    step, state, batch, rng = detector_train("swin_t", 224, 8, dtype="bfloat16")
-    analysis = step.lower(state, batch, rng).cost_analysis()
+    import jax
+    from bench_model import model_config, synthetic_batch
+
+    from graspformer_jax.configs import get_recipe
+    from graspformer_jax.models.detector import GraspDetector
+    from graspformer_jax.training.optim import optimizer_at
+    from graspformer_jax.training.state import create_train_state
+    from graspformer_jax.training.step import make_train_step
+
+    recipe = get_recipe("paper")
+    model = GraspDetector(dataclasses.replace(model_config("swin_t"), dtype="bfloat16"))
+    optimizer = optimizer_at(recipe.optim)
+    step = make_train_step(model, optimizer, recipe.objective)
+    state = jax.eval_shape(lambda: create_train_state(model, optimizer(0.0),
+                                                      jax.random.PRNGKey(0), 224))
+    lowered = jax.jit(lambda st, b, r: step(st, b, r, recipe.optim.lr)).lower(
+        state, synthetic_batch(8, 224), jax.random.PRNGKey(1))
+    analysis = lowered.cost_analysis()
     if isinstance(analysis, list):
         analysis = analysis[0]
     return float(analysis["flops"]) / 8, "XLA cost analysis of the lowered step (batch 8)"
