@@ -365,6 +365,9 @@ def tables(payload: dict) -> str:
                                             "samples", "gib", "measured_on"])
     consumer = payload["consumer"]
     return (f"# Data at full scale{' (quick sizes)' if payload['quick'] else ''}\n\n"
+            f"Load average before / after: {payload['load_average_before']} / "
+            f"{payload['load_average_after']} ({os.cpu_count()} cores; rates and the 1-vs-2-worker "
+            "speed-up mean something only on a quiet machine).\n\n"
             f"## data_prep (1 vs 2 workers; same bytes: {payload['identical']})\n\n{prep}\n"
             f"## Iterator (batch {BATCH}, one process unless stated)\n\n{it}\n"
             f"## Projection (consumer: {consumer['images_per_s']:.0f} images/s per H100, "

@@ -93,6 +93,7 @@ class Sizes:
     max_calls: int = 300
     paper_rotations: int = 18
     paper_eval_batch: int = 32
+    paper_min_steps: int = 30  # the paper run trains at least this long, budget or not
     total_s: float = 470.0
     budgets: dict = dataclasses.field(default_factory=lambda: {
         "environment": 20, "matmul": 15, "train_bfloat16": 60, "train_float32": 50,
@@ -111,7 +112,8 @@ def smoke_model():
 
 
 SMOKE = Sizes(model="smoke", image_size=64, train_batch=4, throughput_batch=4, matmul_n=256,
-              max_calls=8, paper_rotations=2, paper_eval_batch=4, total_s=240.0,
+              max_calls=5, paper_rotations=2, paper_eval_batch=4, paper_min_steps=8,
+              total_s=900.0,  # a safety net: the smoke run's compiles take what they take
               budgets={"environment": 20, "matmul": 5, "train_bfloat16": 20,
                        "train_float32": 20, "bundle": 30, "jax_encoder": 20, "timm": 30,
                        "paper_run": 40})
@@ -439,7 +441,8 @@ def part_paper_run(check: Check, budget: float) -> dict:
     stop_at = t0 + budget - max(5.0, 0.8 * compile_guess)
     losses, diverged, t1 = [], None, time.perf_counter()
     try:
-        while run.step < run.total and time.perf_counter() < stop_at:
+        while run.step < run.total and (len(losses) < s.paper_min_steps
+                                        or time.perf_counter() < stop_at):
             losses.append(loop.train_one_step(run)["loss"])
     except loop.TrainingDiverged as err:
         diverged = str(err)
@@ -597,7 +600,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=HERE / "results",
                    help="folder for device_check.json and .md (default benchmarks/results)")
     p.add_argument("--budget", type=float, default=None,
-                   help="seconds for the whole run (default 470, --smoke 240)")
+                   help="seconds for the whole run (default 470, --smoke 900)")
     p.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS),
                    help="parts to run, in the fixed order (default: all)")
     p.add_argument("--torch-python", default=sys.executable,
