@@ -51,6 +51,18 @@ def test_list_keys(capsys):
         assert key in keys
 
 
+def _error_line_over(shards, tmp_path) -> str:
+    """Train the test model over ``shards``: it must exit 2 with one ``error:`` line on stderr
+    and no traceback; returns that line."""
+    run = _cli(["--data", str(shards), "--workdir", str(tmp_path / "w"),
+                "--set", "model=swin_test", "--set", "data.image_size=64"], cwd=tmp_path,
+               timeout=300)
+    assert run.returncode == 2, run.stdout[-2000:] + run.stderr[-2000:]
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
+    return lines[0]
+
+
 def test_corrupt_shard_is_one_error_line(tmp_path):
     """A shard whose bytes changed after data_prep: one ``error:`` line naming the file, exit 2,
     no traceback (the run stops before anything compiles)."""
@@ -60,13 +72,8 @@ def test_corrupt_shard_is_one_error_line(tmp_path):
     data = bytearray(image_file.read_bytes())
     data[-100:] = bytes(100)  # zero the tail: same size, other content
     image_file.write_bytes(bytes(data))
-    run = _cli(["--data", str(shards), "--workdir", str(tmp_path / "w"),
-                "--set", "model=swin_test", "--set", "data.image_size=64"], cwd=tmp_path,
-               timeout=300)
-    assert run.returncode == 2, run.stdout[-2000:] + run.stderr[-2000:]
-    lines = run.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
-    assert lines[0] == (f"error: {image_file}: sha256 differs from the manifest (corrupt or "
+    line = _error_line_over(shards, tmp_path)
+    assert line == (f"error: {image_file}: sha256 differs from the manifest (corrupt or "
                         "modified file); rebuild the shard set")
 
 
@@ -163,11 +170,6 @@ def test_empty_validation_split_is_one_error_line(tmp_path):
     shards = tmp_path / "shards"
     prepare_cornell(EMBEDDED_CORNELL, shards, size=64, rotations=1, val_fraction=0.0,
                     progress=False)
-    run = _cli(["--data", str(shards), "--workdir", str(tmp_path / "w"),
-                "--set", "model=swin_test", "--set", "data.image_size=64"], cwd=tmp_path,
-               timeout=300)
-    assert run.returncode == 2, run.stdout[-2000:] + run.stderr[-2000:]
-    lines = run.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
-    assert lines[0].startswith(f"error: {shards / 'val'}: the validation split is missing")
-    assert "data.val_fraction=0" in lines[0]
+    line = _error_line_over(shards, tmp_path)
+    assert line.startswith(f"error: {shards / 'val'}: the validation split is missing")
+    assert "data.val_fraction=0" in line
