@@ -41,6 +41,7 @@ import importlib.util
 import json
 import math
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -621,6 +622,7 @@ def main(argv=None) -> int:
         if name in args.parts:
             check.run(name, RUNNERS[name])
     watchdog.cancel()
+    shutil.rmtree(check.scratch, ignore_errors=True)  # the bundle, shards and run folder
     check.results["complete"] = True
     check.write()
     print(markdown(check.results))
