@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from graspformer_jax.configs import build_config
+from graspformer_jax.configs import ConfigError, build_config
 from graspformer_jax.data.sources import prepare_source
+from graspformer_jax.training.run_data import make_iterators
 from graspformer_jax.training.rundir import RunDir
 
 
@@ -147,3 +148,22 @@ def test_a_strict_error_in_a_worker_names_the_file(flawed_cornell, tmp_path):
     with pytest.raises(DataError, match=r"pcd\d{4}(cpos\.txt|r\.png)"):
         prepare_cornell(flawed_cornell, tmp_path / "out", size=32, rotations=2, strict=True,
                         val_fraction=0.0, progress=False, workers=2)
+
+
+def test_online_rotation_mode_reaches_the_shards_and_the_training_iterator(tmp_path):
+    """``data.rotation_mode=online``: the run's shards hold one copy of each training image and
+    the training iterator turns each into ``data.rotations`` copies, so an epoch has as many
+    samples as the offline shards hold; a different ``extra_rotations`` is refused."""
+    base = ("model=swin_test", "data.image_size=64", "data.rotations=3")
+    sizes = {}
+    for mode in ("offline", "online"):
+        cfg = build_config("default", [*base, f"data.rotation_mode={mode}"])
+        data_dir = prepare_source(cfg.data, RunDir(tmp_path / mode).data, lambda _: None)
+        train_it, _ = make_iterators(cfg.data, 0, False, data_dir)
+        stored = json.loads((data_dir / "train" / "manifest.json").read_text())["num_samples"]
+        sizes[mode] = (stored, train_it.rotations, train_it.shards.num_samples * train_it.rotations)
+        train_it.close()
+    assert sizes["offline"] == (48, 1, 48)  # 16 training images x 3 stored rotations
+    assert sizes["online"] == (16, 3, 48)
+    with pytest.raises(ConfigError, match="extra_rotations=2 cannot differ"):
+        build_config("default", [*base, "data.rotation_mode=online", "data.extra_rotations=2"])

@@ -101,6 +101,10 @@ class DataConfig:
 
     def __post_init__(self):
         check_choices(self)
+        require(self.rotation_mode == "offline" or self.extra_rotations in (None, self.rotations),
+                "DataConfig: with rotation_mode='online' every training sample is turned "
+                f"rotations={self.rotations} times; extra_rotations={self.extra_rotations} "
+                "cannot differ (leave it unset)")
         require(self.image_size % 32 == 0,
                 f"DataConfig.image_size must be a multiple of 32, got {self.image_size}")
         require(self.batch_size >= 1 and self.eval_batch_size >= 1,

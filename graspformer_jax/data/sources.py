@@ -62,7 +62,7 @@ def prepare_source(data: DataConfig, out: Path, log: Callable[[str], None]) -> P
         return root
     src, t0 = resolve_source(data.source), time.perf_counter()
     report = prepare_folder(  # Cornell, VMRD or Jacquard, by the folder's layout
-        src, out, size=data.image_size, rotations=data.rotations,
+        src, out, size=data.image_size, rotations=data.stored_rotations,
         val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
         fold=data.fold, folds=data.folds, val_rotations=data.val_rotations,
         object_map=data.object_map, progress=False)
@@ -194,7 +194,8 @@ def prepare_extra(data: DataConfig, workdir: Path, log: Callable[[str], None]) -
         root = resolve_source(source)
         out = Path(workdir) / EXTRA_DIR / f"{i}-{root.name}"
         report = prepare_jacquard(root, out, size=data.image_size,
-                                  rotations=data.extra_rotations or data.rotations,
+                                  rotations=(data.extra_rotations or data.rotations
+                                             if data.rotation_mode == "offline" else 1),
                                   val_fraction=0.0, crop=tuple(data.extra_crop), progress=False)
         train = report["splits"]["train"]
         log(f"extra training data: {root} -> {out / 'train'} ({train['num_samples']} samples, "

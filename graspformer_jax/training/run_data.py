@@ -57,7 +57,7 @@ def make_iterators(data: DataConfig, seed: int, negatives: bool, data_dir: Path,
         train_source, data.batch_size // process_count, shuffle=True,
         seed=seed, drop_remainder=True, process_index=process_index,
         process_count=process_count, prefetch=data.prefetch, augment=data.augment,
-        include_negatives=negatives)
+        include_negatives=negatives, rotations=data.online_rotations)
     val_it = None if val_dir is None else ShardIterator(
         val_dir, data.eval_batch_size, shuffle=False, drop_remainder=False, prefetch=0,
         augment=None, include_negatives=negatives)
