@@ -72,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-command", default="", metavar="TEXT",
                    help="with --name: the command that trained the checkpoint (default: "
                         "rebuilt from its config and recipe)")
+    p.add_argument("--train-commit", default="", metavar="REV",
+                   help="with --name: the commit of the tree that trained the checkpoint "
+                        "(default: this tree's commit, the one exporting)")
     p.add_argument("--which", default="latest", choices=("best", "latest"),
                    help="checkpoint step of a workdir (default: latest, the final parameters; "
                         "'best' was chosen on the validation split)")
@@ -116,6 +119,7 @@ def record_for(args, found, argv) -> dict | None:
         args.name, cfg, found.train_data, names, accuracy=args.accuracy,
         accuracy_source=args.accuracy_source, training_description=args.training_data,
         workdir=str(workdir), origin=found.origin, train_command=args.train_command,
+        train_commit=args.train_commit,
         export_command=shlex.join(["python", "-m", "experiments.export",
                                    *(sys.argv[1:] if argv is None else argv)]))
 

@@ -10,6 +10,7 @@ from flax import serialization
 
 from graspformer_jax import configs as config_lib
 from graspformer_jax import inference
+from graspformer_jax.inference import export as export_lib
 from graspformer_jax.inference import predictor
 from graspformer_jax.inference.export import export_bundle
 from graspformer_jax.inference.live import device_function
@@ -97,7 +98,8 @@ def test_export_name_writes_a_shipped_bundle_with_its_record(tmp_path, random_pa
     ckpt.close()
     out = tmp_path / "demo"
     argv = ["--checkpoint", str(work), "--name", "demo", "--out", str(out), "--accuracy",
-            "3/4 top-1", "--accuracy-source", "docs/x.md", "--fixed-batch"]
+            "3/4 top-1", "--accuracy-source", "docs/x.md", "--fixed-batch",
+            "--train-commit", "1234abc"]
     assert export_cli.main(argv) == 0
     assert not (out / predictor.ORBAX_DIR).exists()
     meta = json.loads((out / predictor.BUNDLE_JSON).read_text())
@@ -108,6 +110,8 @@ def test_export_name_writes_a_shipped_bundle_with_its_record(tmp_path, random_pa
     assert record["training_data"]["n_images"] == 2 and record["image_size"] == SIZE
     assert record["accuracy"] == {"text": "3/4 top-1", "source": "docs/x.md"}
     assert record["categories"] is None and record["reproduce"]["checkpoint"]["step"] == 3
+    assert record["reproduce"]["commit"] == "1234abc"  # the training tree, not the exporting one
+    assert record["reproduce"]["export_commit"] == export_lib.repo_commit()
     assert record["reproduce"]["export"] == "python -m experiments.export " + " ".join(
         a if " " not in a else f"'{a}'" for a in argv)
     words = record["reproduce"]["train"].split()

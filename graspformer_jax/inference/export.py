@@ -263,8 +263,11 @@ def describe_training_data(train_cfg, train_data: dict) -> str:
 def shipped_record(name: str, train_cfg, train_data: dict, categories, *, accuracy: str = "",
                    accuracy_source: str = "", training_description: str = "",
                    workdir: str = "", origin: dict | None = None,
-                   export_command: str = "", train_command: str = "") -> dict:
-    """The ``record.json`` of a shipped model (layout in ``inference/shipped.py``)."""
+                   export_command: str = "", train_command: str = "",
+                   train_commit: str = "") -> dict:
+    """The ``record.json`` of a shipped model (layout in ``inference/shipped.py``):
+    ``reproduce.commit`` is the tree that trained it (``train_commit``, default the exporting
+    tree's), ``reproduce.export_commit`` the exporting tree's."""
     ids = list(train_data.get("source_ids") or ())
     return {
         "name": name, "recipe": train_cfg.recipe,
@@ -273,7 +276,8 @@ def shipped_record(name: str, train_cfg, train_data: dict, categories, *, accura
                           "n_images": len(ids), "source_ids": ids,
                           "source_sizes": dict(train_data.get("source_sizes") or {})},
         "reproduce": {"train": train_command or training_command(train_cfg, workdir),
-                      "export": export_command, "commit": repo_commit(),
+                      "export": export_command, "commit": train_commit or repo_commit(),
+                      "export_commit": repo_commit(),
                       "checkpoint": dict(origin or {})},
         "accuracy": {"text": accuracy or "not measured", "source": accuracy_source or None},
         "categories": list(categories) if categories else None,
