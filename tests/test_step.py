@@ -1,13 +1,16 @@
-"""The train step on the swin_test model (jitted as the loop jits it): loss goes down, runs are
-deterministic, padding rows do not count, and the eval step returns the head contract's
-shapes."""
+"""The train step (jitted as the loop jits it): loss goes down, runs are deterministic, padding
+rows do not count, and the eval step returns the head contract's shapes. The model is swin_test
+with one block a stage (the shifted-window blocks are tested in test_swin.py and trained by
+every tiny run): what is tested here is the step, and none of the three train steps compiled
+here is shared with another test, so each costs its whole compile (about half of swin_test's
+with two blocks a stage, as for the device check's smoke model)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config
+from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config, swin_config
 from graspformer_jax.models.detector import GraspDetector
 from graspformer_jax.training import programs, sharding
 from graspformer_jax.training.optim import optimizer_at, weight_decay_mask
@@ -20,6 +23,8 @@ from graspformer_jax.training.step import (
 )
 
 S = 64
+# swin_test, one block a stage: the step's tests need a real detector, not two blocks a stage.
+MODEL = detector_config("swin_test", encoder=swin_config("swin_test", depths=(1, 1, 1, 1)))
 
 
 def _batch(seed=0, b=2, g=4):
@@ -40,7 +45,7 @@ def _batch(seed=0, b=2, g=4):
 
 @pytest.fixture(scope="module")
 def setup():
-    model = GraspDetector(detector_config("swin_test"))
+    model = GraspDetector(MODEL)
     cfg = OptimConfig(name="adamw", lr=3e-3, weight_decay=0.01, schedule="constant",
                       clip_norm=5.0)
     optimizer = optimizer_at(cfg)

@@ -15,7 +15,10 @@ from graspformer_jax.training import loop
 from graspformer_jax.training.logging import read_jsonl
 
 FIXTURE = Path(__file__).parent / "fixtures" / "vmrd"
-TINY = ["model=swin_test", "data.image_size=64", "data.batch_size=2", "data.eval_batch_size=2",
+# swin_test with one block a stage: this run's program is its own (31 classes, batch 2), and
+# what is tested is the multi-class reporting, not the encoder's depth.
+TINY = ["model=swin_test", "model.encoder.depths=(1, 1, 1, 1)", "data.image_size=64",
+        "data.batch_size=2", "data.eval_batch_size=2",
         "loop.steps=4", "loop.log_every=2", "loop.eval_every=2", "loop.checkpoint_every=4",
         "loop.eval_candidates=20", "optim.warmup_steps=1", "loop.tensorboard=false",
         "data.augment=off"]
