@@ -13,40 +13,38 @@ scale-free updates would hide in the parameters. Measured over the 10 steps: 1.6
 the losses, 2.2e-7 relative on the gradient norms (0.46 to 0.83), 5.8e-7 absolute on the
 parameters; the test allows 1e-4 on all three.
 
-Each run is a subprocess: ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` must be set
-before jax is imported."""
+The 4-device runs are subprocesses (``XLA_FLAGS=--xla_force_host_platform_device_count=4`` must
+be set before jax is imported: this file run as a script); the 1-device run is the same function
+in the test process, whose one CPU device it uses, while the first 4-device run compiles."""
 
 import json
 import os
 import shutil
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from jax.sharding import PartitionSpec
 from tiny import TINY_QUIET
 
+from graspformer_jax import configs as C
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
+from graspformer_jax.training import loop
+from graspformer_jax.training.logging import read_jsonl
 
 REPO = Path(__file__).resolve().parents[1]
 RTOL = 1e-4
 PARAM_ATOL = 1e-4
 
-SCRIPT = textwrap.dedent("""
-    import json, sys
-    import jax
-    import numpy as np
-    from graspformer_jax import configs as C
-    from graspformer_jax.training import loop
-    from graspformer_jax.training.logging import read_jsonl
 
-    shards, workdir, overrides, resume = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), \\
-        sys.argv[4] == "1"
-    cfg = C.build_config("default", overrides + [f"data.shards={shards}"])
+def run_and_report(shards: str, workdir: str, overrides: list[str], resume: bool) -> dict:
+    """Train the default recipe with ``overrides`` on ``shards`` in ``workdir`` on every device
+    of this process; save the final parameters beside it and return what the test compares."""
+    cfg = C.build_config("default", [*overrides, f"data.shards={shards}"])
     run = loop.setup(cfg, workdir, resume=resume, log=lambda t: None)
     try:
         loop.run_steps(run)
@@ -54,16 +52,13 @@ SCRIPT = textwrap.dedent("""
         run.close()
     specs = sorted({str(x.sharding.spec) for x in jax.tree.leaves(run.state.params)})
     flat = jax.tree_util.tree_flatten_with_path(jax.device_get(run.state.params))[0]
-    np.savez(workdir + "/final_params.npz",
+    np.savez(f"{workdir}/final_params.npz",
              **{jax.tree_util.keystr(k): np.asarray(v) for k, v in flat})
     result = loop.finish(run)
-    train = [r for r in read_jsonl(result.workdir + "/metrics.jsonl") if r["kind"] == "train"]
-    print("RESULT " + json.dumps({"devices": jax.device_count(), "steps": result.steps,
-                                  "losses": [r["loss"] for r in train],
-                                  "grad_norms": [r["grad_norm"] for r in train],
-                                  "param_specs": specs,
-                                  "val_accuracy": result.val_accuracy}))
-""")
+    train = [r for r in read_jsonl(f"{result.workdir}/metrics.jsonl") if r["kind"] == "train"]
+    return {"devices": jax.device_count(), "steps": result.steps,
+            "losses": [r["loss"] for r in train], "grad_norms": [r["grad_norm"] for r in train],
+            "param_specs": specs, "val_accuracy": result.val_accuracy}
 
 
 @pytest.fixture(scope="module")
@@ -74,16 +69,16 @@ def shards(tmp_path_factory):
     return out
 
 
-def _start(devices: int, shards: Path, workdir: Path, overrides=TINY_QUIET,
-           resume=False) -> subprocess.Popen:
+def _start(shards: Path, workdir: Path, overrides, resume=False) -> subprocess.Popen:
+    """``run_and_report`` on 4 forced CPU devices, in a subprocess (this file as a script)."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO),
            "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} "
-                        f"--xla_force_host_platform_device_count={devices}"}
+                        "--xla_force_host_platform_device_count=4"}
     for name in ("GRASPFORMER_COORDINATOR", "GRASPFORMER_NUM_PROCESSES",
                  "GRASPFORMER_PROCESS_ID", "GRASPFORMER_AUTO_DISTRIBUTED"):
         env.pop(name, None)
     return subprocess.Popen(
-        [sys.executable, "-c", SCRIPT, str(shards), str(workdir), json.dumps(list(overrides)),
+        [sys.executable, __file__, str(shards), str(workdir), json.dumps(list(overrides)),
          "1" if resume else "0"],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -101,10 +96,16 @@ def _finish(proc: subprocess.Popen) -> dict:
 
 
 def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
-    # The two runs compile independently: side by side.
-    started = [_start(1, shards, tmp_path / "one"),
-               _start(4, shards, tmp_path / "four", [*TINY_QUIET, "loop.fsdp=2"])]
-    one, four = [_finish(proc) for proc in started]
+    # The 4-device run compiles its own program in a subprocess while this process trains on
+    # one device (TINY's program, compiled by the suite's earlier runs).
+    started = _start(shards, tmp_path / "four", [*TINY_QUIET, "loop.fsdp=2"])
+    try:
+        one = run_and_report(str(shards), str(tmp_path / "one"), list(TINY_QUIET), False)
+    except BaseException:
+        started.kill()
+        started.wait()
+        raise
+    four = _finish(started)
     assert (one["devices"], four["devices"]) == (1, 4)
     assert one["steps"] == four["steps"] == 10
     assert len(four["losses"]) == 10 and np.all(np.isfinite(four["losses"]))
@@ -126,7 +127,13 @@ def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
     # for bit (same devices, same batches, same keys).
     for later in ("8", "10"):
         shutil.rmtree(tmp_path / "four" / "checkpoints" / later)
-    resumed = _finish(_start(4, shards, tmp_path / "four", [*TINY_QUIET, "loop.fsdp=2"],
+    resumed = _finish(_start(shards, tmp_path / "four", [*TINY_QUIET, "loop.fsdp=2"],
                              resume=True))
     assert resumed["steps"] == 10
     np.testing.assert_array_equal(resumed["losses"], four["losses"])
+
+
+if __name__ == "__main__":  # a 4-device run: SHARDS WORKDIR OVERRIDES_JSON RESUME(0/1)
+    report = run_and_report(sys.argv[1], sys.argv[2], json.loads(sys.argv[3]),
+                            sys.argv[4] == "1")
+    print("RESULT " + json.dumps(report))
