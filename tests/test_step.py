@@ -2,8 +2,8 @@
 rows do not count, and the eval step returns the head contract's shapes. The model is swin_test
 with one block a stage (the shifted-window blocks are tested in test_swin.py and trained by
 every tiny run): what is tested here is the step, and none of the three train steps compiled
-here is shared with another test, so each costs its whole compile (about half of swin_test's
-with two blocks a stage, as for the device check's smoke model)."""
+here is shared with another test, so each costs its whole compile (at O0: 31.5 CPU s to trace
+and compile against 36.5 with two blocks a stage; this module 95 against 115 CPU s)."""
 
 import jax
 import jax.numpy as jnp
