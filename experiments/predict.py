@@ -1,11 +1,11 @@
 """Detect grasps in images with a shipped model, a checkpoint or an exported bundle.
 
     python -m experiments.predict pcd0100r.png                     # the shipped cornell model
-    python -m experiments.predict --model scenes scene.png
+    python -m experiments.predict --model cornell image.png
     python -m experiments.predict --checkpoint runs/default images/ --viz out/
     python -m experiments.predict --frames run.mp4                 # or --frames a_folder/
 
-Without ``--checkpoint`` the shipped ``cornell`` model is used (``--model scenes``: the other);
+Without ``--checkpoint`` the shipped ``cornell`` model is used (``--model NAME``: another shipped model);
 a line on stderr names the model, its training data and its accuracy. A folder among the
 images stands for every image file in it. Images are read as RGB
 (``data.readers.sample.read_rgb``, as ``Predictor.predict`` reads a path). The latest (final)
