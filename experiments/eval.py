@@ -38,7 +38,6 @@ import sys
 from pathlib import Path
 
 from graspformer_jax.cli import (
-    add_vote_iou_argument,
     command,
     crop_arg,
     quiet_libraries,
@@ -49,7 +48,7 @@ from graspformer_jax.evaluation import report as report_lib
 from graspformer_jax.evaluation.validation import MAPG_RANK_DECAY
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.inference.live import model_line, open_cli_model
-from graspformer_jax.inference.options import add_model_arguments
+from graspformer_jax.inference.options import add_filter_arguments, add_model_arguments
 from graspformer_jax.inference.predictor import DecodeSettings
 from graspformer_jax.inference.tta import SPEC_HELP
 
@@ -75,11 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="N", help="candidate grasps per image before NMS, for a checkpoint "
                                      "(a bundle's is fixed at export) (default: %(default)s; "
                                      "--top-k is the old spelling)")
-    p.add_argument("--score-threshold", type=float, default=None,
-                   help="drop grasps scoring below this (default: the model's; 0)")
-    p.add_argument("--nms-iou", type=float, default=None,
-                   help="rotated NMS overlap (default: the model's; 0.5)")
-    add_vote_iou_argument(p, " unless the model stores one")
+    add_filter_arguments(p)
     p.add_argument("--max-grasps", type=_optional_int, default=None,
                    help="grasps kept per image after NMS: N or 'all' (default: the model's: a "
                         f"bundle's stored value, else {DecodeSettings.max_grasps})")

@@ -5,9 +5,9 @@
     python -m experiments.predict --checkpoint runs/default images/ --viz out/
     python -m experiments.predict --frames run.mp4                 # or --frames a_folder/
 
-Without ``--checkpoint`` the shipped ``cornell`` model is used (``--model NAME``: another shipped model);
-a line on stderr names the model, its training data and its accuracy. A folder among the
-images stands for every image file in it. Images are read as RGB
+Without ``--checkpoint`` the shipped ``cornell`` model is used (``--model NAME``: another
+shipped model); a line on stderr names the model, its training data and its accuracy. A
+folder among the images stands for every image file in it. Images are read as RGB
 (``data.readers.sample.read_rgb``, as ``Predictor.predict`` reads a path). The latest (final)
 parameters of a workdir are used unless ``--which best``; the step is recorded per image
 (``checkpoint``: step, best/latest, EMA or raw). A fixed crop box that does not fit an image,

@@ -17,7 +17,8 @@ SCENES = ROOT.parent / "shared" / "data" / "jacquard_scenes" / "JPEGImages"
 # One real image per model, of the kind it was trained on.
 IMAGES = {"cornell": ROOT / "graspformer_jax" / "assets" / "cornell_mini" / "01" /
           "pcd0105r.png",
-          "scenes": next(iter(sorted(SCENES.glob("*.jpg"))), SCENES / "missing.jpg")}  # not yet shipped
+          # a scene for the multi-object model, once one ships (shipped.SHIPPED)
+          "scenes": next(iter(sorted(SCENES.glob("*.jpg"))), SCENES / "missing.jpg")}
 MAX_MEGABYTES = 15
 
 

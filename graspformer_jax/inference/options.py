@@ -33,6 +33,11 @@ def add_decode_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
                    help="score each predicted category's r-th grasp x DECAY**r, so each "
                         "category's best grasp comes first (default: the model's; off)")
+    add_filter_arguments(p)
+
+
+def add_filter_arguments(p: argparse.ArgumentParser) -> None:
+    """``--score-threshold``, ``--nms-iou`` and ``--vote-iou``, each the model's by default."""
     p.add_argument("--score-threshold", type=float, default=None,
                    help="drop grasps scoring below this (default: the model's; 0)")
     p.add_argument("--nms-iou", type=float, default=None,
