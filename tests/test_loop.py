@@ -178,7 +178,7 @@ def test_workdir_misuse_is_refused(tmp_path, shards):
     earlier.close()
     with pytest.raises(ck.CheckpointError, match=r"steps \[3\].*pass --resume"):
         loop.train(cfg, work, resume=False)
-    with pytest.raises(ShardError, match="expected shard sets"):
+    with pytest.raises(ShardError, match=r"expected the shard set .*train \(from data_prep\)"):
         loop.train(C.apply_override(cfg, f"data.shards={tmp_path}"), tmp_path / "x")
 
 
