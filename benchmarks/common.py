@@ -191,11 +191,14 @@ def peak_rss_of(command: Sequence[str], env: dict | None = None, timeout: float 
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and ``os.replace``."""
+    """Write ``text`` to ``path`` through a temporary file and ``os.replace``, mode 0644 (as
+    ``graspformer_jax.fileio`` does; not imported here: ``bench_torch.py`` runs in a venv
+    without the package)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     with os.fdopen(fd, "w") as f:
         f.write(text)
+    os.chmod(tmp, 0o644)  # mkstemp makes it private
     os.replace(tmp, path)
 
 
