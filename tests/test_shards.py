@@ -227,3 +227,41 @@ def test_stored_parameters_map_back_to_source_pixels(clean):
         assert back.shape == original.shape  # no grasp was dropped on these samples
         np.testing.assert_allclose(back[:, :4], original[:, :4], atol=2e-3)
         assert np.all(geometry.angle_difference(back[:, 4], original[:, 4]) < 1e-4)
+
+
+def test_a_failed_shard_write_is_raised_and_leaves_the_set_incomplete(clean, tmp_path,
+                                                                      monkeypatch):
+    """The shards are written by a background thread: a write that fails there (a full disk)
+    is raised to the caller, the set gets no manifest, and a re-run resumes after the shards
+    that were complete and gives the clean run's content."""
+    real, calls = shards.atomic_save_npy, [0]
+
+    def failing(path, array):
+        calls[0] += 1
+        if calls[0] == 25:  # in the third shard (10 files a shard)
+            raise OSError(28, "No space left on device", str(path))
+        return real(path, array)
+
+    monkeypatch.setattr(shards, "atomic_save_npy", failing)
+    out = tmp_path / "full"
+    with pytest.raises(OSError, match="No space left on device"):
+        prepare_cornell(cornell.EMBEDDED_CORNELL, out, **SMALL)
+    assert not (out / "train" / "manifest.json").exists()
+    assert sorted(p.name for p in (out / "train").glob("shard-*.json")) == [
+        "shard-00000.json", "shard-00001.json"]
+    monkeypatch.setattr(shards, "atomic_save_npy", real)
+    report = prepare_cornell(cornell.EMBEDDED_CORNELL, out, **SMALL)
+    assert report["splits"]["train"]["resumed_shards"] == 2
+    a, b = _arrays(out / "train"), _arrays(clean[0] / "train")
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_recorded_checksums_are_those_of_the_files(clean):
+    """The sha256 in each shard record (hashed from the bytes written, not read back) is the
+    file's."""
+    out, _ = clean
+    for record in json.loads((out / "train" / "manifest.json").read_text())["shards"]:
+        for info in record["files"].values():
+            path = out / "train" / info["file"]
+            assert info["bytes"] == path.stat().st_size
+            assert info["sha256"] == shards._sha256(path), info["file"]

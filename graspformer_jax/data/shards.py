@@ -24,6 +24,7 @@ The full format is in ``docs/data.md``.
 
 from __future__ import annotations
 
+import concurrent.futures
 import copy
 import datetime
 import fcntl
@@ -66,14 +67,21 @@ def _fsync_replace(tmp: Path, final: Path) -> None:
 
 
 def atomic_save_npy(path, array: np.ndarray) -> dict:
-    """``np.save`` through a temporary file and ``os.replace``; returns the file record."""
+    """``np.save`` through a temporary file and ``os.replace``; returns the file record. The
+    checksum is of the bytes written (the file's header, read back, then the array's memory:
+    ``write_array`` writes the raw C-order data after its header), not of a second read."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    array = np.ascontiguousarray(array)
     with open(tmp, "wb") as f:
-        np.lib.format.write_array(f, np.ascontiguousarray(array), allow_pickle=False)
+        np.lib.format.write_array(f, array, allow_pickle=False)
+        size = f.tell()
+    with open(tmp, "rb") as f:
+        digest = hashlib.sha256(f.read(size - array.nbytes))
+    digest.update(array.reshape(-1).view(np.uint8))
     _fsync_replace(tmp, path)
     return {"file": path.name, "shape": list(array.shape), "dtype": str(array.dtype),
-            "bytes": path.stat().st_size, "sha256": _sha256(path)}
+            "bytes": size, "sha256": digest.hexdigest()}
 
 
 def config_hash(config: dict, source_ids: list[str]) -> str:
@@ -122,6 +130,11 @@ class ShardWriter:
         self.complete = False
         self.resumed_shards = 0
         self._pending_state = None
+        # one background thread writes the shards in order (file writes, fsync and hashing
+        # release the GIL), so the caller keeps transforming or receiving the next samples;
+        # at most one shard is in flight
+        self._writer: concurrent.futures.ThreadPoolExecutor | None = None
+        self._writing: concurrent.futures.Future | None = None
         self.dir.mkdir(parents=True, exist_ok=True)
         # one writer per directory: a second process waits here, then finds the set complete
         self._lock_file = open(self.dir / LOCK, "a+")  # noqa: SIM115 (held until finish)
@@ -135,7 +148,11 @@ class ShardWriter:
             self.release()
 
     def release(self) -> None:
-        """Release the directory lock (done by ``finish``; the OS does it if the process dies)."""
+        """Release the directory lock (done by ``finish``; the OS does it if the process dies),
+        after the shard being written, if any, is on disk or has failed."""
+        if self._writer is not None:
+            self._writer.shutdown(wait=True)
+            self._writer = None
         if self._lock_file is not None:
             fcntl.flock(self._lock_file, fcntl.LOCK_UN)
             self._lock_file.close()
@@ -224,7 +241,7 @@ class ShardWriter:
         n = len(samples)
         g = max(1, max(len(s.grasps) for s in samples))
         arrays = {
-            "image": np.stack([s.image for s in samples]).astype(np.uint8),
+            "image": np.stack([s.image for s in samples], dtype=np.uint8),
             "grasps": _pad_stack([s.grasps for s in samples], g, (5,), np.float32),
             "count": np.array([len(s.grasps) for s in samples], np.int32),
             "classes": _pad_stack([s.classes for s in samples], g, (), np.int32),
@@ -250,18 +267,33 @@ class ShardWriter:
             arrays["negatives"] = _pad_stack(negatives, max(1, max(len(a) for a in negatives)),
                                              (5,), np.float32)
             arrays["neg_count"] = np.array([len(a) for a in negatives], np.int32)
-        name = f"shard-{k:05d}"
-        files = {field: atomic_save_npy(self.dir / f"{name}.{field}.npy", a)
-                 for field, a in arrays.items()}
         last = items[-1]
         record = {
-            "name": name, "count": n, "offset": sum(s["count"] for s in self.shards),
-            "max_grasps": g, "files": files, "config_hash": self.hash,
-            "cursor": [last[1], last[2] + 1], "state": last[3],
+            "name": f"shard-{k:05d}", "count": n,
+            "offset": sum(s["count"] for s in self.shards), "max_grasps": g,
+            "files": None,  # filled in by the writer thread
+            "config_hash": self.hash, "cursor": [last[1], last[2] + 1], "state": last[3],
             "category_ids": sorted({int(c) for s in samples for c in s.classes}),
         }
-        atomic_write_json(self.dir / f"{name}.json", record)
+        self._wait_for_write()
+        if self._writer is None:
+            self._writer = concurrent.futures.ThreadPoolExecutor(
+                1, thread_name_prefix="shard-writer")
+        self._writing = self._writer.submit(self._write_shard, record, arrays)
         self.shards.append(record)
+
+    def _write_shard(self, record: dict, arrays: dict) -> None:
+        """Write one shard's arrays, then its JSON record (which marks it complete)."""
+        name = record["name"]
+        record["files"] = {field: atomic_save_npy(self.dir / f"{name}.{field}.npy", a)
+                           for field, a in arrays.items()}
+        atomic_write_json(self.dir / f"{name}.json", record)
+
+    def _wait_for_write(self) -> None:
+        """Block until the shard in flight is written; its error, if any, is raised here."""
+        writing, self._writing = self._writing, None
+        if writing is not None:
+            writing.result()
 
     def _categories(self) -> dict:
         """``{"categories": ...}`` (names, count, largest and present ids) when names are set."""
@@ -277,6 +309,7 @@ class ShardWriter:
         if self.buffer:
             self._flush(self.buffer)
             self.buffer = []
+        self._wait_for_write()
         fields = {}
         if self.shards:
             for field, info in self.shards[0]["files"].items():
