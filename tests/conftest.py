@@ -9,10 +9,12 @@ that made it. A cached executable is the same compiled program, so bit-for-bit c
 between runs are unaffected.
 
 The tests' programs are compile-bound (tiny models, a few steps each), so they are compiled at
-LLVM optimisation level 0 (``--xla_backend_optimization_level=0``, appended to any
-``XLA_FLAGS`` and inherited by subprocesses): on this 2-core CPU the test model's train step
-compiles 2.2x faster and runs 2.4x slower. Users' runs, the CV and the benchmarks keep XLA's
-default level."""
+LLVM optimisation level 0 (``--xla_backend_optimization_level=0``) and with XLA:CPU's older
+elemental emitters instead of its fusion emitters (``--xla_cpu_use_fusion_emitters=false``),
+both appended to any ``XLA_FLAGS`` and inherited by subprocesses. On this 2-core CPU level 0
+makes the test model's train step compile 2.2x faster (and run 2.4x slower); the elemental
+emitters then take its compile from about 24 to 15 s and a tiny 2-step run from about 63 to
+40 s. Users' runs, the CV and the benchmarks keep XLA's defaults."""
 
 import atexit
 import os
@@ -25,11 +27,15 @@ if "GRASPFORMER_TESTS_JAX_CACHE" not in os.environ:  # the first pytest process:
     os.environ["GRASPFORMER_TESTS_JAX_CACHE"] = _CACHE
 _CACHE = os.environ["GRASPFORMER_TESTS_JAX_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
-os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+# every program, however small: each subprocess would otherwise recompile the dozens of
+# sub-second programs a run dispatches (a tiny run in a new process with a warm cache: 59 -> 52 s,
+# measured on this 2-core machine while it was busy)
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 os.environ["GRASPFORMER_JAX_CACHE"] = _CACHE  # the CLIs' enable_compilation_cache()
-_FAST_COMPILE = "--xla_backend_optimization_level=0"
-if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
+_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+for _flag in _FAST_COMPILE:
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
 import jax  # noqa: E402  (after the cache variables, which jax reads at import)
 import numpy as np  # noqa: E402

@@ -68,35 +68,26 @@ def _batch(seed=0, b=4, g=4):
             "valid": np.ones((b,), bool)}
 
 
-def perturbed(params, scale: float = 0.02):
-    """Parameters plus N(0, scale) noise: wakes up zero-initialised output layers (at init the
-    box branch outputs exactly 0 in any dtype, which would make its comparison empty)."""
-    leaves, treedef = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.PRNGKey(7), len(leaves))
-    return jax.tree.unflatten(treedef, [x + scale * jax.random.normal(k, x.shape, x.dtype)
-                                        for x, k in zip(leaves, keys, strict=True)])
-
-
-def test_bf16_detector_loss_matches_float32_and_trains_float32_params():
+def test_bf16_detector_loss_matches_float32_and_trains_float32_params(random_params):
     from graspformer_jax.configs import ObjectiveConfig, OptimConfig, detector_config
     from graspformer_jax.models.detector import GraspDetector
     from graspformer_jax.training.optim import optimizer_at
-    from graspformer_jax.training.state import create_train_state
+    from graspformer_jax.training.state import TrainState
     from graspformer_jax.training.step import make_loss_fn, make_train_step
 
     model = GraspDetector(detector_config("swin_test"))
     bf16_model = MixedPrecisionModel(model, "bfloat16")
     objective = ObjectiveConfig(level_assignment="all")
     optimizer = optimizer_at(OptimConfig(name="sgd", lr=0.01, momentum=0.9, schedule="constant"))
-    tx = optimizer(0.01)
-    state = jax.jit(lambda: create_train_state(bf16_model, tx, jax.random.PRNGKey(0), S))()
-    state = state.replace(params=perturbed(state.params))
+    # Random parameters (every head active: at init the box branch outputs exactly 0 in any
+    # dtype, which would leave its comparison empty), made in NumPy: no init program to compile.
+    params = jax.tree.map(jnp.asarray, random_params(detector_config("swin_test"), S, seed=7))
     batch = _batch()
     rng = jax.random.PRNGKey(1)
 
     def loss_of(m):
         loss_fn = make_loss_fn(m, objective)
-        return jax.jit(lambda p, b: loss_fn(p, b, rng, False))(state.params, batch)
+        return jax.jit(lambda p, b: loss_fn(p, b, rng, False))(params, batch)
 
     loss32, terms32 = loss_of(model)
     loss16, terms16 = loss_of(bf16_model)
@@ -112,6 +103,8 @@ def test_bf16_detector_loss_matches_float32_and_trains_float32_params():
     assert training_model(model) is model
     # Traced, not compiled: the step's output dtypes. That the bf16 step runs and trains close
     # to float32 is test_loop's bf16 run (through the config and the loop).
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                       opt_state=optimizer(0.01).init(params))
     new_state, metrics = jax.eval_shape(make_train_step(bf16_cfg, optimizer, objective), state,
                                         batch, rng, np.float32(0.01))
     dtypes = {leaf.dtype for leaf in jax.tree.leaves((new_state.params, new_state.opt_state))
