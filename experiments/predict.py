@@ -1,7 +1,7 @@
 """Detect grasps in images with a shipped model, a checkpoint or an exported bundle.
 
     python -m experiments.predict pcd0100r.png                     # the shipped cornell model
-    python -m experiments.predict --model cornell image.png
+    python -m experiments.predict --model scenes scene.jpg         # the multi-object model
     python -m experiments.predict --checkpoint runs/default images/ --viz out/
     python -m experiments.predict --frames run.mp4                 # or --frames a_folder/
 

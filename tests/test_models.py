@@ -17,8 +17,8 @@ SCENES = ROOT.parent / "shared" / "data" / "jacquard_scenes" / "JPEGImages"
 # One real image per model, of the kind it was trained on.
 IMAGES = {"cornell": ROOT / "graspformer_jax" / "assets" / "cornell_mini" / "01" /
           "pcd0105r.png",
-          # a scene for the multi-object model, once one ships (shipped.SHIPPED)
-          "scenes": next(iter(sorted(SCENES.glob("*.jpg"))), SCENES / "missing.jpg")}
+          # a test scene (not one it trained on) for the multi-object model
+          "scenes": SCENES / "10299.jpg"}
 MAX_MEGABYTES = 15
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 MODELS_DIR = Path(__file__).resolve().parents[1] / "assets" / "models"
 #: The models the package ships; ``DEFAULT_MODEL`` is what ``experiments.predict`` and
 #: ``experiments.eval`` use without ``--checkpoint``.
-SHIPPED = ("cornell",)  # a multi-object "scenes" model is not shipped yet
+SHIPPED = ("cornell", "scenes")
 DEFAULT_MODEL = "cornell"
 RECORD_FILE = "record.json"
 _NAME = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
