@@ -1,6 +1,7 @@
 """Evaluate a shipped model, a checkpoint or an exported bundle on shards or a raw dataset folder.
 
     python -m experiments.eval --model cornell --data ../shared/data/cornell_sample
+    python -m experiments.eval --model scenes --data ../shared/data/jacquard_scenes
     python -m experiments.eval --checkpoint runs/default --data runs/default/data
     python -m experiments.eval --checkpoint runs/cornell --data /data/cornell_test --out eval/
     python -m experiments.eval --checkpoint bundle/ --data shards/vmrd --split val

@@ -2,7 +2,8 @@
 
     pip install -e '.[serve]'
     python -m experiments.serve                         # the shipped cornell model, port 8080
-    python -m experiments.serve --checkpoint bundle/ --port 9000
+    python -m experiments.serve --model scenes --port 9000
+    python -m experiments.serve --checkpoint bundle/
     curl --data-binary @pcd0100r.png http://127.0.0.1:8080/predict
 
 ``POST /predict`` takes a PNG or JPEG body and answers JSON grasps in the image's own pixels

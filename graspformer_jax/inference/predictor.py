@@ -308,7 +308,7 @@ def _check_params_fit(params, exported, where: str) -> None:
 def load(directory, *, crop=None, settings: DecodeSettings | None = None,
          foreign_crop: str = "centre", tta: str | None = None, precompile: bool = True,
          cache: bool | str = True) -> Predictor:
-    """Open an exported bundle, or a shipped model by name (``"cornell"``:
+    """Open an exported bundle, or a shipped model by name (``"cornell"``, ``"scenes"``:
     ``inference.shipped``), as a :class:`Predictor` (needs only jax, flax.serialization,
     NumPy, OpenCV and shapely). ``crop`` / ``settings`` override the bundle's defaults;
     ``foreign_crop`` is the Predictor's policy for a fixed crop that does not suit an image.
