@@ -60,12 +60,6 @@ def _sha256(path: Path, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
-def _fsync_replace(tmp: Path, final: Path) -> None:
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-
-
 def atomic_save_npy(path, array: np.ndarray) -> dict:
     """``np.save`` through a temporary file and ``os.replace``; returns the file record. The
     checksum is of the bytes written (the file's header, read back, then the array's memory:
@@ -73,13 +67,14 @@ def atomic_save_npy(path, array: np.ndarray) -> dict:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     array = np.ascontiguousarray(array)
-    with open(tmp, "wb") as f:
+    with open(tmp, "w+b") as f:
         np.lib.format.write_array(f, array, allow_pickle=False)
         size = f.tell()
-    with open(tmp, "rb") as f:
+        f.seek(0)
         digest = hashlib.sha256(f.read(size - array.nbytes))
+        os.fsync(f.fileno())
     digest.update(array.reshape(-1).view(np.uint8))
-    _fsync_replace(tmp, path)
+    os.replace(tmp, path)
     return {"file": path.name, "shape": list(array.shape), "dtype": str(array.dtype),
             "bytes": size, "sha256": digest.hexdigest()}
 
