@@ -43,6 +43,24 @@ import pytest  # noqa: E402
 
 from graspformer_jax.training.checkpoints import abstract_params  # noqa: E402
 
+# The modules that take longest (wall seconds on 2 cores with two workers, docs/testing.md),
+# longest first. pyproject's addopts run the suite on two pytest-xdist workers that take whole
+# modules in collection order ("--dist loadfile --no-loadscope-reorder"): these start at once
+# and the short modules fill in at the end, so both workers finish together.
+LONGEST_FIRST = (
+    "test_train_cli.py", "test_loop.py", "test_loop_sharded.py", "test_device_check.py",
+    "test_cv.py", "test_inference.py", "test_readme.py", "test_end_to_end.py", "test_step.py",
+    "test_sweep.py", "test_cv_ensemble.py", "test_distributed.py", "test_vmrd_training.py",
+    "test_swin.py", "test_detector.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    """The :data:`LONGEST_FIRST` modules first, in that order; the rest (and every module's
+    own tests) keep their order."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
 
 @pytest.fixture(scope="session")
 def random_params():
