@@ -95,11 +95,12 @@ def test_quick_start_is_the_two_commands_ci_and_the_end_to_end_test_run():
     assert commands == ["pip install -e '.[dev]' && python -m experiments.train",
                         "pip install -e '.[dev]' && python -m pytest -q"]
     ci = (ROOT / ".ci" / "run").read_text()
-    assert "pip install -q -e '.[dev]'" in ci and ci.strip().endswith("python -m pytest -q")
+    assert re.search(r"pip install -q (--no-compile )?-e '\.\[dev\]'", ci)
+    assert ci.strip().endswith("python -m pytest -q")
     e2e = (ROOT / "tests" / "test_train_cli.py").read_text()
     assert re.search(r'"-m", "experiments.train", \*args', e2e)  # _cli runs the module ...
     assert "def test_no_argument_default_run_in_a_fresh_directory(tmp_path):\n" \
-           "    run = _cli([], cwd=tmp_path)" in e2e  # ... with no argument, in a fresh dir
+           "    run = _cli([], cwd=tmp_path, optimise=True)" in e2e  # ... no argument, a fresh dir
 
 
 def test_quick_start_output_has_the_lines_the_run_prints():
