@@ -9,9 +9,10 @@ Tolerance: the sharded step sums the batch in another order (partial sums per de
 all-reduce / reduce-scatter), so float32 results differ by rounding only; AdamW's first steps
 (sign-like updates) amplify that in near-zero gradients. The gradient norm is the guard against
 a wrong reduction (a sum instead of a mean over the data axis doubles it), which AdamW's
-scale-free updates would hide in the parameters. Measured over the 10 steps: 1.6e-7 relative on
+scale-free updates would hide in the parameters. Measured over 10 steps: 1.6e-7 relative on
 the losses, 2.2e-7 relative on the gradient norms (0.46 to 0.83), 5.8e-7 absolute on the
-parameters; the test allows 1e-4 on all three.
+parameters; the test allows 1e-4 on all three. The runs are 6 steps long (checkpoints at steps
+4 and 6): a step on 4 virtual devices of a 2-core CPU takes seconds.
 
 The 4-device runs are subprocesses (``XLA_FLAGS=--xla_force_host_platform_device_count=4`` must
 be set before jax is imported: this file run as a script); the 1-device run is the same function
@@ -39,6 +40,7 @@ from graspformer_jax.training.logging import read_jsonl
 REPO = Path(__file__).resolve().parents[1]
 RTOL = 1e-4
 PARAM_ATOL = 1e-4
+RUN = [*TINY_QUIET, "loop.steps=6"]  # TINY's program (the run's length does not enter it)
 
 
 def run_and_report(shards: str, workdir: str, overrides: list[str], resume: bool) -> dict:
@@ -98,17 +100,17 @@ def _finish(proc: subprocess.Popen) -> dict:
 def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
     # The 4-device run compiles its own program in a subprocess while this process trains on
     # one device (TINY's program, compiled by the suite's earlier runs).
-    started = _start(shards, tmp_path / "four", [*TINY_QUIET, "loop.fsdp=2"])
+    started = _start(shards, tmp_path / "four", [*RUN, "loop.fsdp=2"])
     try:
-        one = run_and_report(str(shards), str(tmp_path / "one"), list(TINY_QUIET), False)
+        one = run_and_report(str(shards), str(tmp_path / "one"), RUN, False)
     except BaseException:
         started.kill()
         started.wait()
         raise
     four = _finish(started)
     assert (one["devices"], four["devices"]) == (1, 4)
-    assert one["steps"] == four["steps"] == 10
-    assert len(four["losses"]) == 10 and np.all(np.isfinite(four["losses"]))
+    assert one["steps"] == four["steps"] == 6
+    assert len(four["losses"]) == 6 and np.all(np.isfinite(four["losses"]))
     np.testing.assert_allclose(four["losses"], one["losses"], rtol=RTOL)
     np.testing.assert_allclose(four["grad_norms"], one["grad_norms"], rtol=RTOL)
     assert min(one["grad_norms"]) > 1e-3  # norms that could show a factor of 2
@@ -123,13 +125,11 @@ def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
     assert len(set(one["losses"])) > 1
 
     # Resume from the sharded checkpoint of step 4 (restored into the FSDP layout): drop the
-    # later ones, resume on 4 devices; steps 5-10 are retrained and log the same losses bit
+    # later one, resume on 4 devices; steps 5 and 6 are retrained and log the same losses bit
     # for bit (same devices, same batches, same keys).
-    for later in ("8", "10"):
-        shutil.rmtree(tmp_path / "four" / "checkpoints" / later)
-    resumed = _finish(_start(shards, tmp_path / "four", [*TINY_QUIET, "loop.fsdp=2"],
-                             resume=True))
-    assert resumed["steps"] == 10
+    shutil.rmtree(tmp_path / "four" / "checkpoints" / "6")
+    resumed = _finish(_start(shards, tmp_path / "four", [*RUN, "loop.fsdp=2"], resume=True))
+    assert resumed["steps"] == 6
     np.testing.assert_array_equal(resumed["losses"], four["losses"])
 
 
