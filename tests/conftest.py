@@ -32,6 +32,9 @@ os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
 # measured on this 2-core machine while it was busy)
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 os.environ["GRASPFORMER_JAX_CACHE"] = _CACHE  # the CLIs' enable_compilation_cache()
+# two workers on one GPU (a machine without JAX_PLATFORMS=cpu): each takes memory as it needs it
+# instead of preallocating most of the device, which would leave the other none
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 _FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 for _flag in _FAST_COMPILE:
     if _flag not in os.environ.get("XLA_FLAGS", ""):
