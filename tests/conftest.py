@@ -21,6 +21,8 @@ import os
 import shutil
 import tempfile
 
+from tiny import ELEMENTAL_EMITTERS, LLVM_O0
+
 if "GRASPFORMER_TESTS_JAX_CACHE" not in os.environ:  # the first pytest process: make the cache
     _CACHE = tempfile.mkdtemp(prefix="graspformer-tests-jax-cache-")
     atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
@@ -35,8 +37,7 @@ os.environ["GRASPFORMER_JAX_CACHE"] = _CACHE  # the CLIs' enable_compilation_cac
 # two workers on one GPU (a machine without JAX_PLATFORMS=cpu): each takes memory as it needs it
 # instead of preallocating most of the device, which would leave the other none
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
-for _flag in _FAST_COMPILE:
+for _flag in (LLVM_O0, ELEMENTAL_EMITTERS):
     if _flag not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 

@@ -95,7 +95,7 @@ def test_quick_start_is_the_two_commands_ci_and_the_end_to_end_test_run():
     assert commands == ["pip install -e '.[dev]' && python -m experiments.train",
                         "pip install -e '.[dev]' && python -m pytest -q"]
     ci = (ROOT / ".ci" / "run").read_text()
-    assert re.search(r"pip install -q (--no-compile )?-e '\.\[dev\]'", ci)
+    assert "pip install -q --no-compile -e '.[dev]'" in ci
     assert ci.strip().endswith("python -m pytest -q")
     e2e = (ROOT / "tests" / "test_train_cli.py").read_text()
     assert re.search(r'"-m", "experiments.train", \*args', e2e)  # _cli runs the module ...

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from tiny import TINY_ONE_ROTATION, as_set_args
+from tiny import LLVM_O0, TINY_ONE_ROTATION, as_set_args
 
 from experiments import train as T
 from graspformer_jax import configs as C
@@ -19,19 +19,16 @@ from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 REPO = Path(__file__).resolve().parents[1]
 
 
-# tests/conftest.py's LLVM level 0: the suite's tiny programs compile faster at it, but the
+# The suite's LLVM level 0 (tiny.LLVM_O0): the tiny programs compile faster at it, but the
 # quick start's 288 steps run 3x slower per step (0.54 against 0.18 s median, both with the
 # suite's elemental emitters, on this 2-core machine), which outweighs its faster compile
 # (the whole run 214 against 181 s from a cold cache, measured alone).
-O0 = "--xla_backend_optimization_level=0"
-
-
 def _cli(args, cwd, timeout=900, *, optimise=False):
     """``python -m experiments.train ARGS`` in ``cwd``; ``optimise``: at XLA's default LLVM
     level instead of the suite's level 0."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)}
     if optimise:
-        env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if f != O0)
+        env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if f != LLVM_O0)
     return subprocess.run([sys.executable, "-m", "experiments.train", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
 

@@ -7,6 +7,11 @@ each distinct program once (in process, and through the session's persistent com
 subprocesses). The tests that train therefore start from these settings unchanged and add only
 what does not split the program (logging, TensorBoard, monitoring evaluation, the data)."""
 
+# The suite's XLA:CPU flags (tests/conftest.py appends them to XLA_FLAGS): LLVM level 0 and the
+# elemental emitters, both faster to compile for programs that run a few steps.
+LLVM_O0 = "--xla_backend_optimization_level=0"
+ELEMENTAL_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+
 TINY = (
     "model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
     "loop.steps=10", "loop.log_every=2", "loop.eval_every=4", "loop.checkpoint_every=4",
