@@ -12,7 +12,7 @@ import shapely
 
 from graspformer_jax import geometry
 from graspformer_jax.configs import Augment
-from graspformer_jax.data import augment, shards, transforms
+from graspformer_jax.data import augment, iterator, shards, transforms
 from graspformer_jax.data.iterator import ShardIterator
 from graspformer_jax.data.prepare import prepare_cornell
 from graspformer_jax.data.readers import cornell
@@ -41,7 +41,8 @@ def test_batch_layout(data):
     it = ShardIterator(data, 8, seed=3)
     s = shards.ShardSet(data)
     b = next(it)
-    g = s.max_grasps
+    g = iterator.padded_rows(s.max_grasps)
+    assert g % iterator.LABEL_ROWS_MULTIPLE == 0 and s.max_grasps <= g < s.max_grasps + 8
     assert b["image"].shape == (8, 64, 64, 3) and b["image"].dtype == np.uint8
     assert b["grasps"].shape == (8, g, 5) and b["grasps"].dtype == np.float32
     assert b["count"].dtype == np.int32 and b["classes"].shape == (8, g)
@@ -53,6 +54,29 @@ def test_batch_layout(data):
         np.testing.assert_array_equal(b["grasps"][row, :n], s.field(int(i), "grasps"))
         assert not b["grasps"][row, n:].any()
     it.close()
+
+
+def test_label_rows_round_up_to_a_multiple_of_eight():
+    # by hand: the next multiple of 8 at or above the count, and at least 8
+    assert [iterator.padded_rows(n) for n in (0, 1, 6, 7, 8, 9, 16, 17)] == \
+        [8, 8, 8, 8, 8, 16, 16, 24]
+
+
+def test_folds_with_other_largest_counts_give_one_batch_shape(tmp_path):
+    """The embedded sample's two object folds hold at most 6 and 7 grasps an image: their
+    batches have one shape (so one compiled train step serves both folds)."""
+    largest, layouts = [], set()
+    for fold in (0, 1):
+        out = tmp_path / f"fold{fold}"
+        prepare_cornell(cornell.EMBEDDED_CORNELL, out, size=32, rotations=1, split="object",
+                        fold=fold, folds=2, seed=0, progress=False)
+        largest.append(shards.ShardSet(out / "train").max_grasps)
+        it = ShardIterator(out / "train", 2, prefetch=0, include_negatives=True)
+        b = next(it)
+        layouts.add((b["grasps"].shape, b["classes"].shape, b["negatives"].shape))
+        it.close()
+    assert largest[0] != largest[1]  # the folds differ (6 and 7 when this was written)
+    assert len(layouts) == 1, layouts
 
 
 def test_epoch_covers_every_sample_once_and_pads(data):

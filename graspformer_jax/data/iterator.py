@@ -2,10 +2,11 @@
 background prefetch, process sharding and optional online augmentation.
 
 Batches are dicts of NumPy arrays (``docs/interfaces.md``): ``image`` (B, S, S, 3) uint8,
-``grasps`` (B, G, 5) float32 zero padded to the manifest's G, ``count`` (B,) int32,
-``classes`` / ``instances`` (B, G) int32, ``valid`` (B,) bool (False for padding rows of a
-padded last batch), ``index`` (B,) int64 global sample index (-1 for padding rows); with
-``include_negatives`` also ``negatives`` (B, K, 5) float32 and ``neg_count`` (B,) int32.
+``grasps`` (B, G, 5) float32 zero padded to G (the manifest's largest count rounded up by
+:func:`padded_rows`), ``count`` (B,) int32, ``classes`` / ``instances`` (B, G) int32,
+``valid`` (B,) bool (False for padding rows of a padded last batch), ``index`` (B,) int64
+global sample index (-1 for padding rows); with ``include_negatives`` also ``negatives``
+(B, K, 5) float32 and ``neg_count`` (B,) int32.
 
 Epoch ``e`` visits the samples in the order ``permutation(SeedSequence([seed, e]))``; process
 ``p`` of ``P`` takes every ``P``-th sample of that order starting at ``p``, so processes are
@@ -39,6 +40,17 @@ from graspformer_jax.data.augment import augment_sample
 from graspformer_jax.data.shards import BOX_FIELDS, NEGATIVE_FIELDS, ShardError, ShardSet
 
 STATE_VERSION = 1
+#: A batch's grasp (and negative) rows are padded to a multiple of this at least the shard
+#: set's largest count: sets whose largest counts differ by a few rows (cross-validation folds,
+#: other splits, pretraining then training) give batches of one shape, so one compiled train
+#: step serves them all. The padded rows are masked out (``count``).
+LABEL_ROWS_MULTIPLE = 8
+
+
+def padded_rows(largest: int) -> int:
+    """``largest`` label rows rounded up to a multiple of :data:`LABEL_ROWS_MULTIPLE` (>= 1
+    multiple)."""
+    return LABEL_ROWS_MULTIPLE * max(1, math.ceil(largest / LABEL_ROWS_MULTIPLE))
 
 
 class ShardIterator:
@@ -47,7 +59,8 @@ class ShardIterator:
     ``batch_size`` is per process. ``drop_remainder=True`` drops the incomplete last batch;
     otherwise it is padded (``valid`` False). ``epochs=None`` iterates forever. ``prefetch``
     batches are prepared by a background thread (0: none). ``augment``: None, True, a dict
-    or an ``Augment``. ``max_grasps`` overrides the padding G (default: the manifest's).
+    or an ``Augment``. ``max_grasps`` overrides the padding G (default: the manifest's
+    largest count, rounded up by :func:`padded_rows`).
     ``include_boxes`` adds ``boxes``/``box_count``/``box_classes``/``box_instances`` when the
     shards have them (VMRD). ``include_negatives`` adds ``negatives``/``neg_count`` (Cornell
     ``cneg`` rectangles, moved with the augmentation; zeros for sets without them); a set
@@ -83,7 +96,8 @@ class ShardIterator:
             raise ValueError(f"rotations must be >= 1, got {rotations}")
         self.rotations = int(rotations)
         self.epochs = epochs
-        self.max_grasps = self.shards.max_grasps if max_grasps is None else int(max_grasps)
+        self.max_grasps = (padded_rows(self.shards.max_grasps) if max_grasps is None
+                           else int(max_grasps))
         self.include_boxes = include_boxes and self.shards.has_boxes
         self.max_negatives = None
         if include_negatives:
@@ -91,7 +105,7 @@ class ShardIterator:
                 raise ShardError(f"{self.shards.dir}: the shards hold no negative rectangles "
                                  "(written before they were stored, or not Cornell); "
                                  "re-run the data preparation")
-            self.max_negatives = max(1, self.shards.max_negatives)
+            self.max_negatives = padded_rows(self.shards.max_negatives)
         n = self.num_samples
         if drop_remainder:
             self.per_process = n // process_count
