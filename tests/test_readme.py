@@ -2,19 +2,16 @@
 it stays a guide (short, no lab-notebook detail), and the docs a user reads carry no commit
 hashes, clock times or internal work-item numbers.
 
-The quick start's training command in a fresh directory is the slow end-to-end test
-``tests/test_train_cli.py::test_no_argument_default_run_in_a_fresh_directory`` (not trained a
-second time here); this module checks that the README's commands are exactly what that test
-and CI (``.ci/run``) run."""
+The quick start's training command in a fresh directory, and the snippet's trained-parameters
+alternative on that run, are the slow end-to-end tests of ``tests/test_end_to_end.py`` (not
+trained a second time here); this module checks that the README's commands are exactly what
+that test and CI (``.ci/run``) run."""
 
 import re
 from pathlib import Path
 
 import numpy as np
 import pytest
-from tiny import TINY_QUIET, as_set_args
-
-from experiments import train as train_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -69,26 +66,6 @@ def test_readme_model_snippet_runs_and_maps_grasps_to_source_pixels(capsys):
     assert f"'x': {round(float(in_source[0, 0]), 2)}," in capsys.readouterr().out
 
 
-@pytest.mark.slow
-def test_readme_snippet_with_a_training_runs_weights(tmp_path, capsys):
-    """The commented alternative, uncommented as a user would, on a real (tiny, 2-step) run:
-    the model and the input size come from the run, so the grasps land inside the image."""
-    work = tmp_path / "run"
-    assert train_cli.main(["--workdir", str(work), *as_set_args(TINY_QUIET),
-                           "--set", "loop.steps=2", "--set", "data.rotations=1"]) == 0
-    capsys.readouterr()
-    code = model_snippet()
-    assert code.count(TRAINED) == 1
-    code = code.replace(TRAINED, TRAINED[2:].replace("runs/default", str(work)))
-    namespace = run_snippet(code)  # the swin_cpu/224 line stays: the run's values replace it
-    assert namespace["images"].shape == (1, 64, 64, 3)  # the run's 64 px, not 224
-    grasps, in_source = namespace["grasps"], namespace["in_source"]
-    assert len(grasps) >= 1 and np.all(np.isfinite(in_source))
-    assert np.all((in_source[:, 0] >= 0) & (in_source[:, 0] < 640))
-    assert np.all((in_source[:, 1] >= 0) & (in_source[:, 1] < 480))
-    check_source_mapping(grasps, in_source, 64)
-
-
 def test_quick_start_is_the_two_commands_ci_and_the_end_to_end_test_run():
     (block,) = [b for b in fenced_blocks("bash") if "pytest" in b and "experiments.train" in b]
     commands = [line.split("#", 1)[0].strip() for line in block.strip().splitlines()]
@@ -97,10 +74,10 @@ def test_quick_start_is_the_two_commands_ci_and_the_end_to_end_test_run():
     ci = (ROOT / ".ci" / "run").read_text()
     assert "pip install -q --no-compile -e '.[dev]'" in ci
     assert ci.strip().endswith("python -m pytest -q")
-    e2e = (ROOT / "tests" / "test_train_cli.py").read_text()
-    assert re.search(r'"-m", "experiments.train", \*args', e2e)  # _cli runs the module ...
-    assert "def test_no_argument_default_run_in_a_fresh_directory(tmp_path):\n" \
-           "    run = _cli([], cwd=tmp_path, optimise=True)" in e2e  # ... no argument, a fresh dir
+    e2e = (ROOT / "tests" / "test_end_to_end.py").read_text()
+    # quick_start runs the module with no argument, in a fresh directory (the module fixture's)
+    assert '[sys.executable, "-m", "experiments.train"], cwd=cwd,' in e2e
+    assert 'cwd = tmp_path_factory.mktemp("fresh")\n    return quick_start(cwd), cwd' in e2e
 
 
 def test_quick_start_output_has_the_lines_the_run_prints():

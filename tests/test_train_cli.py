@@ -1,5 +1,6 @@
-"""``python -m experiments.train``: argument handling, and the no-argument default run end to end
-in a fresh directory (slow: a few minutes on a 2-core CPU; CI runs it)."""
+"""``python -m experiments.train``: argument handling, its one-line errors as a subprocess, and a
+run without validation. (The no-argument quick start in a fresh directory is in
+``tests/test_end_to_end.py``.)"""
 
 import json
 import os
@@ -9,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from tiny import LLVM_O0, TINY_ONE_ROTATION, as_set_args
+from tiny import TINY_ONE_ROTATION, as_set_args
 
 from experiments import train as T
 from graspformer_jax import configs as C
@@ -19,16 +20,9 @@ from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 REPO = Path(__file__).resolve().parents[1]
 
 
-# The suite's LLVM level 0 (tiny.LLVM_O0): the tiny programs compile faster at it, but the
-# quick start's 288 steps run 3x slower per step (0.54 against 0.18 s median, both with the
-# suite's elemental emitters, on this 2-core machine), which outweighs its faster compile
-# (the whole run 214 against 181 s from a cold cache, measured alone).
-def _cli(args, cwd, timeout=900, *, optimise=False):
-    """``python -m experiments.train ARGS`` in ``cwd``; ``optimise``: at XLA's default LLVM
-    level instead of the suite's level 0."""
+def _cli(args, cwd, timeout=900):
+    """``python -m experiments.train ARGS`` in ``cwd``."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)}
-    if optimise:
-        env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if f != LLVM_O0)
     return subprocess.run([sys.executable, "-m", "experiments.train", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
@@ -134,39 +128,16 @@ def test_extend_needs_resume(capsys):
     assert "--extend continues a run: pass it with --resume" in capsys.readouterr().err
 
 
-@pytest.mark.slow
-def test_no_argument_default_run_in_a_fresh_directory(tmp_path):
-    run = _cli([], cwd=tmp_path, optimise=True)
-    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    out = run.stdout
-    assert re.search(r"^step \d+/\d+ \(\d+%\) ep \d+ \| loss\(weighted\) [0-9.]+ \| "
-                     r"terms\(unweighted\) box .* img/s", out, re.M)
-    assert re.search(r"^val step \d+: accuracy [0-9.]+ ", out, re.M)
-    done = re.search(r"^done: (\d+) steps .* val accuracy ([0-9.]+) \(top-1, 4 images; "
-                     r"best .*\); checkpoint (\S+)$", out, re.M)
-    assert done, out[-2000:]
-    work = tmp_path / "runs" / "default"
-    checkpoint = Path(done.group(3))
-    assert checkpoint == work / "checkpoints" / done.group(1)
-    assert (checkpoint / "params").is_dir() and (checkpoint / "meta").is_dir()
-    assert (work / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert C.load_config(work / "config.json") == C.get_recipe("default")
-    result = json.loads((work / "result.json").read_text())
-    assert result["val_accuracy"] == pytest.approx(float(done.group(2)), abs=5e-4)
-    assert any((work / "tensorboard").iterdir())
-    assert (work / "data" / "train").is_dir()  # prepared on first use inside the workdir
-
-
-def test_training_without_validation_is_said_and_keeps_final_parameters(tmp_path):
+def test_training_without_validation_is_said_and_keeps_final_parameters(tmp_path, capsys):
     """``data.val_fraction=0``: every image trains, no validation runs (said at start and in
     the summary), ``result.json`` has no accuracy, and the final checkpoint is written."""
-    run = _cli(["--workdir", str(tmp_path / "w"), *as_set_args(TINY_ONE_ROTATION),
-                "--set", "data.val_fraction=0"], cwd=tmp_path)
-    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
-    assert "validation: none (data.val_fraction=0)" in run.stdout
-    assert "val step" not in run.stdout
-    assert re.search(r"^done: 10 steps .*; no validation; checkpoint ", run.stdout, re.M)
-    assert "20 train / 0 val samples" in run.stdout  # all 20 embedded images, one rotation
+    assert T.main(["--workdir", str(tmp_path / "w"), *as_set_args(TINY_ONE_ROTATION),
+                   "--set", "data.val_fraction=0"]) == 0
+    out = capsys.readouterr().out
+    assert "validation: none (data.val_fraction=0)" in out
+    assert "val step" not in out
+    assert re.search(r"^done: 10 steps .*; no validation; checkpoint ", out, re.M)
+    assert "20 train / 0 val samples" in out  # all 20 embedded images, one rotation
     result = json.loads((tmp_path / "w" / "result.json").read_text())
     assert result["val_accuracy"] is None and result["steps"] == 10
     assert (tmp_path / "w" / "checkpoints" / "10").is_dir()

@@ -11,6 +11,8 @@ what does not split the program (logging, TensorBoard, monitoring evaluation, th
 # elemental emitters, both faster to compile for programs that run a few steps.
 LLVM_O0 = "--xla_backend_optimization_level=0"
 ELEMENTAL_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+# The quick start's level instead of LLVM_O0 (tests/test_end_to_end.py): its 288 steps.
+QUICK_START_LEVEL = "--xla_backend_optimization_level=1"
 
 TINY = (
     "model=swin_test", "data.image_size=64", "data.batch_size=4", "data.eval_batch_size=4",
