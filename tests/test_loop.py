@@ -35,6 +35,7 @@ from graspformer_jax.training import checkpoints as ck
 from graspformer_jax.training import init_from, loop
 from graspformer_jax.training.logging import read_jsonl
 from graspformer_jax.training.state import TrainState, init_params
+from graspformer_jax.training.step import make_loss_fn
 
 REPO = Path(__file__).resolve().parents[1]
 # A run that stops for ever after step ARGV[2] (the test kills it), started as a script.
@@ -90,8 +91,10 @@ def _wait_for(predicate, proc, timeout=400.0):
 
 
 def test_sigkill_then_resume_reproduces_uninterrupted_losses(tmp_path, shards):
-    full = _train_cli(tmp_path / "full", shards)
-    assert full.returncode == 0, full.stdout + full.stderr
+    # The uninterrupted run in this process (the same program as the subprocesses', whose
+    # compile the session's cache shares); the killed one and its resume are processes.
+    cfg = C.build_config("default", [*TINY, f"data.shards={shards}"])
+    assert loop.train(cfg, tmp_path / "full", log=lambda text: None).steps == 10
 
     # Killed after step 6: the checkpoint of step 4 has landed, step 8's has not.
     work = tmp_path / "killed"
@@ -255,13 +258,12 @@ BF16_LOSS_RTOL = 1e-2
 
 @pytest.fixture(scope="module")
 def option_runs(tmp_path_factory, shards):
-    """{name: (losses per step, final params)} of four 4-step runs, and "initial": the
-    parameters they all start from."""
+    """{name: (losses per step, final params)} of three 4-step runs, "initial": the parameters
+    they all start from, and "hard_negatives": ([the first batch's loss], None)."""
     root = tmp_path_factory.mktemp("options")
     runs = {}
     for name, extra in (("float32", []), ("bfloat16", ["model.dtype=bfloat16"]),
-                        ("microbatches", ["loop.microbatches=4"]),
-                        ("hard_negatives", ["objective.hard_negative_weight=4"])):
+                        ("microbatches", ["loop.microbatches=4"])):
         cfg = C.build_config("default", OPTIONS + extra + [f"data.shards={shards}"])
         result = loop.train(cfg, root / name, log=lambda text: None)
         assert result.steps == 4
@@ -273,7 +275,25 @@ def option_runs(tmp_path_factory, shards):
     start = jax.jit(lambda: init_params(model, init_key, 64))()
     runs["initial"] = (None, [np.asarray(x) for x in jax.tree.leaves(start)])
     runs["workdir"] = (root / "float32", None)
+    runs["hard_negatives"] = ([first_loss(shards, root / "hard_negatives",
+                                          "objective.hard_negative_weight=4")], None)
     return runs
+
+
+def first_loss(shards, workdir, override: str) -> float:
+    """The weighted loss of a run's first batch at its initial parameters, forward only (one
+    program instead of a train step): the run's own set-up with ``override`` gives the batch
+    (its iterator reads what the objective needs) and the loss function of its objective."""
+    cfg = C.build_config("default", OPTIONS + [override, f"data.shards={shards}"])
+    run = loop.setup(cfg, workdir, log=lambda text: None)
+    try:
+        batch = run.to_device(next(run.train_it))
+        loss_fn = jax.jit(make_loss_fn(GraspDetector(cfg.model), cfg.objective),
+                          static_argnums=3)
+        loss, _ = loss_fn(run.state.params, batch, jax.random.fold_in(run.step_key, 0), True)
+    finally:
+        run.close()
+    return float(loss)
 
 
 def test_init_from_a_training_run_takes_its_final_encoder(option_runs):
@@ -346,10 +366,10 @@ def test_microbatches_give_the_update_of_one_whole_batch(option_runs):
         np.testing.assert_allclose(a, b, rtol=0, atol=MICRO_PARAM_ATOL)
 
 
-def test_hard_negative_weight_reaches_the_step_through_the_config(option_runs):
-    """objective.hard_negative_weight=4: the iterator reads the shards' cneg rectangles and the
-    first loss (same parameters, same batch) is the float32 run's plus three more times the
-    marked cells' confidence terms: strictly larger, finite."""
+def test_hard_negative_weight_reaches_the_loss_through_the_config(option_runs):
+    """objective.hard_negative_weight=4: the run's iterator reads the shards' cneg rectangles
+    and the first loss (same parameters, same batch) is the float32 run's plus three more
+    times the marked cells' confidence terms: strictly larger, finite."""
     losses, _ = option_runs["hard_negatives"]
     ref_losses, _ = option_runs["float32"]
     assert np.all(np.isfinite(losses))

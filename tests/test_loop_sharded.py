@@ -14,9 +14,11 @@ the losses, 2.2e-7 relative on the gradient norms (0.46 to 0.83), 5.8e-7 absolut
 parameters; the test allows 1e-4 on all three. The runs are 6 steps long (checkpoints at steps
 4 and 6): a step on 4 virtual devices of a 2-core CPU takes seconds.
 
-The 4-device runs are subprocesses (``XLA_FLAGS=--xla_force_host_platform_device_count=4`` must
-be set before jax is imported: this file run as a script); the 1-device run is the same function
-in the test process, whose one CPU device it uses, while the first 4-device run compiles."""
+The 4-device run and its resume are one subprocess (this file run as a script:
+``XLA_FLAGS=--xla_force_host_platform_device_count=4`` must be set before jax is imported; the
+resume is a new run in that process, which reads the step-4 checkpoint from disk, on the
+programs the first compiled); the 1-device run is the same function in the test process, whose
+one CPU device it uses, while the 4-device run compiles."""
 
 import json
 import os
@@ -43,9 +45,11 @@ PARAM_ATOL = 1e-4
 RUN = [*TINY_QUIET, "loop.steps=6"]  # TINY's program (the run's length does not enter it)
 
 
-def run_and_report(shards: str, workdir: str, overrides: list[str], resume: bool) -> dict:
+def run_and_report(shards: str, workdir: str, overrides: list[str], resume: bool,
+                   params_file: str = "final_params.npz") -> dict:
     """Train the default recipe with ``overrides`` on ``shards`` in ``workdir`` on every device
-    of this process; save the final parameters beside it and return what the test compares."""
+    of this process; save the final parameters beside it (``params_file``) and return what the
+    test compares."""
     cfg = C.build_config("default", [*overrides, f"data.shards={shards}"])
     run = loop.setup(cfg, workdir, resume=resume, log=lambda t: None)
     try:
@@ -54,7 +58,7 @@ def run_and_report(shards: str, workdir: str, overrides: list[str], resume: bool
         run.close()
     specs = sorted({str(x.sharding.spec) for x in jax.tree.leaves(run.state.params)})
     flat = jax.tree_util.tree_flatten_with_path(jax.device_get(run.state.params))[0]
-    np.savez(f"{workdir}/final_params.npz",
+    np.savez(f"{workdir}/{params_file}",
              **{jax.tree_util.keystr(k): np.asarray(v) for k, v in flat})
     result = loop.finish(run)
     train = [r for r in read_jsonl(f"{result.workdir}/metrics.jsonl") if r["kind"] == "train"]
@@ -71,8 +75,9 @@ def shards(tmp_path_factory):
     return out
 
 
-def _start(shards: Path, workdir: Path, overrides, resume=False) -> subprocess.Popen:
-    """``run_and_report`` on 4 forced CPU devices, in a subprocess (this file as a script)."""
+def _start(shards: Path, workdir: Path, overrides) -> subprocess.Popen:
+    """:func:`run_then_resume` on 4 forced CPU devices, in a subprocess (this file as a
+    script)."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO),
            "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} "
                         "--xla_force_host_platform_device_count=4"}
@@ -80,9 +85,18 @@ def _start(shards: Path, workdir: Path, overrides, resume=False) -> subprocess.P
                  "GRASPFORMER_PROCESS_ID", "GRASPFORMER_AUTO_DISTRIBUTED"):
         env.pop(name, None)
     return subprocess.Popen(
-        [sys.executable, __file__, str(shards), str(workdir), json.dumps(list(overrides)),
-         "1" if resume else "0"],
+        [sys.executable, __file__, str(shards), str(workdir), json.dumps(list(overrides))],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def run_then_resume(shards: str, workdir: str, overrides: list[str]) -> dict:
+    """The run, then (its last checkpoint removed) a resumed run from the one before: both
+    reports, ``{"run": ..., "resumed": ...}``."""
+    first = run_and_report(shards, workdir, overrides, False)
+    last = max(int(p.name) for p in (Path(workdir) / "checkpoints").iterdir() if p.name.isdigit())
+    shutil.rmtree(Path(workdir) / "checkpoints" / str(last))
+    resumed = run_and_report(shards, workdir, overrides, True, "resumed_params.npz")
+    return {"run": first, "resumed": resumed}
 
 
 def _finish(proc: subprocess.Popen) -> dict:
@@ -107,7 +121,8 @@ def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
         started.kill()
         started.wait()
         raise
-    four = _finish(started)
+    reports = _finish(started)
+    four = reports["run"]
     assert (one["devices"], four["devices"]) == (1, 4)
     assert one["steps"] == four["steps"] == 6
     assert len(four["losses"]) == 6 and np.all(np.isfinite(four["losses"]))
@@ -124,16 +139,17 @@ def test_fsdp_on_four_devices_matches_one_device_and_resumes(tmp_path, shards):
     # The parameters moved: a constant loss would match trivially.
     assert len(set(one["losses"])) > 1
 
-    # Resume from the sharded checkpoint of step 4 (restored into the FSDP layout): drop the
-    # later one, resume on 4 devices; steps 5 and 6 are retrained and log the same losses bit
-    # for bit (same devices, same batches, same keys).
-    shutil.rmtree(tmp_path / "four" / "checkpoints" / "6")
-    resumed = _finish(_start(shards, tmp_path / "four", [*RUN, "loop.fsdp=2"], resume=True))
+    # Resumed from the sharded checkpoint of step 4 (restored into the FSDP layout) after the
+    # step-6 one was removed, on 4 devices: steps 5 and 6 are retrained and log the same losses
+    # and end with the same parameters bit for bit (same devices, same batches, same keys).
+    resumed = reports["resumed"]
     assert resumed["steps"] == 6
     np.testing.assert_array_equal(resumed["losses"], four["losses"])
+    again = np.load(tmp_path / "four" / "resumed_params.npz")
+    for k in p4.files:
+        np.testing.assert_array_equal(again[k], p4[k], err_msg=k)
 
 
-if __name__ == "__main__":  # a 4-device run: SHARDS WORKDIR OVERRIDES_JSON RESUME(0/1)
-    report = run_and_report(sys.argv[1], sys.argv[2], json.loads(sys.argv[3]),
-                            sys.argv[4] == "1")
-    print("RESULT " + json.dumps(report))
+if __name__ == "__main__":  # the 4-device run and its resume: SHARDS WORKDIR OVERRIDES_JSON
+    print("RESULT " + json.dumps(run_then_resume(sys.argv[1], sys.argv[2],
+                                                 json.loads(sys.argv[3]))))
