@@ -28,8 +28,9 @@ more when the whole ``--budget`` runs out, whatever part is running then):
   phases fill it): the loss curve, no NaN, and the validation accuracy at the end.
 
 ``--smoke`` runs the same parts at tiny sizes (the ``swin_test`` model at 64 px, batch 4,
-seconds-long budgets): the test suite runs it, so the script is known to work, and to write
-the full table shape, before an accelerator is ever at hand.
+seconds-long budgets, the paper run for its 8 minimum steps): the test suite runs it, so the
+script is known to work, and to write the full table shape, before an accelerator is ever at
+hand.
 """
 
 from __future__ import annotations
@@ -95,6 +96,7 @@ class Sizes:
     paper_rotations: int = 18
     paper_eval_batch: int = 32
     paper_min_steps: int = 30  # the paper run trains at least this long, budget or not
+    paper_fills_budget: bool = True  # False: the paper run stops at paper_min_steps
     total_s: float = 470.0
     budgets: dict = dataclasses.field(default_factory=lambda: {
         "environment": 20, "matmul": 15, "train_bfloat16": 60, "train_float32": 50,
@@ -114,6 +116,7 @@ def smoke_model():
 
 SMOKE = Sizes(model="smoke", image_size=64, train_batch=4, throughput_batch=4, matmul_n=256,
               max_calls=5, paper_rotations=2, paper_eval_batch=4, paper_min_steps=8,
+              paper_fills_budget=False,  # the smoke run shows the part works, not its curve
               total_s=900.0,  # a safety net: the smoke run's compiles take what they take
               budgets={"environment": 20, "matmul": 5, "train_bfloat16": 20,
                        "train_float32": 20, "bundle": 30, "jax_encoder": 20, "timm": 30,
@@ -443,7 +446,8 @@ def part_paper_run(check: Check, budget: float) -> dict:
     losses, diverged, t1 = [], None, time.perf_counter()
     try:
         while run.step < run.total and (len(losses) < s.paper_min_steps
-                                        or time.perf_counter() < stop_at):
+                                        or (s.paper_fills_budget
+                                            and time.perf_counter() < stop_at)):
             losses.append(loop.train_one_step(run)["loss"])
     except loop.TrainingDiverged as err:
         diverged = str(err)

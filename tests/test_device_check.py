@@ -61,7 +61,8 @@ def test_smoke_run_measures_every_part(tmp_path):
     assert bundle["device_b1"]["fps"] == pytest.approx(1e3 / bundle["device_b1"]["median_ms"])
     assert bundle["device_b32"]["images_per_s"] > 0 and bundle["verification_max_abs_diff"] < 1e-3
     run = parts["paper_run"]
-    assert run["steps"] >= 3 and run["all_finite"] and run["diverged"] is None
+    assert run["steps"] == device_check.SMOKE.paper_min_steps  # not filling its budget
+    assert run["all_finite"] and run["diverged"] is None
     assert 0.0 <= run["evaluation"]["accuracy"] <= 1.0
     assert len(result["goals"]) == len(device_check.GOALS)
     table = (tmp_path / "device_check.md").read_text()
