@@ -9,7 +9,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from tiny import TINY_ONE_ROTATION, as_set_args
+from tiny import FOUR_STEPS, TINY_ONE_ROTATION, as_set_args
 
 from experiments import cv as cli
 from graspformer_jax import configs as C
@@ -25,7 +25,7 @@ from graspformer_jax.training.state import TrainState
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "cornell_sample"
 # No monitoring evaluation: a fold is scored once, at its end.
-CV_TINY = [*TINY_ONE_ROTATION, "loop.eval_every=0"]
+CV_TINY = [*TINY_ONE_ROTATION, "loop.eval_every=0", FOUR_STEPS]
 
 
 def _objects():
@@ -155,7 +155,7 @@ def test_cv_runs_resumes_and_aggregates(tmp_path, capsys):
     assert summary["complete"] and summary["folds_done"] == 2
     records = [json.loads((work / f"fold{f}" / cv.FOLD_FILENAME).read_text()) for f in (0, 1)]
     for r in records:
-        assert r["evaluated_step"] == 10 and r["which"] == "latest" and r["n_images"] == 10
+        assert r["evaluated_step"] == 4 and r["which"] == "latest" and r["n_images"] == 10
         assert r["cpu_seconds"] > 0 and r["load_average"]["samples"] >= 2
     accs = [r["accuracy"] for r in records]
     assert summary["accuracy"]["mean"] == pytest.approx(np.mean(accs))
@@ -193,7 +193,7 @@ def test_cv_runs_resumes_and_aggregates(tmp_path, capsys):
     (work / "fold1" / "train" / "result.json").unlink()
     assert cli.main(argv + ["--fold", "1"]) == 0
     out = capsys.readouterr().out
-    assert "fold 1: resuming" in out and "resume: step 10" in out
+    assert "fold 1: resuming" in out and "resume: step 4" in out
     again = json.loads((work / "fold1" / cv.FOLD_FILENAME).read_text())
     assert again["accuracy"] == records[1]["accuracy"] and again["resumed"]
 

@@ -5,14 +5,14 @@ The ensemble's arithmetic (mean raw head outputs, decoded once) is in test_infer
 import json
 
 import pytest
-from tiny import TINY_ONE_ROTATION, as_set_args
+from tiny import FOUR_STEPS, TINY_ONE_ROTATION, as_set_args
 
 from experiments import cv as cli
 from graspformer_jax.data.readers import cornell
 from graspformer_jax.studies import cv
 from graspformer_jax.studies import ensemble as cv_ensemble
 
-CV_TINY = [*TINY_ONE_ROTATION, "loop.eval_every=0"]
+CV_TINY = [*TINY_ONE_ROTATION, "loop.eval_every=0", FOUR_STEPS]
 BASE = ["--recipe", "default", "--src", str(cornell.EMBEDDED_CORNELL), "--folds", "2",
         *as_set_args(CV_TINY)]
 

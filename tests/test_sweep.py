@@ -8,7 +8,7 @@ import shutil
 
 import numpy as np
 import pytest
-from tiny import TINY_ONE_ROTATION, TINY_QUIET, as_set_args
+from tiny import FOUR_STEPS, TINY_ONE_ROTATION, TINY_QUIET, as_set_args
 
 from experiments import sweep as cli
 from graspformer_jax import configs as C
@@ -96,7 +96,8 @@ def test_sweep_skips_finished_and_resumes_interrupted(tmp_path):
                     progress=False)
     out = tmp_path / "sweep"
     # The suite's tiny run: the swept keys (seed, augmentation) leave its compiled step as is.
-    spec = S.SweepSpec("default", (*TINY_QUIET, f"data.shards={shards}"), seed=3, n_seeds=2)
+    spec = S.SweepSpec("default", (*TINY_QUIET, FOUR_STEPS, f"data.shards={shards}"), seed=3,
+                       n_seeds=2)
     runs = S.plan_runs(S.parse_grid(["data.augment.rotate=0,10"]), [])
     messages = []
     rows = S.sweep(spec, runs, out, log=messages.append)
@@ -115,7 +116,7 @@ def test_sweep_skips_finished_and_resumes_interrupted(tmp_path):
     messages.clear()
     again = S.sweep(spec, runs, out, log=messages.append)
     assert any(m.endswith(f"{runs[0].dirname()} finished earlier, skipped") for m in messages)
-    assert any("resume: step 10 from" in m for m in messages)  # nothing left to train
+    assert any("resume: step 4 from" in m for m in messages)  # nothing left to train
     assert again[1]["values"] == rows[1]["values"]
 
     # Point 0, seed 3 killed before its first checkpoint: redone from scratch, same numbers.
@@ -138,7 +139,7 @@ def test_sweep_cross_validates_each_point(tmp_path):
     out = tmp_path / "sweep"
     argv = ["--recipe", "default", "--out", str(out), "--cv", "2", "--cv-src",
             str(EMBEDDED_CORNELL), "--grid", "data.augment.rotate=0,10"]
-    assert cli.main(argv + as_set_args(TINY_ONE_ROTATION)) == 0
+    assert cli.main(argv + as_set_args([*TINY_ONE_ROTATION, FOUR_STEPS])) == 0
     with open(out / "results.csv") as f:
         table = list(csv.DictReader(f))
     assert [r["n"] for r in table] == ["2", "2"]  # 2 folds x 1 seed per point
@@ -146,4 +147,4 @@ def test_sweep_cross_validates_each_point(tmp_path):
                          "fold.json").read_text()) for f in (0, 1)]
     assert float(table[0]["accuracy_mean"]) == pytest.approx(
         np.mean([r["accuracy"] for r in folds]))
-    assert all(r["evaluated_step"] == 10 for r in folds)
+    assert all(r["evaluated_step"] == 4 for r in folds)

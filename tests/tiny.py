@@ -23,6 +23,10 @@ TINY = (
 TINY_QUIET = (*TINY, "loop.tensorboard=false")
 # TINY_QUIET on one offline rotation, for the runs that prepare their own data (CV, pretraining).
 TINY_ONE_ROTATION = (*TINY_QUIET, "data.rotations=1")
+# For the tests of what a study does with finished runs (sweeps, cross-validation, ensembles):
+# 4 steps write one checkpoint (at step 4) and validate once instead of three times each; the
+# program stays TINY's.
+FOUR_STEPS = "loop.steps=4"
 
 
 def as_set_args(overrides) -> list[str]:
