@@ -233,7 +233,9 @@ def test_an_ensemble_decodes_its_members_mean_raw_outputs(random_params):
     a, b = random_params(cfg, SIZE, seed=3), random_params(cfg, SIZE, seed=4)
     images = np.random.default_rng(0).integers(0, 256, (2, SIZE, SIZE, 3), dtype=np.uint8)
     model = GraspDetector(cfg)
-    outs = [model.apply({"params": p}, images, train=False) for p in (a, b)]
+    # one forward program for both members (op by op it dispatches ~400 small compiles)
+    forward = jax.jit(lambda p: model.apply({"params": p}, images, train=False))
+    outs = [forward(p) for p in (a, b)]
     mean = jax.tree.map(lambda x, y: ((np.float64(x) + np.float64(y)) / 2).astype(np.float32),
                         *outs)
     want = decode.device_outputs(mean, float(cfg.anchor_scale), 20)

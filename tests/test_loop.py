@@ -258,18 +258,19 @@ BF16_LOSS_RTOL = 1e-2
 
 @pytest.fixture(scope="module")
 def option_runs(tmp_path_factory, shards):
-    """{name: (losses per step, final params)} of three 4-step runs, "initial": the parameters
-    they all start from, and "hard_negatives": ([the first batch's loss], None)."""
+    """{name: (losses per step, final params)} of three 4-step runs (float32 a whole run, the
+    others its steps), "initial": the parameters they all start from, and "hard_negatives":
+    ([the first batch's loss], None)."""
     root = tmp_path_factory.mktemp("options")
-    runs = {}
-    for name, extra in (("float32", []), ("bfloat16", ["model.dtype=bfloat16"]),
-                        ("microbatches", ["loop.microbatches=4"])):
-        cfg = C.build_config("default", OPTIONS + extra + [f"data.shards={shards}"])
-        result = loop.train(cfg, root / name, log=lambda text: None)
-        assert result.steps == 4
-        _, params = ck.load_for_inference(root / name, which="latest")
-        runs[name] = (np.array([r["loss"] for r in _records(root / name, "train")]),
-                      [np.asarray(x) for x in jax.tree.leaves(params)])
+    # float32: a whole run (its checkpoint is the init_from tests' training run)
+    cfg = C.build_config("default", OPTIONS + [f"data.shards={shards}"])
+    assert loop.train(cfg, root / "float32", log=lambda text: None).steps == 4
+    _, params = ck.load_for_inference(root / "float32", which="latest")
+    runs = {"float32": (np.array([r["loss"] for r in _records(root / "float32", "train")]),
+                        [np.asarray(x) for x in jax.tree.leaves(params)])}
+    for name, extra in (("bfloat16", "model.dtype=bfloat16"),
+                        ("microbatches", "loop.microbatches=4")):
+        runs[name] = first_steps(shards, root / name, extra, 4)
     init_key = jax.random.split(jax.random.key(0))[0]  # the loop's key for loop.seed=0
     model = GraspDetector(C.resolve_model("swin_test"))
     start = jax.jit(lambda: init_params(model, init_key, 64))()
@@ -278,6 +279,20 @@ def option_runs(tmp_path_factory, shards):
     runs["hard_negatives"] = ([first_loss(shards, root / "hard_negatives",
                                           "objective.hard_negative_weight=4")], None)
     return runs
+
+
+def first_steps(shards, workdir, override: str, n: int):
+    """(losses, final parameters) of a run's first ``n`` steps with ``override``, through the
+    loop's set-up and steps: what the option tests compare, without the validation, the
+    checkpoint and the curves of a whole run."""
+    cfg = C.build_config("default", OPTIONS + [override, f"data.shards={shards}"])
+    run = loop.setup(cfg, workdir, log=lambda text: None)
+    try:
+        losses = np.array([loop.train_one_step(run)["loss"] for _ in range(n)])
+        params = [np.asarray(x) for x in jax.tree.leaves(jax.device_get(run.state.params))]
+    finally:
+        run.close()
+    return losses, params
 
 
 def first_loss(shards, workdir, override: str) -> float:
