@@ -10,6 +10,7 @@ batches see the same network): micro-batches are the same update up to float rou
 1e-6. bf16 keeps 8 significant bits: measured 0.09 % relative on the losses after 4 steps and
 4e-4 absolute on the parameters; the test allows 1 % on the losses."""
 
+import contextlib
 import json
 import os
 import re
@@ -281,34 +282,35 @@ def option_runs(tmp_path_factory, shards):
     return runs
 
 
-def first_steps(shards, workdir, override: str, n: int):
-    """(losses, final parameters) of a run's first ``n`` steps with ``override``, through the
-    loop's set-up and steps: what the option tests compare, without the validation, the
-    checkpoint and the curves of a whole run."""
+@contextlib.contextmanager
+def option_run(shards, workdir, override: str):
+    """``loop.setup`` of the OPTIONS run with ``override`` (closed on exit): its iterator, its
+    state and its step, without a whole run's validation, checkpoint and curves."""
     cfg = C.build_config("default", OPTIONS + [override, f"data.shards={shards}"])
     run = loop.setup(cfg, workdir, log=lambda text: None)
     try:
-        losses = np.array([loop.train_one_step(run)["loss"] for _ in range(n)])
-        params = [np.asarray(x) for x in jax.tree.leaves(jax.device_get(run.state.params))]
+        yield run
     finally:
         run.close()
-    return losses, params
+
+
+def first_steps(shards, workdir, override: str, n: int):
+    """(losses, final parameters) of a run's first ``n`` steps with ``override``."""
+    with option_run(shards, workdir, override) as run:
+        losses = np.array([loop.train_one_step(run)["loss"] for _ in range(n)])
+        return losses, [np.asarray(x) for x in jax.tree.leaves(jax.device_get(run.state.params))]
 
 
 def first_loss(shards, workdir, override: str) -> float:
     """The weighted loss of a run's first batch at its initial parameters, forward only (one
-    program instead of a train step): the run's own set-up with ``override`` gives the batch
-    (its iterator reads what the objective needs) and the loss function of its objective."""
-    cfg = C.build_config("default", OPTIONS + [override, f"data.shards={shards}"])
-    run = loop.setup(cfg, workdir, log=lambda text: None)
-    try:
+    program instead of a train step): the batch from the run's iterator (it reads what the
+    objective needs), the loss function of its objective."""
+    with option_run(shards, workdir, override) as run:
         batch = run.to_device(next(run.train_it))
-        loss_fn = jax.jit(make_loss_fn(GraspDetector(cfg.model), cfg.objective),
+        loss_fn = jax.jit(make_loss_fn(GraspDetector(run.cfg.model), run.cfg.objective),
                           static_argnums=3)
         loss, _ = loss_fn(run.state.params, batch, jax.random.fold_in(run.step_key, 0), True)
-    finally:
-        run.close()
-    return float(loss)
+        return float(loss)
 
 
 def test_init_from_a_training_run_takes_its_final_encoder(option_runs):
