@@ -18,7 +18,7 @@ README = ROOT / "README.md"
 FULL_SIZE = 'detector_config("swin_cpu"), 224, None'
 TINY = 'detector_config("swin_test"), 64, None'
 TRAINED = '# cfg, params = load_for_inference("runs/default")'
-MAX_README_LINES = 260
+MAX_README_LINES = 250
 USER_DOCS = [README, *sorted((ROOT / "docs").glob("*.md"))]  # docs/lab/ is the notebook
 ALL_DOCS = [*USER_DOCS, *sorted((ROOT / "docs" / "lab").glob("*.md"))]
 
