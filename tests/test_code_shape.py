@@ -1,4 +1,5 @@
-"""The package's shape: no function over 80 lines (the project's rule: small, pure functions)."""
+"""The package's shape: no function over 80 lines (the project's rule: small, pure functions),
+and the training loop short enough to read in one sitting."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "graspformer_jax"
 MAX_LINES = 80
+MAX_LOOP_LINES = 450  # training/loop.py: one run's set-up, steps and finish, nothing else
 
 
 def function_lengths() -> list[tuple[int, str]]:
@@ -28,3 +30,8 @@ def test_no_function_is_longer_than_80_lines():
     assert len(lengths) > 100  # the walk found the package's functions
     too_long = [f"{where} ({n} lines)" for n, where in lengths if n >= MAX_LINES]
     assert not too_long, "functions of 80 lines or more: " + ", ".join(too_long)
+
+
+def test_training_loop_stays_one_run_in_at_most_450_lines():
+    lines = (PACKAGE / "training" / "loop.py").read_text().splitlines()
+    assert len(lines) <= MAX_LOOP_LINES, f"graspformer_jax/training/loop.py has {len(lines)} lines"
