@@ -42,7 +42,8 @@ def test_batch_layout(data):
     s = shards.ShardSet(data)
     b = next(it)
     g = iterator.padded_rows(s.max_grasps)
-    assert g % iterator.LABEL_ROWS_MULTIPLE == 0 and s.max_grasps <= g < s.max_grasps + 8
+    multiple = iterator.LABEL_ROWS_MULTIPLE
+    assert g % multiple == 0 and s.max_grasps <= g < s.max_grasps + multiple
     assert b["image"].shape == (8, 64, 64, 3) and b["image"].dtype == np.uint8
     assert b["grasps"].shape == (8, g, 5) and b["grasps"].dtype == np.float32
     assert b["count"].dtype == np.int32 and b["classes"].shape == (8, g)
