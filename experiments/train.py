@@ -88,9 +88,12 @@ def data_overrides(data: str, overrides: list[str]) -> list[str]:
     """The ``--set`` values that ``--data DATA`` stands for: ``data.shards`` for shards from
     data_prep (a folder with ``train/``), ``data.source`` for a raw dataset folder (and, for
     a VMRD folder without a ``data.split`` override, its official split). DataError naming
-    the folder and the data_prep command for anything else."""
+    the folder: one that does not exist, or anything else (with the data_prep command)."""
     root = Path(data).expanduser()
-    if not root.exists() or (root / "train").is_dir() or (root / "manifest.json").is_file():
+    if not root.exists():
+        raise DataError(f"{root}: no such folder (--data takes shards from data_prep or a raw "
+                        "Cornell, VMRD or Jacquard folder)", "missing_source")
+    if (root / "train").is_dir() or (root / "manifest.json").is_file():
         return [f"data.shards={data}"]  # shards: the loop checks train/ and val/ at start
     try:
         layout = folder_layout(root)

@@ -82,7 +82,8 @@ def test_model_set_by_name_then_field():
     ("model=not_a_model", "unknown model config 'not_a_model'"),
     ("optim.name=bogus", "optim.name: 'bogus' is not one of ('sgd', 'adamw')"),
     ("model.dtype=float64", "model.dtype: 'float64' is not one of"),
-    ("loop.microbatches=0", "loop.microbatches=0: LoopConfig.microbatches must be >= 1"),
+    ("loop.microbatches=0",
+     "loop.microbatches=0: LoopConfig.microbatches must be in [1, 4096], got 0"),
     ("data=3", "set the fields of this section"),
     ("loop.steps", "must look like key=value"),
     ("loop.seed.x=1", "has no field 'x'"),
@@ -248,3 +249,51 @@ def test_new_step_fields_reach_set_list_keys_and_json(tmp_path):
 def test_a_folder_named_by_digits_stays_a_string():
     cfg = C.build_config("default", ["data.shards=2024", "init_from=runs/1,2"])
     assert cfg.data.shards == "2024" and cfg.init_from == "runs/1,2"
+
+
+# ----------------------------------------------------------------------------- ranges
+
+
+def test_every_numeric_field_declares_its_range():
+    """A numeric field added without a range fails here: each one's range is part of its
+    class's definition (``configs.base.ranged``)."""
+    from config_probes import numeric_fields
+
+    from graspformer_jax.configs import base
+
+    fields = numeric_fields()
+    assert len(fields) > 60 and "model.n_angle_bins" in dict(fields)
+    missing = [key for key, f in fields if base.field_range(f) is None]
+    assert not missing, f"numeric config fields without a declared range: {missing}"
+
+
+def test_each_probe_is_one_error_line_naming_the_key_or_accepted():
+    """0, -1, NaN and 1e12 in every numeric field, through ``train --set``: refused with one
+    ``error:`` line that names the key (exit 2), or accepted (tests/test_train_cli.py then
+    trains with every accepted value). Never a traceback."""
+    from config_probes import PROBES, numeric_fields, probe
+
+    bad = []
+    accepted = set()
+    for key, _ in numeric_fields():
+        for text in PROBES:
+            code, err = probe(key, text)
+            if code == 0:
+                accepted.add((key, text))
+                continue
+            lines = err.strip().splitlines()
+            if not (code == 2 and len(lines) == 1 and lines[0].startswith("error: ")
+                    and key in lines[0]):
+                bad.append(f"{key}={text}: exit {code}, {err!r}")
+    assert not bad, "\n".join(bad)
+    for key in ("model.n_angle_bins", "model.encoder.window_size", "data.image_size",
+                "data.batch_size", "optim.lr", "loop.eval_candidates"):
+        assert not any((key, text) in accepted for text in PROBES), key
+    assert not any(text in ("nan", "1e12") for _, text in accepted), sorted(accepted)
+
+
+def test_a_saved_config_out_of_range_names_its_key(tmp_path):
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({"model": {"n_angle_bins": 0}}))
+    with pytest.raises(C.ConfigError, match=r"model\.n_angle_bins"):
+        C.load_config(path)

@@ -27,13 +27,15 @@ def _cli(args, cwd, timeout=900):
                           capture_output=True, text=True, timeout=timeout)
 
 
-def test_print_config_applies_recipe_sets_and_flags(capsys):
-    assert T.main(["--recipe", "paper", "--set", "optim.lr=0.01", "--data", "/d",
+def test_print_config_applies_recipe_sets_and_flags(tmp_path, capsys):
+    (tmp_path / "d" / "train").mkdir(parents=True)  # shards from data_prep
+    shards = str(tmp_path / "d")
+    assert T.main(["--recipe", "paper", "--set", "optim.lr=0.01", "--data", shards,
                    "--init-from", "/w", "--print-config"]) == 0
     text = capsys.readouterr().out
     body = json.loads(text[text.index("{"):])
     assert body["recipe"] == "paper" and body["optim"]["lr"] == 0.01
-    assert body["data"]["shards"] == "/d" and body["init_from"] == "/w"
+    assert body["data"]["shards"] == shards and body["init_from"] == "/w"
     assert body["model"]["encoder"]["embed_dim"] == 96  # swin_t
 
 
@@ -152,3 +154,23 @@ def test_empty_validation_split_is_one_error_line(tmp_path):
     line = _error_line_over(shards, tmp_path)
     assert line.startswith(f"error: {shards / 'val'}: the validation split is missing")
     assert "data.val_fraction=0" in line
+
+
+def test_every_config_value_the_ranges_accept_trains(tmp_path, capsys):
+    """The probes (0, -1, NaN, 1e12) that the config accepts in some numeric field, all set
+    at once on the tiny run (one run per accepted value of a key): each run trains to the end
+    (exit 0) and says nothing of a traceback. tests/test_config.py checks the refused ones."""
+    from config_probes import accepted_probes
+
+    accepted = accepted_probes()
+    assert accepted, "no probe is accepted anywhere: the run below would test nothing"
+    runs = max(len(v) for v in accepted.values())
+    for r in range(runs):
+        sets = [f"{key}={texts[min(r, len(texts) - 1)]}" for key, texts in accepted.items()]
+        capsys.readouterr()
+        code = T.main(["--workdir", str(tmp_path / f"w{r}"),
+                       *as_set_args((*TINY_ONE_ROTATION, *sets, "loop.steps=2"))])
+        captured = capsys.readouterr()
+        assert code == 0, f"{sets}\n{captured.err[-3000:]}"
+        assert "Traceback" not in captured.err and "done: 2 steps" in captured.out
+

@@ -47,6 +47,11 @@ def test_a_folder_of_neither_kind_is_one_error_line_naming_data_prep(tmp_path, c
     assert str(tmp_path / "photos") in err[0] and "python -m data_prep.cornell" in err[0]
 
 
-def test_a_missing_folder_is_taken_as_shards_and_checked_when_training_starts(tmp_path, capsys):
-    assert printed_data(capsys, ["--data", str(tmp_path / "nowhere")])["shards"] == str(
-        tmp_path / "nowhere")
+def test_a_missing_folder_is_one_error_line_saying_there_is_no_such_folder(tmp_path, capsys):
+    """Not "a shard set is missing": the folder itself is not there (said before anything
+    else runs, --print-config included)."""
+    capsys.readouterr()
+    assert train.main(["--data", str(tmp_path / "nodir"), "--print-config"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: {tmp_path / 'nodir'}: no such folder (--data takes shards from "
+                   "data_prep or a raw Cornell, VMRD or Jacquard folder)"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from graspformer_jax.configs.base import check_choices, require
+from graspformer_jax.configs.base import check_fields, ranged, require
 
 
 @dataclass(frozen=True)
@@ -23,12 +23,15 @@ class Augment:
 
     flip: bool = True
     vflip: bool = False
-    shift: float = 0.1
-    scale: tuple[float, ...] = (0.9, 1.1)
-    rotate: float = 0.0
-    brightness: float = 0.2
-    contrast: float = 0.2
-    saturation: float = 0.2
+    shift: float = ranged(0.1, "[0, 0.5]")
+    scale: tuple[float, ...] = ranged((0.9, 1.1), "(0, 10]")
+    rotate: float = ranged(0.0, "[0, 180]")
+    brightness: float = ranged(0.2, "[0, 1]")
+    contrast: float = ranged(0.2, "[0, 1]")
+    saturation: float = ranged(0.2, "[0, 1]")
+
+    def __post_init__(self):
+        check_fields(self)
 
     @classmethod
     def from_any(cls, value) -> Augment | None:
@@ -71,23 +74,23 @@ class DataConfig:
 
     shards: str | None = None
     source: str | None = None
-    image_size: int = 224
-    rotations: int = 18
-    val_rotations: int = 1
-    val_fraction: float = 0.2
+    image_size: int = ranged(224, "[32, 4096]")
+    rotations: int = ranged(18, "[1, 360]")
+    val_rotations: int = ranged(1, "[1, 360]")
+    val_fraction: float = ranged(0.2, "[0, 1)")
     rotation_mode: Literal["offline", "online"] = "offline"
     split: Literal["image", "object", "official", "scene"] = "image"
-    split_seed: int = 0
-    fold: int | None = None
-    folds: int = 5
+    split_seed: int = ranged(0, "[0, 2_147_483_647]")
+    fold: int | None = ranged(None, "[0, 99]")
+    folds: int = ranged(5, "[2, 100]")
     object_map: str | None = None
     extra_train: tuple[str, ...] = ()
-    extra_rotations: int | None = None
-    extra_crop: tuple[int, int, int] = (192, 192, 640)
-    batch_size: int = 8
-    eval_batch_size: int = 8
+    extra_rotations: int | None = ranged(None, "[1, 360]")
+    extra_crop: tuple[int, int, int] = ranged((192, 192, 640), "[0, 100_000]")
+    batch_size: int = ranged(8, "[1, 65_536]")
+    eval_batch_size: int = ranged(8, "[1, 65_536]")
     augment: Augment | None = field(default_factory=Augment)
-    prefetch: int = 2
+    prefetch: int = ranged(2, "[0, 64]")
 
     @property
     def stored_rotations(self) -> int:
@@ -100,12 +103,14 @@ class DataConfig:
         return self.rotations if self.rotation_mode == "online" else 1
 
     def __post_init__(self):
-        check_choices(self)
+        check_fields(self)
         require(self.rotation_mode == "offline" or self.extra_rotations in (None, self.rotations),
                 "DataConfig: with rotation_mode='online' every training sample is turned "
                 f"rotations={self.rotations} times; extra_rotations={self.extra_rotations} "
                 "cannot differ (leave it unset)")
         require(self.image_size % 32 == 0,
                 f"DataConfig.image_size must be a multiple of 32, got {self.image_size}")
-        require(self.batch_size >= 1 and self.eval_batch_size >= 1,
-                "DataConfig: batch sizes must be >= 1")
+        require(self.fold is None or self.fold < self.folds,
+                f"DataConfig.fold must be below folds={self.folds}, got {self.fold}")
+        require(self.extra_crop[2] >= 1,
+                f"DataConfig.extra_crop's side must be >= 1, got {self.extra_crop}")

@@ -10,7 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
-from graspformer_jax.configs.base import check_choices, require
+from graspformer_jax.configs.base import check_fields, ranged, require
 from graspformer_jax.errors import ConfigError
 from graspformer_jax.models.levels import STRIDES
 
@@ -25,21 +25,21 @@ class SwinConfig:
     gets its own LayerNorm ``norm{i}`` as in the detection backbone.
     """
 
-    embed_dim: int = 96
-    depths: tuple[int, ...] = (2, 2, 6, 2)
-    num_heads: tuple[int, ...] = (3, 6, 12, 24)
-    window_size: int = 7
-    mlp_ratio: float = 4.0
-    patch_size: int = 4
+    embed_dim: int = ranged(96, "[1, 4096]")
+    depths: tuple[int, ...] = ranged((2, 2, 6, 2), "[1, 64]")
+    num_heads: tuple[int, ...] = ranged((3, 6, 12, 24), "[1, 256]")
+    window_size: int = ranged(7, "[1, 64]")
+    mlp_ratio: float = ranged(4.0, "(0, 64]")
+    patch_size: int = ranged(4, "[1, 32]")
     qkv_bias: bool = True
-    drop_path_rate: float = 0.2
-    out_indices: tuple[int, ...] = (1, 2, 3)
+    drop_path_rate: float = ranged(0.2, "[0, 1)")
+    out_indices: tuple[int, ...] = ranged((1, 2, 3), "[0, 3]")
     remat: bool = False  # recompute each block's activations in the backward pass (saves memory)
     # maps no larger than the window: timm's per-axis rule or the official one (models/swin.py)
     window_rule: Literal["timm", "official"] = "timm"
 
     def __post_init__(self):
-        check_choices(self)
+        check_fields(self)
         require(len(self.depths) == len(self.num_heads),
                 f"SwinConfig: depths {self.depths} and num_heads {self.num_heads} differ in "
                 "length")
@@ -82,23 +82,26 @@ class DetectorConfig:
     """
 
     encoder: SwinConfig = field(default_factory=SwinConfig)
-    decoder_width: int = 128
-    head_width: int = 128
-    head_depth: int = 2
-    n_angle_bins: int = 18
-    n_classes: int = 1
-    anchor_scale: float = 4.0
-    out_strides: tuple[int, ...] = STRIDES
-    confidence_prior: float = 0.01
+    decoder_width: int = ranged(128, "[1, 4096]")
+    head_width: int = ranged(128, "[1, 4096]")
+    head_depth: int = ranged(2, "[0, 16]")
+    n_angle_bins: int = ranged(18, "[2, 360]")
+    n_classes: int = ranged(1, "[1, 1000]")
+    anchor_scale: float = ranged(4.0, "(0, 64]")
+    out_strides: tuple[int, ...] = ranged(STRIDES, "[1, 1024]")
+    confidence_prior: float = ranged(0.01, "(0, 1)")
     dtype: Dtype = "float32"
 
     def __post_init__(self):
-        check_choices(self)
+        check_fields(self)
         require(tuple(self.out_strides) == STRIDES,
                 f"DetectorConfig: out_strides must be {STRIDES}, got {self.out_strides}")
         require(tuple(sorted(self.encoder.out_indices)) == (1, 2, 3),
                 "DetectorConfig: the encoder must return stages (1, 2, 3) (strides 8, 16, 32), "
                 f"got out_indices {self.encoder.out_indices}")
+        require(self.encoder.patch_size * 2 == STRIDES[0],
+                f"DetectorConfig: encoder.patch_size must be {STRIDES[0] // 2} (stage 1 is "
+                f"then stride {STRIDES[0]}), got {self.encoder.patch_size}")
 
     def anchor(self, stride: int) -> float:
         """Anchor side in pixels for a level of this stride."""

@@ -5,10 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from graspformer_jax.configs.base import check_choices, require
+from graspformer_jax.configs.base import check_fields, ranged
 
 #: The loss terms, in the order they are summed; each has a weight ``<term>_weight``.
 LOSS_TERMS = ("box", "angle", "class", "conf", "size")
+#: The range of every loss weight.
+WEIGHT = "[0, 1000]"
 
 
 @dataclass(frozen=True)
@@ -55,42 +57,28 @@ class ObjectiveConfig:
         relative to other negative cells; 1.0 = off (the negatives are then not read).
     """
 
-    box_weight: float = 0.05
-    angle_weight: float = 0.25
-    class_weight: float = 0.5
-    conf_weight: float = 1.0
+    box_weight: float = ranged(0.05, WEIGHT)
+    angle_weight: float = ranged(0.25, WEIGHT)
+    class_weight: float = ranged(0.5, WEIGHT)
+    conf_weight: float = ranged(1.0, WEIGHT)
     level_assignment: Literal["size", "all"] = "size"
-    pos_radius: float = 1.5
-    ignore_radius: float = 0.0
+    pos_radius: float = ranged(1.5, "(0, 10]")
+    ignore_radius: float = ranged(0.0, "[0, 10]")
     conf_loss: Literal["bce", "focal"] = "bce"
     conf_normalizer: Literal["cells", "positives"] = "cells"
-    pos_conf_weight: float = 1.0
-    focal_alpha: float = 0.25
-    focal_gamma: float = 2.0
-    angle_label_smoothing: float = 0.0
+    pos_conf_weight: float = ranged(1.0, WEIGHT)
+    focal_alpha: float = ranged(0.25, "[0, 1]")
+    focal_gamma: float = ranged(2.0, "[0, 10]")
+    angle_label_smoothing: float = ranged(0.0, "[0, 1)")
     clip_box_centre: bool = False
-    box_centre_margin: float = 0.05
+    box_centre_margin: float = ranged(0.05, "[0, 0.5)")
     conf_target: Literal["binary", "iou", "iou_angle", "iou_any"] = "binary"
     box_frame: Literal["image", "grasp"] = "image"
-    size_weight: float = 0.0
-    hard_negative_weight: float = 1.0
+    size_weight: float = ranged(0.0, WEIGHT)
+    hard_negative_weight: float = ranged(1.0, WEIGHT)
 
     def __post_init__(self):
-        check_choices(self)
-        require(self.pos_radius > 0,
-                f"ObjectiveConfig.pos_radius must be > 0, got {self.pos_radius}")
-        for term in LOSS_TERMS:
-            require(self.weight(term) >= 0,
-                    f"ObjectiveConfig.{term}_weight must be >= 0, got {self.weight(term)}")
-        require(0.0 <= self.box_centre_margin < 0.5,
-                "ObjectiveConfig.box_centre_margin must be in [0, 0.5), got "
-                f"{self.box_centre_margin}")
-        require(self.hard_negative_weight >= 0,
-                "ObjectiveConfig.hard_negative_weight must be >= 0, got "
-                f"{self.hard_negative_weight}")
-        require(0.0 <= self.angle_label_smoothing < 1.0,
-                "ObjectiveConfig.angle_label_smoothing must be in [0, 1), got "
-                f"{self.angle_label_smoothing}")
+        check_fields(self)
 
     @property
     def uses_negatives(self) -> bool:

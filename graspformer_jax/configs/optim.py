@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from graspformer_jax.configs.base import check_choices, require
+from graspformer_jax.configs.base import check_fields, ranged
 
 #: Parameter-path fragments that never get weight decay (besides every leaf with ndim < 2:
 #: biases, norm scales). Matched case-insensitively against "/"-joined paths.
@@ -31,28 +31,21 @@ class OptimConfig:
     """
 
     name: Literal["sgd", "adamw"] = "sgd"
-    lr: float = 1e-3
-    momentum: float = 0.99
+    lr: float = ranged(1e-3, "(0, 10]")
+    momentum: float = ranged(0.99, "[0, 1)")
     nesterov: bool = False
-    weight_decay: float = 0.0
-    b1: float = 0.9
-    b2: float = 0.999
-    eps: float = 1e-8
+    weight_decay: float = ranged(0.0, "[0, 10]")
+    b1: float = ranged(0.9, "[0, 1)")
+    b2: float = ranged(0.999, "[0, 1)")
+    eps: float = ranged(1e-8, "(0, 1]")
     schedule: Literal["step", "cosine", "constant"] = "step"
-    warmup_steps: int = 0
-    decay_every_epochs: float = 10.0
-    decay_factor: float = 0.1
-    final_lr_ratio: float = 0.0
-    clip_norm: float | None = None
+    warmup_steps: int = ranged(0, "[0, 1_000_000_000]")
+    decay_every_epochs: float = ranged(10.0, "(0, 1_000_000]")
+    decay_factor: float = ranged(0.1, "(0, 1]")
+    final_lr_ratio: float = ranged(0.0, "[0, 1]")
+    clip_norm: float | None = ranged(None, "(0, 1_000_000]")
     no_decay_patterns: tuple[str, ...] = NO_DECAY_PATTERNS
-    ema_decay: float = 0.0
+    ema_decay: float = ranged(0.0, "[0, 1)")
 
     def __post_init__(self):
-        check_choices(self)
-        require(self.lr > 0, f"OptimConfig.lr must be > 0, got {self.lr}")
-        require(self.warmup_steps >= 0,
-                f"OptimConfig.warmup_steps must be >= 0, got {self.warmup_steps}")
-        require(self.clip_norm is None or self.clip_norm > 0,
-                f"OptimConfig.clip_norm must be > 0 or None, got {self.clip_norm}")
-        require(0.0 <= self.ema_decay < 1.0,
-                f"OptimConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
+        check_fields(self)

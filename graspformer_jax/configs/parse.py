@@ -25,7 +25,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from graspformer_jax.configs.base import field_types
+from graspformer_jax.configs.base import check_value, field_range, field_types
 from graspformer_jax.configs.model import DetectorConfig, detector_config
 from graspformer_jax.configs.train import TrainConfig
 from graspformer_jax.errors import ConfigError
@@ -136,15 +136,20 @@ def _sequence(value: Any, tp: Any, key: str) -> tuple:
 
 
 def from_dict(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
-    """Rebuild config class ``cls`` from :func:`to_dict` output. Unknown keys raise
-    ConfigError; missing keys take the defaults."""
+    """Rebuild config class ``cls`` from :func:`to_dict` output. Unknown keys and values
+    outside their field's range raise ConfigError naming the dotted key; missing keys take
+    the defaults."""
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(data) - set(names))
     if unknown:
         raise ConfigError(f"unknown config key(s) {', '.join(prefix + k for k in unknown)} for "
                           f"{cls.__name__}; valid: {', '.join(prefix + n for n in names)}")
     hints = field_types(cls)
-    return cls(**{k: from_jsonable(v, hints[k], prefix + k) for k, v in data.items()})
+    values = {k: from_jsonable(v, hints[k], prefix + k) for k, v in data.items()}
+    ranges = {f.name: field_range(f) for f in dataclasses.fields(cls)}
+    for k, v in values.items():
+        check_value(v, ranges[k], prefix + k)  # here, to name the dotted key
+    return cls(**values)
 
 
 def to_dict(cfg: Any) -> Any:

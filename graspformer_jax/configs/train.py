@@ -5,11 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from graspformer_jax.configs.base import check_choices, require
+from graspformer_jax.configs.base import check_fields, ranged, require
 from graspformer_jax.configs.data import DataConfig
 from graspformer_jax.configs.model import DetectorConfig, detector_config
 from graspformer_jax.configs.objective import ObjectiveConfig
 from graspformer_jax.configs.optim import OptimConfig
+
+#: The range of a count of optimiser steps.
+STEPS = "[1, 1_000_000_000]"
 
 
 @dataclass(frozen=True)
@@ -29,31 +32,25 @@ class LoopConfig:
     mesh's ``"fsdp"`` axis; 1 = every device holds a replica); it must divide the device count.
     """
 
-    epochs: int | None = 10
-    steps: int | None = None
-    log_every: int = 10
-    eval_every: int = 0
-    checkpoint_every: int = 0
-    keep_last: int = 2
-    keep_best: int = 1
-    seed: int = 0
-    microbatches: int = 1
-    fsdp: int = 1
+    epochs: int | None = ranged(10, "[1, 1_000_000]")
+    steps: int | None = ranged(None, STEPS)
+    log_every: int = ranged(10, STEPS)
+    eval_every: int = ranged(0, "[0, 1_000_000_000]")
+    checkpoint_every: int = ranged(0, "[0, 1_000_000_000]")
+    keep_last: int = ranged(2, "[1, 1000]")
+    keep_best: int = ranged(1, "[0, 1000]")
+    seed: int = ranged(0, "[0, 2_147_483_647]")
+    microbatches: int = ranged(1, "[1, 4096]")
+    fsdp: int = ranged(1, "[1, 4096]")
     tensorboard: bool = True
     async_checkpoints: bool = True
-    eval_score_threshold: float = 0.0
-    eval_nms_iou: float = 0.5
-    eval_candidates: int = 100
-    eval_top_k: int = 5
+    eval_score_threshold: float = ranged(0.0, "[0, 1]")
+    eval_nms_iou: float = ranged(0.5, "[0, 1]")
+    eval_candidates: int = ranged(100, "[1, 100_000]")
+    eval_top_k: int = ranged(5, "[1, 1000]")
 
     def __post_init__(self):
-        require(self.epochs is None or self.epochs >= 1,
-                f"LoopConfig.epochs must be >= 1 or None, got {self.epochs}")
-        require(self.steps is None or self.steps >= 1,
-                f"LoopConfig.steps must be >= 1 or None, got {self.steps}")
-        for name in ("log_every", "keep_last", "microbatches", "fsdp"):
-            require(getattr(self, name) >= 1,
-                    f"LoopConfig.{name} must be >= 1, got {getattr(self, name)}")
+        check_fields(self)
 
 
 @dataclass(frozen=True)
@@ -71,15 +68,12 @@ class PretrainConfig:
 
     source: str | None = None
     extra_train: tuple[str, ...] = ()
-    extra_rotations: int | None = None
-    steps: int | None = None
-    val_fraction: float = 0.2  # of ``source``, held out to monitor the pretraining
+    extra_rotations: int | None = ranged(None, "[1, 360]")
+    steps: int | None = ranged(None, STEPS)
+    val_fraction: float = ranged(0.2, "[0, 1)")  # of ``source``, held out to monitor it
 
     def __post_init__(self):
-        require(0.0 <= self.val_fraction < 1.0,
-                f"PretrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
-        require(self.steps is None or self.steps >= 1,
-                f"PretrainConfig.steps must be >= 1 or None, got {self.steps}")
+        check_fields(self)
         require(self.source is not None or (not self.extra_train and self.steps is None),
                 "PretrainConfig: extra_train / steps need pretrain.source")
 
@@ -105,4 +99,4 @@ class TrainConfig:
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
 
     def __post_init__(self):
-        check_choices(self)
+        check_fields(self)
