@@ -53,6 +53,13 @@ def base_parser(prog: str, description: str, *, default_crop: str) -> argparse.A
     return p
 
 
+def add_test_fraction(p: argparse.ArgumentParser) -> None:
+    """``--test-fraction``, for the layouts that set a test set apart by scene id."""
+    p.add_argument("--test-fraction", type=float, default=0.0,
+                   help="--split block: the last fraction of the scenes by id is written "
+                        "to OUT/test and neither trains nor validates")
+
+
 def common_kwargs(args) -> dict:
     kwargs = dict(size=args.size, rotations=args.rotations, val_rotations=args.val_rotations,
                   val_fraction=args.val_fraction, seed=args.seed, fold=args.fold,

@@ -11,9 +11,10 @@
     python -m experiments.train --data path/to/cornell   # a raw folder: prepared on first use
 
 ``--data DIR`` takes shards from ``data_prep`` (``DIR/train``, ``DIR/val``) or a raw Cornell,
-VMRD or Jacquard folder, which is prepared into ``<workdir>/data`` on first use (VMRD: its
-official trainval / test split, unless ``--set data.split=...``); anything else stops with one
-``error:`` line saying how to run ``data_prep``.
+VMRD, Jacquard or crop folder (``Images/``, ``Annotations/*.txt``), which is prepared into
+``<workdir>/data`` on first use (VMRD: its official trainval / test split, unless ``--set
+data.split=...``); it replaces the recipe's data, further sources included. Anything else
+stops with one ``error:`` line saying how to run ``data_prep``.
 
 Prints the resolved config, writes it to ``<workdir>/config.json``, then trains with periodic
 progress lines, validation, checkpoints (``<workdir>/checkpoints``), ``metrics.jsonl``,
@@ -39,7 +40,7 @@ import jax
 
 from graspformer_jax import configs as config_lib
 from graspformer_jax.cli import HelpFormatter, command, quiet_libraries
-from graspformer_jax.data.prepare import folder_layout
+from graspformer_jax.data.prepare import LAYOUT_SPLITS, folder_layout
 from graspformer_jax.data.readers.sample import DataError
 from graspformer_jax.host_memory import retain_freed_memory
 from graspformer_jax.studies import pretrain
@@ -65,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "recipe, else runs/<recipe>)")
     parser.add_argument("--data", default=None, metavar="DIR",
                         help="shards from data_prep (DIR/train, DIR/val: sets data.shards) or "
-                             "a raw Cornell / VMRD / Jacquard folder (sets data.source, "
+                             "a raw Cornell / VMRD / Jacquard / crop folder (sets data.source, "
                              "prepared into <workdir>/data) (default: the recipe's own data)")
     parser.add_argument("--init-from", default=None, metavar="DIR",
                         help="start the encoder from imported Swin weights (experiments."
@@ -84,25 +85,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def data_overrides(data: str, overrides: list[str]) -> list[str]:
+#: What ``--data`` resets of a recipe's data settings (unless ``--set`` gives them): a recipe's
+#: further sources, their sampling weights and its crop belong to its own data.
+DATA_RESETS = ("data.repeats=()", "data.more_sources=()", "data.crop=None")
+
+
+def data_overrides(data: str, overrides: list[str], recipe_split: str = "image") -> list[str]:
     """The ``--set`` values that ``--data DATA`` stands for: ``data.shards`` for shards from
     data_prep (a folder with ``train/``), ``data.source`` for a raw dataset folder (and, for
-    a VMRD folder without a ``data.split`` override, its official split). DataError naming
-    the folder and the data_prep command for anything else."""
+    a VMRD folder without a ``data.split`` override, its official split; for a folder whose
+    layout does not take the recipe's ``recipe_split``, the layout's own default), with
+    :data:`DATA_RESETS`. DataError naming the folder and the data_prep command for anything
+    else."""
+    given = {o.split("=", 1)[0] for o in overrides}
+    resets = [r for r in DATA_RESETS if r.split("=", 1)[0] not in given]
     root = Path(data).expanduser()
     if not root.exists() or (root / "train").is_dir() or (root / "manifest.json").is_file():
-        return [f"data.shards={data}"]  # shards: the loop checks train/ and val/ at start
+        return [f"data.shards={data}", *resets]  # shards: the loop checks train/ and val/
     try:
         layout = folder_layout(root)
     except DataError:
         raise DataError(
             f"{root}: --data takes shards from data_prep ({root / 'train'}, {root / 'val'}) "
-            "or a raw Cornell, VMRD or Jacquard folder, and this is neither; prepare it with "
-            f"python -m data_prep.cornell --data RAW_FOLDER --out {root} (or data_prep.vmrd, "
-            "data_prep.jacquard)", "missing_source") from None
-    found = [f"data.source={data}"]
-    if layout == "vmrd" and not any(o.startswith("data.split=") for o in overrides):
-        found.append("data.split=official")
+            "or a raw Cornell, VMRD, Jacquard or crop folder, and this is neither; prepare it "
+            f"with python -m data_prep.cornell --data RAW_FOLDER --out {root} (or "
+            "data_prep.vmrd, data_prep.jacquard, data_prep.multigrasp)", "missing_source") from None
+    found = [f"data.source={data}", *resets]
+    split = ("official" if layout == "vmrd" else None if recipe_split in LAYOUT_SPLITS[layout]
+             else "image")
+    if "data.split" not in given and split is not None:
+        if "data.test_fraction" not in given:
+            found.append("data.test_fraction=0")  # first: a test set needs a block split
+        found.append(f"data.split={split}")
     return found
 
 
@@ -113,7 +127,8 @@ def resolve_config(args) -> tuple[config_lib.TrainConfig, Path]:
     workdir = Path(args.workdir or (DEFAULT_WORKDIR if recipe == "default" else f"runs/{recipe}"))
     overrides = list(args.overrides)
     if args.data is not None:
-        overrides += data_overrides(args.data, overrides)
+        recipe_split = config_lib.get_recipe(recipe).data.split
+        overrides += data_overrides(args.data, overrides, recipe_split)
     if args.init_from is not None:
         overrides.append(f"init_from={args.init_from}")
     saved = RunDir(workdir).config

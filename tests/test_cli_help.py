@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 CLIS = ["experiments.train", "experiments.cv", "experiments.sweep", "experiments.eval",
         "experiments.predict", "experiments.export", "experiments.import_swin",
-        "data_prep.cornell", "data_prep.vmrd", "data_prep.jacquard"]
+        "data_prep.cornell", "data_prep.vmrd", "data_prep.jacquard", "data_prep.multigrasp"]
 if (ROOT / "experiments" / "serve.py").exists():
     CLIS.append("experiments.serve")
 

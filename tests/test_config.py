@@ -155,7 +155,7 @@ def test_valid_keys_cover_nested_fields():
 
 def test_unknown_recipe():
     with pytest.raises(C.ConfigError,
-                       match="known: default, cornell_sample_cpu, cornell_jacquard_cpu, paper"):
+                       match="known: default, cornell_sample_cpu, cornell_jacquard_cpu, cornell_full_cpu, paper"):
         C.get_recipe("nope")
 
 

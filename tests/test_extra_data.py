@@ -65,3 +65,23 @@ def test_prepare_extra_from_the_config(tmp_path, jacquard_two):
     assert "written" in messages[0]
     assert "up to date" in (prepare_extra(cfg.data, tmp_path, messages.append) and messages[-1])
     assert prepare_extra(C.build_config("default", []).data, tmp_path, messages.append) == []
+
+
+def test_repeats_weight_a_source_and_parts_are_named(tmp_path):
+    prepare_cornell(EMBEDDED_CORNELL, tmp_path / "c", size=32, rotations=1, progress=False)
+    a = ShardSet(tmp_path / "c" / "train")
+    mixed = MixedShardSet([a, tmp_path / "c" / "val"], repeats=[3, 1], names=["x", "y"])
+    n_a, n_b = a.num_samples, ShardSet(tmp_path / "c" / "val").num_samples
+    assert mixed.num_samples == 3 * n_a + n_b
+    # index n_a + 2 is the second visit of a's sample 2; the last index is val's last sample
+    got = mixed.gather([n_a + 2, 2, 3 * n_a + n_b - 1])
+    np.testing.assert_array_equal(got["image"][0], got["image"][1])
+    np.testing.assert_array_equal(got["image"][2], ShardSet(tmp_path / "c" / "val")
+                                  .gather([n_b - 1])["image"][0])
+    np.testing.assert_array_equal(mixed.part_of([0, 3 * n_a - 1, 3 * n_a]), [0, 0, 1])
+    assert mixed.names == ["x", "y"]
+    it = ShardIterator(mixed, 4, shuffle=True, seed=0, prefetch=0)
+    seen = np.concatenate([it.batch_at(0, p)["index"] for p in range(it.steps_per_epoch)])
+    assert np.bincount(mixed.part_of(seen)).tolist()[0] >= 3 * n_a - 4  # the weight holds
+    with pytest.raises(ValueError):
+        MixedShardSet([a], repeats=[0])

@@ -59,3 +59,27 @@ def test_consecutive_groups_fallback():
     assert labels[0] == labels[3] != labels[4]  # runs are cut every 4 images
     assert labels[4] != labels[5] and labels[5] == labels[6]  # a gap starts a new group
     assert labels[7] == labels[8] != labels[6]  # order of the input does not matter
+
+
+def test_block_split_by_hand():
+    keys = [5, 1, 1, 3, 9, 7]  # scenes 1 3 5 7 9; two blocks: round(linspace(0, 5, 3)) = 0 2 5
+    train, val = splits.block_split(keys, 2, 0)
+    np.testing.assert_array_equal(val, [1, 2, 3])  # scenes 1 and 3: both items of scene 1
+    np.testing.assert_array_equal(train, [0, 4, 5])
+    folds = [splits.block_split(keys, 3, f)[1] for f in range(3)]
+    assert sorted(np.concatenate(folds).tolist()) == list(range(6))  # each item once
+    with pytest.raises(ValueError, match="5 scenes cannot make 6 blocks"):
+        splits.block_split(keys, 6, 0)
+    assert splits.blocks_for_fraction(0.2) == 5 and splits.blocks_for_fraction(0.9) == 2
+
+
+def test_test_block_sets_the_last_scenes_apart():
+    keys = [5, 1, 1, 3, 9, 7]
+    kept, test = splits.test_block(keys, 0.2)  # ceil(0.2 * 5 scenes) = 1: scene 9
+    np.testing.assert_array_equal(test, [4])
+    np.testing.assert_array_equal(kept, [0, 1, 2, 3, 5])
+    kept, test = splits.test_block(keys, 0.5)  # ceil(2.5) = 3 scenes: 5, 7, 9
+    np.testing.assert_array_equal(test, [0, 4, 5])
+    assert len(splits.test_block(keys, 0.0)[1]) == 0
+    with pytest.raises(ValueError):
+        splits.test_block([1], 0.5)

@@ -58,7 +58,19 @@ class DataConfig:
     with ``split_seed`` (VMRD-layout folders: ``"official"``, ImageSets' trainval / test, or
     ``"scene"``, a seeded split keeping a scene's views together); ``object_map`` is the
     object-id file of an object-wise split (None: the packaged map, which covers the shared 70
-    samples). ``augment`` is the iterator's online augmentation (None: off). ``extra_train``
+    samples). ``split="block"`` validates blocks of consecutive scene ids (Cornell image
+    numbers, a crop folder's scenes: ``data.splits.block_split``; without ``fold``, block
+    ``split_seed % K`` of ``K = round(1 / val_fraction)``), and ``test_fraction`` then sets
+    the last scenes by id apart as ``test/``, which neither trains nor validates. ``crop`` is
+    the label-free crop of ``source`` (None: its layout's default, e.g. Cornell's
+    ``CORNELL_CROP``). ``more_sources`` are further raw folders of any layout, each prepared
+    with its own default crop and split like ``source`` (the same ``split``, ``fold``,
+    ``folds``, ``split_seed``, ``val_fraction``, ``test_fraction``) into
+    ``<workdir>/data_more/``; their training parts are mixed with the main one and each
+    validation part is scored on its own. ``repeats`` gives, per training source (``source``
+    first, then ``more_sources``), how many times each of its samples is visited per epoch
+    (empty: once each): the sampling weight of a small source beside a large one.
+    ``augment`` is the iterator's online augmentation (None: off). ``extra_train``
     lists raw Jacquard folders added to the training split only (``data/sources.py``),
     with ``extra_rotations`` rotated copies (None: as ``rotations``) and the label-free crop
     ``extra_crop`` ``(x0, y0, side)``. ``batch_size`` is the global batch (over all devices
@@ -76,11 +88,15 @@ class DataConfig:
     val_rotations: int = 1
     val_fraction: float = 0.2
     rotation_mode: Literal["offline", "online"] = "offline"
-    split: Literal["image", "object", "official", "scene"] = "image"
+    split: Literal["image", "object", "official", "scene", "block"] = "image"
     split_seed: int = 0
     fold: int | None = None
     folds: int = 5
+    test_fraction: float = 0.0
     object_map: str | None = None
+    crop: str | tuple[int, int, int] | None = None
+    more_sources: tuple[str, ...] = ()
+    repeats: tuple[int, ...] = ()
     extra_train: tuple[str, ...] = ()
     extra_rotations: int | None = None
     extra_crop: tuple[int, int, int] = (192, 192, 640)
@@ -109,3 +125,20 @@ class DataConfig:
                 f"DataConfig.image_size must be a multiple of 32, got {self.image_size}")
         require(self.batch_size >= 1 and self.eval_batch_size >= 1,
                 "DataConfig: batch sizes must be >= 1")
+        require(0.0 <= self.test_fraction < 1.0,
+                f"data.test_fraction must be in [0, 1), got {self.test_fraction}")
+        require(self.test_fraction == 0 or self.split == "block",
+                f"data.test_fraction ({self.test_fraction}) sets the last scenes by id apart: "
+                f"it needs data.split=block, not {self.split!r}")
+        n_sources = 1 + len(self.more_sources)
+        require(not self.repeats or len(self.repeats) == n_sources,
+                f"data.repeats gives {len(self.repeats)} values for {n_sources} training "
+                "sources (data.source, then each of data.more_sources)")
+        require(all(r >= 1 for r in self.repeats),
+                f"data.repeats must be whole numbers >= 1, got {self.repeats}")
+
+    @property
+    def source_repeats(self) -> tuple[int, ...]:
+        """Visits per epoch of each training source's samples (``source``, then
+        ``more_sources``)."""
+        return self.repeats or (1,) * (1 + len(self.more_sources))

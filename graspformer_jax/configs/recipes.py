@@ -63,6 +63,21 @@ def cornell_jacquard_cpu() -> TrainConfig:
                                 extra_rotations=18))
 
 
+def cornell_full_cpu() -> TrainConfig:
+    """Every real Cornell scene at hand: the 70 frames of ``../shared/data/cornell_sample``
+    and the 1,056 crops of 528 further scenes in ``../shared/data/cornell_crops``, split by
+    blocks of consecutive scene ids with the last 15 % of each source's scenes set apart as a
+    test set (``data.test_fraction``); the raw frames visited ``data.repeats`` times as often
+    as the crops; otherwise ``cornell_sample_cpu``. Its cross-validated accuracy, raw frames
+    and crops apart: docs/accuracy.md."""
+    base = cornell_sample_cpu()
+    return dataclasses.replace(
+        base, recipe="cornell_full_cpu",
+        data=dataclasses.replace(base.data, more_sources=("../shared/data/cornell_crops",),
+                                 split="block", test_fraction=0.15, repeats=(6, 1)),
+        loop=dataclasses.replace(base.loop, steps=4000, eval_every=1000, checkpoint_every=1000))
+
+
 def paper() -> TrainConfig:
     """Exactly what the paper states: images scaled to 224 x 224, 18 offline rotations by 20
     degrees and no other augmentation, batch 64, SGD with momentum 0.99, lr 1e-3 divided by 10
@@ -121,6 +136,7 @@ RECIPES: dict[str, Callable[[], TrainConfig]] = {
     "default": default,
     "cornell_sample_cpu": cornell_sample_cpu,
     "cornell_jacquard_cpu": cornell_jacquard_cpu,
+    "cornell_full_cpu": cornell_full_cpu,
     "paper": paper,
     "vmrd": vmrd,
     "jacquard_scenes_cpu": jacquard_scenes_cpu,

@@ -23,7 +23,7 @@ import numpy as np
 
 from graspformer_jax.categories import dataset_category_names
 from graspformer_jax.data import shards, splits, transforms
-from graspformer_jax.data.readers import cornell, jacquard, vmrd
+from graspformer_jax.data.readers import cornell, jacquard, multigrasp, vmrd
 from graspformer_jax.data.readers.sample import DataError, ReadReport, Sample
 from graspformer_jax.progress import Progress
 
@@ -230,30 +230,63 @@ def _read_jacquard(view, report, *, strict: bool) -> Sample:
 
 def choose_split(n: int, *, method: str, val_fraction: float, seed: int, fold: int | None,
                  folds: int, groups: Sequence | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Train/val indices for ``n`` items: ``method`` ``"image"`` or ``"object"`` (needs
-    ``groups``); ``fold`` selects a ``folds``-fold split instead of ``val_fraction``."""
+    """Train/val indices for ``n`` items: ``method`` ``"image"``, ``"object"`` (``groups``:
+    an object id per item) or ``"block"`` (``groups``: a sortable scene key per item; blocks
+    of consecutive scenes, ``splits.block_split``); ``fold`` selects a ``folds``-fold split
+    instead of ``val_fraction`` (a block split without a fold validates block ``seed % K`` of
+    the ``K = round(1 / val_fraction)`` blocks)."""
     if method == "image":
         if fold is not None:
             return splits.kfold_split(n, folds, fold, seed)
         return splits.image_split(n, val_fraction, seed)
+    if method not in ("object", "block"):
+        raise ValueError(f"unknown split method {method!r} (use 'image', 'object' or 'block')")
+    if groups is None:
+        raise ValueError(f"a {method}-wise split needs {method} ids")
     if method == "object":
-        if groups is None:
-            raise ValueError("an object-wise split needs object ids")
         if fold is not None:
             return splits.kfold_split(list(groups), folds, fold, seed)
         return splits.object_split(list(groups), val_fraction, seed)
-    raise ValueError(f"unknown split method {method!r} (use 'image' or 'object')")
+    if fold is not None:
+        return splits.block_split(list(groups), folds, fold)
+    if val_fraction == 0:
+        return np.arange(n, dtype=np.int64), np.zeros(0, np.int64)
+    k = splits.blocks_for_fraction(val_fraction)
+    return splits.block_split(list(groups), k, seed % k)
+
+
+def split_with_test(n: int, *, method: str, test_fraction: float = 0.0,
+                    groups: Sequence | None = None,
+                    **kwargs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(train, val, test)`` indices: the test set is the last ``test_fraction`` of the
+    scenes by key (``splits.test_block``; a block split only), set apart before
+    :func:`choose_split` (``kwargs``) divides the rest."""
+    if test_fraction == 0:
+        train, val = choose_split(n, method=method, groups=groups, **kwargs)
+        return train, val, np.zeros(0, np.int64)
+    if method != "block" or groups is None:
+        raise ValueError(f"a test set (test_fraction {test_fraction}) is set apart by scene "
+                         f"id: it needs split 'block', not {method!r}")
+    kept, test = splits.test_block(list(groups), test_fraction)
+    train, val = choose_split(len(kept), method=method, groups=[groups[i] for i in kept],
+                              **kwargs)
+    return kept[train], kept[val], test
 
 
 def _write_train_val(out, *, dataset: str, items, source_ids, read, train_idx, val_idx, crop,
                      size, rotations, val_rotations, config, strict, shard_size, with_boxes,
                      progress, rebuild, source_root=None, with_negatives=False,
-                     workers: int = 1) -> dict:
+                     workers: int = 1, test_idx=()) -> dict:
+    """Write ``out/train`` (rotated), ``out/val`` and, when ``test_idx`` is not empty,
+    ``out/test`` (both ``val_rotations``); returns the report."""
     out = Path(out)
     start = time.perf_counter()
     result = {"dataset": dataset, "out": str(out), "config": config,
               "train_images": len(train_idx), "val_images": len(val_idx), "splits": {}}
     parts = [("train", train_idx, rotations), ("val", val_idx, val_rotations)]
+    if len(test_idx):
+        result["test_images"] = len(test_idx)
+        parts.append(("test", test_idx, val_rotations))
     for name, idx, rots in parts:
         if name == "val" and len(idx) == 0:
             result["splits"]["val"] = None
@@ -266,6 +299,11 @@ def _write_train_val(out, *, dataset: str, items, source_ids, read, train_idx, v
             source_root=source_root, with_negatives=with_negatives, workers=workers)
     result["seconds"] = round(time.perf_counter() - start, 3)
     return result
+
+
+def cornell_scene_keys(stems) -> list[int]:
+    """A block split's scene key per Cornell stem: its image number (``pcd0123`` -> 123)."""
+    return [int(s.name[3:]) for s in stems]
 
 
 def _cornell_object_ids(stems, object_map) -> tuple[list, str]:
@@ -293,14 +331,16 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
                     fold: int | None = None, folds: int = 5, crop=cornell.CORNELL_CROP,
                     object_map=None, strict: bool = False, shard_size: int = 256,
                     val_rotations: int = 1, with_depth: bool = False, progress: bool = True,
-                    rebuild: bool = False, workers: int = 1) -> dict:
+                    rebuild: bool = False, workers: int = 1, test_fraction: float = 0.0) -> dict:
     """Cornell folder(s) -> ``out/train`` (rotated ``rotations`` times) and ``out/val``
     (unrotated) shard sets, each sample with its ``cneg`` negative rectangles; returns the
     report.
 
-    ``split`` ``"image"`` or ``"object"``; object ids come from ``object_map`` (a file of
-    ``<image id> <object id>`` lines), else the embedded hand-made map when it covers every
-    image; otherwise ``split="object"`` raises ``DataError`` (no guessing from image ids).
+    ``split`` ``"image"``, ``"object"`` or ``"block"``; object ids come from ``object_map`` (a
+    file of ``<image id> <object id>`` lines), else the embedded hand-made map when it covers
+    every image; otherwise ``split="object"`` raises ``DataError`` (no guessing from image
+    ids). ``"block"``: runs of consecutive image numbers (``splits.block_split``), and
+    ``test_fraction`` sets the last images by number apart in ``out/test``.
     ``fold`` (0..folds-1) picks a seeded k-fold split instead of ``val_fraction``.
     ``crop`` is the label-free crop box ``(x0, y0, side)`` or ``"centre"``/``"pad"``.
     ``workers`` > 1: that many preparation processes (the same bytes as one).
@@ -314,13 +354,18 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
     groups, group_source = (None, None)
     if split == "object":
         groups, group_source = _cornell_object_ids(stems, object_map)
-    train_idx, val_idx = choose_split(len(stems), method=split, val_fraction=val_fraction,
-                                      seed=seed, fold=fold, folds=folds, groups=groups)
+    elif split == "block":
+        groups, group_source = cornell_scene_keys(stems), "image numbers"
+    train_idx, val_idx, test_idx = split_with_test(
+        len(stems), method=split, test_fraction=test_fraction, val_fraction=val_fraction,
+        seed=seed, fold=fold, folds=folds, groups=groups)
     files = [s.with_name(s.name + suffix) for s in stems for suffix in ("cpos.txt", "r.png")]
     files += [f for s in stems if (f := s.with_name(s.name + "cneg.txt")).is_file()]
     config = {"split": split, "val_fraction": val_fraction, "seed": seed, "fold": fold,
               "folds": folds, "strict": strict, "object_ids": group_source,
               "sources": _fingerprint(files), "negatives": True}
+    if test_fraction:
+        config["test_fraction"] = test_fraction
 
     read = functools.partial(_read_cornell, strict=strict)
     result = _write_train_val(out, dataset="cornell", items=stems, source_ids=source_ids,
@@ -328,7 +373,8 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
                               size=size, rotations=rotations, val_rotations=val_rotations,
                               config=config, strict=strict, shard_size=shard_size,
                               with_boxes=False, progress=progress, rebuild=rebuild,
-                              source_root=src, with_negatives=True, workers=workers)
+                              source_root=src, with_negatives=True, workers=workers,
+                              test_idx=test_idx)
     result["src"] = str(src)
     return result
 
@@ -422,6 +468,55 @@ def prepare_jacquard(src, out, *, size: int = 224, rotations: int = 18,
     return result
 
 
+def _read_multigrasp(root, stem, report, *, strict: bool) -> Sample:
+    return multigrasp.read_multigrasp_sample(root, stem, report=report, strict=strict)
+
+
+def prepare_multigrasp(src, out, *, size: int = 224, rotations: int = 18,
+                       val_fraction: float = 0.2, seed: int = 0, split: str = "block",
+                       fold: int | None = None, folds: int = 5, crop="full",
+                       strict: bool = False, shard_size: int = 256, val_rotations: int = 1,
+                       progress: bool = True, rebuild: bool = False, workers: int = 1,
+                       test_fraction: float = 0.0) -> dict:
+    """A folder of crops in the grasp_multiObject_multiGrasp layout (``readers.multigrasp``)
+    -> ``out/train``, ``out/val`` (and ``out/test`` when ``test_fraction``) shard sets. Every
+    crop of a scene stays on one side: ``split="block"`` (the default) validates blocks of
+    consecutive scene ids, ``"scene"`` a seeded set of whole scenes, ``"image"`` crops at
+    random (scenes may then straddle). Default crop: the whole image. ``workers``: as in
+    :func:`prepare_cornell`."""
+    root = Path(src)
+    stems = multigrasp.find_multigrasp_stems(root)
+    if not stems:
+        raise DataError(f"{root}: no crops ({multigrasp.ANNOTATIONS_DIR}/*.txt) found",
+                        "missing_source")
+    scenes = [multigrasp.scene_of(s) for s in stems]
+    if split not in ("block", "scene", "image"):
+        raise ValueError(f"unknown crop-folder split {split!r} (use 'block', 'scene' or "
+                         "'image')")
+    method = {"block": "block", "scene": "object", "image": "image"}[split]
+    groups = ([multigrasp.scene_key(c) for c in scenes] if split == "block"
+              else scenes if split == "scene" else None)  # image: crops at random
+    train_idx, val_idx, test_idx = split_with_test(
+        len(stems), method=method, test_fraction=test_fraction, val_fraction=val_fraction,
+        seed=seed, fold=fold, folds=folds, groups=groups)
+    files = [root / multigrasp.ANNOTATIONS_DIR / f"{s}.txt" for s in stems]
+    files += [multigrasp.image_path(root, s) for s in stems]
+    config = {"split": split, "val_fraction": val_fraction, "seed": seed, "fold": fold,
+              "folds": folds, "strict": strict, "sources": _fingerprint(files)}
+    if test_fraction:
+        config["test_fraction"] = test_fraction
+    read = functools.partial(_read_multigrasp, root, strict=strict)
+    result = _write_train_val(out, dataset="multigrasp", items=stems,
+                              source_ids=[multigrasp.source_id_of(s) for s in stems],
+                              read=read, train_idx=train_idx, val_idx=val_idx, crop=crop,
+                              size=size, rotations=rotations, val_rotations=val_rotations,
+                              config=config, strict=strict, shard_size=shard_size,
+                              with_boxes=False, progress=progress, rebuild=rebuild,
+                              source_root=src, workers=workers, test_idx=test_idx)
+    result["src"] = str(src)
+    return result
+
+
 def format_report(report: dict) -> str:
     """A short human-readable closing report for the CLIs."""
     cfg = report.get("config", {})
@@ -431,9 +526,12 @@ def format_report(report: dict) -> str:
         f", val fraction {cfg.get('val_fraction')}") + (
         f", object ids from {cfg['object_ids']}" if cfg.get("object_ids") else "") + (
         f", scenes: {cfg['scenes']}" if cfg.get("scenes") else "") + (
+        f", the last {cfg['test_fraction']:g} of the scenes set apart as test"
+        if cfg.get("test_fraction") else "") + (
         f", from {cfg['pool']}.txt only" if cfg.get("pool") == "trainval" else ""))
+    test = f" / {report['test_images']} test" if report.get("test_images") else ""
     lines = [f"{report['dataset']}: {report.get('src', '')} -> {report['out']} "
-             f"({report['train_images']} train / {report['val_images']} val images, "
+             f"({report['train_images']} train / {report['val_images']} val{test} images, "
              f"{report['seconds']:.1f} s)", f"  {how}"]
     for name, s in report["splits"].items():
         if s is None:
@@ -461,33 +559,51 @@ def format_report(report: dict) -> str:
 
 
 def folder_layout(src) -> str:
-    """``"vmrd"`` (Annotations/ and Grasps/), ``"jacquard"`` (``*_grasps.txt``) or
-    ``"cornell"`` (``pcdNNNNcpos.txt``): the layout of a raw dataset folder; DataError if none."""
+    """``"vmrd"`` (Annotations/ and Grasps/), ``"multigrasp"`` (Images/ and
+    Annotations/*.txt), ``"jacquard"`` (``*_grasps.txt``) or ``"cornell"``
+    (``pcdNNNNcpos.txt``): the layout of a raw dataset folder; DataError if none."""
     root = Path(src)
     if not root.is_dir():
         raise DataError(f"{root}: no such dataset folder (give --data shards or set "
-                        "data.source to a Cornell, VMRD or Jacquard folder)", "missing_source")
+                        "data.source to a Cornell, VMRD, Jacquard or crop folder)",
+                        "missing_source")
     if (root / "Annotations").is_dir() and (root / "Grasps").is_dir():
         return "vmrd"
+    if multigrasp.is_multigrasp_folder(root):
+        return "multigrasp"
     if cornell.find_cornell_stems(root):
         return "cornell"
     if jacquard.find_jacquard_views(root):
         return "jacquard"
-    raise DataError(f"{root}: not a Cornell (pcdNNNNcpos.txt), VMRD (Annotations/, Grasps/) "
-                    "or Jacquard (*_grasps.txt) folder", "missing_source")
+    raise DataError(f"{root}: not a Cornell (pcdNNNNcpos.txt), VMRD (Annotations/, Grasps/), "
+                    "Jacquard (*_grasps.txt) or crop (Images/, Annotations/*.txt) folder",
+                    "missing_source")
 
 
-def prepare_folder(src, out, *, split: str, **kwargs) -> dict:
+#: The ``split`` values each layout takes (:func:`prepare_folder`).
+LAYOUT_SPLITS = {"vmrd": ("official", "image", "scene"), "cornell": ("image", "object", "block"),
+                 "multigrasp": ("image", "object", "scene", "block"),
+                 "jacquard": ("image", "object")}
+
+
+def prepare_folder(src, out, *, split: str, test_fraction: float = 0.0, **kwargs) -> dict:
     """Prepare a raw folder of any known layout (:func:`folder_layout`) with its own
-    ``prepare_*``; ``split`` and the other keywords are passed on (VMRD: ``official``,
-    ``image`` or ``scene``; Cornell and Jacquard: ``image`` or ``object``)."""
+    ``prepare_*``; ``split`` (:data:`LAYOUT_SPLITS`), ``test_fraction`` (Cornell and crop
+    folders, block splits) and the other keywords are passed on. A crop folder's ``image``
+    and ``object`` splits are scene-wise (``scene``): its crops of one scene never straddle."""
     layout = folder_layout(src)
     prepare = {"vmrd": prepare_vmrd, "cornell": prepare_cornell,
-               "jacquard": prepare_jacquard}[layout]
-    choices = ("official", "image", "scene") if layout == "vmrd" else ("image", "object")
-    if split not in choices:
-        raise ValueError(f"{src}: a {layout} folder takes data.split in {choices}, got "
-                         f"{split!r}")
+               "jacquard": prepare_jacquard, "multigrasp": prepare_multigrasp}[layout]
+    if split not in LAYOUT_SPLITS[layout]:
+        raise ValueError(f"{src}: a {layout} folder takes data.split in "
+                         f"{LAYOUT_SPLITS[layout]}, got {split!r}")
+    if layout == "multigrasp" and split in ("image", "object"):
+        split = "scene"
+    if test_fraction:
+        if layout not in ("cornell", "multigrasp"):
+            raise ValueError(f"{src}: data.test_fraction sets scenes apart by id in Cornell "
+                             f"and crop folders, not in a {layout} folder")
+        kwargs["test_fraction"] = test_fraction
     return prepare(src, out, split=split, **_grouping_map(layout, src, kwargs))
 
 
@@ -501,6 +617,7 @@ def _grouping_map(layout: str, src, kwargs: dict) -> dict:
     elif layout == "vmrd":
         kwargs.setdefault("scene_map", grouping)
     elif grouping is not None:
-        raise ValueError(f"{src}: a jacquard folder groups views by their object folder; "
-                         "data.object_map does not apply")
+        why = ("groups views by their object folder" if layout == "jacquard"
+               else "groups crops by the scene in their file names")
+        raise ValueError(f"{src}: a {layout} folder {why}; data.object_map does not apply")
     return kwargs

@@ -36,6 +36,8 @@ from graspformer_jax.data.shards import MANIFEST, ShardError, ShardSet
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: Where a run's extra training sets are prepared, inside its workdir.
 EXTRA_DIR = "data_extra"
+#: Where a run's further sources (``data.more_sources``) are prepared, inside its workdir.
+MORE_DIR = "data_more"
 
 
 def resolve_source(source: str | None) -> Path:
@@ -60,18 +62,53 @@ def prepare_source(data: DataConfig, out: Path, log: Callable[[str], None]) -> P
             raise ShardError(f"{root}: expected the shard set {root / 'train'} (from data_prep); "
                              "it is missing")
         return root
-    src, t0 = resolve_source(data.source), time.perf_counter()
-    report = prepare_folder(  # Cornell, VMRD or Jacquard, by the folder's layout
-        src, out, size=data.image_size, rotations=data.stored_rotations,
-        val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
-        fold=data.fold, folds=data.folds, val_rotations=data.val_rotations,
-        object_map=data.object_map, progress=False)
+    src = resolve_source(data.source)
+    crop = {} if data.crop is None else {"crop": data.crop}
+    _prepare_logged(src, out, data, log, object_map=data.object_map, **crop)
+    return out
+
+
+def _prepare_logged(src: Path, out: Path, data: DataConfig, log: Callable[[str], None],
+                    **kwargs) -> dict:
+    """``prepare_folder`` of ``src`` into ``out`` with ``data``'s split and sizes (Cornell,
+    VMRD, Jacquard or crops, by the folder's layout); the report, or one line when it was up
+    to date."""
+    t0 = time.perf_counter()
+    try:
+        report = prepare_folder(
+            src, out, size=data.image_size, rotations=data.stored_rotations,
+            val_fraction=data.val_fraction, seed=data.split_seed, split=data.split,
+            fold=data.fold, folds=data.folds, val_rotations=data.val_rotations,
+            test_fraction=data.test_fraction, progress=False, **kwargs)
+    except ValueError as err:
+        if isinstance(err, DataError):
+            raise
+        raise ConfigError(str(err)) from err
     if not all((s or {}).get("up_to_date") for s in report["splits"].values()):
         log(format_report(report))
     else:
+        test = f" / {report['test_images']} test" if report.get("test_images") else ""
         log(f"data: {out} up to date ({report['train_images']} train / "
-            f"{report['val_images']} val images, {time.perf_counter() - t0:.1f} s)")
-    return out
+            f"{report['val_images']} val{test} images, {time.perf_counter() - t0:.1f} s)")
+    return report
+
+
+def source_name(source: str | None) -> str:
+    """A source's name in logs and reports: its folder's name (``cornell_crops``)."""
+    return resolve_source(source).name
+
+
+def prepare_more(data: DataConfig, workdir: Path, log: Callable[[str], None]) -> list[Path]:
+    """``data.more_sources`` prepared once each, with their own layout's default crop and
+    ``data``'s split, into ``<workdir>/data_more/<i>-<name>``; returns those directories
+    (each with ``train/``, ``val/`` when validated, ``test/`` when set apart)."""
+    dirs = []
+    for i, source in enumerate(data.more_sources):
+        root = resolve_source(source)
+        out = Path(workdir) / MORE_DIR / f"{i}-{root.name}"
+        _prepare_logged(root, out, data, log)
+        dirs.append(out)
+    return dirs
 
 
 def validation_dir(data: DataConfig, data_dir: Path, log: Callable[[str], None]) -> Path | None:
@@ -110,11 +147,13 @@ def fit_image_size(data: DataConfig, data_dir: Path,
 
 
 class MixedShardSet:
-    """Several shard sets read as one: global index ``i`` runs over the first set's samples,
-    then the second's, ... ``gather`` pads every set to the largest ``max_grasps``. Offers what
-    ``iterator.ShardIterator`` reads of a ShardSet."""
+    """Several shard sets read as one: global index ``i`` runs over the first set's samples
+    (``repeats[0]`` times over), then the second's, ... ``gather`` pads every set to the
+    largest ``max_grasps``. ``names`` label the parts (``part_of`` maps indices to them).
+    Offers what ``iterator.ShardIterator`` reads of a ShardSet."""
 
-    def __init__(self, parts: Sequence[ShardSet | str | Path], *, verify: bool | str = True):
+    def __init__(self, parts: Sequence[ShardSet | str | Path], *, verify: bool | str = True,
+                 repeats: Sequence[int] | None = None, names: Sequence[str] | None = None):
         self.parts = [p if isinstance(p, ShardSet) else ShardSet(p, verify=verify) for p in parts]
         if not self.parts:
             raise ValueError("MixedShardSet needs at least one shard set")
@@ -122,8 +161,14 @@ class MixedShardSet:
         if len(sizes) != 1:
             raise ValueError(f"shard sets of different image sizes {sorted(sizes)}: "
                              f"{', '.join(str(p.dir) for p in self.parts)}")
+        self.repeats = [1] * len(self.parts) if repeats is None else [int(r) for r in repeats]
+        if len(self.repeats) != len(self.parts) or min(self.repeats) < 1:
+            raise ValueError(f"repeats {self.repeats} do not fit {len(self.parts)} shard sets")
+        self.names = ([p.dir.parent.name for p in self.parts] if names is None
+                      else list(names))
         self.dir = self.parts[0].dir
-        self.offsets = np.cumsum([0] + [p.num_samples for p in self.parts])
+        self.sizes = np.array([p.num_samples for p in self.parts], np.int64)  # (P,)
+        self.offsets = np.cumsum([0, *(self.sizes * self.repeats)])  # (P + 1,)
 
     @property
     def num_samples(self) -> int:
@@ -160,12 +205,17 @@ class MixedShardSet:
     def all_source_ids(self) -> list[str]:
         return [sid for p in self.parts for sid in p.all_source_ids()]
 
-    def _split(self, index) -> tuple[np.ndarray, np.ndarray]:
+    def part_of(self, index) -> np.ndarray:
+        """The part number of each global sample index (an array)."""
         index = np.asarray(index, np.int64)
         if index.size and (index.min() < 0 or index.max() >= self.num_samples):
             raise IndexError(f"{self.dir}: sample index out of range [0, {self.num_samples})")
-        part = np.searchsorted(self.offsets, index, side="right") - 1
-        return part, index - self.offsets[part]
+        return np.searchsorted(self.offsets, index, side="right") - 1
+
+    def _split(self, index) -> tuple[np.ndarray, np.ndarray]:
+        index = np.asarray(index, np.int64)
+        part = self.part_of(index)
+        return part, (index - self.offsets[part]) % self.sizes[part]
 
     def gather(self, index, *, max_grasps: int | None = None, with_boxes: bool = False,
                max_negatives: int | None = None) -> dict:

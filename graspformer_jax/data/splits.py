@@ -6,6 +6,10 @@
   image ids (Cornell photographs each object in consecutive poses), documented in docs/data.md;
 * k-fold: ``kfold_split`` over images or groups with a fixed seed (fold ``f`` is the validation
   part, the other ``k - 1`` folds train);
+* blocks: ``block_split`` cuts the scenes, sorted by id, into ``k`` runs of consecutive ids
+  (Cornell photographs each object in consecutive frames, so a block comes close to a set of
+  whole objects without an object map); ``test_block`` sets the last scenes apart as a test
+  set that neither trains nor validates;
 * VMRD: its own ``ImageSets/Main/{trainval,test}.txt`` (see ``vmrd.read_image_set``), or a
   seeded split over scenes (``scene_groups``: all views of one scene on one side).
 
@@ -141,3 +145,45 @@ def scene_groups(image_ids, scene_map=None) -> tuple[list[str], str]:
         raise DataError(f"{path}: no scene id for images {missing[:5]}"
                         f"{' ...' if len(missing) > 5 else ''}", "bad_map")
     return [mapping[i] for i in ids], f"scene map {path.name}"
+
+
+def _scene_blocks(keys) -> tuple[np.ndarray, int]:
+    """Each item's scene rank (0..S-1, scenes sorted by key) and the scene count S."""
+    unique = sorted(set(keys))
+    rank = {key: i for i, key in enumerate(unique)}
+    return np.array([rank[key] for key in keys], np.int64), len(unique)
+
+
+def block_split(keys, k: int, fold: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fold ``fold`` of ``k`` blocks of consecutive scenes: ``keys[i]`` is item ``i``'s scene
+    key (sortable; items of one key are one scene). The S scenes, sorted, are cut into ``k``
+    runs of ``S // k`` or ``S // k + 1`` scenes; block ``fold`` validates, the others train."""
+    if k < 2 or not 0 <= fold < k:
+        raise ValueError(f"need k >= 2 and 0 <= fold < k, got k={k}, fold={fold}")
+    rank, n_scenes = _scene_blocks(keys)
+    if n_scenes < k:
+        raise ValueError(f"{n_scenes} scenes cannot make {k} blocks")
+    bounds = np.linspace(0, n_scenes, k + 1).round().astype(np.int64)  # (k + 1,) scene edges
+    is_val = (rank >= bounds[fold]) & (rank < bounds[fold + 1])
+    return np.nonzero(~is_val)[0].astype(np.int64), np.nonzero(is_val)[0].astype(np.int64)
+
+
+def blocks_for_fraction(val_fraction: float) -> int:
+    """The block count whose one block is about ``val_fraction`` of the scenes (at least 2)."""
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in (0, 1) for a block split, got {val_fraction}")
+    return max(2, int(round(1.0 / val_fraction)))
+
+
+def test_block(keys, test_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(kept, test)``: the last ``ceil(test_fraction * S)`` of the S scenes by key are the
+    test set (at least one when ``test_fraction > 0``), every item of a scene on one side."""
+    if not 0.0 <= test_fraction < 1.0:
+        raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction}")
+    rank, n_scenes = _scene_blocks(keys)
+    n_test = int(np.ceil(test_fraction * n_scenes)) if test_fraction > 0 else 0
+    if n_test >= n_scenes and n_scenes:
+        raise ValueError(f"test_fraction {test_fraction} leaves none of {n_scenes} scenes "
+                         "to train on")
+    is_test = rank >= n_scenes - n_test
+    return np.nonzero(~is_test)[0].astype(np.int64), np.nonzero(is_test)[0].astype(np.int64)

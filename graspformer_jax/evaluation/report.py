@@ -4,8 +4,9 @@ Sources (``open_source``):
 
 * a **shard set** (``manifest.json``; or a folder holding ``<split>/manifest.json``): images are
   already cropped and resized; predictions and ground truth are compared in model-input pixels.
-* a raw **Cornell** / **VMRD** / **Jacquard** folder: each image is cropped label-free (Cornell
-  ``CORNELL_CROP``, VMRD ``"pad"``, Jacquard ``"full"``, or ``crop=``) and resized; predictions
+* a raw **Cornell** / **VMRD** / **Jacquard** / **crop** folder (the grasp_multiObject_multiGrasp
+  layout, ``readers.multigrasp``): each image is cropped label-free (Cornell ``CORNELL_CROP``,
+  VMRD ``"pad"``, Jacquard and crops ``"full"``, or ``crop=``) and resized; predictions
   are mapped back to the source image and compared there with *all* of its ground truth.
   VMRD reads ``ImageSets/Main/test.txt`` when present (``vmrd_set``), else every annotated
   image.
@@ -28,7 +29,7 @@ import numpy as np
 
 from graspformer_jax import geometry, viz
 from graspformer_jax.data import transforms
-from graspformer_jax.data.readers import cornell, jacquard, vmrd
+from graspformer_jax.data.readers import cornell, jacquard, multigrasp, vmrd
 from graspformer_jax.data.readers.sample import DataError
 from graspformer_jax.data.shards import MANIFEST, ShardError, ShardSet
 from graspformer_jax.errors import GraspformerError
@@ -132,6 +133,8 @@ def reread_source(dataset: str | None, root: Path, source_id: str):
             return cornell.read_cornell_sample(stem)
         if dataset == "jacquard" and len(parts) == 3:
             return jacquard.read_jacquard_sample(root / parts[1] / f"{parts[2]}_{parts[1]}")
+        if dataset == "multigrasp" and len(parts) == 2:
+            return multigrasp.read_multigrasp_sample(root, parts[1])
     except DataError:
         return None
     return None
@@ -148,6 +151,11 @@ def _raw_source(path: Path, crop, vmrd_set: str = "test") -> RawSource | None:
         ids = vmrd.find_vmrd_ids(path) if ids is None else ids
         return RawSource("vmrd", path, ids, lambda i: vmrd.read_vmrd_sample(path, i),
                          [f"vmrd/{i}" for i in ids], crop or "pad", True)
+    if multigrasp.is_multigrasp_folder(path):
+        crops = multigrasp.find_multigrasp_stems(path)
+        return RawSource("multigrasp", path, crops,
+                         lambda stem: multigrasp.read_multigrasp_sample(path, stem),
+                         [multigrasp.source_id_of(s) for s in crops], crop or "full", False)
     stems = cornell.find_cornell_stems(path)
     if stems:
         return RawSource("cornell", path, stems, cornell.read_cornell_sample,
@@ -176,8 +184,8 @@ def open_source(path, *, split: str = "val", crop=None, vmrd_set: str = "test"):
     source = _raw_source(path, crop, vmrd_set)
     if source is None:
         raise SourceError(f"{path}: not a shard set (manifest.json, or {split}/manifest.json) "
-                          "nor a Cornell (pcdNNNNcpos.txt), VMRD (Annotations/, Grasps/) or "
-                          "Jacquard (*_grasps.txt) folder")
+                          "nor a Cornell (pcdNNNNcpos.txt), VMRD (Annotations/, Grasps/), "
+                          "Jacquard (*_grasps.txt) or crop (Images/, Annotations/*.txt) folder")
     return source
 
 

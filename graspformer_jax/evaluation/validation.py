@@ -69,6 +69,32 @@ class Validation:
                 out[category_key(self.name(int(c)))] = rec["ap"]
         return out
 
+    def metrics_by_part(self, images: list, parts, names) -> dict:
+        """:meth:`metrics` of a validation set made of several sources scored apart:
+        ``images`` (``image_rows`` tuples) with ``parts`` (the part number of each) and the
+        parts' ``names``. Adds ``<name>/accuracy``, ``<name>/top_k_accuracy`` and
+        ``<name>/n_images`` per part that has images and ``parts`` (those names);
+        ``accuracy`` and ``top_k_accuracy`` become the mean over those parts (each source
+        weighs the same), the image-weighted ones ``pooled_accuracy`` and
+        ``pooled_top_k_accuracy``."""
+        out = self.metrics(*(list(column) for column in zip(*images, strict=True)))
+        out["pooled_accuracy"] = out["accuracy"]
+        out["pooled_top_k_accuracy"] = out["top_k_accuracy"]
+        parts = np.asarray(parts)
+        present = []
+        for number, name in enumerate(names):
+            rows = [image for image, keep in zip(images, parts == number, strict=True) if keep]
+            if rows:
+                acc = metrics.rectangle_accuracy([r[0] for r in rows], [r[1] for r in rows],
+                                                 k=self.k)
+                present.append(name)
+                for key in ("accuracy", "top_k_accuracy", "n_images"):
+                    out[f"{name}/{key}"] = acc[key]
+        out["parts"] = present
+        for key in ("accuracy", "top_k_accuracy"):
+            out[key] = float(np.mean([out[f"{name}/{key}"] for name in present]))
+        return out
+
     def mapg_text(self, val: dict) -> str:
         """``"; mAPg 0.812 (10 categories, lowest pen 0.55)"``, or ``""`` without categories."""
         if "mapg" not in val:
@@ -77,6 +103,17 @@ class Validation:
         worst = min(aps, key=aps.get) if aps else None
         return f"; mAPg {val['mapg']:.3f}" + (
             f" ({len(aps)} categories, lowest {worst} {aps[worst]:.2f})" if worst else "")
+
+
+def parts_text(val: dict) -> str:
+    """``" = mean of cornell_sample 0.857 (14 images), cornell_crops 0.866 (212)"``, or ``""``
+    for a validation set of one source."""
+    names = val.get("parts") or []
+    if len(names) < 2:
+        return ""
+    return " = mean of " + ", ".join(
+        f"{n} {val[f'{n}/accuracy']:.3f} ({val[f'{n}/n_images']}"
+        + (" images)" if i == 0 else ")") for i, n in enumerate(names))
 
 
 def image_rows(batch: dict, rows: list) -> list[tuple]:

@@ -40,6 +40,7 @@ from graspformer_jax.configs import ConfigError, LoopConfig, TrainConfig
 from graspformer_jax.data.iterator import ShardIterator
 from graspformer_jax.data.shards import source_record
 from graspformer_jax.errors import EXIT_DIVERGED, GraspformerError
+from graspformer_jax.evaluation.validation import parts_text
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.models.detector import GraspDetector, count_params
 from graspformer_jax.training import init_from, programs, sharding
@@ -339,8 +340,8 @@ def validate(run: Run) -> float:
         run.best_acc, run.best_step = acc, run.step
     record = {**val, "best_accuracy": run.best_acc}
     run.logger.write("val", run.step, record, tensorboard=record)
-    run.say(f"val step {run.step}: accuracy {acc:.3f} (top-{run.cfg.loop.eval_top_k} "
-            f"{val['top_k_accuracy']:.3f}, {val['n_images']} images, "
+    run.say(f"val step {run.step}: accuracy {acc:.3f}{parts_text(val)} (top-"
+            f"{run.cfg.loop.eval_top_k} {val['top_k_accuracy']:.3f}, {val['n_images']} images, "
             f"{time.perf_counter() - t0:.1f} s){run.evaluate.mapg_text(val)}; best "
             f"{run.best_acc:.3f} at step {run.best_step}")
     return acc

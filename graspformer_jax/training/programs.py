@@ -102,13 +102,16 @@ def clear() -> None:
 def make_evaluator(model: GraspDetector, loop: LoopConfig, val_it) -> Callable[[Any], dict]:
     """evaluate(params) -> {"accuracy", "top_k_accuracy", "n_images"[, "mapg", "ap/<name>"]}
     over the whole val split (``evaluation.validation``: mAPg when the data has categories),
-    decoded as ``loop.eval_*`` say."""
+    decoded as ``loop.eval_*`` say. A split of several named sources
+    (``data.sources.MixedShardSet``) is also scored per source, ``accuracy`` then being
+    their mean (``Validation.metrics_by_part``)."""
     program = eval_step(model)
     validation = val_lib.Validation(val_it.shards.dir, model.config.n_classes, k=loop.eval_top_k)
     keep, decay = validation.decoding()
+    names = getattr(val_it.shards, "names", None)
 
     def evaluate(params) -> dict:
-        images = []
+        images, parts = [], []
         for position in range(val_it.steps_per_epoch):
             batch = val_it.batch_at(0, position)
             outputs = program(params, batch["image"])
@@ -116,6 +119,10 @@ def make_evaluator(model: GraspDetector, loop: LoopConfig, val_it) -> Callable[[
                                  top_k=loop.eval_candidates, nms_iou=loop.eval_nms_iou,
                                  max_grasps=keep, rank_decay=decay)
             images.extend(val_lib.image_rows(batch, rows))
+            if names:
+                parts.extend(val_it.shards.part_of(batch["index"][batch["valid"]]))
+        if names:
+            return validation.metrics_by_part(images, parts, names)
         return validation.metrics(*(list(column) for column in zip(*images, strict=True)))
 
     evaluate.mapg_text = validation.mapg_text

@@ -44,22 +44,55 @@ def shared_extra(data: DataConfig, workdir: Path, log: Callable[[str], None]) ->
     return lead_first("graspformer_prepare_extra", prepare, prepare)
 
 
+def shared_more(data: DataConfig, workdir: Path, log: Callable[[str], None]) -> list[Path]:
+    """``data.more_sources``' directories (``sources.prepare_more``), prepared as
+    :func:`shared_extra` prepares its sets."""
+    prepare = lambda: sources.prepare_more(data, workdir, log)  # noqa: E731
+    return lead_first("graspformer_prepare_more", prepare, prepare)
+
+
+def training_source(data: DataConfig, data_dir: Path, more: list[Path] = (),
+                    extra: list[Path] = ()):
+    """What the training iterator reads: ``data_dir/train`` alone, or mixed with the more
+    sources' training parts (visited ``data.source_repeats`` times an epoch) and the extra
+    sets (once)."""
+    if not more and not extra and data.source_repeats == (1,):
+        return data_dir / "train"
+    parts = [data_dir / "train", *(m / "train" for m in more), *extra]
+    return sources.MixedShardSet(parts, repeats=[*data.source_repeats, *[1] * len(extra)])
+
+
+def validation_source(data: DataConfig, val_dir: Path | None, more: list[Path] = ()):
+    """What the validation iterator reads: ``val_dir`` alone, or with the more sources'
+    validation parts as one set whose parts are scored apart (named by their sources);
+    None without validation."""
+    if val_dir is None:
+        return None
+    parts = [(sources.source_name(data.source), val_dir)]
+    parts += [(sources.source_name(src), m / "val")
+              for src, m in zip(data.more_sources, more, strict=True)
+              if (m / "val" / sources.MANIFEST).is_file()]
+    if len(parts) == 1:
+        return val_dir
+    return sources.MixedShardSet([d for _, d in parts], names=[n for n, _ in parts])
+
+
 def make_iterators(data: DataConfig, seed: int, negatives: bool, data_dir: Path,
                    process_index: int = 0, process_count: int = 1, extra: list[Path] = (),
-                   val_dir: Path | None = None):
+                   val_dir: Path | None = None, more: list[Path] = ()):
     """Train iterator (this process's share: ``batch_size / process_count`` rows, shuffled by
-    ``seed``; ``extra`` training shard sets mixed in; ``negatives``: read the negative
-    grasps) and the whole validation split ``val_dir`` (every process evaluates all of it;
-    None without validation)."""
-    train_source = (sources.MixedShardSet([data_dir / "train", *extra]) if extra
-                    else data_dir / "train")
+    ``seed``; the ``more`` sources' and ``extra`` training shard sets mixed in;
+    ``negatives``: read the negative grasps) and the whole validation split ``val_dir`` with
+    the ``more`` sources' (every process evaluates all of it; None without validation)."""
+    train_source = training_source(data, data_dir, more, extra)
+    val_source = validation_source(data, val_dir, more)
     train_it = ShardIterator(
         train_source, data.batch_size // process_count, shuffle=True,
         seed=seed, drop_remainder=True, process_index=process_index,
         process_count=process_count, prefetch=data.prefetch, augment=data.augment,
         include_negatives=negatives, rotations=data.online_rotations)
-    val_it = None if val_dir is None else ShardIterator(
-        val_dir, data.eval_batch_size, shuffle=False, drop_remainder=False, prefetch=0,
+    val_it = None if val_source is None else ShardIterator(
+        val_source, data.eval_batch_size, shuffle=False, drop_remainder=False, prefetch=0,
         augment=None, include_negatives=negatives)
     return train_it, val_it
 
@@ -74,7 +107,8 @@ def run_data(cfg: TrainConfig, files: RunDir, extend: bool, say) -> tuple[TrainC
     if jax.process_index() == 0 and not extend:
         config_lib.save_config(cfg, files.config)
     extra = shared_extra(cfg.data, files.root, say)
+    more = shared_more(cfg.data, files.root, say)
     train_it, val_it = make_iterators(
         cfg.data, cfg.loop.seed, cfg.objective.uses_negatives, data_dir, jax.process_index(),
-        jax.process_count(), extra, sources.validation_dir(cfg.data, data_dir, say))
+        jax.process_count(), extra, sources.validation_dir(cfg.data, data_dir, say), more)
     return cfg, train_it, val_it
