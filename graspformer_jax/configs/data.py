@@ -61,7 +61,19 @@ class DataConfig:
     with ``split_seed`` (VMRD-layout folders: ``"official"``, ImageSets' trainval / test, or
     ``"scene"``, a seeded split keeping a scene's views together); ``object_map`` is the
     object-id file of an object-wise split (None: the packaged map, which covers the shared 70
-    samples). ``augment`` is the iterator's online augmentation (None: off). ``extra_train``
+    samples). ``split="block"`` validates blocks of consecutive scene ids (Cornell image
+    numbers, a crop folder's scenes: ``data.splits.block_split``; without ``fold``, block
+    ``split_seed % K`` of ``K = round(1 / val_fraction)``), and ``test_fraction`` then sets
+    the last scenes by id apart as ``test/``, which neither trains nor validates. ``crop`` is
+    the label-free crop of ``source`` (None: its layout's default, e.g. Cornell's
+    ``CORNELL_CROP``). ``more_sources`` are further raw folders of any layout, each prepared
+    with its own default crop and split like ``source`` (the same ``split``, ``fold``,
+    ``folds``, ``split_seed``, ``val_fraction``, ``test_fraction``) into
+    ``<workdir>/data_more/``; their training parts are mixed with the main one and each
+    validation part is scored on its own. ``repeats`` gives, per training source (``source``
+    first, then ``more_sources``), how many times each of its samples is visited per epoch
+    (empty: once each): the sampling weight of a small source beside a large one.
+    ``augment`` is the iterator's online augmentation (None: off). ``extra_train``
     lists raw Jacquard folders added to the training split only (``data/sources.py``),
     with ``extra_rotations`` rotated copies (None: as ``rotations``) and the label-free crop
     ``extra_crop`` ``(x0, y0, side)``. ``batch_size`` is the global batch (over all devices
@@ -79,11 +91,15 @@ class DataConfig:
     val_rotations: int = ranged(1, "[1, 360]")
     val_fraction: float = ranged(0.2, "[0, 1)")
     rotation_mode: Literal["offline", "online"] = "offline"
-    split: Literal["image", "object", "official", "scene"] = "image"
+    split: Literal["image", "object", "official", "scene", "block"] = "image"
     split_seed: int = ranged(0, "[0, 2_147_483_647]")
     fold: int | None = ranged(None, "[0, 99]")
     folds: int = ranged(5, "[2, 100]")
+    test_fraction: float = ranged(0.0, "[0, 1)")
     object_map: str | None = None
+    crop: str | tuple[int, int, int] | None = None
+    more_sources: tuple[str, ...] = ()
+    repeats: tuple[int, ...] = ranged((), "[1, 1000]")
     extra_train: tuple[str, ...] = ()
     extra_rotations: int | None = ranged(None, "[1, 360]")
     extra_crop: tuple[int, int, int] = ranged((192, 192, 640), "[0, 100_000]")
@@ -114,3 +130,16 @@ class DataConfig:
                 f"DataConfig.fold must be below folds={self.folds}, got {self.fold}")
         require(self.extra_crop[2] >= 1,
                 f"DataConfig.extra_crop's side must be >= 1, got {self.extra_crop}")
+        require(self.test_fraction == 0 or self.split == "block",
+                f"data.test_fraction ({self.test_fraction}) sets the last scenes by id apart: "
+                f"it needs data.split=block, not {self.split!r}")
+        n_sources = 1 + len(self.more_sources)
+        require(not self.repeats or len(self.repeats) == n_sources,
+                f"data.repeats gives {len(self.repeats)} values for {n_sources} training "
+                "sources (data.source, then each of data.more_sources)")
+
+    @property
+    def source_repeats(self) -> tuple[int, ...]:
+        """Visits per epoch of each training source's samples (``source``, then
+        ``more_sources``)."""
+        return self.repeats or (1,) * (1 + len(self.more_sources))
