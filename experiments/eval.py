@@ -41,6 +41,8 @@ from pathlib import Path
 from graspformer_jax.cli import (
     command,
     crop_arg,
+    decode_value,
+    positive_count_arg,
     quiet_libraries,
     rank_decay_arg,
 )
@@ -49,7 +51,11 @@ from graspformer_jax.evaluation import report as report_lib
 from graspformer_jax.evaluation.validation import MAPG_RANK_DECAY
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.inference.live import model_line, open_cli_model
-from graspformer_jax.inference.options import add_filter_arguments, add_model_arguments
+from graspformer_jax.inference.options import (
+    add_filter_arguments,
+    add_keep_arguments,
+    add_model_arguments,
+)
 from graspformer_jax.inference.predictor import DecodeSettings
 from graspformer_jax.inference.tta import SPEC_HELP
 
@@ -71,20 +77,16 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="K",
                    help="top-K accuracy: correct when any of the K best grasps is (default: "
                         "%(default)s; --k is the old spelling)")
-    p.add_argument("--candidates", "--top-k", dest="candidates", type=int, default=100,
-                   metavar="N", help="candidate grasps per image before NMS, for a checkpoint "
-                                     "(a bundle's is fixed at export) (default: %(default)s; "
-                                     "--top-k is the old spelling)")
+    p.add_argument("--candidates", "--top-k", dest="candidates", type=positive_count_arg,
+                   default=100, metavar="N",
+                   help="candidate grasps per image before NMS, for a checkpoint (a bundle's "
+                        "is fixed at export) (default: %(default)s; --top-k is the old "
+                        "spelling)")
     add_filter_arguments(p)
-    p.add_argument("--max-grasps", type=_optional_int, default=None,
-                   help="grasps kept per image after NMS: N or 'all' (default: the model's: a "
-                        f"bundle's stored value, else {DecodeSettings.max_grasps})")
-    p.add_argument("--max-per-class", type=_optional_int, default=None,
-                   help="grasps kept per predicted category per image: N or 'all' (default: "
-                        "the model's; all)")
-    p.add_argument("--rank-decay", type=_decay, default="auto",
+    add_keep_arguments(p)
+    p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
                    help="score each predicted category's r-th grasp x DECAY**r: a number in "
-                        "(0, 1], 'none', or 'auto' (default: the model's, else "
+                        "(0, 1] or 'none' (default: the model's, else "
                         f"{MAPG_RANK_DECAY} when the data and the model have categories)")
     p.add_argument("--nms", choices=("per-category", "class-agnostic"), default=None,
                    help="NMS among grasps of one predicted category, or among all (default: "
@@ -107,32 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_ALL = "all"  # --max-grasps / --max-per-class 'all': no cap (None is "not given")
-
-
-def _optional_int(text: str):
-    if text.lower() in ("all", "none"):
-        return _ALL
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer or 'all', got {text!r}")
-    return value
-
-
-def _decay(text: str):
-    """``--rank-decay``: ``"auto"``, None for ``none``, else a number in (0, 1]."""
-    if text.lower() == "auto":
-        return "auto"
-    return None if text.lower() == "none" else rank_decay_arg(text)
-
-
 def decode_settings(args, source, predictor) -> DecodeSettings:
-    """The model's decoding settings with the command line's changes; ``--rank-decay auto``:
-    the model's when it stores one, else ``MAPG_RANK_DECAY`` when both the data and the
-    model have categories, else none."""
+    """The model's decoding settings with the command line's changes; without
+    ``--rank-decay``: the model's when it stores one, else ``MAPG_RANK_DECAY`` when both the
+    data and the model have categories, else none."""
     base = predictor.settings
-    decay = args.rank_decay
-    if decay == "auto":
+    decay = decode_value(args.rank_decay)
+    if args.rank_decay is None:
         decay = base.rank_decay
         if decay is None and source.has_categories and predictor.n_classes > 1:
             decay = MAPG_RANK_DECAY
@@ -140,7 +123,7 @@ def decode_settings(args, source, predictor) -> DecodeSettings:
              "vote_iou": args.vote_iou, "max_grasps": args.max_grasps,
              "max_per_class": args.max_per_class,
              "class_aware": None if args.nms is None else args.nms == "per-category"}
-    changes = {k: (None if v == _ALL else v) for k, v in given.items() if v is not None}
+    changes = {k: decode_value(v) for k, v in given.items() if v is not None}
     return dataclasses.replace(base, rank_decay=decay, **changes)
 
 

@@ -35,9 +35,13 @@ from pathlib import Path
 from graspformer_jax.cli import (
     add_vote_iou_argument,
     command,
+    count_or_all_arg,
     crop_arg,
+    decode_value,
+    positive_count_arg,
     quiet_libraries,
     rank_decay_arg,
+    unit_interval_arg,
 )
 from graspformer_jax.errors import EXIT_NOT_REPRODUCED, ConfigError
 from graspformer_jax.inference.export import REPO_ROOT, export_bundle, shipped_record
@@ -78,24 +82,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--which", default="latest", choices=("best", "latest"),
                    help="checkpoint step of a workdir (default: latest, the final parameters; "
                         "'best' was chosen on the validation split)")
-    p.add_argument("--candidates", "--top-k", dest="candidates", type=int, default=100,
-                   metavar="N", help="candidate grasps per image the device function returns, "
-                                     "before NMS (default: 100; --top-k is the old spelling)")
+    p.add_argument("--candidates", "--top-k", dest="candidates", type=positive_count_arg,
+                   default=100, metavar="N",
+                   help="candidate grasps per image the device function returns, before NMS "
+                        "(default: 100; --top-k is the old spelling)")
     p.add_argument("--crop", type=crop_arg, default=None,
                    help="crop policy stored in the bundle (default: the training data's, else "
                    "centre)")
-    p.add_argument("--max-grasps", type=int, default=DecodeSettings.max_grasps,
-                   help="grasps kept per image after NMS, stored as the bundle's default "
-                        "(default: %(default)s)")
-    p.add_argument("--max-per-class", type=int, default=None,
-                   help="grasps kept per predicted category, stored (default: no cap)")
+    p.add_argument("--max-grasps", type=count_or_all_arg, default=None, metavar="N",
+                   help="grasps kept per image after NMS, stored as the bundle's default: N or "
+                        f"'all' (default: {DecodeSettings.max_grasps})")
+    p.add_argument("--max-per-class", type=count_or_all_arg, default=None, metavar="N",
+                   help="grasps kept per predicted category, stored: N or 'all' (default: all)")
     p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
-                   help="each predicted category's r-th grasp scored x DECAY**r, stored "
-                        "(default: off)")
-    p.add_argument("--score-threshold", type=float, default=DecodeSettings.score_threshold,
-                   help="drop grasps scoring below this, stored (default: %(default)s)")
-    p.add_argument("--nms-iou", type=float, default=DecodeSettings.nms_iou,
-                   help="rotated NMS overlap, stored (default: %(default)s)")
+                   help="each predicted category's r-th grasp scored x DECAY**r, stored: a "
+                        "number in (0, 1] or 'none' (default: none)")
+    p.add_argument("--score-threshold", type=unit_interval_arg,
+                   default=DecodeSettings.score_threshold, metavar="S",
+                   help="drop grasps scoring below this, in [0, 1], stored (default: "
+                        "%(default)s)")
+    p.add_argument("--nms-iou", type=unit_interval_arg, default=DecodeSettings.nms_iou,
+                   metavar="IOU", help="rotated NMS overlap in [0, 1], stored (default: "
+                                       "%(default)s)")
     add_vote_iou_argument(p, "; stored")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP}; recorded in bundle.json and applied when the bundle is "
@@ -135,9 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"exporting {describe_origin(found.origin)} of {args.checkpoint}", file=sys.stderr)
     cfg = found.cfg
     crop = args.crop or training_crop(cfg, args.checkpoint) or "centre"
+    keep = DecodeSettings.max_grasps if args.max_grasps is None else args.max_grasps
     settings = DecodeSettings(score_threshold=args.score_threshold, nms_iou=args.nms_iou,
-                              max_grasps=args.max_grasps, max_per_class=args.max_per_class,
-                              rank_decay=args.rank_decay, vote_iou=args.vote_iou)
+                              max_grasps=decode_value(keep),
+                              max_per_class=decode_value(args.max_per_class),
+                              rank_decay=decode_value(args.rank_decay), vote_iou=args.vote_iou)
     meta = export_bundle(cfg, found.params, out, top_k=args.candidates, crop=crop,
                          settings=settings, symbolic_batch=not args.fixed_batch,
                          source=str(args.checkpoint), origin=found.origin,

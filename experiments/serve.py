@@ -8,7 +8,8 @@
 
 ``POST /predict`` takes a PNG or JPEG body and answers JSON grasps in the image's own pixels
 (``x, y, w, h``, ``theta_deg``, ``class``, ``class_name``, ``score``) and the model's name;
-``?draw=1`` adds the drawn grasps as a base64 PNG, ``?max_grasps=N`` keeps fewer.
+``?draw=1`` adds the drawn grasps as a base64 PNG, ``?max_grasps=N`` keeps fewer (``all``:
+every grasp the model keeps, as ``--max-grasps all``).
 ``GET /health`` and ``GET /model`` (recipe, input size, categories, accuracy record). The
 model is compiled for every batch size it will run at before the service listens, so the
 first request is as fast as the rest; ``ready: http://HOST:PORT`` is printed then (a

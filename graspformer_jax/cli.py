@@ -4,8 +4,11 @@
 a bad config, data folder, shard set, checkpoint or bundle; and ``OSError``: a file that cannot
 be read or written) into one ``error: ...`` line on stderr and the error's exit code (2, or 3
 for a diverged training run); anything else is a bug and keeps its traceback. ``crop_arg`` is
-the argparse type of every ``--crop`` option, ``rank_decay_arg`` of every ``--rank-decay``;
-``add_vote_iou_argument`` adds the ``--vote-iou`` option. ``HelpFormatter`` is every parser's
+the argparse type of every ``--crop`` option. The decoding flags several CLIs share
+(``--max-grasps``, ``--max-per-class``, ``--rank-decay``, ``--score-threshold``,
+``--nms-iou``, ``--candidates``) have one reading each here (``count_or_all`` and its kin;
+their ``*_arg`` argparse types), which the service's query parameters use too;
+``add_vote_iou_argument`` adds ``--vote-iou``. ``HelpFormatter`` is every parser's
 ``formatter_class``: the description as written, and each option's default in its help.
 """
 
@@ -62,15 +65,83 @@ def crop_arg(text: str):
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
-def rank_decay_arg(text: str) -> float:
-    """``--rank-decay`` values: a number in (0, 1] (see ``decode.decay_by_class_rank``)."""
+# ----------------------------------------------------------------------------- decoding flags
+# One reading of each decoding flag the CLIs share (predict, eval, serve, export) and of the
+# service's query parameters: a value means the same wherever it is given. A flag left out is
+# None (the model's own setting); ALL and OFF are the words that switch a cap or a decay off.
+
+#: ``--max-grasps all`` / ``--max-per-class all``: no cap (``DecodeSettings``: None).
+ALL = "all"
+#: ``--rank-decay none``: no decay (``DecodeSettings.rank_decay``: None).
+OFF = "none"
+
+
+def _number(text: str) -> float:
     try:
         value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+    except (TypeError, ValueError):
+        return float("nan")
     return value
+
+
+def count_or_all(text: str) -> int | str:
+    """A positive whole number, or :data:`ALL`; ValueError otherwise (0, -1, 2.5, words)."""
+    word = str(text).strip().lower()
+    if word == ALL:
+        return ALL
+    if not (word.isascii() and word.isdigit()) or int(word) < 1:
+        raise ValueError(f"expected a positive integer or 'all', got {text!r}")
+    return int(word)
+
+
+def positive_count(text: str) -> int:
+    """A positive whole number; ValueError otherwise."""
+    word = str(text).strip()
+    if not (word.isascii() and word.isdigit()) or int(word) < 1:
+        raise ValueError(f"expected a positive integer, got {text!r}")
+    return int(word)
+
+
+def unit_interval(text: str) -> float:
+    """A number in [0, 1] (a score threshold, an NMS overlap); ValueError otherwise."""
+    value = _number(text)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"expected a number in [0, 1], got {text!r}")
+    return value
+
+
+def rank_decay(text: str) -> float | str:
+    """A number in (0, 1] (``decode.decay_by_class_rank``), or :data:`OFF`."""
+    if str(text).strip().lower() == OFF:
+        return OFF
+    value = _number(text)
+    if not 0.0 < value <= 1.0:
+        raise ValueError(f"expected a number in (0, 1] or 'none', got {text!r}")
+    return value
+
+
+def _argparse_type(read: Callable) -> Callable:
+    """``read`` as an argparse ``type``: its ValueError becomes the usage error's text."""
+
+    @functools.wraps(read)
+    def parse(text: str):
+        try:
+            return read(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    return parse
+
+
+count_or_all_arg = _argparse_type(count_or_all)    # --max-grasps, --max-per-class
+positive_count_arg = _argparse_type(positive_count)  # --candidates
+unit_interval_arg = _argparse_type(unit_interval)  # --score-threshold, --nms-iou
+rank_decay_arg = _argparse_type(rank_decay)        # --rank-decay
+
+
+def decode_value(value):
+    """A parsed flag's value as ``DecodeSettings`` holds it: ALL and OFF -> None."""
+    return None if value in (ALL, OFF) else value
 
 
 def _vote_iou_arg(text: str) -> float:

@@ -64,3 +64,37 @@ def test_old_spellings_are_aliases_of_the_shared_vocabulary(module_name):
         if "--src" in action.option_strings:
             assert {"--data", "--checkpoint"} & set(action.option_strings), (
                 f"{module_name}: --src is not an alias of --data / --checkpoint")
+
+
+#: The decoding flags several CLIs share: texts every one of them accepts, texts every one of
+#: them refuses (argparse: exit 2 with one error line).
+SHARED_DECODE_FLAGS = {
+    "--max-grasps": (("all", "1", "20"), ("0", "-1", "2.5", "lots", "nan")),
+    "--max-per-class": (("all", "1", "3"), ("0", "-1", "2.5", "x")),
+    "--score-threshold": (("0", "0.5", "1"), ("-0.1", "1.5", "nan", "x")),
+    "--nms-iou": (("0", "0.3", "1"), ("-1", "1.5", "nan", "x")),
+    "--vote-iou": (("0", "0.5"), ("1", "-0.1", "nan", "x")),
+    "--rank-decay": (("0.25", "1", "none"), ("0", "-1", "1.5", "nan", "x")),
+    "--candidates": (("1", "100"), ("0", "-1", "2.5", "x")),
+}
+
+
+def _option(parser: argparse.ArgumentParser, flag: str):
+    return next((a for a in parser._actions if flag in a.option_strings), None)
+
+
+@pytest.mark.parametrize("flag", sorted(SHARED_DECODE_FLAGS))
+def test_shared_decoding_flags_have_one_meaning_in_every_cli(flag):
+    """predict, eval, serve and export read each shared decoding flag with one function: the
+    same texts accepted (with the same value) and refused everywhere."""
+    good, bad = SHARED_DECODE_FLAGS[flag]
+    users = {m: a for m in CLIS if (a := _option(parser_of(m), flag)) is not None}
+    assert len(users) >= 2, f"{flag}: used by {sorted(users)} only"
+    types = {m: a.type for m, a in users.items()}
+    assert len(set(types.values())) == 1, f"{flag}: read differently: {types}"
+    read = next(iter(types.values()))
+    values = [read(text) for text in good]
+    assert len({repr(v) for v in values}) == len(good)  # each text its own meaning
+    for text in bad:
+        with pytest.raises((argparse.ArgumentTypeError, ValueError, TypeError)):
+            read(text)

@@ -192,6 +192,9 @@ def test_service_answers_what_the_predictor_gives(server, bundle):
     png = cv2.imdecode(np.frombuffer(base64.b64decode(body["drawing_png_base64"]), np.uint8),
                        cv2.IMREAD_COLOR)
     assert png.shape == (480, 640, 3)
+    # max_grasps=all: no cap beyond the model's own, as --max-grasps all means on the CLIs
+    status, body = request("POST", f"{url}/predict?max_grasps=all", data=IMAGE.read_bytes())
+    assert status == 200 and len(body["grasps"]) == 6
     status, info = request("GET", f"{url}/model")
     assert status == 200 and info["input_size"] == SIZE and info["batch_sizes"] == [1, 2, 4]
     assert info["categories"] is None and info["decode"]["max_grasps"] == 6
@@ -224,6 +227,8 @@ BAD = [
     ("20,000 x 20,000 px", png_of_size(20_000, 20_000), {}, 413, "20000x20000"),
     ("truncated PNG", None, {}, 422, "cannot be decoded"),
     ("bad max_grasps", None, {"query": "?max_grasps=lots"}, 400, "max_grasps"),
+    ("max_grasps=0", None, {"query": "?max_grasps=0"}, 400, "positive integer or 'all'"),
+    ("max_grasps=-1", None, {"query": "?max_grasps=-1"}, 400, "positive integer or 'all'"),
 ]
 
 

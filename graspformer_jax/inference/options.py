@@ -6,7 +6,13 @@ from __future__ import annotations
 
 import argparse
 
-from graspformer_jax.cli import add_vote_iou_argument, rank_decay_arg
+from graspformer_jax.cli import (
+    add_vote_iou_argument,
+    count_or_all_arg,
+    decode_value,
+    rank_decay_arg,
+    unit_interval_arg,
+)
 from graspformer_jax.inference.predictor import DecodeSettings
 from graspformer_jax.inference.shipped import DEFAULT_MODEL, SHIPPED
 
@@ -23,31 +29,42 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    help="checkpoint step of a workdir (default: latest, the final parameters)")
 
 
+def add_keep_arguments(p: argparse.ArgumentParser, default_note: str = "") -> None:
+    """``--max-grasps`` and ``--max-per-class`` (a positive integer or ``all``), each the
+    model's by default; ``default_note`` ends --max-grasps' default text."""
+    p.add_argument("--max-grasps", type=count_or_all_arg, default=None, metavar="N",
+                   help="grasps kept per image after NMS: N or 'all' (default: the model's: "
+                        f"a bundle's stored value, else {DecodeSettings.max_grasps}"
+                        f"{default_note})")
+    p.add_argument("--max-per-class", type=count_or_all_arg, default=None, metavar="N",
+                   help="grasps kept per predicted category: N or 'all' (default: the model's; "
+                        "all)")
+
+
 def add_decode_arguments(p: argparse.ArgumentParser) -> None:
     """The decoding flags; each defaults to the model's own setting (None here)."""
-    p.add_argument("--max-grasps", type=int, default=None,
-                   help="grasps kept per image (default: the model's: a bundle's stored "
-                        f"value, else {DecodeSettings.max_grasps})")
-    p.add_argument("--max-per-class", type=int, default=None,
-                   help="grasps kept per predicted category (default: the model's; no cap)")
+    add_keep_arguments(p)
     p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
                    help="score each predicted category's r-th grasp x DECAY**r, so each "
-                        "category's best grasp comes first (default: the model's; off)")
+                        "category's best grasp comes first: a number in (0, 1] or 'none' "
+                        "(default: the model's; none)")
     add_filter_arguments(p)
 
 
 def add_filter_arguments(p: argparse.ArgumentParser) -> None:
     """``--score-threshold``, ``--nms-iou`` and ``--vote-iou``, each the model's by default."""
-    p.add_argument("--score-threshold", type=float, default=None,
-                   help="drop grasps scoring below this (default: the model's; 0)")
-    p.add_argument("--nms-iou", type=float, default=None,
-                   help="rotated NMS overlap (default: the model's; 0.5)")
+    p.add_argument("--score-threshold", type=unit_interval_arg, default=None, metavar="S",
+                   help="drop grasps scoring below this, in [0, 1] (default: the model's; 0)")
+    p.add_argument("--nms-iou", type=unit_interval_arg, default=None, metavar="IOU",
+                   help="rotated NMS: drop a grasp overlapping a better one by IoU > this, in "
+                        "[0, 1]; 1 keeps all (default: the model's; 0.5)")
     add_vote_iou_argument(p, " unless the model stores one")
 
 
 def decode_overrides(args) -> dict:
-    """The ``DecodeSettings`` fields the command line sets (the rest stay the model's)."""
+    """The ``DecodeSettings`` fields the command line sets (the rest stay the model's); the
+    words ``all`` and ``none`` become None (no cap, no decay)."""
     given = {"max_grasps": args.max_grasps, "max_per_class": args.max_per_class,
              "rank_decay": args.rank_decay, "score_threshold": args.score_threshold,
              "nms_iou": args.nms_iou, "vote_iou": args.vote_iou}
-    return {k: v for k, v in given.items() if v is not None}
+    return {k: decode_value(v) for k, v in given.items() if v is not None}

@@ -2,8 +2,9 @@
 the optional extra ``serve``; ``python -m experiments.serve`` runs it).
 
     POST /predict    body: a PNG or JPEG image -> {"model", "image": {...}, "grasps": [...]}
-                     query: max_grasps=N (at most the model's), draw=1 (adds the drawn PNG,
-                     base64, as "drawing_png_base64")
+                     query: max_grasps=N or all (at most the model's; read as the CLIs read
+                     --max-grasps), draw=1 (adds the drawn PNG, base64, as
+                     "drawing_png_base64")
     GET  /health     {"status": "ok", "model", "requests", "errors", "batches", "uptime_s"}
     GET  /model      the model's name, recipe, input size, categories, accuracy record,
                      decoding settings, and the batch sizes compiled
@@ -35,7 +36,7 @@ import cv2
 import numpy as np
 from aiohttp import web
 
-from graspformer_jax import viz
+from graspformer_jax import cli, viz
 from graspformer_jax.data import transforms
 from graspformer_jax.evaluation import decode
 
@@ -243,16 +244,14 @@ def _error(status: int, message: str) -> web.Response:
 
 
 def _max_grasps(query) -> int | None:
+    """``?max_grasps=N`` or ``all`` (read as the CLIs read ``--max-grasps``); None: all."""
     text = query.get("max_grasps")
     if text is None:
         return None
     try:
-        value = int(text)
-    except ValueError:
-        raise RequestError(400, f"max_grasps={text!r}: expected a positive integer") from None
-    if value < 1:
-        raise RequestError(400, f"max_grasps={text!r}: expected a positive integer")
-    return value
+        return cli.decode_value(cli.count_or_all(text))
+    except ValueError as err:
+        raise RequestError(400, f"max_grasps={text!r}: {err}") from None
 
 
 def _records(rows: np.ndarray, class_names) -> list[dict]:
