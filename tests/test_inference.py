@@ -395,6 +395,33 @@ def test_eval_says_why_an_image_was_skipped_and_counts_only_evaluated_overlap(
     assert report["train_overlap"]["ids"] == ["cornell/01/pcd0105"]
 
 
+def test_eval_with_nothing_to_score_is_one_error_line_and_exit_2(bundle_dir, tmp_path, capsys):
+    """Six Cornell images without label files, and two whose images are unreadable: one
+    ``error:`` line naming the reason, exit 2, no report."""
+    from experiments import eval as eval_cli
+    from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
+
+    unlabelled = tmp_path / "unlabelled"
+    unlabelled.mkdir()
+    for stem in ("pcd0103", "pcd0105", "pcd0110", "pcd0111", "pcd0119", "pcd0120"):
+        shutil.copy(EMBEDDED_CORNELL / "01" / f"{stem}r.png", unlabelled)
+    broken = tmp_path / "broken" / "01"
+    broken.mkdir(parents=True)
+    for stem in ("pcd0105", "pcd0110"):
+        for suffix in ("cpos.txt", "cneg.txt"):
+            shutil.copy(EMBEDDED_CORNELL / "01" / f"{stem}{suffix}", broken)
+        (broken / f"{stem}r.png").write_bytes(b"not a png")
+    for data, reason in ((unlabelled, "no label file"), (broken.parent, "nothing to score")):
+        out = tmp_path / f"eval-{data.name}"
+        capsys.readouterr()
+        assert eval_cli.main(["--checkpoint", str(bundle_dir), "--data", str(data), "--out",
+                              str(out), "--pictures", "0"]) == 2
+        err = capsys.readouterr().err
+        errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+        assert len(errors) == 1 and reason in errors[0] and "Traceback" not in err
+        assert not (out / "report.json").exists()
+
+
 # ----------------------------------------------------------------------------- folders, frames
 
 

@@ -1,6 +1,8 @@
 """The evaluation loop on real folders, with oracle predictors whose answers are known."""
 
 import math
+import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -183,3 +185,63 @@ def test_training_overlap_is_counted_and_can_be_excluded(shard_dir):
     assert "16 of 20 images trained the model" in rep.format_summary(res)
     with pytest.raises(rep.SourceError, match="every image in it trained the model"):
         rep.without_ids(source, source.ids)
+
+
+# ----------------------------------------------------------------------------- nothing to score
+
+
+def cornell_copy(root: Path, stems, *, labels=True) -> Path:
+    """Cornell images of the embedded sample copied into ``root/01`` (with their label files
+    when ``labels``)."""
+    folder = root / "01"
+    folder.mkdir(parents=True)
+    for stem in stems:
+        shutil.copy(EMBEDDED_CORNELL / "01" / f"{stem}r.png", folder)
+        if labels:
+            for suffix in ("cpos.txt", "cneg.txt"):
+                shutil.copy(EMBEDDED_CORNELL / "01" / f"{stem}{suffix}", folder)
+    return folder
+
+
+STEMS = ("pcd0103", "pcd0105", "pcd0110", "pcd0111", "pcd0119", "pcd0120")
+
+
+def test_a_folder_without_labels_is_an_error_naming_the_reason(tmp_path):
+    cornell_copy(tmp_path / "cornell", STEMS, labels=False)
+    with pytest.raises(rep.SourceError, match=r"6 Cornell images.*no label file"):
+        rep.open_source(tmp_path / "cornell")
+
+
+def test_every_image_skipped_is_an_error_not_zero_accuracy(tmp_path):
+    folder = cornell_copy(tmp_path / "cornell", STEMS[:2])
+    for stem in STEMS[:2]:
+        (folder / f"{stem}r.png").write_bytes(b"not a png")
+    source = rep.open_source(tmp_path / "cornell")
+    with pytest.raises(rep.SourceError, match=r"nothing to score: all 2 images were skipped"
+                                              r".*cannot be decoded"):
+        rep.evaluate(Oracle({}), source, progress=False)
+
+
+def test_the_progress_count_never_passes_the_total(tmp_path, capsys):
+    """Six images in batches of four, the last two unreadable: the count ends at 6/6."""
+    folder = cornell_copy(tmp_path / "cornell", STEMS)
+    for stem in STEMS[4:]:
+        (folder / f"{stem}r.png").write_bytes(b"not a png")
+    source = rep.open_source(tmp_path / "cornell")
+    capsys.readouterr()
+    report = rep.evaluate(oracle_for_readable(source), source, batch_size=4, progress=True)
+    err = capsys.readouterr().err
+    counts = [tuple(map(int, m)) for m in re.findall(r"(\d+)/(\d+) \(", err)]
+    assert counts and all(done <= total for done, total in counts), err
+    assert counts[-1] == (6, 6) and report["n_images"] == 4 and len(report["skipped"]) == 2
+
+
+def oracle_for_readable(source):
+    answers = {}
+    for i in range(len(source)):
+        try:
+            key, rows = input_space_gt(source, i)
+        except rep.DataError:
+            continue
+        answers[key] = rows
+    return Oracle(answers)

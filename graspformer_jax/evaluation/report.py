@@ -158,14 +158,29 @@ def _raw_source(path: Path, crop, vmrd_set: str = "test") -> RawSource | None:
                          [multigrasp.source_id_of(s) for s in crops], crop or "full", False)
     stems = cornell.find_cornell_stems(path)
     if stems:
+        _require_labels(path, "Cornell", "pcdNNNNr.png", "pcdNNNNcpos.txt",
+                        [s.with_name(s.name + "cpos.txt") for s in stems])
         return RawSource("cornell", path, stems, cornell.read_cornell_sample,
                          [cornell.cornell_source_id(s) for s in stems],
                          crop or cornell.CORNELL_CROP, False)
     views = jacquard.find_jacquard_views(path)
     if views:
+        _require_labels(path, "Jacquard", "*_RGB.png", "*_grasps.txt",
+                        [jacquard.view_file(v, "grasps.txt") for v in views])
         return RawSource("jacquard", path, views, jacquard.read_jacquard_sample,
                          [jacquard.jacquard_source_id(v) for v in views], crop or "full", False)
+    if (path / "JPEGImages").is_dir():
+        raise SourceError(f"{path}: VMRD-style images (JPEGImages/) without Annotations/ and "
+                          "Grasps/: no labels, nothing to score (predict needs none)")
     return None
+
+
+def _require_labels(path: Path, layout: str, image_name: str, label_name: str,
+                    label_files: list[Path]) -> None:
+    """SourceError when not one of a raw folder's images has its label file."""
+    if not any(f.is_file() for f in label_files):
+        raise SourceError(f"{path}: {len(label_files)} {layout} images ({image_name}) but no "
+                          f"label file ({label_name}): nothing to score (predict needs none)")
 
 
 def open_source(path, *, split: str = "val", crop=None, vmrd_set: str = "test"):
@@ -279,7 +294,7 @@ def _predict_all(predictor, source, n: int, batch_size: int, settings,
                 out.skipped.append({"id": source.ids[i], "reason": str(err)})
         out.read_s += time.perf_counter() - t0
         if not batch:
-            bar.update(batch_size)
+            bar.update(min(n, start + batch_size) - start)  # the images read (and skipped)
             continue
         out.last_inputs = np.stack([it.image for it in batch])
         t1 = time.perf_counter()
@@ -341,6 +356,8 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
     n = len(source) if limit is None else min(limit, len(source))
     st = _settings(settings or predictor.settings)
     found = _predict_all(predictor, source, n, batch_size, st, progress)
+    if not found.preds:
+        raise SourceError(nothing_to_score(source, n, found.skipped))
     items, preds, gts, timings = found.items, found.preds, found.gts, found.timings
     model_total = sum(t for _, t in timings)
     if len(timings) == 1:  # one batch: time it again, warm, so that compilation is excluded
@@ -390,6 +407,15 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
         report["pictures"] = write_pictures(source, pictures_dir, acc, items, found.heatmaps,
                                             size, n_pictures, class_names)
     return report
+
+
+def nothing_to_score(source, n: int, skipped: list[dict]) -> str:
+    """Why an evaluation scored no image: each of the ``n`` images skipped (with the first
+    one's reason), or none to read."""
+    if not skipped:
+        return f"{source.path}: nothing to score: no image to evaluate"
+    return (f"{source.path}: nothing to score: all {n} images were skipped (e.g. "
+            f"{skipped[0]['id']}: {skipped[0]['reason']})")
 
 
 def _settings(settings):
