@@ -203,10 +203,15 @@ def open_predictor(path, *, crop=None, settings: DecodeSettings | None = None,
 
 def open_cli_model(checkpoint=None, model=None, **kwargs) -> tuple[Predictor, str]:
     """``(Predictor, what to call it)`` for the CLIs' ``--checkpoint PATH`` / ``--model NAME``
-    (neither: the default shipped model, ``shipped.DEFAULT_MODEL``); ``kwargs`` go to
-    :func:`open_predictor`."""
+    (neither: the default shipped model, ``shipped.DEFAULT_MODEL``); a ``--checkpoint`` that
+    does not exist is said to be missing as a folder (an installed model's name still opens
+    it); ``kwargs`` go to :func:`open_predictor`."""
     if checkpoint is not None and model is not None:
         raise InferenceError(f"--checkpoint {checkpoint} and --model {model}: give one of them")
+    if checkpoint is not None and not Path(checkpoint).expanduser().exists() \
+            and checkpoint not in shipped.available():
+        raise InferenceError(f"{checkpoint}: no such checkpoint or bundle directory "
+                             "(--model NAME opens a shipped model)")
     where = checkpoint if checkpoint is not None else (model or shipped.DEFAULT_MODEL)
     return open_predictor(where, **kwargs), str(where)
 

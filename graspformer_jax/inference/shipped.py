@@ -58,8 +58,8 @@ def missing_text(name_or_path) -> str:
     if is_model_name(str(name_or_path)):
         what = ("a shipped model whose bundle is not installed" if name_or_path in SHIPPED
                 else "no such bundle directory or shipped model")
-        return (f"{what} (shipped models here: {names}; write one with python -m "
-                f"experiments.export --checkpoint RUN --name NAME)")
+        return (f"{what} (shipped models here: {names}; a bundle of your own run: python "
+                f"-m experiments.export --checkpoint RUN --out DIR)")
     return f"no such bundle directory (or a shipped model's name: {names})"
 
 

@@ -37,6 +37,9 @@ EMBEDDED_CORNELL_OBJECTS = EMBEDDED_CORNELL / "objects.txt"
 CORNELL_CROP = (140, 60, 360)
 
 _STEM = re.compile(r"^pcd(\d{4})$")
+#: A sample's files are its stem (``pcdNNNN``) and these endings: the RGB image, the depth.
+RGB_ENDING = "r.png"
+DEPTH_ENDING = "d.tiff"
 
 
 def read_rectangles(path, *, report: ReadReport | None = None,
@@ -117,8 +120,8 @@ def read_cornell_sample(stem, *, report: ReadReport | None = None, strict: bool 
             read_rectangles(neg_path, report=report, strict=strict))
     if len(pos) == 0:
         raise DataError(f"{pos_path}: no valid positive grasp rectangle", "no_positive_grasp")
-    image = read_rgb(stem.with_name(stem.name + "r.png"))
-    depth = read_depth(stem.with_name(stem.name + "d.tiff")) if with_depth else None
+    image = read_rgb(stem.with_name(stem.name + RGB_ENDING))
+    depth = read_depth(stem.with_name(stem.name + DEPTH_ENDING)) if with_depth else None
     grasps = geometry.rectangles_to_grasps(pos)
     n = len(grasps)
     return Sample(image=image, grasps=grasps, classes=np.zeros(n, np.int32),

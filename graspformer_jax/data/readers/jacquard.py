@@ -25,6 +25,11 @@ from graspformer_jax.data.readers.sample import (
     reject_rectangle,
 )
 
+#: A view's files are ``<stem>_<ending>``: the RGB image, the depth images, the object mask.
+RGB_ENDING = "RGB.png"
+DEPTH_ENDINGS = ("perfect_depth.tiff", "stereo_depth.tiff")
+MASK_ENDING = "mask.png"
+
 
 def find_jacquard_views(root) -> list[Path]:
     """Sorted view stems ``<root>/<object>/<view>_<object>`` (from ``*_grasps.txt`` and
@@ -107,8 +112,8 @@ def read_jacquard_sample(stem, *, report: ReadReport | None = None, strict: bool
     grasps = read_jacquard_grasps(grasp_path, report=report, strict=strict)
     if len(grasps) == 0:
         raise DataError(f"{grasp_path}: no valid grasp", "no_positive_grasp")
-    image = read_rgb(view_file(stem, "RGB.png"))
-    depth = read_depth(view_file(stem, "perfect_depth.tiff")) if with_depth else None
+    image = read_rgb(view_file(stem, RGB_ENDING))
+    depth = read_depth(view_file(stem, DEPTH_ENDINGS[0])) if with_depth else None
     n = len(grasps)
     return Sample(image=image, grasps=grasps, classes=np.zeros(n, np.int32),
                   instances=np.zeros(n, np.int32), source_id=jacquard_source_id(stem),

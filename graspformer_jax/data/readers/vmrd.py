@@ -38,6 +38,8 @@ VMRD_CLASSES = (
     "pliers", "headset", "toothbrush", "card", "paper", "towel", "shaver", "watch",
 )
 CLASS_INDEX = {name: i for i, name in enumerate(VMRD_CLASSES)}
+#: The folder of a VMRD tree that holds its images (``<id>.jpg``).
+IMAGE_DIR = "JPEGImages"
 
 
 @dataclasses.dataclass
@@ -194,7 +196,7 @@ def read_vmrd_sample(root, image_id: str, *, report: ReadReport | None = None,
             objects = [o for o in objects if not o.difficult]
     if len(rects) == 0:
         raise DataError(f"{grasp_path}: no valid grasp", "no_positive_grasp")
-    image = read_rgb(root / "JPEGImages" / f"{image_id}.jpg")
+    image = read_rgb(root / IMAGE_DIR / f"{image_id}.jpg")
     grasps = geometry.rectangles_to_grasps(rects)
     classes = np.array([by_index[int(i)].category for i in indices], np.int32)
     return Sample(
