@@ -11,7 +11,12 @@ parameters on its held-out images.
 
 Default data: the 70 shared Cornell samples (``../shared/data/cornell_sample``), object-wise
 folds (the packaged object map; ``--object-map`` for another folder; without a map
-``--split object`` is refused). Re-running the same command skips finished folds and resumes an
+``--split object`` is refused). ``--split block`` folds runs of consecutive scene ids, and a
+recipe with ``data.more_sources`` (``cornell_full_cpu``) folds each source the same way and
+scores each apart:
+
+    python -m experiments.cv --recipe cornell_full_cpu --split block --workdir runs/cv_full
+ Re-running the same command skips finished folds and resumes an
 interrupted one. ``--fold i`` runs one fold (run several such processes side by side, then
 ``--collect``); ``--jobs N`` starts N such processes itself. A recipe with ``pretrain.source``
 pretrains its encoder once, in ``<workdir>/pretrain``, before the folds, which all start from
@@ -51,12 +56,15 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="KEY=VALUE",
                    help="config override for every fold (repeatable; default: none)")
     p.add_argument("--folds", type=int, default=5, help="number of folds")
-    p.add_argument("--split", choices=("object", "image"), default="object",
-                   help="object-wise (no object in train and test) or image-wise folds")
+    p.add_argument("--split", choices=("object", "image", "block"), default="object",
+                   help="object-wise (no object in train and test), image-wise folds, or "
+                        "blocks of consecutive scene ids (the recipe's data.test_fraction "
+                        "set apart first; needed for a recipe with data.more_sources)")
     p.add_argument("--seed", type=int, default=0, help="fold-assignment seed")
     p.add_argument("--data", "--src", dest="data", default=None, metavar="DIR",
-                   help=f"the Cornell-layout folder to cross-validate (default: "
-                        f"{cv.DEFAULT_SOURCE}; --src is the old spelling)")
+                   help=f"the Cornell-layout folder to cross-validate (--split block: or a "
+                        f"crop folder) (default: {cv.DEFAULT_SOURCE}; --src is the old "
+                        "spelling)")
     p.add_argument("--object-map", default=None, metavar="FILE",
                    help="'<image id> <object id>' lines (default: the packaged map)")
     p.add_argument("--workdir", required=True, metavar="DIR",

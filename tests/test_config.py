@@ -154,8 +154,8 @@ def test_valid_keys_cover_nested_fields():
 
 
 def test_unknown_recipe():
-    with pytest.raises(C.ConfigError,
-                       match="known: default, cornell_sample_cpu, cornell_jacquard_cpu, cornell_full_cpu, paper"):
+    with pytest.raises(C.ConfigError, match="known: default, cornell_sample_cpu, "
+                                            "cornell_jacquard_cpu, cornell_full_cpu, paper"):
         C.get_recipe("nope")
 
 

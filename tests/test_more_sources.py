@@ -14,6 +14,7 @@ from experiments import train
 from graspformer_jax import configs as C
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
 from graspformer_jax.data.shards import ShardSet
+from graspformer_jax.studies import cv
 from graspformer_jax.training import loop
 from graspformer_jax.training.logging import read_jsonl
 
@@ -56,3 +57,28 @@ def test_data_replaces_the_recipes_sources(tmp_path, capsys):
                        "--print-config"]) == 0
     data = json.loads(capsys.readouterr().out)["data"]
     assert data["split"] == "official" and data["test_fraction"] == 0
+
+
+def test_block_cv_of_several_sources_scores_each_apart(tmp_path):
+    crops = crop_folder(tmp_path / "crops", scenes=range(300, 310))
+    overrides = [*TINY_ONE_ROTATION, FOUR_STEPS, f"data.more_sources={crops}",
+                 "data.test_fraction=0.2", "data.split=block"]
+    plan = cv.make_plan("default", overrides, src=str(EMBEDDED_CORNELL), split="block",
+                        n_folds=2)
+    (more,) = plan.more
+    tested = [i for f in plan.folds for i in f.test_ids]
+    numbers = sorted(int(s.name[3:7]) for s in EMBEDDED_CORNELL.glob("01/*cpos.txt"))
+    kept = [f"pcd{n:04d}" for n in numbers[:-4]]
+    assert sorted(tested) == kept  # 20 images: the last ceil(0.2 * 20) = 4 are the test block
+    assert plan.folds[0].test_ids == tuple(kept[:8])  # the first block of consecutive ids
+    assert [sorted({i[:7] for i in ids}) for ids in more.test_ids] == [
+        ["pcd0300", "pcd0301", "pcd0302", "pcd0303"], ["pcd0304", "pcd0305", "pcd0306",
+                                                       "pcd0307"]]  # 308, 309: test block
+    summary = cv.run_cv(plan, tmp_path / "cv", folds=[1], log=lambda text: None)
+    record = json.loads((tmp_path / "cv" / "fold1" / cv.FOLD_FILENAME).read_text())
+    assert sorted(record["parts"]) == ["cornell_mini", "crops"]
+    assert record["parts"]["crops"]["n_images"] == 8 and record["n_images"] == 8
+    assert record["parts"]["cornell_mini"]["accuracy"] == record["accuracy"]
+    assert summary["parts"]["crops"]["pooled"]["n_images"] == 8
+    assert "| crops | 8 |" in (tmp_path / "cv" / cv.CV_MD).read_text()
+    assert cv.load_plan(tmp_path / "cv") == plan

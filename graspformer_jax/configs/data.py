@@ -127,18 +127,16 @@ class DataConfig:
                 "DataConfig: batch sizes must be >= 1")
         require(0.0 <= self.test_fraction < 1.0,
                 f"data.test_fraction must be in [0, 1), got {self.test_fraction}")
-        require(self.test_fraction == 0 or self.split == "block",
-                f"data.test_fraction ({self.test_fraction}) sets the last scenes by id apart: "
-                f"it needs data.split=block, not {self.split!r}")
-        n_sources = 1 + len(self.more_sources)
-        require(not self.repeats or len(self.repeats) == n_sources,
-                f"data.repeats gives {len(self.repeats)} values for {n_sources} training "
-                "sources (data.source, then each of data.more_sources)")
         require(all(r >= 1 for r in self.repeats),
                 f"data.repeats must be whole numbers >= 1, got {self.repeats}")
 
     @property
     def source_repeats(self) -> tuple[int, ...]:
         """Visits per epoch of each training source's samples (``source``, then
-        ``more_sources``)."""
-        return self.repeats or (1,) * (1 + len(self.more_sources))
+        ``more_sources``). Checked here, not on creation, so that ``--set`` may give
+        ``repeats`` and ``more_sources`` in either order."""
+        n_sources = 1 + len(self.more_sources)
+        require(not self.repeats or len(self.repeats) == n_sources,
+                f"data.repeats gives {len(self.repeats)} values for {n_sources} training "
+                "sources (data.source, then each of data.more_sources)")
+        return self.repeats or (1,) * n_sources

@@ -351,14 +351,9 @@ def prepare_cornell(src, out, *, size: int = 224, rotations: int = 18,
         raise DataError(f"{src}: no Cornell samples (pcdNNNNcpos.txt / pcdNNNNr.png) found",
                         "missing_source")
     source_ids = [cornell.cornell_source_id(s) for s in stems]
-    groups, group_source = (None, None)
-    if split == "object":
-        groups, group_source = _cornell_object_ids(stems, object_map)
-    elif split == "block":
-        groups, group_source = cornell_scene_keys(stems), "image numbers"
-    train_idx, val_idx, test_idx = split_with_test(
-        len(stems), method=split, test_fraction=test_fraction, val_fraction=val_fraction,
-        seed=seed, fold=fold, folds=folds, groups=groups)
+    (train_idx, val_idx, test_idx), group_source = _cornell_split(
+        stems, split=split, object_map=object_map, test_fraction=test_fraction,
+        val_fraction=val_fraction, seed=seed, fold=fold, folds=folds)
     files = [s.with_name(s.name + suffix) for s in stems for suffix in ("cpos.txt", "r.png")]
     files += [f for s in stems if (f := s.with_name(s.name + "cneg.txt")).is_file()]
     config = {"split": split, "val_fraction": val_fraction, "seed": seed, "fold": fold,
@@ -468,6 +463,55 @@ def prepare_jacquard(src, out, *, size: int = 224, rotations: int = 18,
     return result
 
 
+def _cornell_split(stems, *, split: str, object_map, **kwargs):
+    """``((train, val, test), what the groups are)`` of Cornell ``stems`` (``kwargs``: those
+    of :func:`split_with_test`)."""
+    groups, group_source = (None, None)
+    if split == "object":
+        groups, group_source = _cornell_object_ids(stems, object_map)
+    elif split == "block":
+        groups, group_source = cornell_scene_keys(stems), "image numbers"
+    return split_with_test(len(stems), method=split, groups=groups, **kwargs), group_source
+
+
+def _multigrasp_split(stems, *, split: str, **kwargs):
+    """``(train, val, test)`` of crop-folder ``stems``: blocks of scene ids, whole scenes at
+    random (``scene``) or crops at random (``image``)."""
+    if split not in ("block", "scene", "image"):
+        raise ValueError(f"unknown crop-folder split {split!r} (use 'block', 'scene' or "
+                         "'image')")
+    scenes = [multigrasp.scene_of(s) for s in stems]
+    method = {"block": "block", "scene": "object", "image": "image"}[split]
+    groups = ([multigrasp.scene_key(c) for c in scenes] if split == "block"
+              else scenes if split == "scene" else None)  # image: crops at random
+    return split_with_test(len(stems), method=method, groups=groups, **kwargs)
+
+
+def planned_split(src, *, split: str, val_fraction: float = 0.0, seed: int = 0,
+                  fold: int | None = None, folds: int = 5, test_fraction: float = 0.0,
+                  object_map=None):
+    """``(layout, item names, train, val, test)``: how :func:`prepare_folder` splits the
+    Cornell or crop folder ``src`` with these settings (item names: ``pcdNNNN`` stems, crop
+    stems), without reading an image. ValueError for other layouts."""
+    layout = folder_layout(src)
+    if layout not in ("cornell", "multigrasp"):
+        raise ValueError(f"{src}: a {layout} folder; splits are planned for Cornell and crop "
+                         "folders")
+    split = "scene" if layout == "multigrasp" and split in ("image", "object") else split
+    if split not in LAYOUT_SPLITS[layout]:
+        raise ValueError(f"{src}: a {layout} folder takes data.split in "
+                         f"{LAYOUT_SPLITS[layout]}, got {split!r}")
+    kwargs = dict(test_fraction=test_fraction, val_fraction=val_fraction, seed=seed, fold=fold,
+                  folds=folds)
+    if layout == "cornell":
+        stems = cornell.find_cornell_stems(src)
+        (train, val, test), _ = _cornell_split(stems, split=split, object_map=object_map,
+                                               **kwargs)
+        return layout, [s.name for s in stems], train, val, test
+    stems = multigrasp.find_multigrasp_stems(src)
+    return (layout, stems, *_multigrasp_split(stems, split=split, **kwargs))
+
+
 def _read_multigrasp(root, stem, report, *, strict: bool) -> Sample:
     return multigrasp.read_multigrasp_sample(root, stem, report=report, strict=strict)
 
@@ -489,16 +533,9 @@ def prepare_multigrasp(src, out, *, size: int = 224, rotations: int = 18,
     if not stems:
         raise DataError(f"{root}: no crops ({multigrasp.ANNOTATIONS_DIR}/*.txt) found",
                         "missing_source")
-    scenes = [multigrasp.scene_of(s) for s in stems]
-    if split not in ("block", "scene", "image"):
-        raise ValueError(f"unknown crop-folder split {split!r} (use 'block', 'scene' or "
-                         "'image')")
-    method = {"block": "block", "scene": "object", "image": "image"}[split]
-    groups = ([multigrasp.scene_key(c) for c in scenes] if split == "block"
-              else scenes if split == "scene" else None)  # image: crops at random
-    train_idx, val_idx, test_idx = split_with_test(
-        len(stems), method=method, test_fraction=test_fraction, val_fraction=val_fraction,
-        seed=seed, fold=fold, folds=folds, groups=groups)
+    train_idx, val_idx, test_idx = _multigrasp_split(
+        stems, split=split, test_fraction=test_fraction, val_fraction=val_fraction, seed=seed,
+        fold=fold, folds=folds)
     files = [root / multigrasp.ANNOTATIONS_DIR / f"{s}.txt" for s in stems]
     files += [multigrasp.image_path(root, s) for s in stems]
     config = {"split": split, "val_fraction": val_fraction, "seed": seed, "fold": fold,

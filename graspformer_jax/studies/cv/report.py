@@ -54,7 +54,46 @@ def summarise(plan: CVPlan, records: Sequence[dict]) -> dict:
         out["quiet_fold_minutes_estimate"] = max(cpu) / (records[0]["cpu_count"] or 1) / 60
     out["failures"] = [{"fold": r["fold"], **f} for r in records for f in r["failures"]]
     out["variants"] = summarise_variants(records)
+    out["parts"] = summarise_parts(records)
     return out
+
+
+def summarise_parts(records: Sequence[dict]) -> dict:
+    """Per source scored apart in every record (``parts``, a plan with further sources):
+    mean +- std over folds of top-1 / top-k, the pooled values and the per-fold ones."""
+    names = [n for n in (records[0].get("parts") or {}) if all(n in (r.get("parts") or {})
+                                                               for r in records)]
+    out = {}
+    for name in names:
+        rows = [r["parts"][name] for r in records]
+        entry = {key: dict(zip(("mean", "std"), mean_std([p[key] for p in rows]), strict=True))
+                 for key in ("accuracy", "top_k_accuracy")}
+        n = sum(p["n_images"] for p in rows)
+        entry["pooled"] = {"n_images": n, **{key: sum(p[key] * p["n_images"] for p in rows) / n
+                                             for key in ("accuracy", "top_k_accuracy")}}
+        entry["folds"] = [{"fold": r["fold"], **{k: p[k] for k in ("accuracy", "top_k_accuracy",
+                                                                    "n_images")}}
+                          for r, p in zip(records, rows, strict=True)]
+        out[name] = entry
+    return out
+
+
+def parts_markdown(summary: dict) -> list[str]:
+    """cv.md's lines for the sources scored apart (none for a single-source plan)."""
+    parts = summary.get("parts") or {}
+    if not parts:
+        return []
+    k = summary["eval"]["k"]
+    lines = ["Each source's held-out block, scored apart (mean ± sample std over folds; "
+             "pooled over its images):", "",
+             f"| source | images | top-1 | top-{k} | pooled top-1 | per fold top-1 |",
+             "|---|---|---|---|---|---|"]
+    for name, p in parts.items():
+        per_fold = " ".join(pct(f["accuracy"]) for f in p["folds"])
+        lines.append(f"| {name} | {p['pooled']['n_images']} | {pct_pm_of(p['accuracy'])} % | "
+                     f"{pct_pm_of(p['top_k_accuracy'])} % | {pct(p['pooled']['accuracy'])} % | "
+                     f"{per_fold} |")
+    return [*lines, ""]
 
 
 def summarise_variants(records: Sequence[dict]) -> dict:
@@ -113,6 +152,7 @@ def format_markdown(summary: dict) -> str:
                   + (f"; CPU time / cores, the wall time when quiet, at most "
                      f"{summary['quiet_fold_minutes_estimate']:.1f} min a fold"
                      if "quiet_fold_minutes_estimate" in summary else "") + ".", ""]
+    lines += parts_markdown(summary)
     if summary.get("machines"):
         lines += ["Trained on: " + "; ".join(f"{label} ({', '.join(runs)})" for label, runs
                                              in summary["machines"].items()) + ".", ""]

@@ -25,6 +25,7 @@ from pathlib import Path
 from graspformer_jax import configs as config_lib
 from graspformer_jax import environment
 from graspformer_jax.data.shards import ShardSet
+from graspformer_jax.data.sources import MORE_DIR
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.progress import format_duration
 from graspformer_jax.studies import pretrain
@@ -129,15 +130,23 @@ def fold_status(plan: CVPlan, fold: int, workdir: Path) -> str:
     return "interrupted" if (fold_dir / "train" / CONFIG_FILE).exists() else "new"
 
 
-def check_fold_data(plan: CVPlan, fold: int, data_dir: Path) -> None:
-    """The prepared validation shards must hold exactly the planned test images (a guard
-    against the preparation and the plan drawing different folds)."""
+def _check_split(data_dir: Path, want, what: str) -> None:
+    """``data_dir/val`` must hold exactly the items ``want`` and ``data_dir/train`` none."""
     got = sorted({sid.rsplit("/", 1)[-1] for sid in ShardSet(data_dir / "val").all_source_ids()})
     train = {sid.rsplit("/", 1)[-1] for sid in ShardSet(data_dir / "train").all_source_ids()}
-    want = sorted(plan.folds[fold].test_ids)
+    want = sorted(want)
     if got != want or train & set(want):
-        raise CVError(f"{data_dir}: the prepared fold {fold} holds test images {got[:4]}..., "
+        raise CVError(f"{data_dir}: the prepared {what} holds test images {got[:4]}..., "
                       f"the plan {want[:4]}... (or test images in train)")
+
+
+def check_fold_data(plan: CVPlan, fold: int, data_dir: Path) -> None:
+    """The prepared validation shards must hold exactly the planned test images, of every
+    source (a guard against the preparation and the plan drawing different folds)."""
+    _check_split(data_dir, plan.folds[fold].test_ids, f"fold {fold}")
+    for i, more in enumerate(plan.more):
+        _check_split(data_dir.parent / MORE_DIR / f"{i}-{more.name}", more.test_ids[fold],
+                     f"fold {fold} of {more.name}")
 
 
 def shared_pretraining(plan: CVPlan, workdir: Path, log: Callable[[str], None]) -> str | None:
@@ -206,11 +215,19 @@ def run_fold(plan: CVPlan, fold: int, workdir: Path, log: Callable[[str], None] 
         atomic_write_text(done, json.dumps(record, indent=2) + "\n")
         log(f"fold {fold}: top-1 {record['accuracy']:.3f}, top-{record['k']} "
             f"{record['top_k_accuracy']:.3f} on {record['n_images']} images (final parameters, "
-            f"step {record['evaluated_step']}); train {trained['seconds'] / 60:.1f} min, load "
-            f"{record['load_average']['mean']}")
+            f"step {record['evaluated_step']}){_parts_text(record)}; train "
+            f"{trained['seconds'] / 60:.1f} min, load {record['load_average']['mean']}")
         return record
     finally:
         release_lock(fold_dir)
+
+
+def _parts_text(record: dict) -> str:
+    """``"; cornell_sample 0.909 (11), cornell_crops 0.925 (160)"`` for a fold of several
+    sources, else ``""``."""
+    parts = record.get("parts") or {}
+    return "".join(f"; {name} {r['accuracy']:.3f} ({r['n_images']})"
+                   for name, r in parts.items())
 
 
 def progress_line(done: int, total: int, elapsed: float, spent: Sequence[float],

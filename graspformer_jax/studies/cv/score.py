@@ -2,7 +2,8 @@
 the best-on-validation one; the EMA when the run keeps one) on its held-out raw images,
 through ``evaluation.report.evaluate`` (label-free crop, predictions mapped back and compared
 with all of each image's ground truth), as ``experiments.eval`` does; alone, as an ensemble
-with other runs of the same model, or as a variant (raw parameters, TTA, box voting).
+with other runs of the same model, or as a variant (raw parameters, TTA, box voting). A plan
+with further sources scores each source's held-out items apart (the record's ``parts``).
 """
 
 from __future__ import annotations
@@ -16,17 +17,42 @@ from graspformer_jax.evaluation import report as report_lib
 from graspformer_jax.evaluation.decode import check_vote_iou
 from graspformer_jax.inference import live
 from graspformer_jax.inference.tta import parse_spec, with_tta
-from graspformer_jax.studies.cv.plan import CVError, CVPlan
+from graspformer_jax.studies.cv.plan import CVError, CVPlan, fold_config
 from graspformer_jax.training.checkpoints import load_for_inference, resolve_checkpoint
 from graspformer_jax.training.rundir import CHECKPOINTS_DIR
 
 
+def held_out_items(src, ids, crop=None):
+    """The items ``ids`` (stems: ``pcdNNNN``, crop stems) of the raw folder ``src`` as an
+    ``evaluation.report`` source (the layout's own crop unless ``crop``)."""
+    source = report_lib.open_source(src, crop=crop)
+    wanted = set(ids)
+    return report_lib.SubsetSource(source, [i for i, sid in enumerate(source.ids)
+                                            if sid.rsplit("/", 1)[-1] in wanted])
+
+
 def held_out_source(plan: CVPlan, fold: int):
-    """The fold's raw test images as an ``evaluation.report.RawSource``."""
-    wanted = set(plan.folds[fold].test_ids)
-    stems = [s for s in cornell.find_cornell_stems(plan.src) if s.name in wanted]
-    return report_lib.RawSource("cornell", plan.src, stems, cornell.read_cornell_sample,
-                     [cornell.cornell_source_id(s) for s in stems], cornell.CORNELL_CROP, False)
+    """The fold's held-out images of the main folder, cropped as its training run crops them
+    (the recipe's ``data.crop``, else the layout's default)."""
+    crop = fold_config(plan, fold).data.crop
+    if crop is None and plan.layout == "cornell":
+        crop = cornell.CORNELL_CROP
+    return held_out_items(plan.src, plan.folds[fold].test_ids, crop)
+
+
+def score_more(plan: CVPlan, fold: int, predictor, out_dir: Path | None) -> dict:
+    """``{name: evaluation}`` of the predictor on each further source's held-out items."""
+    parts = {}
+    for more in plan.more:
+        parts[more.name] = report_lib.evaluate(
+            predictor, held_out_items(more.src, more.test_ids[fold]), k=plan.eval.k,
+            progress=False, n_pictures=plan.eval.pictures if out_dir else 0,
+            pictures_dir=None if out_dir is None else out_dir / more.name)
+    return parts
+
+
+#: The fields of an evaluation kept per source in a fold record's ``parts``.
+PART_FIELDS = ("accuracy", "top_k_accuracy", "n_images", "grid")
 
 
 def final_parameters(train_dir: Path, *, ema: bool = True):
@@ -81,8 +107,12 @@ def evaluate_fold(plan: CVPlan, fold: int, train_dir: Path, out_dir: Path | None
                                  progress=False, n_pictures=opts.pictures if out_dir else 0,
                                  pictures_dir=out_dir)
     ema = getattr(cfg.optim, "ema_decay", 0.0) > 0 and not raw
-    return {"evaluated_step": step, "which": "latest", "params": "ema" if ema else "raw",
-            "tta": tta, "vote_iou": vote, **result}
+    record = {"evaluated_step": step, "which": "latest", "params": "ema" if ema else "raw",
+              "tta": tta, "vote_iou": vote, **result}
+    if plan.more and not variant:  # each source apart; variants score the main one
+        parts = {plan.source_name: result, **score_more(plan, fold, predictor, out_dir)}
+        record["parts"] = {name: {k: r[k] for k in PART_FIELDS} for name, r in parts.items()}
+    return record
 
 
 def _fold_predictor(plan: CVPlan, train_dir: Path, members: Sequence[Path], raw: bool,
