@@ -437,3 +437,20 @@ def test_predict_a_folder_and_stream_frames_of_a_video(bundle_dir, tmp_path, cap
     assert predict_cli.main(["--checkpoint", str(bundle_dir), "--frames",
                              str(tmp_path / "none.avi")]) == 2
     assert "no such video file or image folder" in capsys.readouterr().err
+
+
+def test_eval_reads_a_folder_of_crops(bundle_dir, tmp_path):
+    """A user's folder in the grasp_multiObject_multiGrasp layout: eval scores every crop
+    whole (crop "full"), in the crops' own pixels."""
+    from test_readers_multigrasp import crop_folder
+
+    from experiments import eval as eval_cli
+
+    crops = crop_folder(tmp_path / "crops", scenes=(201, 202), crops=2)
+    out = tmp_path / "eval"
+    assert eval_cli.main(["--checkpoint", str(bundle_dir), "--data", str(crops), "--out",
+                          str(out), "--quiet", "--pictures", "1", "--no-sensitivity"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_images"] == 4 and report["settings"]["crop"] == "full"
+    assert {r["id"] for r in report["per_image"]} == {
+        f"multigrasp/pcd020{n}r_preprocessed_{k}" for n in (1, 2) for k in (1, 2)}
