@@ -126,20 +126,16 @@ class DataConfig:
                 "cannot differ (leave it unset)")
         require(self.image_size % 32 == 0,
                 f"DataConfig.image_size must be a multiple of 32, got {self.image_size}")
-        require(self.fold is None or self.fold < self.folds,
-                f"DataConfig.fold must be below folds={self.folds}, got {self.fold}")
         require(self.extra_crop[2] >= 1,
                 f"DataConfig.extra_crop's side must be >= 1, got {self.extra_crop}")
-        require(self.test_fraction == 0 or self.split == "block",
-                f"data.test_fraction ({self.test_fraction}) sets the last scenes by id apart: "
-                f"it needs data.split=block, not {self.split!r}")
-        n_sources = 1 + len(self.more_sources)
-        require(not self.repeats or len(self.repeats) == n_sources,
-                f"data.repeats gives {len(self.repeats)} values for {n_sources} training "
-                "sources (data.source, then each of data.more_sources)")
 
     @property
     def source_repeats(self) -> tuple[int, ...]:
         """Visits per epoch of each training source's samples (``source``, then
-        ``more_sources``)."""
-        return self.repeats or (1,) * (1 + len(self.more_sources))
+        ``more_sources``). Checked here, not on creation, so that ``--set`` may give
+        ``repeats`` and ``more_sources`` in either order."""
+        n_sources = 1 + len(self.more_sources)
+        require(not self.repeats or len(self.repeats) == n_sources,
+                f"data.repeats gives {len(self.repeats)} values for {n_sources} training "
+                "sources (data.source, then each of data.more_sources)")
+        return self.repeats or (1,) * n_sources
