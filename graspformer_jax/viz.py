@@ -1,4 +1,5 @@
-"""Pictures: grasp rectangles on images, the graspable-score heatmap, loss curves.
+"""Pictures: grasp rectangles on images, the graspable-score heatmap, loss curves (the detection
+figure of predict and eval, built from these, is ``evaluation.pictures``).
 
 Images are (H, W, 3) uint8 **RGB** (as everywhere in the package); PNGs are written atomically.
 A grasp rectangle is drawn with its two jaw edges (the plates, edges 1->2 and 3->0 of
@@ -89,12 +90,6 @@ def heatmap_overlay(image: np.ndarray, heatmap, alpha: float = 0.5) -> np.ndarra
     return np.clip(np.round(blend), 0, 255).astype(np.uint8)
 
 
-def _title(image: np.ndarray, text: str) -> np.ndarray:
-    bar = np.full((22, image.shape[1], 3), 255, np.uint8)
-    cv2.putText(bar, text, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    return np.concatenate([bar, image], axis=0)
-
-
 def heatmap_in_source(heatmap, crop_box, height: int, width: int) -> np.ndarray:
     """A (h, w) heatmap of the ``(x0, y0, side)`` crop placed into an (height, width) map of
     the source image (zeros outside the crop)."""
@@ -106,40 +101,6 @@ def heatmap_in_source(heatmap, crop_box, height: int, width: int) -> np.ndarray:
     if xe > xs and ye > ys:
         full[ys:ye, xs:xe] = hm[ys - y0: ye - y0, xs - x0: xe - x0]
     return full
-
-
-def _display_heatmap(heatmap) -> tuple[np.ndarray, str]:
-    """A faint map (max < 0.5) is stretched to its maximum; the label says so."""
-    hm = np.asarray(heatmap, np.float32)
-    top = float(np.max(hm)) if hm.size else 0.0
-    if 0 < top < 0.5:
-        return hm / top, f"graspable score x{1 / top:.0f} (max {top:.3f})"
-    return hm, f"graspable score (max {top:.2f})"
-
-
-def detection_panel(image: np.ndarray, grasps, *, heatmap=None, ground_truth=None,
-                    title: str = "", crop_box=None) -> np.ndarray:
-    """Side by side: the detections (over the ground truth, when given) and, with ``heatmap``,
-    the graspable-score heatmap over the image. With ``crop_box`` the image is the source
-    image, the heatmap covers that crop, and the crop is outlined. Returns
-    (H + 22, W or 2W, 3) uint8 RGB."""
-    base = np.ascontiguousarray(np.asarray(image, np.uint8))
-    if crop_box is not None:
-        x0, y0, side = (int(v) for v in crop_box)
-        base = cv2.rectangle(base.copy(), (x0, y0), (x0 + side - 1, y0 + side - 1),
-                             (255, 255, 255), 1)
-    left = base
-    if ground_truth is not None and np.size(ground_truth):
-        left = draw_ground_truth(left, ground_truth)
-    n = len(np.asarray(grasps).reshape(-1, np.shape(grasps)[-1])) if np.size(grasps) else 0
-    left = _title(draw_grasps(left, grasps), title or (f"{n} grasps" if n else "no grasp"))
-    if heatmap is None:
-        return left
-    hm = heatmap if crop_box is None else heatmap_in_source(heatmap, crop_box,
-                                                            *base.shape[:2])
-    shown, label = _display_heatmap(hm)
-    right = _title(heatmap_overlay(base, shown), label)
-    return np.concatenate([left, right], axis=1)
 
 
 def save_figure(fig, path, *, dpi: int = 80) -> Path:

@@ -57,13 +57,52 @@ def test_place_label_avoids_occupied_cells():
     assert y >= 60 or x >= 60 or x + 20 <= 40  # below, right or left of the rectangle
 
 
-def test_one_class_top1_is_orange_the_others_blue():
+def near_white(patch) -> bool:
+    return bool((np.asarray(patch).min(axis=-1) >= 200).any())
+
+
+def test_one_class_top1_keeps_its_plate_and_opening_colours_and_stands_out_by_a_halo():
     rows = ROWS.copy()
     rows[:, 5] = 0
     out = P.draw_predictions(grey(), rows)
-    assert close(out[50, 70], P.TOP1_COLOUR, tol=10)
-    assert close(out[100, 170], P.JAW_COLOUR)        # jaw plate of the second grasp
-    assert close(out[92, 150], P.OTHER_COLOUR)       # its opening edge (y = 100 - 16 / 2)
+    for y, x_jaw, x_mid in ((50, 70, 50), (100, 170, 150)):  # #1, then #2
+        assert close(out[y, x_jaw], P.JAW_COLOUR, tol=10)      # jaw plate
+        assert close(out[y - 8, x_mid], P.OTHER_COLOUR)        # opening edge (y - h / 2)
+    assert near_white(out[45:56, 73:77])       # #1: a white halo along its plate
+    assert not near_white(out[95:106, 173:177])  # #2: none
+    orange = (255, 140, 0)
+    assert not any(close(p, orange, tol=30) for p in out.reshape(-1, 3))
+
+
+def _has(panel, colour, tol=10) -> bool:
+    return bool((np.abs(panel.astype(int) - np.asarray(colour)).max(axis=-1) <= tol).any())
+
+
+def test_the_legend_shows_only_what_is_drawn():
+    # categories: every grasp in its category's colour, so no blue / red swatch
+    colours = P.category_colours([3, 7])
+    legend = P.legend_panel(500, 200, rows=ROWS, class_names=NAMES, colours=colours,
+                            ground_truth=False)
+    assert _has(legend, colours[3]) and _has(legend, colours[7])
+    assert not _has(legend, P.OTHER_COLOUR) and not _has(legend, P.JAW_COLOUR)
+    # one class: the plate and opening colours that are drawn; no ground truth without any
+    one = ROWS[:1].copy()
+    one[:, 5] = 0
+    legend = P.legend_panel(500, 200, rows=one, ground_truth=False)
+    assert _has(legend, P.OTHER_COLOUR) and _has(legend, P.JAW_COLOUR)
+    assert not _has(legend, P.GT_COLOUR)
+    # nothing drawn: no prediction swatch at all
+    empty = P.legend_panel(500, 200, rows=np.zeros((0, 7)), ground_truth=False)
+    assert not _has(empty, P.OTHER_COLOUR) and not _has(empty, P.JAW_COLOUR)
+
+
+def test_the_heatmap_and_its_colour_bar_always_run_from_0_to_1():
+    """A faint map is not stretched to its maximum: 0.23 is drawn as 0.23 in every picture."""
+    image = grey(80, 80)
+    faint = np.full((8, 8), 0.23, np.float32)
+    panel, bar = P.heatmap_panel(image, faint)
+    np.testing.assert_array_equal(panel, P.heatmap_overlay(image, faint))
+    np.testing.assert_array_equal(bar, P.colour_bar(80, 1.0, "score"))
 
 
 def test_ground_truth_boxes_are_dashed_in_the_category_colour():
@@ -107,8 +146,10 @@ def test_figure_is_at_source_resolution_with_legend_chips_and_inset():
 def test_figure_without_heatmap_or_predictions(n):
     fig = P.detection_figure(grey(400, 160), ROWS[:n], class_names=None)
     # the bottom row is as tall as the legend's lines (the inset, when there is one, is at
-    # most half the figure's width: 80 px here), not as tall as the image
-    assert fig.shape[1] == 160 and 28 + 400 + 100 < fig.shape[0] < 28 + 400 + 400
+    # most half the figure's width: 80 px here), not as tall as the image; without a grasp
+    # the legend says only that
+    low = 50 if n == 0 else 100
+    assert fig.shape[1] == 160 and 28 + 400 + low < fig.shape[0] < 28 + 400 + 400
 
 
 LONG_NOTE = ("top-1 FAILED: jaccard (most overlapping ground truth: IoU 0.12, angle 3 deg off; "

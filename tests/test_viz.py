@@ -52,15 +52,11 @@ def test_heatmap_overlay_uses_jet_ends():
         viz.heatmap_overlay(base, np.zeros((2, 2, 2)))
 
 
-def test_panel_shape_and_png_round_trip(tmp_path):
+def test_png_round_trip(tmp_path):
     img = np.random.default_rng(0).integers(0, 255, (64, 80, 3), dtype=np.uint8)
-    panel = viz.detection_panel(img, [[40, 30, 20, 8, 0.2, 0, 0.5]], heatmap=np.ones((8, 10)),
-                                ground_truth=[[40, 30, 22, 8, 0.1]])
-    assert panel.shape == (64 + 22, 160, 3)
-    assert viz.detection_panel(img, np.zeros((0, 7))).shape == (86, 80, 3)
-    path = viz.save_png(tmp_path / "sub" / "p.png", panel)
+    path = viz.save_png(tmp_path / "sub" / "p.png", img)
     back = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
-    np.testing.assert_array_equal(back, panel)
+    np.testing.assert_array_equal(back, img)
     assert not [p for p in (tmp_path / "sub").iterdir() if p.name.endswith(".tmp")]
 
 
@@ -79,6 +75,3 @@ def test_heatmap_placed_in_the_source_crop():
     assert full.shape == (30, 40)
     assert full[:15, 10:30].min() == 1.0
     assert full[15:].max() == 0.0 and full[:, :10].max() == 0.0 and full[:, 30:].max() == 0.0
-    panel = viz.detection_panel(black(30, 40), np.zeros((0, 7)), heatmap=np.ones((4, 4)),
-                                crop_box=(10, -5, 20))
-    assert panel.shape == (52, 80, 3)

@@ -9,11 +9,14 @@ One figure (:func:`detection_figure`), used by ``experiments.eval`` (best / wors
     | zoomed inset | legend                                      |
     +--------------+---------------------------------------------+
 
-* Predictions: jaw plates thick, opening edges thin. One-class models: the top-1 grasp in
-  orange, the others in blue; multi-class models: every grasp in its predicted category's
+* Predictions: jaw plates thick, opening edges thin. One-class models: every grasp with red
+  plates and blue opening edges; multi-class models: every grasp in its predicted category's
   colour (:func:`category_colours`: distinct within a picture, named in the legend) and
-  labelled with the category name. The top-1 grasp is
-  drawn thicker with a white halo; every label starts with the rank (``#1``, ``#2``, ...).
+  labelled with the category name. The top-1 grasp keeps those colours and stands out by a
+  wide white halo and a larger label; every label starts with the rank (``#1``, ``#2``, ...).
+* The heatmap's colours and colour bar always run from 0 to 1, so one colour is one score in
+  every picture.
+* The legend explains only what the picture draws (its swatches in the colours drawn).
 * Labels (rank, category, score) sit outside the rectangles, at the first of a ring of places
   around each one that overlaps no rectangle and no earlier label (:func:`place_label`); a
   thin leader line joins a label to its grasp.
@@ -34,9 +37,10 @@ import numpy as np
 from graspformer_jax.geometry import grasps_to_rectangles, transform_grasps
 from graspformer_jax.viz import heatmap_in_source, heatmap_overlay
 
-TOP1_COLOUR = (255, 140, 0)      # RGB: the top-ranked grasp of a one-class model
-OTHER_COLOUR = (30, 110, 255)    # RGB: the other grasps of a one-class model
-JAW_COLOUR = (230, 30, 30)       # RGB: jaw plates of a one-class model's other grasps
+OTHER_COLOUR = (30, 110, 255)    # RGB: opening edges of a one-class model's grasps
+JAW_COLOUR = (230, 30, 30)       # RGB: jaw plates of a one-class model's grasps
+HALO_WIDTH = 4                   # px the white halo of the top-1 grasp adds to each edge's width
+TOP1_LABEL_SCALE = 1.25          # the top-1 grasp's label, against the others'
 GT_COLOUR = (40, 200, 40)        # RGB: ground-truth grasps (one object)
 SCENE_GT_COLOUR = (255, 255, 255)  # RGB: ground-truth grasps in scenes (half transparent)
 FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -120,9 +124,9 @@ def draw_rectangle(image, grasp, *, colour, jaw_colour=None, thickness: int = 1,
     jaw = colour if jaw_colour is None else jaw_colour
     if halo:
         for a, b in ((0, 1), (2, 3)):
-            _line(image, p[a], p[b], (255, 255, 255), thickness + 3)
+            _line(image, p[a], p[b], (255, 255, 255), thickness + HALO_WIDTH)
         for a, b in ((1, 2), (3, 0)):
-            _line(image, p[a], p[b], (255, 255, 255), 2 * thickness + 3)
+            _line(image, p[a], p[b], (255, 255, 255), 2 * thickness + HALO_WIDTH)
     for a, b in ((0, 1), (2, 3)):
         _line(image, p[a], p[b], colour, thickness)
     for a, b in ((1, 2), (3, 0)):
@@ -197,12 +201,14 @@ def _label_text(rank: int, row, class_names) -> str:
 
 
 def grasp_colours(rank: int, row, class_names, colours=None) -> tuple[tuple, tuple]:
-    """(opening colour, jaw colour) of the grasp of ``rank`` (1-based); with ``class_names``
-    its category's colour in ``colours`` (default :func:`category_colours` of that id)."""
+    """(opening colour, jaw colour) of a grasp: one-class models' blue and red whatever its
+    ``rank`` (1-based; the top-1 stands out by its halo and label, not by its colours); with
+    ``class_names`` its category's colour in ``colours`` (default :func:`category_colours` of
+    that id)."""
     if class_names is not None and len(row) >= 6:
         c = (colours or category_colours([int(row[5])])).get(int(row[5]), CATEGORY_PALETTE[0])
         return c, c
-    return (TOP1_COLOUR, TOP1_COLOUR) if rank == 1 else (OTHER_COLOUR, JAW_COLOUR)
+    return OTHER_COLOUR, JAW_COLOUR
 
 
 def draw_predictions(image, rows, *, class_names=None, scale: float = 1.0,
@@ -230,7 +236,8 @@ def draw_predictions(image, rows, *, class_names=None, scale: float = 1.0,
     font = 0.45 * max(scale, 1.0)
     for rank, (row, p) in enumerate(zip(rows, rects, strict=True), start=1):
         text = _label_text(rank, row, class_names)
-        tw, th, base = _text_size(text, font, 1)
+        size = font * (TOP1_LABEL_SCALE if rank == 1 else 1.0)
+        tw, th, base = _text_size(text, size, 1)
         bbox = (p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max())
         x, y = place_label(occupied, bbox, tw + 4, th + base + 4)
         anchor = (x + (tw + 4) / 2, y + (th + base + 4) / 2)
@@ -239,7 +246,7 @@ def draw_predictions(image, rows, *, class_names=None, scale: float = 1.0,
         _line(out, anchor, nearest, colour, 1)
         cv2.rectangle(out, (x, y), (x + tw + 4, y + th + base + 4), (0, 0, 0), -1)
         cv2.rectangle(out, (x, y), (x + tw + 4, y + th + base + 4), colour, 1)
-        put_text(out, text, (x + 2, y + th + 2), font, colour=(255, 255, 255), outline=None)
+        put_text(out, text, (x + 2, y + th + 2), size, colour=(255, 255, 255), outline=None)
     return out
 
 
@@ -272,17 +279,14 @@ def draw_ground_truth(image, grasps, *, boxes=None, box_classes=None, class_name
 
 
 def heatmap_panel(image, heatmap, crop_box=None) -> tuple[np.ndarray, np.ndarray]:
-    """(the JET heatmap blended over ``image``, a colour bar of the same height). A faint
-    map (max < 0.5) is stretched to its maximum; the colour bar's ticks give true scores.
-    ``crop_box`` places a heatmap of that crop into the source image."""
+    """(the JET heatmap blended over ``image``, a colour bar of the same height), both from
+    0 to 1 whatever the map's maximum (a faint map looks faint). ``crop_box`` places a
+    heatmap of that crop into the source image."""
     h, w = image.shape[:2]
     hm = np.asarray(heatmap, np.float32)
     if crop_box is not None:
         hm = heatmap_in_source(hm, crop_box, h, w)
-    top = float(hm.max()) if hm.size else 0.0
-    gain = 1.0 / top if 0 < top < 0.5 else 1.0
-    panel = heatmap_overlay(image, hm * gain)
-    return panel, colour_bar(h, 1.0 / gain, "score")
+    return heatmap_overlay(image, hm), colour_bar(h, 1.0, "score")
 
 
 def colour_bar(height: int, top_value: float, label: str) -> np.ndarray:
@@ -395,23 +399,14 @@ def _legend_text(panel, text: str, x: int, y: int, scale: float = 0.45) -> int:
 def legend_panel(width: int, height: int, *, rows, class_names=None, gt_boxes=None,
                  box_classes=None, scene: bool = False, notes=(), colours=None,
                  ground_truth: bool = True) -> np.ndarray:
-    """White panel ``width`` wide explaining the drawing: edge kinds, rank colours or
-    category colours, the ground truth (when ``ground_truth``); then ``notes`` (status
-    lines). Every line is wrapped to the width; the panel is ``height`` tall, or taller
-    when its lines need it."""
+    """White panel ``width`` wide explaining what is drawn: the predictions' edge kinds and
+    ranks in their own colours (none: "no grasp drawn"), the category colours, the ground
+    truth (when ``ground_truth``); then ``notes`` (status lines). Every line is wrapped to
+    the width; the panel is ``height`` tall, or taller when its lines need it."""
     panel = np.full((max(height, 2000), width, 3), 255, np.uint8)
     put_text(panel, "legend", (12, 26), 0.6, (0, 0, 0), outline=None, thickness=2)
-    y = 56
-    _legend_rect(panel, (40, y - 5), OTHER_COLOUR, JAW_COLOUR)
-    y = _legend_text(panel, "prediction: thick = jaw plates (fingers), thin = opening "
-                     "edges (closing direction)", 70, y) + 28
     rows = np.asarray(rows, np.float64).reshape(-1, np.shape(rows)[-1] if np.size(rows) else 7)
-    if class_names is None:
-        _legend_rect(panel, (40, y - 5), TOP1_COLOUR, TOP1_COLOUR, thickness=3)
-        y = _legend_text(panel, "#1 top-ranked grasp (white halo); #2, #3 ... the next by "
-                         "score; labels: rank, score", 70, y) + 28
-    else:
-        y = _category_chips(panel, y, rows, class_names, colours)
+    y = _prediction_lines(panel, 56, rows, class_names, colours)
     if ground_truth:
         gt_colour = (150, 150, 150) if scene else GT_COLOUR
         _legend_rect(panel, (40, y - 5), gt_colour, gt_colour, thickness=1)
@@ -426,12 +421,32 @@ def legend_panel(width: int, height: int, *, rows, class_names=None, gt_boxes=No
     return panel[: max(height, y)]
 
 
+def _prediction_lines(panel, y: int, rows, class_names, colours) -> int:
+    """The legend's lines on the predictions drawn (``rows``, ranked), from baseline ``y``,
+    their swatches in the colours they are drawn in; returns the next line's baseline."""
+    if not len(rows):
+        return _legend_text(panel, "no grasp drawn", 12, y) + 28
+    if class_names is not None:
+        colours = colours or category_colours(rows[:, 5].astype(int))
+    opening, jaw = grasp_colours(1, rows[0], class_names, colours)
+    _legend_rect(panel, (40, y - 5), opening, jaw)
+    y = _legend_text(panel, "prediction: thick = jaw plates (fingers), thin = opening "
+                     "edges (closing direction)", 70, y) + 28
+    cv2.rectangle(panel, (16, y - 19), (64, y + 9), (150, 150, 150), -1)  # shows the halo
+    draw_rectangle(panel, (40, y - 5, 34, 14, 0.0), colour=opening, jaw_colour=jaw,
+                   thickness=2, halo=True)
+    labels = "rank, score" if class_names is None else "rank, category, score"
+    more = "; #2, #3 ... the next by score" if len(rows) > 1 else ""
+    y = _legend_text(panel, f"#1 the top-ranked grasp: white halo, larger label{more}; "
+                     f"labels: {labels}", 70, y) + 28
+    return y if class_names is None else _category_chips(panel, y, rows, class_names, colours)
+
+
 def _category_chips(panel, y: int, rows, class_names, colours) -> int:
     """The legend's category colours (a chip and a name each) from baseline ``y``; returns
     the next line's baseline."""
     colours = colours or category_colours(rows[:, 5].astype(int) if len(rows) else [])
-    y = _legend_text(panel, "colour = predicted category (labels: rank, category, score); "
-                     "#1 has a white halo:", 12, y) + 24
+    y = _legend_text(panel, "colour = category:", 12, y) + 24
     x, width = 14, panel.shape[1]
     for c in sorted(colours):
         name = class_names[c] if c < len(class_names) else f"class {c}"
