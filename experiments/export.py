@@ -7,7 +7,10 @@
 ``--name NAME`` writes a shipped model into the package (``graspformer_jax/assets/models/NAME``,
 opened by ``inference.load("NAME")`` and ``predict --model NAME``): the bundle without the
 orbax copy of the parameters, plus ``record.json`` with the recipe, the training images' ids,
-the commands and commit that reproduce it and the accuracy given with ``--accuracy``.
+the commands and commit that reproduce it, the accuracy given with ``--accuracy`` and the
+limits given with ``--limits`` (what the model saw, said where a user meets it). A shipped
+model's files hold no path of this machine: the run folder is named as the training command
+names it (``--workdir``, else ``runs/<folder name>``).
 
 Exports the latest (final) parameters unless ``--which best``; prints and records in
 ``bundle.json`` which step it holds (``origin``: step, best/latest, EMA or raw) and the
@@ -44,7 +47,12 @@ from graspformer_jax.cli import (
     unit_interval_arg,
 )
 from graspformer_jax.errors import EXIT_NOT_REPRODUCED, ConfigError
-from graspformer_jax.inference.export import REPO_ROOT, export_bundle, shipped_record
+from graspformer_jax.inference.export import (
+    REPO_ROOT,
+    export_bundle,
+    run_folder,
+    shipped_record,
+)
 from graspformer_jax.inference.live import class_names_for, training_crop, training_manifest
 from graspformer_jax.inference.predictor import DecodeSettings, describe_origin
 from graspformer_jax.inference.shipped import MODELS_DIR
@@ -70,6 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "'84.9 %% top-1 (5-fold CV, 70 images)' (default: 'not measured')")
     p.add_argument("--accuracy-source", default="", metavar="PATH",
                    help="with --name: the report that measured --accuracy (default: none)")
+    p.add_argument("--limits", default="", metavar="TEXT",
+                   help="with --name: what a user must know of where the model works, e.g. "
+                        "'its categories do not carry over to real photos'; printed in "
+                        "predict's and serve's model line (default: 'saw only <its training "
+                        "data>; other cameras, objects, backgrounds and clutter are "
+                        "untested')")
     p.add_argument("--training-data", default="", metavar="TEXT",
                    help="with --name: how to describe the training images (default: their "
                         "count and folder, from the checkpoint's records)")
@@ -116,20 +130,33 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def record_for(args, found, argv) -> dict | None:
-    """The shipped model's record (``--name``), or None for a plain bundle."""
+    """The shipped model's record (``--name``), or None for a plain bundle. Its export
+    command is this one without ``--out`` and ``--force`` (a shipped model's home is the
+    package) and with the run folder named as the training command names it."""
     if not args.name:
         return None
     cfg = found.cfg
     names = class_names_for(cfg.model, training_manifest(cfg, args.checkpoint))
-    workdir = Path(found.origin.get("checkpoint", args.checkpoint)).parents[1] \
-        if found.origin.get("checkpoint") else Path(args.checkpoint)
+    kept = without_out(list(sys.argv[1:] if argv is None else argv))
     return shipped_record(
         args.name, cfg, found.train_data, names, accuracy=args.accuracy,
         accuracy_source=args.accuracy_source, training_description=args.training_data,
-        workdir=str(workdir), origin=found.origin, train_command=args.train_command,
-        train_commit=args.train_commit,
-        export_command=shlex.join(["python", "-m", "experiments.export",
-                                   *(sys.argv[1:] if argv is None else argv)]))
+        workdir=str(run_folder(found.origin, args.checkpoint)), origin=found.origin,
+        train_command=args.train_command, train_commit=args.train_commit, limits=args.limits,
+        export_command=shlex.join(["python", "-m", "experiments.export", *kept]))
+
+
+def without_out(words: list[str]) -> list[str]:
+    """Command-line words without ``--out DIR`` (or ``--out=DIR``) and ``--force``."""
+    kept, skip = [], False
+    for word in words:
+        if skip or word == "--force" or word.startswith("--out="):
+            skip = False
+        elif word == "--out":
+            skip = True
+        else:
+            kept.append(word)
+    return kept
 
 
 @command

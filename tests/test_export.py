@@ -1,6 +1,7 @@
 """The exported inference function reproduces the live model; the bundle's files are complete."""
 
 import json
+import re
 
 import jax
 import numpy as np
@@ -112,8 +113,12 @@ def test_export_name_writes_a_shipped_bundle_with_its_record(tmp_path, random_pa
     assert record["categories"] is None and record["reproduce"]["checkpoint"]["step"] == 3
     assert record["reproduce"]["commit"] == "1234abc"  # the training tree, not the exporting one
     assert record["reproduce"]["export_commit"] == export_lib.repo_commit()
+    # the command that exports it again: the run named as its training command writes it
+    # (runs/<folder>), without --out (a shipped model's home is the package)
+    again = ["--checkpoint", "runs/run", *argv[2:4], *argv[6:]]
     assert record["reproduce"]["export"] == "python -m experiments.export " + " ".join(
-        a if " " not in a else f"'{a}'" for a in argv)
+        a if " " not in a else f"'{a}'" for a in again)
+    assert record["reproduce"]["run"] == "runs/run"
     words = record["reproduce"]["train"].split()
     assert words[:5] == ["python", "-m", "experiments.train", "--recipe", "cornell_sample_cpu"]
     sets = [words[i + 1] for i, w in enumerate(words) if w == "--set"]
@@ -121,3 +126,78 @@ def test_export_name_writes_a_shipped_bundle_with_its_record(tmp_path, random_pa
     assert config_lib.build_config("cornell_sample_cpu", sets) == cfg  # it rebuilds the run
     loaded = inference.load(out, precompile=False)
     assert loaded.record == record and loaded.settings.max_grasps == 20
+
+
+# ----------------------------------------------------------------------------- portable records
+
+_ABSOLUTE = re.compile(r"(?:^|[\s'\"=(,:])(/[A-Za-z0-9_.-]+(?:/[^\s'\"]*)?)")
+
+
+def absolute_paths(value) -> list[str]:
+    """Every absolute path in the strings of a JSON value (whole values and words inside
+    command lines)."""
+    if isinstance(value, dict):
+        return [p for v in value.values() for p in absolute_paths(v)]
+    if isinstance(value, list):
+        return [p for v in value for p in absolute_paths(v)]
+    return _ABSOLUTE.findall(value) if isinstance(value, str) else []
+
+
+def shipped_files(folder):
+    return {name: json.loads((folder / name).read_text())
+            for name in ("record.json", predictor.BUNDLE_JSON, CONFIG_FILE)}
+
+
+@pytest.mark.parametrize("name", ["cornell", "scenes"])
+def test_shipped_models_hold_no_absolute_paths_and_say_their_limits(name):
+    from graspformer_jax.inference import shipped
+
+    files = shipped_files(shipped.MODELS_DIR / name)
+    for file, body in files.items():
+        assert not absolute_paths(body), f"{name}/{file}: {absolute_paths(body)}"
+    record = files["record.json"]
+    assert record["limits"] and record["limits"] in shipped.describe(record)
+    if name == "scenes":
+        assert "composite scenes of ten Jacquard objects" in record["limits"]
+        assert "do not carry over to real photos" in record["limits"]
+        assert "vmrd_sample" in record["limits"]
+
+
+def test_a_shipped_export_writes_no_path_of_this_machine_and_its_limits(tmp_path,
+                                                                       random_params):
+    """A run in an absolute folder outside the working directory, exported with --name: its
+    record, bundle.json and config.json name the run by the folder the reproducing train
+    command writes (runs/<run>), and the record carries --limits (or, without it, a sentence
+    saying what the model saw and that the rest is untested)."""
+    import optax
+
+    from experiments import export as export_cli
+    from graspformer_jax.inference import shipped
+    from graspformer_jax.training import checkpoints as ck
+    from graspformer_jax.training.state import TrainState
+
+    work = tmp_path / "machine" / "ship" / "demo_run"
+    cfg = config_lib.build_config("default", ["model=swin_test", "data.image_size=64",
+                                              f"init_from={work / 'pretrain'}"])
+    params = random_params(cfg.model, SIZE)
+    state = TrainState(step=np.array(3, np.int32), params=params,
+                       opt_state=optax.sgd(0.1).init(params))
+    ckpt = ck.Checkpointer(work / "checkpoints", async_save=False)
+    ckpt.save(3, state, iterator_state={}, val_accuracy=None,
+              meta={"config": config_lib.to_dict(cfg), "train_data": TRAIN_DATA})
+    ckpt.close()
+    out = tmp_path / "demo"
+    assert export_cli.main(["--checkpoint", str(work), "--name", "demo", "--out", str(out),
+                            "--fixed-batch", "--limits", "one object at a time"]) == 0
+    files = shipped_files(out)
+    for file, body in files.items():
+        assert not absolute_paths(body), f"{file}: {absolute_paths(body)}"
+    record, meta = files["record.json"], files[predictor.BUNDLE_JSON]
+    assert record["limits"] == "one object at a time"
+    assert meta["origin"]["checkpoint"] == "runs/demo_run/checkpoints/3"
+    assert "--checkpoint runs/demo_run" in record["reproduce"]["export"]
+    assert "--workdir runs/demo_run" in record["reproduce"]["train"]
+    assert files[CONFIG_FILE]["init_from"] == "runs/demo_run/pretrain"
+    assert "limits: one object at a time" in shipped.describe(record)
+    default = export_lib.shipped_record("demo", cfg, TRAIN_DATA, None)
+    assert default["limits"].startswith("saw only 2 images of the embedded Cornell sample")

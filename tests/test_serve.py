@@ -279,6 +279,20 @@ def test_concurrent_clients_are_all_answered(server, bundle):
     assert sum(health["batches"].values()) >= 3  # every predict request ran in some call
 
 
+def test_a_shipped_models_banner_and_model_info_say_its_limits():
+    """``serve --model scenes`` prints the model line and answers ``GET /model`` with the
+    limits its record carries (the same line predict prints)."""
+    from graspformer_jax.inference.live import model_line
+
+    pred = inference.load("scenes", precompile=False)
+    limits = pred.record["limits"]
+    assert "do not carry over to real photos" in limits
+    assert f"limits: {limits}" in model_line(pred, "scenes")
+    stats = service.Stats()
+    svc = service.Service(pred, "scenes", service.Batcher(pred, 1, stats), stats)
+    assert svc.model_info()["limits"] == limits
+
+
 def test_sigterm_stops_it_cleanly(server):
     """Last in this module: the fixture's service stops on SIGTERM with exit status 0."""
     proc, _, _ = server

@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -27,6 +29,7 @@ from graspformer_jax.configs import (
     apply_overrides,
     build_config,
     config_diff,
+    config_from_json,
     save_config,
     to_dict,
 )
@@ -136,7 +139,10 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
     The folder is assembled under a temporary name beside ``out_dir`` and renamed at the end
     (an existing ``out_dir`` is replaced only with ``overwrite``). With ``verify`` the
     deserialized function is run on random images and compared with the live model (the
-    differences go into ``bundle.json``). Returns the bundle.json contents.
+    differences go into ``bundle.json``). A shipped model's files (with ``record``) hold no
+    path of this machine: its run folder is written as the record's ``reproduce.run``, any
+    other absolute path relative to the working directory (:func:`portable`). Returns the
+    bundle.json contents.
     """
     out_dir = Path(out_dir).absolute()
     if out_dir.exists() and not overwrite:
@@ -150,6 +156,12 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
     export_s = time.perf_counter() - t0
     verification = _verify(exported, info, model_cfg, params, size, top_k, refine) \
         if verify else None
+    class_names = class_names_for(model_cfg, training_manifest(train_cfg, source or None))
+    if record is not None:  # a shipped model: no path of this machine in its files
+        folder = run_folder(origin or {}, source)
+        run = record["reproduce"]["run"]
+        train_cfg = config_from_json(portable(to_dict(train_cfg), folder, run))
+        source, origin = portable(str(source), folder, run), portable(origin, folder, run)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     os.chmod(tmp, 0o755)  # mkdtemp makes it private
@@ -163,8 +175,7 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
             "refine_angle": bool(refine), "decode": dataclasses.asdict(settings), "tta": tta,
             "exported": EXPORTED_FILE, "params": PARAMS_FILE,
             "params_orbax": ORBAX_DIR if orbax else None,
-            "class_names": class_names_for(
-                model_cfg, training_manifest(train_cfg, source or None)),
+            "class_names": class_names,
             "config": CONFIG_FILE, "inputs": "params (pytree), images (B, S, S, 3) uint8 RGB",
             "outputs": {"grasps": "(B, K, 5) x, y, w, h (input px), theta (rad, may be +pi/2)",
                         "classes": "(B, K) int32", "scores": "(B, K) float32, descending",
@@ -189,6 +200,56 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
 
 
 # ----------------------------------------------------------------------------- shipped models
+
+#: An absolute path in a text: a ``/`` that starts a word (a whole value, or a word of a
+#: command line).
+_ABSOLUTE = re.compile(r"(?:^|(?<=[\s'\"=(,:]))/[A-Za-z0-9_.~-]+(?:/[^\s'\"]*)?")
+
+
+def run_folder(origin: dict, checkpoint) -> Path:
+    """The training run's folder (absolute) of a checkpoint: the workdir above its
+    ``checkpoints/<step>`` (``origin["checkpoint"]``), else ``checkpoint`` itself."""
+    step_dir = (origin or {}).get("checkpoint")
+    return (Path(step_dir).parents[1] if step_dir else Path(checkpoint)).absolute()
+
+
+def run_name(folder, train_command: str = "") -> str:
+    """How a shipped model's record names its training run: the ``--workdir`` of the command
+    that trains it again, else the run folder relative to the working directory when inside
+    it, else ``runs/<folder name>``."""
+    words = shlex.split(train_command) if train_command else []
+    if "--workdir" in words[:-1]:
+        return words[words.index("--workdir") + 1]
+    folder = Path(folder)
+    if not folder.is_absolute():
+        return str(folder)
+    try:
+        return str(folder.relative_to(Path.cwd()))
+    except ValueError:
+        return f"runs/{folder.name}"
+
+
+def portable(value, folder, name: str):
+    """``value`` (a JSON value: nested dicts, lists, strings) with every path of this
+    machine taken out: the run ``folder`` (absolute) written as ``name``, any other absolute
+    path relative to the working directory."""
+    if isinstance(value, dict):
+        return {k: portable(v, folder, name) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [portable(v, folder, name) for v in value]
+    if not isinstance(value, str):
+        return value
+    here = re.escape(str(Path(folder).absolute()))
+    text = re.sub(rf"{here}(?=$|[/\s'\"])", lambda _: name, value)
+    return _ABSOLUTE.sub(lambda m: os.path.relpath(m.group(0)), text)
+
+
+def default_limits(description: str) -> str:
+    """What a shipped model's record says of its limits when the export is not told:
+    what it saw, and that the rest is untested."""
+    return (f"saw only {description}; other cameras, objects, backgrounds and clutter are "
+            "untested")
+
 
 
 def _set_text(value) -> str:
@@ -264,18 +325,25 @@ def shipped_record(name: str, train_cfg, train_data: dict, categories, *, accura
                    accuracy_source: str = "", training_description: str = "",
                    workdir: str = "", origin: dict | None = None,
                    export_command: str = "", train_command: str = "",
-                   train_commit: str = "") -> dict:
+                   train_commit: str = "", limits: str = "") -> dict:
     """The ``record.json`` of a shipped model (layout in ``inference/shipped.py``):
     ``reproduce.commit`` is the tree that trained it (``train_commit``, default the exporting
-    tree's), ``reproduce.export_commit`` the exporting tree's."""
+    tree's), ``reproduce.export_commit`` the exporting tree's; ``limits`` what a user must
+    know of where it works (default :func:`default_limits`), printed in predict's and serve's
+    model line. The run ``workdir`` is named as the training command names it
+    (``reproduce.run``, :func:`run_name`), and no path of this machine is kept
+    (:func:`portable`)."""
     ids = list(train_data.get("source_ids") or ())
-    return {
+    folder = Path(workdir or ".").absolute()
+    run = run_name(workdir or ".", train_command)
+    description = training_description or describe_training_data(train_cfg, train_data)
+    record = {
         "name": name, "recipe": train_cfg.recipe,
-        "training_data": {"description": training_description
-                          or describe_training_data(train_cfg, train_data),
+        "training_data": {"description": description,
                           "n_images": len(ids), "source_ids": ids,
                           "source_sizes": dict(train_data.get("source_sizes") or {})},
-        "reproduce": {"train": train_command or training_command(train_cfg, workdir),
+        "limits": limits or default_limits(description),
+        "reproduce": {"run": run, "train": train_command or training_command(train_cfg, run),
                       "export": export_command, "commit": train_commit or repo_commit(),
                       "export_commit": repo_commit(),
                       "checkpoint": dict(origin or {})},
@@ -283,3 +351,4 @@ def shipped_record(name: str, train_cfg, train_data: dict, categories, *, accura
         "categories": list(categories) if categories else None,
         "image_size": int(train_cfg.data.image_size),
     }
+    return portable(record, folder, run)

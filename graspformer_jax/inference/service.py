@@ -7,7 +7,7 @@ the optional extra ``serve``; ``python -m experiments.serve`` runs it).
                      "drawing_png_base64")
     GET  /health     {"status": "ok", "model", "requests", "errors", "batches", "uptime_s"}
     GET  /model      the model's name, recipe, input size, categories, accuracy record,
-                     decoding settings, and the batch sizes compiled
+                     limits, decoding settings, and the batch sizes compiled
 
 Grasps are in the source image's pixels: ``x, y`` centre, ``w`` opening, ``h`` jaw size,
 ``theta_deg`` counter-clockwise on screen, ``class``, ``class_name`` (None for a one-class
@@ -232,6 +232,7 @@ class Service:
         return {"model": self.name, "recipe": record.get("recipe"),
                 "input_size": int(p.image_size), "categories": p.class_names,
                 "n_classes": int(p.n_classes), "accuracy": record.get("accuracy"),
+                "limits": record.get("limits"),
                 "training_data": {k: v for k, v in (record.get("training_data") or {}).items()
                                   if k != "source_ids"} or None,
                 "reproduce": record.get("reproduce"), "origin": p.origin, "tta": p.tta,

@@ -6,7 +6,11 @@ A shipped model is an exported bundle (``predictor.py`` describes its files) in
     name            "cornell"
     recipe          the training recipe ("cornell_jacquard_cpu")
     training_data   {"description", "n_images", "source_ids"}: the images that trained it
-    reproduce       {"command", "commit", "checkpoint"}: how to train and export it again
+    limits          what a user must know of where it works (what it saw; what does not carry
+                    over), printed in predict's and serve's model line and GET /model
+    reproduce       {"run", "train", "export", "commit", "export_commit", "checkpoint"}: how
+                    to train and export it again; paths are relative (the run folder is
+                    ``run``, as the training command writes it), none of the exporting machine
     accuracy        {"text", "source"}: its measured accuracy and the report that measured it
     categories      the category names (None: one class)
     image_size      the model's input side in pixels
@@ -75,9 +79,9 @@ def read_record(directory) -> dict:
 
 
 def describe(record: dict, fallback: str = "") -> str:
-    """One line naming the model, its training data and its accuracy, e.g. ``model: cornell
-    (cornell_jacquard_cpu), trained on 70 images of ...; accuracy 60/70 ... (docs/...)``;
-    ``"model: <fallback>"`` for a bundle without a record."""
+    """One line naming the model, its training data, its accuracy and its limits, e.g.
+    ``model: cornell (cornell_jacquard_cpu), trained on 70 images of ...; accuracy 60/70 ...
+    (docs/...); limits: ...``; ``"model: <fallback>"`` for a bundle without a record."""
     if not record:
         return f"model: {fallback}"
     data = record.get("training_data") or {}
@@ -89,4 +93,6 @@ def describe(record: dict, fallback: str = "") -> str:
         text += f"; accuracy {acc['text']}"
         if acc.get("source"):
             text += f" ({acc['source']})"
+    if record.get("limits"):
+        text += f"; limits: {record['limits']}"
     return text
