@@ -133,3 +133,39 @@ def test_user_docs_carry_no_notebook_detail(doc):
     text = doc.read_text()
     found = {what: re.findall(pattern, text, re.I) for what, pattern in NOTEBOOK_DETAIL.items()}
     assert not any(found.values()), f"{doc.relative_to(ROOT)}: {found} (belongs in docs/lab/)"
+
+
+def test_the_readme_says_each_shipped_models_limits_as_its_record_does():
+    """The sentence each shipped model's record.json carries as ``limits`` (written by the
+    export, and printed in predict's and serve's model banner) is in the README too."""
+    import json
+
+    from graspformer_jax.inference.shipped import MODELS_DIR, SHIPPED
+
+    text = " ".join(README.read_text().split())
+    for name in SHIPPED:
+        record = json.loads((MODELS_DIR / name / "record.json").read_text())
+        limits = " ".join(str(record.get("limits") or "").split())
+        assert limits and limits in text, f"{name}: the README does not say {limits!r}"
+
+
+def test_the_readme_picture_is_what_its_script_draws_now(tmp_path):
+    """``docs/img/make_predict_example.py`` makes the README's picture (predict --viz of the
+    shipped model, as a user runs it); the committed picture is its output, not an older
+    drawing. Regenerate it with ``python docs/img/make_predict_example.py``."""
+    import importlib.util
+
+    import cv2
+
+    script = ROOT / "docs" / "img" / "make_predict_example.py"
+    assert "docs/img/predict_example.png" in README.read_text() and script.is_file()
+    spec = importlib.util.spec_from_file_location("make_predict_example", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    made = tmp_path / "example.png"
+    assert module.main(["--out", str(made)]) == 0
+    got = cv2.imread(str(made))
+    committed = cv2.imread(str(ROOT / "docs" / "img" / "predict_example.png"))
+    assert got is not None and committed is not None and got.shape == committed.shape
+    # the same picture, up to the last bits of another machine's floating point
+    assert np.abs(got.astype(int) - committed.astype(int)).mean() < 1.0
