@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 from graspformer_jax import configs as config_lib
-from graspformer_jax.cli import HelpFormatter, quiet_libraries
+from graspformer_jax.cli import HelpFormatter, positive_count_arg, quiet_libraries
 from graspformer_jax.compile_cache import enable_compilation_cache
 from graspformer_jax.data.readers.sample import DataError
 from graspformer_jax.studies import cv, ensemble
@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folds run at once, each in its own process")
     p.add_argument("--collect", action="store_true",
                    help="only aggregate the finished folds of --workdir's plan")
-    p.add_argument("--top-k-accuracy", "--k", dest="top_k_accuracy", type=int, default=5,
+    p.add_argument("--top-k-accuracy", "--k", dest="top_k_accuracy", type=positive_count_arg,
+                   default=5,
                    metavar="K",
                    help="K of the reported top-K accuracy: an image counts when one of its K "
                         "best grasps matches (--k is the old spelling)")

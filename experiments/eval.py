@@ -40,6 +40,7 @@ from pathlib import Path
 
 from graspformer_jax.cli import (
     command,
+    count_arg,
     crop_arg,
     decode_value,
     positive_count_arg,
@@ -71,10 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, metavar="DIR",
                    help="report folder (default: <checkpoint>/eval-<data folder name>; for a "
                         "shipped model eval/<model>-<data folder name>)")
-    p.add_argument("--batch-size", type=int, default=8,
+    p.add_argument("--batch-size", type=positive_count_arg, default=8,
                    help="images per model call (default: %(default)s)")
-    p.add_argument("--top-k-accuracy", "--k", dest="top_k_accuracy", type=int, default=5,
-                   metavar="K",
+    p.add_argument("--top-k-accuracy", "--k", dest="top_k_accuracy", type=positive_count_arg,
+                   default=5, metavar="K",
                    help="top-K accuracy: correct when any of the K best grasps is (default: "
                         "%(default)s; --k is the old spelling)")
     p.add_argument("--candidates", "--top-k", dest="candidates", type=positive_count_arg,
@@ -101,9 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exclude-train", action="store_true",
                    help="drop the images that trained the model (by source id, as recorded in "
                         "the checkpoint or bundle) (default: keep them, with a warning)")
-    p.add_argument("--limit", type=int, default=None,
+    p.add_argument("--limit", type=positive_count_arg, default=None,
                    help="evaluate only the first N images (default: all)")
-    p.add_argument("--pictures", type=int, default=3,
+    p.add_argument("--pictures", type=count_arg, default=3,
                    help="best and worst PNGs each (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress line (default: shown)")
     return p

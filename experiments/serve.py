@@ -28,7 +28,7 @@ import dataclasses
 import signal
 import sys
 
-from graspformer_jax.cli import command, quiet_libraries
+from graspformer_jax.cli import command, positive_count_arg, quiet_libraries
 from graspformer_jax.errors import ConfigError
 from graspformer_jax.inference.live import model_line, open_cli_model
 from graspformer_jax.inference.options import (
@@ -52,10 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "0.0.0.0 for every interface)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
                    help="port (default: %(default)s; 0 picks a free one, printed)")
-    p.add_argument("--max-batch", type=int, default=DEFAULT_MAX_BATCH,
+    p.add_argument("--max-batch", type=positive_count_arg, default=DEFAULT_MAX_BATCH,
                    help="most concurrent requests run in one model call (default: "
                         "%(default)s; 1 turns batching off)")
-    p.add_argument("--max-pixels", type=int, default=None,
+    p.add_argument("--max-pixels", type=positive_count_arg, default=None,
                    help="refuse images with more pixels than this, read from the header "
                         "(default: 50,000,000)")
     p.add_argument("--max-body-mb", type=float, default=None,
@@ -79,8 +79,6 @@ def service_module():
 @command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.max_batch < 1:
-        raise ConfigError(f"--max-batch {args.max_batch}: expected 1 or more")
     service = service_module()
     quiet_libraries()
     predictor, where = open_cli_model(args.checkpoint, args.model, which=args.which,

@@ -102,6 +102,14 @@ def positive_count(text: str) -> int:
     return int(word)
 
 
+def count(text: str) -> int:
+    """A whole number >= 0; ValueError otherwise."""
+    word = str(text).strip()
+    if not (word.isascii() and word.isdigit()):
+        raise ValueError(f"expected a whole number >= 0, got {text!r}")
+    return int(word)
+
+
 def unit_interval(text: str) -> float:
     """A number in [0, 1] (a score threshold, an NMS overlap); ValueError otherwise."""
     value = _number(text)
@@ -134,7 +142,8 @@ def _argparse_type(read: Callable) -> Callable:
 
 
 count_or_all_arg = _argparse_type(count_or_all)    # --max-grasps, --max-per-class
-positive_count_arg = _argparse_type(positive_count)  # --candidates
+positive_count_arg = _argparse_type(positive_count)  # --candidates, --top-k-accuracy, ...
+count_arg = _argparse_type(count)                  # --pictures
 unit_interval_arg = _argparse_type(unit_interval)  # --score-threshold, --nms-iou
 rank_decay_arg = _argparse_type(rank_decay)        # --rank-decay
 

@@ -76,6 +76,16 @@ SHARED_DECODE_FLAGS = {
     "--vote-iou": (("0", "0.5"), ("1", "-0.1", "nan", "x")),
     "--rank-decay": (("0.25", "1", "none"), ("0", "-1", "1.5", "nan", "x")),
     "--candidates": (("1", "100"), ("0", "-1", "2.5", "x")),
+    "--top-k-accuracy": (("1", "5"), ("0", "-1", "2.5", "x")),
+}
+#: Counts of one CLI each: refused when they mean nothing (a traceback for --batch-size 0).
+COUNTS = {
+    ("experiments.eval", "--batch-size"): (("1", "8"), ("0", "-1", "x")),
+    ("experiments.eval", "--limit"): (("1",), ("0", "-1", "x")),
+    ("experiments.eval", "--pictures"): (("0", "3"), ("-1", "2.5", "x")),
+    ("experiments.predict", "--viz-grasps"): (("1", "5"), ("0", "-1", "x")),
+    ("experiments.serve", "--max-batch"): (("1", "8"), ("0", "-1", "x")),
+    ("experiments.serve", "--max-pixels"): (("1000",), ("0", "-1", "x")),
 }
 
 
@@ -95,6 +105,16 @@ def test_shared_decoding_flags_have_one_meaning_in_every_cli(flag):
     read = next(iter(types.values()))
     values = [read(text) for text in good]
     assert len({repr(v) for v in values}) == len(good)  # each text its own meaning
+    for text in bad:
+        with pytest.raises((argparse.ArgumentTypeError, ValueError, TypeError)):
+            read(text)
+
+
+@pytest.mark.parametrize("module_name, flag", sorted(COUNTS))
+def test_counts_refuse_what_means_nothing(module_name, flag):
+    good, bad = COUNTS[(module_name, flag)]
+    read = _option(parser_of(module_name), flag).type
+    assert [read(text) for text in good] == [int(text) for text in good]
     for text in bad:
         with pytest.raises((argparse.ArgumentTypeError, ValueError, TypeError)):
             read(text)
