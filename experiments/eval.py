@@ -46,11 +46,11 @@ from graspformer_jax.cli import (
 )
 from graspformer_jax.evaluation import category_report
 from graspformer_jax.evaluation import report as report_lib
+from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.evaluation.validation import MAPG_RANK_DECAY
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.inference.live import model_line, open_cli_model
 from graspformer_jax.inference.options import add_filter_arguments, add_model_arguments
-from graspformer_jax.inference.predictor import DecodeSettings
 from graspformer_jax.inference.tta import SPEC_HELP
 
 

@@ -40,9 +40,10 @@ from graspformer_jax.cli import (
     rank_decay_arg,
 )
 from graspformer_jax.errors import EXIT_NOT_REPRODUCED, ConfigError
+from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.inference.export import REPO_ROOT, export_bundle, shipped_record
 from graspformer_jax.inference.live import class_names_for, training_crop, training_manifest
-from graspformer_jax.inference.predictor import DecodeSettings, describe_origin
+from graspformer_jax.inference.predictor import describe_origin
 from graspformer_jax.inference.shipped import MODELS_DIR
 from graspformer_jax.inference.tta import SPEC_HELP
 from graspformer_jax.training.checkpoints import open_for_inference

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from graspformer_jax.evaluation import candidates
 from graspformer_jax.evaluation import decode as d
 from graspformer_jax.models.head import GraspHeadOutput
 from graspformer_jax.models.levels import LEVELS, STRIDES, level_stride
@@ -94,7 +95,7 @@ def test_threshold_top_k_and_image_size():
     put(out, "s8", 0, 0, 0, x=4.0, y=4.0, w=20.0, h=8.0, bin_=0, conf=0.9)
     put(out, "s8", 0, 0, 7, x=60.0, y=4.0, w=20.0, h=8.0, bin_=0, conf=0.8)
     put(out, "s8", 0, 7, 0, x=4.0, y=60.0, w=20.0, h=8.0, bin_=0, conf=0.3)
-    cands = d.candidate_grasps(as_head_outputs(out), ANCHOR_SCALE, top_k=5)
+    cands = candidates.candidate_grasps(as_head_outputs(out), ANCHOR_SCALE, top_k=5)
     assert cands["grasps"].shape == (1, 5, 5) and cands["scores"].shape == (1, 5)
     assert np.all(np.diff(np.asarray(cands["scores"][0])) <= 0)
     assert len(d.decode_grasps(out, Cfg, score_threshold=0.5)[0]) == 2
@@ -112,7 +113,7 @@ def test_soft_argmax_refinement_by_hand():
     logits[2, [4, 5, 6]] = [1.0, 2.0, 0.0]
     logits[3, 17] = 2.0               # best bin 17; its right neighbour is bin 0
     logits[3, 0] = 1.0
-    got = np.asarray(d.refine_angle_soft_argmax(logits))
+    got = np.asarray(candidates.refine_angle_soft_argmax(logits))
     p = np.exp([1.0, 2.0, 0.0]) / np.exp([1.0, 2.0, 0.0]).sum()
     q = math.exp(1.0) / (math.exp(1.0) + math.exp(2.0))  # bins 16 at -30 contribute ~0
     expected = [centre(5) + WIDTH / 2, centre(5), centre(5) + (p[2] - p[0]) * WIDTH,
@@ -189,13 +190,13 @@ def test_score_heatmap_takes_the_max_over_levels():
     put(out, "s32", 0, 1, 0, x=10.0, y=40.0, w=90.0, h=20.0, bin_=0, conf=0.9)
     put(out, "s8", 0, 2, 3, x=28.0, y=20.0, w=30.0, h=12.0, bin_=0, conf=0.6)
     put(out, "s8", 0, 5, 1, x=12.0, y=44.0, w=30.0, h=12.0, bin_=0, conf=0.95)
-    hm = np.asarray(d.score_heatmap(as_head_outputs(out)))[0]
+    hm = np.asarray(candidates.score_heatmap(as_head_outputs(out)))[0]
     expected = np.full((8, 8), 1 / (1 + math.exp(20.0)))
     expected[4:8, 0:4] = 0.9  # the s32 cell (1, 0) covers s8 rows 4..7, columns 0..3
     expected[2, 3] = 0.6
     expected[5, 1] = 0.95
     np.testing.assert_allclose(hm, expected, rtol=1e-5)
-    both = d.device_outputs(as_head_outputs(out), ANCHOR_SCALE, top_k=3)
+    both = candidates.device_outputs(as_head_outputs(out), ANCHOR_SCALE, top_k=3)
     assert set(both) == {"grasps", "classes", "scores", "heatmap"}
     np.testing.assert_allclose(np.asarray(both["scores"][0]), [0.95, 0.9, 0.6], rtol=1e-5)
 

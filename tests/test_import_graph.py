@@ -1,5 +1,6 @@
 """The package's import graph, read with ``ast`` (nothing is imported): no cycle, ``studies``
-imported only by itself (and by the CLIs outside the package), and every import inside a
+imported only by itself (and by the CLIs outside the package), ``evaluation`` importing nothing
+from ``inference`` or ``studies``, and every import inside a
 function either of an optional dependency or explained by a comment on its line or the one
 above (a measured start-up cost, a backend to pick first, ...)."""
 
@@ -183,6 +184,25 @@ def test_only_studies_imports_studies(package):
     assert not outside, f"imported from below the study layer: {outside}"
 
 
+def imports_into(imports: list[Import], importer_room: str, rooms) -> list[str]:
+    """``module:line imports target`` for each import (module- or function-level) from
+    ``importer_room`` (a dotted package) into any of ``rooms``."""
+    def inside(name, room):
+        return name == room or name.startswith(room + ".")
+    return sorted(f"{i.importer}:{i.line} imports {i.target}" for i in imports
+                  if inside(i.importer, importer_room)
+                  and any(inside(i.target, room) for room in rooms))
+
+
+def test_evaluation_imports_nothing_from_inference_or_studies(package):
+    """Evaluation (decoding and its settings, metrics, reports) sits below inference: the
+    predictors, the runtimes and the service use it, never the other way."""
+    _, imports, _ = package
+    bad = imports_into(imports, "graspformer_jax.evaluation",
+                       ("graspformer_jax.inference", "graspformer_jax.studies"))
+    assert not bad, "evaluation/ imports from above it: " + "; ".join(bad)
+
+
 def test_studies_is_above_training_evaluation_and_inference(package):
     names, _, graph = package
     below = ("graspformer_jax.training", "graspformer_jax.evaluation",
@@ -191,6 +211,33 @@ def test_studies_is_above_training_evaluation_and_inference(package):
     reached = {t for n in studies for t in graph[n]}
     for layer in below:
         assert any(t == layer or t.startswith(layer + ".") for t in reached), layer
+
+
+def loaded_at_import(imports: list[Import], start: str, known: set[str]) -> set[str]:
+    """Every module, in the package or outside it, that importing ``start`` loads: the closure
+    over module-level imports (function-level ones run only when called)."""
+    top = [i for i in imports if not i.in_function]
+    graph = import_graph(top, known)
+    outside: dict[str, set[str]] = {}
+    for i in top:
+        if i.target not in known:
+            outside.setdefault(i.importer, set()).add(i.target.split(".")[0])
+    seen, todo = set(), [start]
+    while todo:
+        module = todo.pop()
+        if module not in seen:
+            seen.add(module)
+            todo.extend(graph.get(module, ()))
+    return seen | {m for module in seen for m in outside.get(module, ())}
+
+
+def test_the_host_decoding_imports_no_jax(package):
+    """``evaluation.decode`` (NMS, ranking, DecodeSettings) runs in the onnx runtime's process,
+    which has no JAX: nothing it loads at import imports jax or flax."""
+    names, imports, _ = package
+    loaded = loaded_at_import(imports, "graspformer_jax.evaluation.decode", names)
+    assert "graspformer_jax.geometry" in loaded and "numpy" in loaded  # the walk works
+    assert not loaded & {"jax", "jaxlib", "flax", "optax"}, sorted(loaded)
 
 
 def test_function_level_imports_are_optional_or_explained(package):
@@ -228,6 +275,19 @@ def test_a_synthetic_cycle_is_found_through_every_import_form(tmp_path):
     assert cycle is not None and cycle[0] == cycle[-1]
     assert set(cycle) == {"pkg.a", "pkg.b", "pkg.sub.c"}
     assert unexplained_function_imports(imports) == ["pkg.sub.c:2 imports pkg.a"]
+
+
+def test_an_upward_import_is_found_at_module_and_function_level(tmp_path):
+    """The room rule's checker names both an import at the top and one inside a function."""
+    root = tmp_path / "pkg"
+    _write(root, {"__init__.py": "", "low/__init__.py": "", "high/__init__.py": "",
+                  "high/api.py": "X = 1\n",
+                  "low/a.py": "from pkg.high.api import X\n",
+                  "low/b.py": "def f():\n    from pkg.high import api  # lazy\n    return api\n"})
+    imports = scan_imports(root, "pkg")
+    assert imports_into(imports, "pkg.low", ("pkg.high",)) == [
+        "pkg.low.a:1 imports pkg.high.api", "pkg.low.b:2 imports pkg.high.api"]
+    assert imports_into(imports, "pkg.high", ("pkg.low",)) == []
 
 
 def test_a_package_init_counts_as_imported_and_a_dag_passes(tmp_path):

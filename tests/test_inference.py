@@ -225,7 +225,7 @@ def test_an_ensemble_decodes_its_members_mean_raw_outputs(random_params):
     of another model are refused by name."""
     import jax
 
-    from graspformer_jax.evaluation import decode
+    from graspformer_jax.evaluation import candidates
     from graspformer_jax.inference.live import ensemble_from_params, from_params
     from graspformer_jax.models.detector import GraspDetector
 
@@ -238,7 +238,7 @@ def test_an_ensemble_decodes_its_members_mean_raw_outputs(random_params):
     outs = [forward(p) for p in (a, b)]
     mean = jax.tree.map(lambda x, y: ((np.float64(x) + np.float64(y)) / 2).astype(np.float32),
                         *outs)
-    want = decode.device_outputs(mean, float(cfg.anchor_scale), 20)
+    want = candidates.device_outputs(mean, float(cfg.anchor_scale), 20)
     got = ensemble_from_params(cfg, [a, b], SIZE, top_k=20).run_batch(images)
     for key in ("grasps", "scores"):
         np.testing.assert_allclose(got[key], np.asarray(want[key]), rtol=1e-4, atol=1e-4)

@@ -1,141 +1,52 @@
-"""From the detector's head outputs to ranked grasps per image.
+"""From the detector's candidate grasps to ranked grasps per image: the host part of decoding
+(NumPy, no JAX), with its settings (:class:`DecodeSettings`).
 
-Two parts:
-
-* :func:`candidate_grasps` (jnp, fixed shapes, jit-able; the exported inference function may
-  include it): per cell the score ``sigmoid(confidence)`` (times the best class probability
-  when ``n_classes > 1``), the box from ``models.head.decode_box``, the angle from the best
-  bin optionally refined by a soft-argmax over that bin and its two neighbours (the bins are
-  circular: bin 0's left neighbour is bin ``n - 1``). The top-K cells over all levels are
-  returned as ``grasps`` (B, K, 5), ``classes`` (B, K), ``scores`` (B, K). The refined angle lies
-  in ``[-pi/2, pi/2]`` (the best bin has the largest weight, so the shift is at most half a bin);
-  the host part wraps ``+pi/2`` to ``-pi/2``.
-* :func:`select_grasps` (host NumPy): score threshold, wrap the angle, rotated-rectangle NMS with
-  exact polygon IoU (``geometry.iou_matrix``), giving (K', 7) rows
+* ``candidates.candidate_grasps`` (jnp, the device part, inside the exported function and the
+  ONNX graph) gives the top-K cells of each image: ``grasps`` (B, K, 5), ``classes``, ``scores``.
+* :func:`select_grasps` (here): score threshold, wrap the angle, greedy rotated-rectangle NMS
+  with exact polygon IoU (``geometry.iou_matrix``), optional box voting, rank decay and caps,
+  giving (K', 7) rows
   ``[x, y, w, h, theta, class, score]`` ranked by score, in input-image pixels.
 
-:func:`decode_grasps` runs both. ``to_original`` (from ``transforms``) maps rows back to the
-source image's pixels; :func:`grasp_records` turns rows into JSON-able dicts.
+:func:`decode_grasps` runs both on head outputs. ``to_original`` (from ``transforms``) maps rows
+back to the source image's pixels; :func:`grasp_records` turns rows into JSON-able dicts.
 """
 
 from __future__ import annotations
 
-import functools
+import dataclasses
 from collections.abc import Mapping
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from graspformer_jax import geometry
 from graspformer_jax.data.transforms import to_original  # noqa: F401  (re-exported, see docstring)
-from graspformer_jax.geometry import bin_to_angle, iou_matrix, weighted_mean_grasp, wrap_angle
-from graspformer_jax.models.head import decode_box
-from graspformer_jax.models.levels import LEVELS, STRIDES, level_name
+from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE
+from graspformer_jax.geometry import weighted_mean_grasp, wrap_angle
 
 
-def _field(level_output, name: str):
-    """A field of a GraspHeadOutput, or of a mapping with the same keys (exported outputs)."""
-    if isinstance(level_output, Mapping):
-        return level_output[name]
-    return getattr(level_output, name)
+@dataclasses.dataclass(frozen=True)
+class DecodeSettings:
+    """Host-side decoding: keep scores >= ``score_threshold``, rotated NMS at ``nms_iou``
+    (per class when ``class_aware``), each class's r-th grasp scored ``score * rank_decay**r``
+    (None: off; :func:`decay_by_class_rank`), at most ``max_per_class`` of one class (None:
+    no cap) and ``max_grasps`` per image (None: all); with ``vote_iou`` each kept grasp's box
+    is the score-weighted mean of the candidates overlapping it by IoU > ``vote_iou``
+    (:func:`vote_boxes`; None: off). ``max_grasps`` defaults to the count the mAPg
+    protocol scores (``MAPG_KEEP_PER_IMAGE``): one default for every entry point (a bundle
+    stores its own, which ``load``, ``predict``, ``eval`` and ``serve`` honour)."""
 
+    score_threshold: float = 0.0
+    nms_iou: float = 0.5
+    max_grasps: int | None = MAPG_KEEP_PER_IMAGE
+    class_aware: bool = True
+    max_per_class: int | None = None
+    rank_decay: float | None = None
+    vote_iou: float | None = None
 
-def refine_angle_soft_argmax(angle_logits: jax.Array) -> jax.Array:
-    """(..., n_bins) logits -> (...) angles in radians: the best bin's centre moved by
-    ``sum_j p_j * j`` bin widths, ``p`` the softmax over the logits of bins ``k - 1, k, k + 1``
-    (indices modulo ``n_bins``, so the ±90 deg wrap is handled). Result in ``[-pi/2, pi/2]``
-    (the shift is at most half a bin), not wrapped."""
-    n = angle_logits.shape[-1]
-    centres = jnp.asarray(bin_to_angle(np.arange(n), n), jnp.float32)
-    best = jnp.argmax(angle_logits, axis=-1)
-    if n < 3:
-        return centres[best]
-    neighbours = (best[..., None] + jnp.arange(-1, 2)) % n
-    local = jnp.take_along_axis(angle_logits, neighbours, axis=-1).astype(jnp.float32)
-    p = jax.nn.softmax(local, axis=-1)
-    offset = p[..., 2] - p[..., 0]  # sum_j p_j * j for j in (-1, 0, 1)
-    return centres[best] + offset * (np.pi / n)
-
-
-def best_bin_angle(angle_logits: jax.Array) -> jax.Array:
-    """(..., n_bins) logits -> (...) the best bin's centre angle (radians)."""
-    n = angle_logits.shape[-1]
-    centres = jnp.asarray(bin_to_angle(np.arange(n), n), jnp.float32)
-    return centres[jnp.argmax(angle_logits, axis=-1)]
-
-
-def _level_cells(out, stride: int, anchor_scale: float, refine: bool):
-    """One level -> flat per-cell (B, h*w, 5) grasps, (B, h*w) classes and scores."""
-    conf = _field(out, "confidence").astype(jnp.float32)
-    b = conf.shape[0]
-    box = decode_box(_field(out, "box").astype(jnp.float32), stride, anchor_scale * stride)
-    logits = _field(out, "angle")
-    theta = refine_angle_soft_argmax(logits) if refine else best_bin_angle(logits)
-    score = _cell_scores(out)
-    category = _field(out, "category")
-    if category.shape[-1] > 1:
-        classes = jnp.argmax(category, axis=-1)
-    else:
-        classes = jnp.zeros(conf.shape, jnp.int32)
-    grasps = jnp.concatenate([box, theta[..., None]], axis=-1)
-    return grasps.reshape(b, -1, 5), classes.reshape(b, -1).astype(jnp.int32), score.reshape(b, -1)
-
-
-@functools.partial(jax.jit, static_argnames=("anchor_scale", "top_k", "refine"))
-def candidate_grasps(outputs, anchor_scale: float, top_k: int = 100,
-                     refine: bool = True) -> dict[str, jax.Array]:
-    """Head outputs -> the top-K cells over all levels per image (fixed shapes).
-
-    Args:
-      outputs: ``{"s8", "s16", "s32"}`` of GraspHeadOutput (or mappings with its fields).
-      anchor_scale: ``DetectorConfig.anchor_scale``.
-      top_k: K (clipped to the number of cells).
-      refine: soft-argmax angle refinement (else the best bin's centre).
-
-    Returns ``{"grasps": (B, K, 5) float32, "classes": (B, K) int32, "scores": (B, K) float32}``
-    sorted by score, descending; pixels of the model input.
-    """
-    missing = [name for name in LEVELS if name not in outputs]
-    if missing:
-        raise ValueError(f"head outputs lack levels {missing}; got {sorted(outputs)}")
-    parts = [_level_cells(outputs[level_name(stride)], stride, anchor_scale, refine)
-             for stride in STRIDES]
-    grasps = jnp.concatenate([p[0] for p in parts], axis=1)
-    classes = jnp.concatenate([p[1] for p in parts], axis=1)
-    scores = jnp.concatenate([p[2] for p in parts], axis=1)
-    k = min(int(top_k), scores.shape[1])
-    top_scores, idx = jax.lax.top_k(scores, k)
-    return {"grasps": jnp.take_along_axis(grasps, idx[..., None], axis=1),
-            "classes": jnp.take_along_axis(classes, idx, axis=1),
-            "scores": top_scores}
-
-
-def _cell_scores(out) -> jax.Array:
-    """(B, h, w) graspable score of one level: sigmoid(confidence) x best class probability."""
-    score = jax.nn.sigmoid(_field(out, "confidence").astype(jnp.float32))
-    category = _field(out, "category")
-    if category.shape[-1] > 1:
-        score = score * jnp.max(jax.nn.softmax(category.astype(jnp.float32), axis=-1), axis=-1)
-    return score
-
-
-def score_heatmap(outputs) -> jax.Array:
-    """(B, H/8, W/8) graspable-score map: per stride-8 cell, the maximum over the three levels
-    of the score of the cell covering it (coarser levels repeated 2x / 4x). Values in [0, 1]."""
-    maps = []
-    for stride in STRIDES:
-        m = _cell_scores(outputs[level_name(stride)])
-        rep = stride // STRIDES[0]
-        maps.append(jnp.repeat(jnp.repeat(m, rep, axis=1), rep, axis=2))
-    return jnp.max(jnp.stack(maps, axis=0), axis=0)
-
-
-def device_outputs(outputs, anchor_scale: float, top_k: int = 100,
-                   refine: bool = True) -> dict[str, jax.Array]:
-    """What the exported inference function returns: :func:`candidate_grasps` plus
-    ``heatmap`` (:func:`score_heatmap`). Pure jnp, fixed shapes."""
-    cands = candidate_grasps(outputs, anchor_scale, top_k, refine)
-    return {**cands, "heatmap": score_heatmap(outputs)}
+    def select_kwargs(self) -> dict:
+        """The keywords of :func:`select_grasps` / :func:`select_candidates`."""
+        return dataclasses.asdict(self)
 
 
 def rotated_nms(grasps, scores, iou_threshold: float, classes=None) -> np.ndarray:
@@ -152,7 +63,7 @@ def rotated_nms(grasps, scores, iou_threshold: float, classes=None) -> np.ndarra
     order = np.argsort(-np.asarray(scores, np.float64), kind="stable")
     if len(order) == 0 or iou_threshold >= 1:
         return order
-    ious = iou_matrix(grasps[order], grasps[order])
+    ious = geometry.iou_matrix(grasps[order], grasps[order])
     if classes is not None:
         cls = np.asarray(classes)[order]
         ious = np.where(cls[:, None] == cls[None, :], ious, 0.0)
@@ -234,7 +145,7 @@ def vote_boxes(kept, kept_classes, grasps, scores, classes, vote_iou: float,
     grasps = np.asarray(grasps, np.float64).reshape(-1, 5)
     if len(kept) == 0 or len(grasps) == 0:
         return kept
-    members = iou_matrix(kept, grasps) > vote_iou
+    members = geometry.iou_matrix(kept, grasps) > vote_iou
     if class_aware:
         members &= np.asarray(kept_classes)[:, None] == np.asarray(classes)[None, :]
     weights = np.asarray(scores, np.float64)
@@ -289,11 +200,16 @@ def decode_grasps(outputs, model_cfg, *, score_threshold: float = 0.0, top_k: in
     """Head outputs of a batch -> per image a (K', 7) float64 array
     ``[x, y, w, h, theta (rad), class, score]`` ranked by score, in input-image pixels.
 
-    ``top_k`` candidates per image are taken on device before the threshold and NMS;
-    ``model_cfg`` is the DetectorConfig (its ``anchor_scale`` is used).
+    ``top_k`` candidates per image are taken on device before the threshold and NMS
+    (``candidates.candidate_grasps``); ``model_cfg`` is the DetectorConfig (its
+    ``anchor_scale`` is used).
     """
-    cands = jax.device_get(candidate_grasps(outputs, float(model_cfg.anchor_scale), int(top_k),
-                                            bool(refine_angle)))
+    # here, not at the top: the device part imports jax, which the host part (the onnx
+    # runtime's process) never needs
+    from graspformer_jax.evaluation.candidates import candidate_grasps
+
+    cands = candidate_grasps(outputs, float(model_cfg.anchor_scale), int(top_k),
+                             bool(refine_angle))  # select_candidates copies them to the host
     return select_candidates(cands, score_threshold=score_threshold, nms_iou=nms_iou,
                              max_grasps=max_grasps, image_size=image_size,
                              class_aware=class_aware, max_per_class=max_per_class,
@@ -301,7 +217,8 @@ def decode_grasps(outputs, model_cfg, *, score_threshold: float = 0.0, top_k: in
 
 
 def select_candidates(cands: Mapping, **kwargs) -> list[np.ndarray]:
-    """:func:`select_grasps` over a batch of :func:`candidate_grasps` outputs (NumPy or jnp)."""
+    """:func:`select_grasps` over a batch of ``candidates.candidate_grasps`` outputs (NumPy or
+    jnp)."""
     g, c, s = (np.asarray(cands[k]) for k in ("grasps", "classes", "scores"))
     return [select_grasps(g[i], c[i], s[i], **kwargs) for i in range(g.shape[0])]
 

@@ -33,9 +33,8 @@ from graspformer_jax.data.readers.sample import DataError
 from graspformer_jax.data.shards import MANIFEST, ShardError, ShardSet
 from graspformer_jax.errors import GraspformerError
 from graspformer_jax.evaluation import category_report, decode, metrics
-from graspformer_jax.evaluation.decode import grasp_records
+from graspformer_jax.evaluation.decode import DecodeSettings, grasp_records
 from graspformer_jax.evaluation.pictures import detection_figure
-from graspformer_jax.inference import DecodeSettings
 from graspformer_jax.progress import Progress
 
 
@@ -385,7 +384,7 @@ def evaluate(predictor, source, *, batch_size: int = 8, k: int = 5, settings=Non
 
 
 def _settings(settings):
-    """The decoding settings (``inference.DecodeSettings``), the defaults when None."""
+    """The decoding settings (``decode.DecodeSettings``), the defaults when None."""
     if settings is None:
         return DecodeSettings(max_grasps=None)
     return settings

@@ -9,8 +9,8 @@ Importing this package loads only the light part: ``inference.load("cornell")`` 
 ``inference.load(bundle_dir)``.
 """
 
+from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.inference.predictor import (
-    DecodeSettings,
     InferenceError,
     Prediction,
     Predictor,

@@ -30,6 +30,7 @@ from graspformer_jax.configs import (
     save_config,
     to_dict,
 )
+from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.inference import tta as tta_lib
 from graspformer_jax.inference.live import (
     class_names_for,
@@ -43,7 +44,6 @@ from graspformer_jax.inference.predictor import (
     EXPORTED_FILE,
     ORBAX_DIR,
     PARAMS_FILE,
-    DecodeSettings,
     InferenceError,
 )
 from graspformer_jax.inference.shipped import RECORD_FILE

@@ -20,10 +20,10 @@ from graspformer_jax.categories import names_for
 from graspformer_jax.data.readers.vmrd import VMRD_CLASSES
 from graspformer_jax.data.shards import MANIFEST
 from graspformer_jax.data.transforms import parse_crop
-from graspformer_jax.evaluation import decode
+from graspformer_jax.evaluation import candidates
+from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.inference import shipped
 from graspformer_jax.inference.predictor import (
-    DecodeSettings,
     InferenceError,
     Predictor,
     describe_origin,
@@ -41,7 +41,7 @@ from graspformer_jax.training.checkpoints import (
 
 def device_function(model_cfg, top_k: int = 100, refine: bool = True, *,
                     ensemble: bool = False) -> Callable:
-    """``f(params, images) -> decode.device_outputs(...)`` for the live model (not jitted).
+    """``f(params, images) -> candidates.device_outputs(...)`` for the live model (not jitted).
     ``ensemble``: ``params`` holds M members' parameters (every leaf (M, ...),
     :func:`stack_params`), whose raw head outputs (logits and regressions, per cell and level)
     are averaged over the members and decoded once, as one model's are."""
@@ -57,7 +57,7 @@ def device_function(model_cfg, top_k: int = 100, refine: bool = True, *,
             outputs = jax.tree.map(lambda x: x.mean(axis=0), each)
         else:
             outputs = heads(params, images)
-        return decode.device_outputs(outputs, anchor_scale, int(top_k), bool(refine))
+        return candidates.device_outputs(outputs, anchor_scale, int(top_k), bool(refine))
 
     return run
 

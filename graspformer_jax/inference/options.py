@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 
 from graspformer_jax.cli import add_vote_iou_argument, rank_decay_arg
-from graspformer_jax.inference.predictor import DecodeSettings
+from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.inference.shipped import DEFAULT_MODEL, SHIPPED
 
 

@@ -22,7 +22,7 @@ is a folder::
     params_orbax/          the same parameters as an orbax checkpoint
 
 The exported function takes ``params`` and ``images`` (B, S, S, 3) uint8 RGB (B symbolic when the
-export allowed it) and returns ``decode.device_outputs``: the top-K candidate grasps per image
+export allowed it) and returns ``candidates.device_outputs``: the top-K candidate grasps per image
 (``grasps`` (B, K, 5), ``classes``, ``scores``) and the graspable-score ``heatmap``
 (B, S/8, S/8). The host then applies the score threshold and rotated NMS
 (``decode.select_grasps``) and maps the grasps back to the source image through the label-free
@@ -53,7 +53,7 @@ from graspformer_jax.data import transforms
 from graspformer_jax.data.readers.sample import read_rgb
 from graspformer_jax.errors import GraspformerError
 from graspformer_jax.evaluation import decode
-from graspformer_jax.evaluation.validation import MAPG_KEEP_PER_IMAGE
+from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.inference import shipped
 from graspformer_jax.inference import tta as tta_lib
 
@@ -109,30 +109,6 @@ def as_rgb_image(image) -> np.ndarray:
         raise InferenceError(f"expected an image file path or an (H, W, 3) uint8 RGB array, "
                              f"got {image.shape} {image.dtype}")
     return image
-
-
-@dataclasses.dataclass(frozen=True)
-class DecodeSettings:
-    """Host-side decoding: keep scores >= ``score_threshold``, rotated NMS at ``nms_iou``
-    (per class when ``class_aware``), each class's r-th grasp scored ``score * rank_decay**r``
-    (None: off; ``decode.decay_by_class_rank``), at most ``max_per_class`` of one class (None:
-    no cap) and ``max_grasps`` per image (None: all); with ``vote_iou`` each kept grasp's box
-    is the score-weighted mean of the candidates overlapping it by IoU > ``vote_iou``
-    (``decode.vote_boxes``; None: off). ``max_grasps`` defaults to the count the mAPg
-    protocol scores (``MAPG_KEEP_PER_IMAGE``): one default for every entry point (a bundle
-    stores its own, which ``load``, ``predict``, ``eval`` and ``serve`` honour)."""
-
-    score_threshold: float = 0.0
-    nms_iou: float = 0.5
-    max_grasps: int | None = MAPG_KEEP_PER_IMAGE
-    class_aware: bool = True
-    max_per_class: int | None = None
-    rank_decay: float | None = None
-    vote_iou: float | None = None
-
-    def select_kwargs(self) -> dict:
-        """The keywords of ``decode.select_grasps`` / ``select_candidates``."""
-        return dataclasses.asdict(self)
 
 
 @dataclasses.dataclass

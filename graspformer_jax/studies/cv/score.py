@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 from graspformer_jax.data.readers import cornell
 from graspformer_jax.evaluation import report as report_lib
-from graspformer_jax.evaluation.decode import check_vote_iou
+from graspformer_jax.evaluation.decode import DecodeSettings, check_vote_iou
 from graspformer_jax.inference import live
 from graspformer_jax.inference.tta import parse_spec, with_tta
 from graspformer_jax.studies.cv.plan import CVError, CVPlan
@@ -90,9 +90,8 @@ def _fold_predictor(plan: CVPlan, train_dir: Path, members: Sequence[Path], raw:
     """``(step, config, predictor)`` of ``train_dir``'s final parameters, alone or with the
     ``members``' (an ensemble; each must hold the same model at the same image size)."""
     step, cfg, params = final_parameters(train_dir, ema=not raw)
-    settings = live.DecodeSettings(score_threshold=plan.eval.score_threshold,
-                                        nms_iou=plan.eval.nms_iou, max_grasps=None,
-                                        vote_iou=vote)
+    settings = DecodeSettings(score_threshold=plan.eval.score_threshold,
+                              nms_iou=plan.eval.nms_iou, max_grasps=None, vote_iou=vote)
     where = f"{train_dir / CHECKPOINTS_DIR} step {step}"
     if not members:
         return step, cfg, live.from_params(cfg.model, params, cfg.data.image_size,
