@@ -15,13 +15,13 @@ Conventions (used everywhere in the project):
 * Angle bins: ``n_bins`` equal bins over ``[-90 deg, 90 deg)``; bin ``k`` covers
   ``[-pi/2 + k*pi/n, -pi/2 + (k+1)*pi/n)`` and its representative angle is its centre.
 
-IoU is exact polygon IoU (shapely), never rasterised.
+IoU is exact polygon IoU, never rasterised: each pair's intersection is clipped in NumPy, all
+pairs at once (:func:`intersection_area`; tests check it against shapely to 1e-9).
 """
 
 from __future__ import annotations
 
 import numpy as np
-import shapely
 
 #: The rectangle metric's thresholds: a grasp is correct when its angle is within this many
 #: degrees of a labelled grasp's (folded mod 180) and their Jaccard index exceeds this.
@@ -119,19 +119,130 @@ def bin_to_angle(k, n_bins: int) -> np.ndarray:
 
 
 def grasp_polygons(grasps) -> np.ndarray:
-    """(N, 5) grasps -> object array of N shapely Polygons."""
+    """(N, 5) grasps -> object array of N shapely Polygons (for tests and drawing; IoU does
+    not use them)."""
+    # here, not at the top: importing shapely takes about 0.2 s, and only polygon users pay it
+    import shapely
+
     return shapely.polygons(grasps_to_rectangles(grasps))
 
 
+#: Intersections smaller than this fraction of the smaller rectangle's area are rounding
+#: (rectangles that touch along an edge or at a corner), and count as 0, as shapely gives.
+TOUCH_AREA = 1e-12
+#: Corner signs along the closing (u) and jaw (v) directions, in the order of
+#: :func:`grasps_to_rectangles`; the next corner of each.
+_CORNER_U = np.array([-1.0, 1.0, 1.0, -1.0])
+_CORNER_V = np.array([-1.0, -1.0, 1.0, 1.0])
+_NEXT_CORNER = np.array([1, 2, 3, 0])
+
+
+def _in_frame_of(a: np.ndarray, b: np.ndarray):
+    """B's centre ``(cx, cy)`` and angle ``phi`` in A's frame (A's centre, A's closing and jaw
+    directions as the axes; there A is the box ``|x| <= w/2, |y| <= h/2``), each (...)."""
+    cos_a, sin_a = np.cos(a[..., 4]), np.sin(a[..., 4])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    return dx * cos_a - dy * sin_a, dx * sin_a + dy * cos_a, b[..., 4] - a[..., 4]
+
+
+def _corners_in_frame_of(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """B's corners (..., 4) x and (..., 4) y in A's frame (:func:`_in_frame_of`)."""
+    cx, cy, phi = _in_frame_of(a, b)
+    cos_p, sin_p = np.cos(phi) / 2, np.sin(phi) / 2
+    ux, uy = (cos_p * b[..., 2])[..., None], (-sin_p * b[..., 2])[..., None]  # half closing edge
+    vx, vy = (sin_p * b[..., 3])[..., None], (cos_p * b[..., 3])[..., None]  # half jaw edge
+    return (cx[..., None] + ux * _CORNER_U + vx * _CORNER_V,
+            cy[..., None] + uy * _CORNER_U + vy * _CORNER_V)
+
+
+def intersection_area(grasps_a, grasps_b) -> np.ndarray:
+    """Exact intersection areas (px^2) of grasp rectangles paired elementwise: (..., 5) and
+    (..., 5), broadcast -> (...) float64.
+
+    B is written in A's frame, where A is the box ``|x| <= X, |y| <= Y``, and projected onto
+    that box: each edge gets its crossings of the box's four lines inserted (5 points per edge,
+    in order along it), then every point is clamped to the box. Projection onto a convex set
+    keeps the winding number of every point inside it, so the clamped polygon's shoelace area is
+    the area of B inside A; coordinates relative to A's centre keep tiny rectangles exact. An
+    area under ``TOUCH_AREA`` of the smaller rectangle's is the rounding of a touch: 0."""
+    a, b = np.broadcast_arrays(np.asarray(grasps_a, np.float64), np.asarray(grasps_b, np.float64))
+    px, py = _corners_in_frame_of(a, b)  # (..., 4) each
+    ex, ey = px[..., _NEXT_CORNER] - px, py[..., _NEXT_CORNER] - py  # edge vectors
+    half_x, half_y = np.abs(a[..., 2:3]) / 2, np.abs(a[..., 3:4]) / 2  # (..., 1)
+    ex_safe = np.where(ex == 0, 1e-300, ex)  # no crossing: t goes to 0 or 1, a repeated corner
+    ey_safe = np.where(ey == 0, 1e-300, ey)
+    t = np.stack([(-half_x - px) / ex_safe, (half_x - px) / ex_safe,
+                  (-half_y - py) / ey_safe, (half_y - py) / ey_safe], axis=-1)
+    t = np.clip(np.sort(t, axis=-1), 0.0, 1.0)  # (..., 4 edges, 4 crossings) along each edge
+    x = np.concatenate([px[..., None], px[..., None] + t * ex[..., None]], axis=-1)
+    y = np.concatenate([py[..., None], py[..., None] + t * ey[..., None]], axis=-1)
+    x = np.clip(x.reshape(*x.shape[:-2], 20), -half_x, half_x)  # (..., 20) the path, projected
+    y = np.clip(y.reshape(*y.shape[:-2], 20), -half_y, half_y)
+    x, y = x - x[..., :1], y - y[..., :1]  # from the path's first point: small terms
+    area = np.abs(np.sum(x * np.roll(y, -1, axis=-1) - np.roll(x, -1, axis=-1) * y, axis=-1)) / 2
+    smaller = np.minimum(np.abs(a[..., 2] * a[..., 3]), np.abs(b[..., 2] * b[..., 3]))
+    return np.where(area > TOUCH_AREA * smaller, area, 0.0)
+
+
+def paired_iou(grasps_a, grasps_b) -> np.ndarray:
+    """Exact IoU (Jaccard index) of grasps paired elementwise: (..., 5), (..., 5) broadcast ->
+    (...); 0 where the union has no area."""
+    a = np.asarray(grasps_a, np.float64)
+    b = np.asarray(grasps_b, np.float64)
+    inter = intersection_area(a, b)
+    union = np.abs(a[..., 2] * a[..., 3]) + np.abs(b[..., 2] * b[..., 3]) - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def iou_upper_bound(grasps_a, grasps_b) -> np.ndarray:
+    """An upper bound of :func:`paired_iou`, cheaper than it: (..., 5), (..., 5) -> (...). The
+    intersection is bounded by A's box overlapping B's bounding box in A's frame; 0 proves
+    that the IoU is 0, a bound <= t that it is <= t."""
+    a, b = np.broadcast_arrays(np.asarray(grasps_a, np.float64), np.asarray(grasps_b, np.float64))
+    cx, cy, phi = _in_frame_of(a, b)
+    cos_p, sin_p = np.abs(np.cos(phi)) / 2, np.abs(np.sin(phi)) / 2
+    bw, bh = np.abs(b[..., 2]), np.abs(b[..., 3])
+    reach_x, reach_y = cos_p * bw + sin_p * bh, sin_p * bw + cos_p * bh  # B's half extents
+    half_x, half_y = np.abs(a[..., 2]) / 2, np.abs(a[..., 3]) / 2
+    over_x = np.minimum(half_x, cx + reach_x) - np.maximum(-half_x, cx - reach_x)
+    over_y = np.minimum(half_y, cy + reach_y) - np.maximum(-half_y, cy - reach_y)
+    area_a, area_b = np.abs(a[..., 2] * a[..., 3]), bw * bh
+    inter = np.minimum(np.maximum(over_x, 0) * np.maximum(over_y, 0), np.minimum(area_a, area_b))
+    union = area_a + area_b - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def pairs_may_exceed(grasps, threshold: float, groups=None) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs ``(first, later)``, ``first < later``, of the (N, 5) grasps whose IoU may
+    exceed ``threshold``; every other pair's IoU provably does not. ``groups``: an optional
+    (N,) label; only pairs within one label count. Cheap tests first, on all pairs at once:
+    the circumscribed circles meet, the area ratio (an IoU is at most the smaller area over
+    the larger) and then :func:`iou_upper_bound`. Returns two (P,) int64 arrays."""
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    x, y, w, h = g[:, 0], g[:, 1], np.abs(g[:, 2]), np.abs(g[:, 3])
+    reach, area = np.hypot(w, h) / 2, w * h
+    mask = np.triu(np.ones((len(g), len(g)), bool), 1)  # (N, N): first < later
+    if groups is not None:
+        labels = np.asarray(groups).reshape(-1)
+        mask &= labels[:, None] == labels[None, :]
+    if threshold < 0:  # every IoU (>= 0) exceeds it
+        return np.nonzero(mask)
+    mask &= np.hypot(x[:, None] - x, y[:, None] - y) <= reach[:, None] + reach
+    mask &= np.minimum(area[:, None], area) > threshold * np.maximum(area[:, None], area)
+    first, later = np.nonzero(mask)
+    maybe = iou_upper_bound(g[first], g[later]) > threshold
+    return first[maybe], later[maybe]
+
+
 def iou_matrix(grasps_a, grasps_b) -> np.ndarray:
-    """Exact polygon IoU (Jaccard index) between every pair: (Na, 5), (Nb, 5) -> (Na, Nb)."""
-    pa = grasp_polygons(grasps_a)
-    pb = grasp_polygons(grasps_b)
-    if len(pa) == 0 or len(pb) == 0:
-        return np.zeros((len(pa), len(pb)))
-    inter = shapely.area(shapely.intersection(pa[:, None], pb[None, :]))
-    union = shapely.area(pa)[:, None] + shapely.area(pb)[None, :] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+    """Exact polygon IoU (Jaccard index) between every pair: (Na, 5), (Nb, 5) -> (Na, Nb).
+    All pairs at once; those whose :func:`iou_upper_bound` is 0 are 0 without clipping."""
+    a = np.asarray(grasps_a, np.float64).reshape(-1, 5)
+    b = np.asarray(grasps_b, np.float64).reshape(-1, 5)
+    out = np.zeros((len(a), len(b)))
+    rows, cols = np.nonzero(iou_upper_bound(a[:, None], b[None, :]) > 0)
+    out[rows, cols] = paired_iou(a[rows], b[cols])
+    return out
 
 
 def iou(grasp_a, grasp_b) -> float:

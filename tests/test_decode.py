@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from graspformer_jax import geometry
 from graspformer_jax.evaluation import candidates
 from graspformer_jax.evaluation import decode as d
 from graspformer_jax.models.head import GraspHeadOutput
@@ -148,6 +149,66 @@ def test_rotated_nms_by_hand():
     # At 0.1 the crossing one (IoU 1/7 with grasp 1 too) goes as well.
     np.testing.assert_array_equal(d.rotated_nms(grasps, scores, 0.1), [1, 3])
     assert len(d.rotated_nms(grasps, scores, 1.0)) == 4
+
+
+def greedy_nms_reference(grasps, scores, threshold, classes=None):
+    """The textbook greedy NMS over shapely's full IoU matrix, as a reference."""
+    import shapely
+
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    polys = shapely.polygons(geometry.grasps_to_rectangles(grasps[order]))
+    inter = shapely.area(shapely.intersection(polys[:, None], polys[None, :]))
+    area = shapely.area(polys)
+    ious = inter / (area[:, None] + area[None, :] - inter)
+    if classes is not None:
+        ious = np.where(classes[order][:, None] == classes[order][None, :], ious, 0.0)
+    dropped, keep = np.zeros(len(order), bool), []
+    for i in range(len(order)):
+        if not dropped[i]:
+            keep.append(i)
+            dropped |= ious[i] > threshold
+    return order[keep]
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.3, 0.5, 0.8])
+def test_rotated_nms_matches_the_full_matrix_greedy_reference(threshold):
+    """Clustered candidates like a detector's (100 around three objects, 3 classes, tied
+    scores included): the same kept indices in the same order as greedy NMS over shapely's
+    full matrix, per class or not, and ``max_keep`` gives that list's first entries."""
+    rng = np.random.default_rng(int(threshold * 10))
+    centres = rng.uniform(20, 200, (3, 2))[rng.integers(0, 3, 100)]
+    g = np.column_stack([centres + rng.normal(0, 6, (100, 2)), rng.uniform(15, 40, 100),
+                         rng.uniform(5, 15, 100), rng.uniform(-math.pi / 2, math.pi / 2, 100)])
+    scores = np.round(rng.uniform(0, 1, 100), 2)  # ties: the stable order decides
+    classes = rng.integers(0, 3, 100)
+    for cls in (None, classes):
+        want = greedy_nms_reference(g, scores, threshold, cls)
+        np.testing.assert_array_equal(d.rotated_nms(g, scores, threshold, cls), want)
+        for cap in (1, 7, 500):
+            np.testing.assert_array_equal(d.rotated_nms(g, scores, threshold, cls, max_keep=cap),
+                                          want[:cap])
+
+
+def test_greedy_keep_by_hand():
+    """Rank 1 drops 3, but rank 0 dropped rank 1 first, so 3 stays; 0 drops 2."""
+    np.testing.assert_array_equal(d.greedy_keep(4, [0, 1, 0], [1, 3, 2]), [0, 3])
+    np.testing.assert_array_equal(d.greedy_keep(4, [], []), [0, 1, 2, 3])
+    np.testing.assert_array_equal(d.greedy_keep(4, [], [], max_keep=2), [0, 1])
+
+
+def test_select_grasps_stops_nms_at_max_grasps_only_when_nothing_reranks():
+    """Without rank decay or a per-class cap the first max_grasps that NMS keeps are the
+    answer; with rank decay the later ones still compete, as without the stop."""
+    rng = np.random.default_rng(3)
+    g = np.column_stack([rng.uniform(0, 60, (40, 2)), rng.uniform(10, 20, (40, 2)),
+                         rng.uniform(-1.5, 1.5, 40)])
+    s, c = rng.uniform(0, 1, 40), rng.integers(0, 2, 40)
+    full = d.select_grasps(g, c, s, max_grasps=None)
+    np.testing.assert_array_equal(d.select_grasps(g, c, s, max_grasps=5), full[:5])
+    decayed = d.rerank_rows(d.select_grasps(g, c, s, max_grasps=None), rank_decay=0.5,
+                            max_grasps=5)
+    np.testing.assert_array_equal(d.select_grasps(g, c, s, max_grasps=5, rank_decay=0.5),
+                                  decayed)
 
 
 def test_nms_iou_threshold_on_crossing_pair():

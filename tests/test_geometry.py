@@ -103,6 +103,104 @@ def test_iou_matrix_empty():
     assert geo.iou_matrix(np.zeros((0, 5)), np.ones((3, 5))).shape == (0, 3)
 
 
+def shapely_iou(a, b):
+    """The reference: shapely's overlay of the (N, 4, 2) corner polygons, every pair."""
+    pa = shapely.polygons(geo.grasps_to_rectangles(a))[:, None]
+    pb = shapely.polygons(geo.grasps_to_rectangles(b))[None, :]
+    inter = shapely.area(shapely.intersection(pa, pb))
+    union = shapely.area(pa) + shapely.area(pb) - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def random_grasps(rng, n, centre=(0, 100), size=(1, 60)):
+    return np.column_stack([rng.uniform(*centre, n), rng.uniform(*centre, n),
+                            rng.uniform(*size, n), rng.uniform(*size, n),
+                            rng.uniform(-math.pi, math.pi, n)])
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 1e4])
+def test_iou_matrix_matches_shapely_on_random_rectangles(scale):
+    """Every pair of 120 x 150 random rectangles, about a third overlapping, at three scales
+    (sizes and offsets scaled together, around a centre 300 px from the origin)."""
+    rng = np.random.default_rng(int(scale * 1000) % 97)
+    a, b = random_grasps(rng, 120), random_grasps(rng, 150)
+    for g in (a, b):
+        g[:, :4] *= scale
+        g[:, :2] += 300
+    want = shapely_iou(a, b)
+    assert 0.15 < (want > 0).mean() < 0.6  # a real mix of overlapping and disjoint pairs
+    np.testing.assert_allclose(geo.iou_matrix(a, b), want, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(geo.paired_iou(a[:, None], b[None, :]), want, rtol=0, atol=1e-9)
+
+
+def _rot(dx, dy, theta):
+    """(dx, dy) along a grasp's closing / jaw axes at ``theta`` -> image pixels."""
+    return (dx * math.cos(theta) + dy * math.sin(theta),
+            -dx * math.sin(theta) + dy * math.cos(theta))
+
+
+AWKWARD = {  # name: (grasp a, grasp b, IoU by hand)
+    "identical": ([50, 50, 20, 10, 0.3], [50, 50, 20, 10, 0.3], 1.0),
+    "theta + pi": ([50, 50, 20, 10, 0.3], [50, 50, 20, 10, 0.3 + math.pi], 1.0),
+    "contained": ([50, 50, 20, 10, 0.3], [51, 50, 5, 4, 1.0], 20 / 200),
+    "same centre, crossing": ([50, 50, 20, 10, 0.0], [50, 50, 20, 10, math.pi / 2], 1 / 3),
+    "edges touch": ([0, 0, 10, 10, 0.0], [10, 0, 10, 10, 0.0], 0.0),
+    "rotated edges touch": ([0, 0, 10, 6, 0.4], [*_rot(10, 0, 0.4), 10, 6, 0.4], 0.0),
+    "corners touch": ([0, 0, 10, 10, 0.0], [10, 10, 10, 10, 0.0], 0.0),
+    "corner on an edge": ([0, 0, 10, 10, 0.0], [5 + 5 * math.sqrt(2), 0, 10, 10, math.pi / 4],
+                          0.0),
+    "half overlap": ([0, 0, 10, 10, 0.0], [5, 0, 10, 10, 0.0], 1 / 3),
+    "zero width": ([0, 0, 0, 10, 0.0], [0, 0, 10, 10, 0.2], 0.0),
+    "both zero area": ([0, 0, 10, 0, 0.0], [0, 0, 0, 10, 0.2], 0.0),
+    "far apart": ([0, 0, 10, 10, 0.0], [1e4, 1e4, 10, 10, 0.2], 0.0),
+    "huge": ([300, 200, 1e5, 3e4, 0.1], [300, 200, 3e4, 1e5, 0.1 + math.pi / 2], 1.0),
+    "tiny inside huge": ([300, 200, 1e5, 3e4, 0.1], [3e4, 2e3, 1e-3, 1e-3, 0.3], 1e-6 / 3e9),
+    "tiny": ([300.123, 200.456, 1e-3, 2e-3, 0.1], [300.123, 200.456, 2e-3, 1e-3, 0.1], 1 / 3),
+}
+
+
+@pytest.mark.parametrize("name", sorted(AWKWARD))
+def test_iou_of_awkward_pairs_by_hand_and_by_shapely(name):
+    """Both orders of each pair agree with the value by hand and with shapely to 1e-9; far
+    apart and touching pairs are exactly 0."""
+    a, b, by_hand = (np.asarray(v, float) if i < 2 else v for i, v in enumerate(AWKWARD[name]))
+    ref = shapely_iou(a[None], b[None])[0, 0] if min(a[2] * a[3], b[2] * b[3]) > 0 else 0.0
+    for x, y in ((a, b), (b, a)):
+        got = geo.iou(x, y)
+        assert got == pytest.approx(by_hand, abs=1e-9) and got == pytest.approx(ref, abs=1e-9)
+        if by_hand == 0:
+            assert got == 0.0
+
+
+def test_intersection_area_broadcasts_and_is_symmetric():
+    rng = np.random.default_rng(5)
+    a, b = random_grasps(rng, 3)[:, None], random_grasps(rng, 4)[None]
+    area = geo.intersection_area(a, b)
+    assert area.shape == (3, 4)
+    np.testing.assert_allclose(area, geo.intersection_area(b, a), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(geo.intersection_area(a[:, 0], a[:, 0]),
+                               a[:, 0, 2] * a[:, 0, 3], rtol=1e-12)
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.1, 0.5, 0.9])
+def test_bounds_never_drop_a_pair_above_the_threshold(threshold):
+    """``iou_upper_bound`` is never below the exact IoU, and ``pairs_may_exceed`` keeps every
+    pair (first < later, same group) whose exact IoU exceeds the threshold."""
+    rng = np.random.default_rng(7)
+    g = random_grasps(rng, 150, centre=(0, 60), size=(2, 30))
+    g = np.concatenate([g, g[:50] + rng.normal(0, 0.2, (50, 5))])  # near copies: IoU ~0.9+
+    groups = rng.integers(0, 3, 200)
+    exact = shapely_iou(g, g)
+    assert np.all(geo.iou_upper_bound(g[:, None], g[None]) >= exact - 1e-12)
+    first, later = geo.pairs_may_exceed(g, threshold, groups)
+    assert np.all(first < later) and np.all(groups[first] == groups[later])
+    want = np.triu((exact > threshold) & (groups[:, None] == groups[None, :]), 1)
+    found = np.zeros_like(want)
+    found[first, later] = True
+    assert want.sum() > 0 and not np.any(want & ~found)
+    assert found.sum() < 0.5 * np.triu(np.ones_like(want), 1).sum()  # it does prune
+
+
 def test_polygon_area_is_w_times_h():
     g = np.array([[10, 20, 7, 3, 0.7]])
     assert shapely.area(geo.grasp_polygons(g))[0] == pytest.approx(21)

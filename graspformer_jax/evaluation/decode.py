@@ -4,8 +4,8 @@
 * ``candidates.candidate_grasps`` (jnp, the device part, inside the exported function and the
   ONNX graph) gives the top-K cells of each image: ``grasps`` (B, K, 5), ``classes``, ``scores``.
 * :func:`select_grasps` (here): score threshold, wrap the angle, greedy rotated-rectangle NMS
-  with exact polygon IoU (``geometry.iou_matrix``), optional box voting, rank decay and caps,
-  giving (K', 7) rows
+  with exact polygon IoU (``geometry.paired_iou``, on the pairs whose bound allows an overlap
+  above the threshold), optional box voting, rank decay and caps, giving (K', 7) rows
   ``[x, y, w, h, theta, class, score]`` ranked by score, in input-image pixels.
 
 :func:`decode_grasps` runs both on head outputs. ``to_original`` (from ``transforms``) maps rows
@@ -49,32 +49,50 @@ class DecodeSettings:
         return dataclasses.asdict(self)
 
 
-def rotated_nms(grasps, scores, iou_threshold: float, classes=None) -> np.ndarray:
+def rotated_nms(grasps, scores, iou_threshold: float, classes=None,
+                max_keep: int | None = None) -> np.ndarray:
     """Greedy NMS on rotated rectangles with exact polygon IoU.
 
     Args:
       grasps: (K, 5); scores: (K,); classes: optional (K,): only same-class grasps suppress
       each other. A grasp is dropped when its IoU with a kept, higher-scored one is
-      ``> iou_threshold``; ``iou_threshold >= 1`` disables NMS.
+      ``> iou_threshold``; ``iou_threshold >= 1`` disables NMS. ``max_keep``: stop after
+      this many kept (None: all).
 
-    Returns the kept indices, by descending score (ties keep input order).
+    The IoU is computed, all at once, only for the pairs that may overlap by more than the
+    threshold (``geometry.pairs_may_exceed``: on the shipped models' candidates a few in a
+    hundred); the greedy pass then walks the ranking, each kept grasp dropping those left
+    below it that it overlaps. Returns the kept indices, by descending score (ties keep
+    input order).
     """
     grasps = np.asarray(grasps, np.float64).reshape(-1, 5)
     order = np.argsort(-np.asarray(scores, np.float64), kind="stable")
     if len(order) == 0 or iou_threshold >= 1:
-        return order
-    ious = geometry.iou_matrix(grasps[order], grasps[order])
-    if classes is not None:
-        cls = np.asarray(classes)[order]
-        ious = np.where(cls[:, None] == cls[None, :], ious, 0.0)
-    suppressed = np.zeros(len(order), bool)
-    keep = []
-    for i in range(len(order)):
-        if suppressed[i]:
+        return order[:max_keep]
+    ranked = grasps[order]
+    first, later = geometry.pairs_may_exceed(
+        ranked, iou_threshold, None if classes is None else np.asarray(classes)[order])
+    over = geometry.paired_iou(ranked[first], ranked[later]) > iou_threshold
+    return order[greedy_keep(len(order), first[over], later[over], max_keep)]
+
+
+def greedy_keep(n: int, first, later, max_keep: int | None = None) -> np.ndarray:
+    """Greedy suppression over ranks ``0 .. n - 1`` (best first): rank ``later[i]`` is
+    dropped when rank ``first[i]`` (< it) is kept. Returns the kept ranks, ascending, at most
+    ``max_keep`` (None: no cap)."""
+    dropped_by: dict[int, list[int]] = {}
+    for f, l in zip(np.asarray(first).tolist(), np.asarray(later).tolist(), strict=True):
+        dropped_by.setdefault(f, []).append(l)
+    dropped: set[int] = set()
+    keep: list[int] = []
+    for i in range(n):
+        if i in dropped:
             continue
         keep.append(i)
-        suppressed |= ious[i] > iou_threshold
-    return order[np.asarray(keep, np.int64)]
+        if max_keep is not None and len(keep) >= max_keep:
+            break
+        dropped.update(dropped_by.get(i, ()))
+    return np.asarray(keep, np.int64)
 
 
 def cap_per_class(classes, order, max_per_class: int) -> np.ndarray:
@@ -171,7 +189,8 @@ def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
     :func:`vote_boxes` mean of the candidates overlapping it (None: off); then
     :func:`rerank_rows`: with ``rank_decay`` each class's r-th grasp is scored
     ``score * rank_decay**r`` and re-ranked, at most ``max_per_class`` of each class are kept
-    (None: no cap), then at most ``max_grasps`` in all.
+    (None: no cap), then at most ``max_grasps`` in all. Without rank decay and per-class cap
+    the first ``max_grasps`` that NMS keeps are the answer, so NMS stops there.
     """
     g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
     c = np.asarray(classes).reshape(-1).astype(np.float64)
@@ -182,7 +201,9 @@ def select_grasps(grasps, classes, scores, *, score_threshold: float = 0.0,
         keep &= (g[:, 0] >= -0.5) & (g[:, 0] < w - 0.5) & (g[:, 1] >= -0.5) & (g[:, 1] < h - 0.5)
     g, c, s = g[keep], c[keep], s[keep]
     g[:, 4] = wrap_angle(g[:, 4])
-    order = rotated_nms(g, s, nms_iou, c if class_aware else None)
+    reranked = rank_decay is not None or max_per_class is not None
+    order = rotated_nms(g, s, nms_iou, c if class_aware else None,
+                        max_keep=None if reranked else max_grasps)
     kept = g[order]
     if vote_iou is not None:
         kept = vote_boxes(kept, c[order], g, s, c, vote_iou, class_aware)
