@@ -5,6 +5,8 @@ import math
 import numpy as np
 import pytest
 
+from graspformer_jax import geometry
+from graspformer_jax.evaluation import candidates
 from graspformer_jax.evaluation import decode as d
 from graspformer_jax.models.head import GraspHeadOutput
 from graspformer_jax.models.levels import LEVELS, STRIDES, level_stride
@@ -94,7 +96,7 @@ def test_threshold_top_k_and_image_size():
     put(out, "s8", 0, 0, 0, x=4.0, y=4.0, w=20.0, h=8.0, bin_=0, conf=0.9)
     put(out, "s8", 0, 0, 7, x=60.0, y=4.0, w=20.0, h=8.0, bin_=0, conf=0.8)
     put(out, "s8", 0, 7, 0, x=4.0, y=60.0, w=20.0, h=8.0, bin_=0, conf=0.3)
-    cands = d.candidate_grasps(as_head_outputs(out), ANCHOR_SCALE, top_k=5)
+    cands = candidates.candidate_grasps(as_head_outputs(out), ANCHOR_SCALE, top_k=5)
     assert cands["grasps"].shape == (1, 5, 5) and cands["scores"].shape == (1, 5)
     assert np.all(np.diff(np.asarray(cands["scores"][0])) <= 0)
     assert len(d.decode_grasps(out, Cfg, score_threshold=0.5)[0]) == 2
@@ -112,7 +114,7 @@ def test_soft_argmax_refinement_by_hand():
     logits[2, [4, 5, 6]] = [1.0, 2.0, 0.0]
     logits[3, 17] = 2.0               # best bin 17; its right neighbour is bin 0
     logits[3, 0] = 1.0
-    got = np.asarray(d.refine_angle_soft_argmax(logits))
+    got = np.asarray(candidates.refine_angle_soft_argmax(logits))
     p = np.exp([1.0, 2.0, 0.0]) / np.exp([1.0, 2.0, 0.0]).sum()
     q = math.exp(1.0) / (math.exp(1.0) + math.exp(2.0))  # bins 16 at -30 contribute ~0
     expected = [centre(5) + WIDTH / 2, centre(5), centre(5) + (p[2] - p[0]) * WIDTH,
@@ -147,6 +149,66 @@ def test_rotated_nms_by_hand():
     # At 0.1 the crossing one (IoU 1/7 with grasp 1 too) goes as well.
     np.testing.assert_array_equal(d.rotated_nms(grasps, scores, 0.1), [1, 3])
     assert len(d.rotated_nms(grasps, scores, 1.0)) == 4
+
+
+def greedy_nms_reference(grasps, scores, threshold, classes=None):
+    """The textbook greedy NMS over shapely's full IoU matrix, as a reference."""
+    import shapely
+
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    polys = shapely.polygons(geometry.grasps_to_rectangles(grasps[order]))
+    inter = shapely.area(shapely.intersection(polys[:, None], polys[None, :]))
+    area = shapely.area(polys)
+    ious = inter / (area[:, None] + area[None, :] - inter)
+    if classes is not None:
+        ious = np.where(classes[order][:, None] == classes[order][None, :], ious, 0.0)
+    dropped, keep = np.zeros(len(order), bool), []
+    for i in range(len(order)):
+        if not dropped[i]:
+            keep.append(i)
+            dropped |= ious[i] > threshold
+    return order[keep]
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.3, 0.5, 0.8])
+def test_rotated_nms_matches_the_full_matrix_greedy_reference(threshold):
+    """Clustered candidates like a detector's (100 around three objects, 3 classes, tied
+    scores included): the same kept indices in the same order as greedy NMS over shapely's
+    full matrix, per class or not, and ``max_keep`` gives that list's first entries."""
+    rng = np.random.default_rng(int(threshold * 10))
+    centres = rng.uniform(20, 200, (3, 2))[rng.integers(0, 3, 100)]
+    g = np.column_stack([centres + rng.normal(0, 6, (100, 2)), rng.uniform(15, 40, 100),
+                         rng.uniform(5, 15, 100), rng.uniform(-math.pi / 2, math.pi / 2, 100)])
+    scores = np.round(rng.uniform(0, 1, 100), 2)  # ties: the stable order decides
+    classes = rng.integers(0, 3, 100)
+    for cls in (None, classes):
+        want = greedy_nms_reference(g, scores, threshold, cls)
+        np.testing.assert_array_equal(d.rotated_nms(g, scores, threshold, cls), want)
+        for cap in (1, 7, 500):
+            np.testing.assert_array_equal(d.rotated_nms(g, scores, threshold, cls, max_keep=cap),
+                                          want[:cap])
+
+
+def test_greedy_keep_by_hand():
+    """Rank 1 drops 3, but rank 0 dropped rank 1 first, so 3 stays; 0 drops 2."""
+    np.testing.assert_array_equal(d.greedy_keep(4, [0, 1, 0], [1, 3, 2]), [0, 3])
+    np.testing.assert_array_equal(d.greedy_keep(4, [], []), [0, 1, 2, 3])
+    np.testing.assert_array_equal(d.greedy_keep(4, [], [], max_keep=2), [0, 1])
+
+
+def test_select_grasps_stops_nms_at_max_grasps_only_when_nothing_reranks():
+    """Without rank decay or a per-class cap the first max_grasps that NMS keeps are the
+    answer; with rank decay the later ones still compete, as without the stop."""
+    rng = np.random.default_rng(3)
+    g = np.column_stack([rng.uniform(0, 60, (40, 2)), rng.uniform(10, 20, (40, 2)),
+                         rng.uniform(-1.5, 1.5, 40)])
+    s, c = rng.uniform(0, 1, 40), rng.integers(0, 2, 40)
+    full = d.select_grasps(g, c, s, max_grasps=None)
+    np.testing.assert_array_equal(d.select_grasps(g, c, s, max_grasps=5), full[:5])
+    decayed = d.rerank_rows(d.select_grasps(g, c, s, max_grasps=None), rank_decay=0.5,
+                            max_grasps=5)
+    np.testing.assert_array_equal(d.select_grasps(g, c, s, max_grasps=5, rank_decay=0.5),
+                                  decayed)
 
 
 def test_nms_iou_threshold_on_crossing_pair():
@@ -189,13 +251,13 @@ def test_score_heatmap_takes_the_max_over_levels():
     put(out, "s32", 0, 1, 0, x=10.0, y=40.0, w=90.0, h=20.0, bin_=0, conf=0.9)
     put(out, "s8", 0, 2, 3, x=28.0, y=20.0, w=30.0, h=12.0, bin_=0, conf=0.6)
     put(out, "s8", 0, 5, 1, x=12.0, y=44.0, w=30.0, h=12.0, bin_=0, conf=0.95)
-    hm = np.asarray(d.score_heatmap(as_head_outputs(out)))[0]
+    hm = np.asarray(candidates.score_heatmap(as_head_outputs(out)))[0]
     expected = np.full((8, 8), 1 / (1 + math.exp(20.0)))
     expected[4:8, 0:4] = 0.9  # the s32 cell (1, 0) covers s8 rows 4..7, columns 0..3
     expected[2, 3] = 0.6
     expected[5, 1] = 0.95
     np.testing.assert_allclose(hm, expected, rtol=1e-5)
-    both = d.device_outputs(as_head_outputs(out), ANCHOR_SCALE, top_k=3)
+    both = candidates.device_outputs(as_head_outputs(out), ANCHOR_SCALE, top_k=3)
     assert set(both) == {"grasps", "classes", "scores", "heatmap"}
     np.testing.assert_allclose(np.asarray(both["scores"][0]), [0.95, 0.9, 0.6], rtol=1e-5)
 

@@ -13,7 +13,7 @@ from graspformer_jax.cli import (
     rank_decay_arg,
     unit_interval_arg,
 )
-from graspformer_jax.inference.predictor import DecodeSettings
+from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.inference.shipped import DEFAULT_MODEL, SHIPPED
 
 
