@@ -6,17 +6,23 @@
     python -m experiments.serve --checkpoint bundle/
     curl --data-binary @pcd0100r.png http://127.0.0.1:8080/predict
 
-``POST /predict`` takes a PNG or JPEG body and answers JSON grasps in the image's own pixels
-(``x, y, w, h``, ``theta_deg``, ``class``, ``class_name``, ``score``) and the model's name;
-``?draw=1`` adds the drawn grasps as a base64 PNG, ``?max_grasps=N`` keeps fewer (``all``:
-every grasp the model keeps, as ``--max-grasps all``).
-``GET /health`` and ``GET /model`` (recipe, input size, categories, accuracy record). The
-model is compiled for every batch size it will run at before the service listens, so the
-first request is as fast as the rest; ``ready: http://HOST:PORT`` is printed then (a
-persistent compilation cache makes the next start fast). Concurrent requests are batched into
-one model call. Bad input (not an image, empty, a wrong content type, over ``--max-pixels``)
-gets a 4xx with a JSON error; grayscale, 16-bit and RGBA images are converted (said in the
-response). SIGTERM or Ctrl-C stops it cleanly (exit 0). Details: ``inference/service.py``.
+``GET /`` is a page for people: pick or drop an image and see the drawn grasps, their scores
+and the JSON, with the model's name, accuracy record and limits. ``POST /predict`` takes a
+PNG or JPEG body and answers JSON grasps in the image's own pixels (``x, y, w, h``,
+``theta_deg``, ``class``, ``class_name``, ``score``; never one whose centre lies outside the
+image) and the model's name; ``?max_grasps=N`` keeps fewer (``all``: every grasp the model
+keeps, as ``--max-grasps all``), ``?min_score=S`` none scoring below S (default
+``--min-score``), ``?draw=1`` adds the drawn grasps as a base64 PNG.
+``GET /health`` and ``GET /model`` (recipe, input size, categories, accuracy record, limits,
+the query parameters and their defaults). The model is compiled for every batch size it will
+run at before the service listens, so the first request is as fast as the rest; ``ready:
+http://HOST:PORT`` is printed then (a persistent compilation cache makes the next start
+fast). Concurrent requests are batched into one model call. Bad input (not an image, empty,
+a wrong content type, over ``--max-pixels``) gets a 4xx with a JSON error; grayscale, 16-bit
+and RGBA images are converted (said in the response). SIGTERM or Ctrl-C: it stops listening,
+answers the requests it has received (bodies still arriving included) within ``--grace-s``,
+answers what is left then with a 503, and exits 0; a second signal ends the grace at once.
+Details: ``inference/service.py``.
 Exit status: 0 stopped, 2 bad arguments, checkpoint, or the server library missing.
 """
 
@@ -25,10 +31,16 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
-import signal
 import sys
 
-from graspformer_jax.cli import command, positive_count_arg, quiet_libraries
+from graspformer_jax.cli import (
+    command,
+    non_negative_number_arg,
+    positive_count_arg,
+    positive_number_arg,
+    quiet_libraries,
+    unit_interval_arg,
+)
 from graspformer_jax.errors import ConfigError
 from graspformer_jax.inference.live import model_line, open_cli_model
 from graspformer_jax.inference.options import (
@@ -58,8 +70,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-pixels", type=positive_count_arg, default=None,
                    help="refuse images with more pixels than this, read from the header "
                         "(default: 50,000,000)")
-    p.add_argument("--max-body-mb", type=float, default=None,
+    p.add_argument("--max-body-mb", type=positive_number_arg, default=None,
                    help="refuse request bodies larger than this many MiB (default: 64)")
+    p.add_argument("--grace-s", type=non_negative_number_arg, default=None, metavar="S",
+                   help="on SIGTERM / SIGINT, seconds to answer the requests received before "
+                        "the rest get a 503 (default: 10)")
+    p.add_argument("--min-score", type=unit_interval_arg, default=0.0, metavar="S",
+                   help="return no grasp scoring below S, in [0, 1]: the default of "
+                        "/predict?min_score= (default: %(default)s, every grasp)")
     add_decode_arguments(p)
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP} (default: a bundle's own, else a single pass)")
@@ -86,36 +104,25 @@ def main(argv: list[str] | None = None) -> int:
     predictor.settings = dataclasses.replace(predictor.settings, **decode_overrides(args))
     print(model_line(predictor, where), flush=True)
     record = getattr(predictor, "record", None) or {}
+    app, stats = build_app(service, predictor, record.get("name") or str(where), args)
+    asyncio.run(service.serve_until_stopped(app, args.host, args.port))
+    print(f"stopped: {stats.requests} requests, {stats.errors} refused or failed", flush=True)
+    return 0
+
+
+def build_app(service, predictor, name: str, args):
+    """``(the aiohttp app, its Stats)``: the batcher compiled for its batch sizes."""
     stats = service.Stats()
     batcher = service.Batcher(predictor, args.max_batch, stats)
     print(f"compiling for batch sizes {list(batcher.buckets)} ...", flush=True)
     seconds = batcher.warm_up()
     print(f"compiled in {seconds:.1f} s", flush=True)
-    svc = service.Service(predictor, record.get("name") or str(where), batcher, stats,
-                          max_pixels=args.max_pixels or service.MAX_PIXELS)
+    grace = service.GRACE_S if args.grace_s is None else args.grace_s
+    svc = service.Service(predictor, name, batcher, stats,
+                          max_pixels=args.max_pixels or service.MAX_PIXELS,
+                          min_score=args.min_score, drain=service.Drain(grace))
     body = int(args.max_body_mb * 2**20) if args.max_body_mb else service.MAX_BODY_BYTES
-    asyncio.run(run_until_stopped(service.make_app(svc, body), args.host, args.port))
-    print(f"stopped: {stats.requests} requests, {stats.errors} refused or failed", flush=True)
-    return 0
-
-
-async def run_until_stopped(app, host: str, port: int) -> None:
-    """Listen on ``host:port``, print ``ready: URL``, and serve until SIGTERM or SIGINT."""
-    from aiohttp import web  # the optional extra 'serve' (service_module checked it)
-
-    runner = web.AppRunner(app, handle_signals=False, access_log=None)
-    await runner.setup()
-    site = web.TCPSite(runner, host, port)
-    await site.start()
-    bound = runner.addresses[0][1]  # the port given, or the free one picked for 0
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
-    print(f"ready: http://{host}:{bound}", flush=True)
-    await stop.wait()
-    print("stopping ...", flush=True)
-    await runner.cleanup()
+    return service.make_app(svc, body), stats
 
 
 if __name__ == "__main__":

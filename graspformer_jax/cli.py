@@ -110,6 +110,22 @@ def count(text: str) -> int:
     return int(word)
 
 
+def non_negative_number(text: str) -> float:
+    """A finite number >= 0 (seconds, sizes); ValueError otherwise."""
+    value = _number(text)
+    if not 0.0 <= value < float("inf"):
+        raise ValueError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def positive_number(text: str) -> float:
+    """A finite number > 0; ValueError otherwise."""
+    value = _number(text)
+    if not 0.0 < value < float("inf"):
+        raise ValueError(f"expected a number > 0, got {text!r}")
+    return value
+
+
 def unit_interval(text: str) -> float:
     """A number in [0, 1] (a score threshold, an NMS overlap); ValueError otherwise."""
     value = _number(text)
@@ -144,7 +160,9 @@ def _argparse_type(read: Callable) -> Callable:
 count_or_all_arg = _argparse_type(count_or_all)    # --max-grasps, --max-per-class
 positive_count_arg = _argparse_type(positive_count)  # --candidates, --top-k-accuracy, ...
 count_arg = _argparse_type(count)                  # --pictures
-unit_interval_arg = _argparse_type(unit_interval)  # --score-threshold, --nms-iou
+unit_interval_arg = _argparse_type(unit_interval)  # --score-threshold, --nms-iou, --min-score
+non_negative_number_arg = _argparse_type(non_negative_number)  # --grace-s
+positive_number_arg = _argparse_type(positive_number)  # --max-body-mb
 rank_decay_arg = _argparse_type(rank_decay)        # --rank-decay
 
 

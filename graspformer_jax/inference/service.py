@@ -1,20 +1,31 @@
 """The HTTP service over a :class:`~graspformer_jax.inference.predictor.Predictor` (aiohttp,
 the optional extra ``serve``; ``python -m experiments.serve`` runs it).
 
+    GET  /           a page for people: pick or drop an image, see the drawn grasps, their
+                     scores and the JSON, with the model's name, accuracy and limits
     POST /predict    body: a PNG or JPEG image -> {"model", "image": {...}, "grasps": [...]}
-                     query: max_grasps=N or all (at most the model's; read as the CLIs read
-                     --max-grasps), draw=1 (adds the drawn PNG, base64, as
+                     query (:data:`QUERY_PARAMETERS`, also in ``GET /model``): max_grasps=N
+                     or all, min_score=S, draw=1 (adds the drawn PNG, base64, as
                      "drawing_png_base64")
-    GET  /health     {"status": "ok", "model", "requests", "errors", "batches", "uptime_s"}
+    GET  /health     {"status", "model", "requests", "errors", "in_flight", "queued",
+                     "batches", "uptime_s"}
     GET  /model      the model's name, recipe, input size, categories, accuracy record,
-                     limits, decoding settings, and the batch sizes compiled
+                     limits, decoding settings, the query parameters and the batch sizes
 
 Grasps are in the source image's pixels: ``x, y`` centre, ``w`` opening, ``h`` jaw size,
 ``theta_deg`` counter-clockwise on screen, ``class``, ``class_name`` (None for a one-class
-model) and ``score``. Concurrent requests are batched: while the model runs, the requests
-that arrive wait in a queue, and the next model call takes all of them (up to ``max_batch``,
-padded to a power of two so that only a few batch shapes are ever compiled; all are compiled
-before the service listens).
+model) and ``score``; a grasp whose centre lies outside the image (a crop that pads it) is
+never returned. Concurrent requests are batched (:class:`Batcher`): while the model runs, the
+requests that arrive wait in a queue, and the next model call takes all of them (up to
+``max_batch``, padded to a power of two so that only a few batch shapes are ever compiled;
+all are compiled before the service listens); the post-processing of a batch (NMS, the map
+back to source pixels, the records) runs on a thread of its own while the next batch is in
+the network.
+
+Stopping (:class:`Drain`): on SIGTERM or SIGINT the service stops listening, answers every
+request already received (a body still arriving included) within the grace period, answers
+what is left then with a 503 JSON error, and exits 0; a request that arrives meanwhile on a
+connection already open is answered too, and every answer closes its connection.
 
 Bad input is answered with a 4xx and ``{"error": ...}``; the service stays up. Only PNG and
 JPEG are read; the size is read from the file's header and an image over ``max_pixels`` is
@@ -29,8 +40,11 @@ import asyncio
 import base64
 import concurrent.futures
 import dataclasses
+import functools
+import signal
 import struct
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -141,7 +155,54 @@ def decode_body(data: bytes, max_pixels: int = MAX_PIXELS) -> tuple[np.ndarray, 
                  "conversions": notes}
 
 
+# ----------------------------------------------------------------------------- queries
+
+#: ``POST /predict``'s query parameters and what each means (``GET /model`` lists them with
+#: their defaults); max_grasps and min_score are read as the CLIs read --max-grasps and
+#: --score-threshold (``graspformer_jax.cli``).
+QUERY_PARAMETERS = {
+    "max_grasps": "most grasps returned: a positive integer or 'all' (read as --max-grasps); "
+                  "never more than the model keeps (decode.max_grasps)",
+    "min_score": "no grasp scoring below this is returned: a number in [0, 1] (read as "
+                 "--score-threshold); the score as returned, after any rank decay",
+    "draw": "1 adds the image with the grasps drawn, a base64 PNG, as drawing_png_base64",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Query:
+    """What one request asks for: at most ``max_grasps`` grasps (None: the model's cap),
+    none scoring below ``min_score``, and the drawing (``draw``)."""
+
+    max_grasps: int | None = None
+    min_score: float = 0.0
+    draw: bool = False
+
+
+def read_query(query, min_score: float = 0.0) -> Query:
+    """``POST /predict``'s query parameters -> :class:`Query` (``min_score``: the service's
+    default); RequestError (400) naming the parameter for a bad value or an unknown name."""
+    unknown = sorted(set(query) - set(QUERY_PARAMETERS))
+    if unknown:
+        raise RequestError(400, f"unknown query parameter {unknown[0]!r}; /predict takes "
+                                f"{', '.join(QUERY_PARAMETERS)}")
+    values = {"min_score": min_score}
+    for name, read in (("max_grasps", cli.count_or_all), ("min_score", cli.unit_interval)):
+        text = query.get(name)
+        if text is not None:
+            try:
+                values[name] = cli.decode_value(read(text))
+            except ValueError as err:
+                raise RequestError(400, f"{name}={text!r}: {err}") from None
+    draw = query.get("draw", "0").lower() in ("1", "true", "yes", "png")
+    return Query(values.get("max_grasps"), values["min_score"], draw)
+
+
 # ----------------------------------------------------------------------------- batching
+
+#: Batches whose post-processing may wait for its thread (the model runs ahead at most this
+#: far; the post-processing is much faster than the network, so it rarely waits at all).
+POST_BACKLOG = 2
 
 
 def batch_buckets(max_batch: int) -> tuple[int, ...]:
@@ -161,71 +222,280 @@ class Stats:
     started: float = dataclasses.field(default_factory=time.time)
 
 
+def inside_image(rows, width: int, height: int) -> np.ndarray:
+    """(K,) bool: the centre of each (K, 5+) row lies inside a ``width x height`` image, pixel
+    centres at whole numbers: ``[-0.5, width - 0.5) x [-0.5, height - 0.5)`` (the convention
+    of ``transforms.centres_inside``)."""
+    r = np.asarray(rows, np.float64)
+    x, y = r[:, 0], r[:, 1]
+    return (x >= -0.5) & (x < width - 0.5) & (y >= -0.5) & (y < height - 0.5)
+
+
+def box_inside(box, width: int, height: int) -> bool:
+    """Whether the crop box ``(x0, y0, side)`` lies within a ``width x height`` image."""
+    x0, y0, side = box
+    return x0 >= 0 and y0 >= 0 and x0 + side <= width and y0 + side <= height
+
+
+def combined_cap(model_cap: int | None, asked: int | None) -> int | None:
+    """The fewer of the model's ``max_grasps`` and the request's (None: no cap)."""
+    caps = [c for c in (model_cap, asked) if c is not None]
+    return min(caps) if caps else None
+
+
+def grasp_records(rows: np.ndarray, class_names) -> list[dict]:
+    """(K, 7) rows -> the JSON records, ``class_name`` None for a one-class model."""
+    records = decode.grasp_records(rows, class_names)
+    for r in records:
+        r.setdefault("class_name", None)
+    return records
+
+
+@dataclasses.dataclass
+class Job:
+    """One image on its way through the :class:`Batcher`: the (S, S, 3) uint8 model input,
+    its crop box ``(x0, y0, side)`` in the ``width x height`` source image, the request's
+    :class:`Query`, and the future its answer is set on (:meth:`Batcher.answer`)."""
+
+    model_input: np.ndarray
+    box: tuple
+    width: int
+    height: int
+    query: Query
+    future: asyncio.Future
+
+
 class Batcher:
-    """Runs the model on the queued model inputs, as many per call as are waiting (at most
-    ``max_batch``), on one thread of its own so the event loop keeps serving."""
+    """Runs the model on the queued jobs, as many per call as are waiting (at most
+    ``max_batch``), on a thread of its own ("model"), and each batch's post-processing
+    (:meth:`answer`: NMS, source pixels, filters, records) on another ("post") while the next
+    batch runs, so that the event loop only reads requests and writes answers; at most
+    :data:`POST_BACKLOG` batches wait for "post"."""
 
     def __init__(self, predictor, max_batch: int, stats: Stats):
         self.predictor, self.stats = predictor, stats
         self.single = getattr(predictor, "base", predictor)  # under a TTA wrapper, if any
         fixed = getattr(self.single, "batch", None)  # a bundle exported for one batch size
         self.buckets = (int(fixed),) if fixed else batch_buckets(max_batch)
+        self.device_candidates = getattr(predictor, "device_candidates", True)  # not TTA
         self.queue: asyncio.Queue = asyncio.Queue()
         self.device = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="model")
+        self.post = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="post")
 
-    async def detect(self, model_input: np.ndarray) -> np.ndarray:
-        """(S, S, 3) model input -> its (K, 7) rows in input pixels."""
-        future = asyncio.get_running_loop().create_future()
-        await self.queue.put((model_input, future))
-        return await future
+    async def submit(self, model_input: np.ndarray, box, width: int, height: int,
+                     query: Query = Query()) -> tuple[np.ndarray, list[dict]]:
+        """One image's ``(rows, records)``: (K, 7) rows in source pixels and their JSON."""
+        job = Job(model_input, tuple(box), int(width), int(height), query,
+                  asyncio.get_running_loop().create_future())
+        await self.queue.put(job)
+        return await job.future
 
-    def _rows(self, inputs: np.ndarray) -> list[np.ndarray]:
+    def network(self, inputs: np.ndarray) -> list:
+        """(n, S, S, 3) model inputs, padded to the next batch size -> per image its
+        candidates (a dict of arrays) or, under a TTA wrapper, its decoded (K, 7) rows in
+        input pixels (uncapped: :meth:`answer` caps them)."""
         n = len(inputs)
         size = next(b for b in self.buckets if b >= n)
         padded = np.concatenate([inputs, np.zeros((size - n, *inputs.shape[1:]), np.uint8)])
-        pred = self.predictor
-        if getattr(pred, "device_candidates", True):  # decode only the real images
-            out = {k: np.asarray(v)[:n] for k, v in pred.run_batch(padded).items()}
-            return decode.select_candidates(out, **pred.settings.select_kwargs())
-        return list(pred.detect_batch(padded)[0])[:n]
+        if self.device_candidates:
+            out = {k: np.asarray(v) for k, v in self.predictor.run_batch(padded).items()}
+            return [{k: v[i] for k, v in out.items()} for i in range(n)]
+        uncapped = dataclasses.replace(self.predictor.settings, max_grasps=None)
+        return list(self.predictor.detect_batch(padded, uncapped)[0])[:n]
+
+    def answer(self, job: Job, output) -> tuple[np.ndarray, list[dict]]:
+        """One job's ``(rows, records)`` from its :meth:`network` output: NMS (capped early
+        unless the crop pads the image), source pixels, no centre outside the image, no score
+        below ``min_score``, at most the cap."""
+        p = self.predictor
+        cap = combined_cap(p.settings.max_grasps, job.query.max_grasps)
+        rows = output
+        if isinstance(output, dict):
+            kwargs = p.settings.select_kwargs()
+            kwargs["max_grasps"] = cap if box_inside(job.box, job.width, job.height) else None
+            rows = decode.select_grasps(output["grasps"], output["classes"], output["scores"],
+                                        **kwargs)
+        rows = transforms.to_original(rows, job.box, p.image_size)
+        keep = inside_image(rows, job.width, job.height) & (rows[:, 6] >= job.query.min_score)
+        rows = rows[keep][:cap]
+        return rows, grasp_records(rows, p.class_names)
+
+    def finish(self, jobs: list[Job], outputs: list) -> list:
+        """Each job's answer, or the exception it raised (on the "post" thread)."""
+        answers = []
+        for job, output in zip(jobs, outputs, strict=True):
+            try:
+                answers.append(self.answer(job, output))
+            except Exception as err:  # answered as that request's 500
+                answers.append(err)
+        return answers
+
+    async def _next_batch(self) -> list[Job]:
+        """The jobs waiting now, at least one and at most the largest batch; those whose
+        request is gone (answered 503 at a stop) are left out."""
+        jobs: list[Job] = []
+        while not jobs:
+            jobs = [await self.queue.get()]
+            while len(jobs) < self.buckets[-1] and not self.queue.empty():
+                jobs.append(self.queue.get_nowait())
+            jobs = [j for j in jobs if not j.future.done()]
+        return jobs
 
     async def run(self) -> None:
         """The batching loop (a task; cancelled when the service stops)."""
         loop = asyncio.get_running_loop()
+        backlog = asyncio.Semaphore(POST_BACKLOG)
         while True:
-            items = [await self.queue.get()]
-            while len(items) < self.buckets[-1] and not self.queue.empty():
-                items.append(self.queue.get_nowait())
-            inputs = np.stack([x for x, _ in items])
-            self.stats.batches[len(items)] = self.stats.batches.get(len(items), 0) + 1
+            jobs = await self._next_batch()
+            self.stats.batches[len(jobs)] = self.stats.batches.get(len(jobs), 0) + 1
+            inputs = np.stack([j.model_input for j in jobs])
             try:
-                rows = await loop.run_in_executor(self.device, self._rows, inputs)
+                outputs = await loop.run_in_executor(self.device, self.network, inputs)
             except Exception as err:  # a model failure answers its requests with a 500
-                for _, future in items:
-                    if not future.done():
-                        future.set_exception(err)
+                settle(jobs, [err] * len(jobs))
                 continue
-            for (_, future), r in zip(items, rows, strict=True):
-                if not future.done():
-                    future.set_result(r)
+            await backlog.acquire()
+            done = loop.run_in_executor(self.post, self.finish, jobs, outputs)
+            done.add_done_callback(functools.partial(_settled, jobs, backlog))
 
     def warm_up(self) -> float:
         """Compile every batch size (before the service listens); returns the seconds."""
         return self.single.warm_up(self.buckets)  # TTA views run at the same shapes
 
+    def close(self) -> None:
+        """Wait for the model call and the post-processing in progress, if any."""
+        self.device.shutdown(wait=True)
+        self.post.shutdown(wait=True)
+
+
+def settle(jobs: list[Job], answers: list) -> None:
+    """Set each job's future to its answer (an exception: raised in its handler), unless
+    its request is gone."""
+    for job, answer in zip(jobs, answers, strict=True):
+        if job.future.done():
+            continue
+        if isinstance(answer, BaseException):
+            job.future.set_exception(answer)
+        else:
+            job.future.set_result(answer)
+
+
+def _settled(jobs: list[Job], backlog: asyncio.Semaphore, done: asyncio.Future) -> None:
+    backlog.release()
+    error = done.exception()
+    settle(jobs, [error] * len(jobs) if error else done.result())
+
+
+# ----------------------------------------------------------------------------- stopping
+
+#: ``--grace-s``: seconds a stopping service gives the requests it has received.
+GRACE_S = 10.0
+
+
+class Drain:
+    """The requests in flight and the stop. :meth:`run` wraps each request's handling;
+    :meth:`stop` (on SIGTERM / SIGINT, once the service listens no more) waits up to
+    ``grace_s`` for the requests in flight, those that arrive meanwhile on connections
+    already open included (each answered with ``Connection: close``), then answers the rest
+    with a 503; :meth:`expire` (a second signal) ends the grace at once. ``received`` counts
+    the requests handled during the stop, ``refused`` those answered 503 at the deadline."""
+
+    def __init__(self, grace_s: float = GRACE_S):
+        self.grace_s = float(grace_s)
+        self.stopping = False
+        self.in_flight = self.received = self.refused = 0
+        self._idle: asyncio.Event | None = None  # made in the event loop, on first use
+        self._deadline: asyncio.Future | None = None
+
+    def _ready(self) -> None:
+        if self._idle is None:
+            self._idle = asyncio.Event()
+            self._idle.set()
+            self._deadline = asyncio.get_running_loop().create_future()
+
+    async def run(self, handling):
+        """Await the coroutine ``handling`` (a request's handler) unless the deadline comes
+        first: then it is cancelled and the request answered 503."""
+        self._ready()
+        if self._deadline.done():
+            handling.close()
+            raise RequestError(503, "the service is stopping and takes no new requests")
+        self.received += self.stopping  # one that arrived on an open connection meanwhile
+        task = asyncio.ensure_future(handling)
+        self.in_flight += 1
+        self._idle.clear()
+        try:
+            await asyncio.wait((task, self._deadline), return_when=asyncio.FIRST_COMPLETED)
+        except asyncio.CancelledError:
+            task.cancel()
+            raise
+        finally:
+            self.in_flight -= 1
+            if self.in_flight == 0:
+                self._idle.set()
+        if task.done():
+            return task.result()
+        task.cancel()
+        self.refused += 1
+        raise RequestError(503, "the service stopped before this request was answered (it "
+                                f"gave the requests in flight {self.grace_s:g} s, --grace-s)")
+
+    async def stop(self) -> None:
+        """Take no new request, wait up to ``grace_s`` for those in flight, then answer what
+        is left with a 503."""
+        self._ready()
+        self.stopping = True
+        self.received = self.in_flight
+        try:
+            await asyncio.wait_for(self._idle.wait(), self.grace_s)
+        except asyncio.TimeoutError:
+            self.expire()
+            await self._idle.wait()
+
+    def expire(self) -> None:
+        """End the grace now: every request in flight is answered 503."""
+        self._ready()
+        if not self._deadline.done():
+            self._deadline.set_result(None)
+
 
 # ----------------------------------------------------------------------------- the app
+
+#: The page ``GET /`` serves: one file, its style and script inline.
+PAGE = Path(__file__).resolve().parents[1] / "assets" / "serve_page.html"
+#: What the page may load: only this service (the drawing comes back as a data: URL).
+PAGE_POLICY = ("default-src 'none'; connect-src 'self'; img-src 'self' data:; "
+               "style-src 'unsafe-inline'; script-src 'unsafe-inline'; base-uri 'none'; "
+               "form-action 'none'")
 
 
 @dataclasses.dataclass
 class Service:
-    """What the handlers share: the predictor, its name, the batcher and the limits."""
+    """What the handlers share: the predictor, its name, the batcher, the stop, the limits
+    and the default ``min_score``."""
 
     predictor: object
     name: str
     batcher: Batcher
     stats: Stats
     max_pixels: int = MAX_PIXELS
+    min_score: float = 0.0
+    drain: Drain = dataclasses.field(default_factory=Drain)
+
+    def read_image(self, body: bytes) -> tuple[np.ndarray, dict, np.ndarray, tuple]:
+        """An encoded image -> (RGB image, ``image`` info, model input, crop box)."""
+        rgb, info = decode_body(body, self.max_pixels)
+        model_input, box, crop_note = self.predictor.prepare(rgb)
+        info = {**info, "crop_box": list(box), **({"crop_note": crop_note} if crop_note else {})}
+        return rgb, info, model_input, box
+
+    def parameters(self) -> dict:
+        """``POST /predict``'s query parameters: what each means and its default here."""
+        cap = self.predictor.settings.max_grasps
+        defaults = {"max_grasps": cli.ALL if cap is None else cap,
+                    "min_score": self.min_score, "draw": 0}
+        return {k: {"default": defaults[k], "means": text}
+                for k, text in QUERY_PARAMETERS.items()}
 
     def model_info(self) -> dict:
         p, record = self.predictor, getattr(self.predictor, "record", None) or {}
@@ -236,57 +506,45 @@ class Service:
                 "training_data": {k: v for k, v in (record.get("training_data") or {}).items()
                                   if k != "source_ids"} or None,
                 "reproduce": record.get("reproduce"), "origin": p.origin, "tta": p.tta,
-                "decode": p.settings.select_kwargs(), "batch_sizes": list(self.batcher.buckets),
-                "max_pixels": self.max_pixels}
+                "decode": p.settings.select_kwargs(), "parameters": self.parameters(),
+                "batch_sizes": list(self.batcher.buckets), "max_pixels": self.max_pixels,
+                "grace_s": self.drain.grace_s}
 
 
 def _error(status: int, message: str) -> web.Response:
     return web.json_response({"error": message, "status": status}, status=status)
 
 
-def _max_grasps(query) -> int | None:
-    """``?max_grasps=N`` or ``all`` (read as the CLIs read ``--max-grasps``); None: all."""
-    text = query.get("max_grasps")
-    if text is None:
-        return None
-    try:
-        return cli.decode_value(cli.count_or_all(text))
-    except ValueError as err:
-        raise RequestError(400, f"max_grasps={text!r}: {err}") from None
+def drawing_png(rgb: np.ndarray, rows: np.ndarray) -> str:
+    """The image with its (K, 7) grasps drawn (``viz.draw_grasps``), a base64 PNG."""
+    drawn = viz.draw_grasps(rgb, rows)
+    ok, png = cv2.imencode(".png", cv2.cvtColor(drawn, cv2.COLOR_RGB2BGR))
+    return base64.b64encode(png.tobytes()).decode("ascii")
 
 
-def _records(rows: np.ndarray, class_names) -> list[dict]:
-    records = decode.grasp_records(rows, class_names)
-    for r in records:
-        r.setdefault("class_name", None)
-    return records
+def _check_content_type(request: web.Request) -> None:
+    content_type = request.content_type if request.headers.get("Content-Type") else ""
+    if content_type and content_type not in ACCEPTED_TYPES:
+        raise RequestError(415, f"Content-Type {content_type!r} is not accepted; send the "
+                                f"image as one of {', '.join(ACCEPTED_TYPES)}")
 
 
 async def predict_handler(request: web.Request) -> web.Response:
     """``POST /predict``: an encoded image -> its grasps (see the module docstring)."""
     service: Service = request.app["service"]
-    content_type = request.content_type if request.headers.get("Content-Type") else ""
-    if content_type and content_type not in ACCEPTED_TYPES:
-        raise RequestError(415, f"Content-Type {content_type!r} is not accepted; send the "
-                                f"image as one of {', '.join(ACCEPTED_TYPES)}")
-    keep = _max_grasps(request.query)
-    draw = request.query.get("draw", "0").lower() in ("1", "true", "yes", "png")
+    _check_content_type(request)
+    query = read_query(request.query, service.min_score)
     body = await request.read()
     loop = asyncio.get_running_loop()
-    p = service.predictor
-    rgb, info = await loop.run_in_executor(None, decode_body, body, service.max_pixels)
-    model_input, box, crop_note = await loop.run_in_executor(None, p.prepare, rgb)
+    rgb, info, model_input, box = await loop.run_in_executor(None, service.read_image, body)
+    del body
     t0 = time.perf_counter()
-    rows = await service.batcher.detect(model_input)
-    model_ms = 1000 * (time.perf_counter() - t0)
-    rows = transforms.to_original(rows, box, p.image_size)[:keep]
-    info = {**info, "crop_box": list(box), **({"crop_note": crop_note} if crop_note else {})}
-    reply = {"model": service.name, "image": info,
-             "grasps": _records(rows, p.class_names), "model_ms": round(model_ms, 1)}
-    if draw:
-        drawn = viz.draw_grasps(rgb, rows)
-        ok, png = cv2.imencode(".png", cv2.cvtColor(drawn, cv2.COLOR_RGB2BGR))
-        reply["drawing_png_base64"] = base64.b64encode(png.tobytes()).decode("ascii")
+    rows, records = await service.batcher.submit(model_input, box, info["width"],
+                                                 info["height"], query)
+    reply = {"model": service.name, "image": info, "grasps": records,
+             "model_ms": round(1000 * (time.perf_counter() - t0), 1)}
+    if query.draw:
+        reply["drawing_png_base64"] = await loop.run_in_executor(None, drawing_png, rgb, rows)
     return web.json_response(reply)
 
 
@@ -294,8 +552,10 @@ async def health_handler(request: web.Request) -> web.Response:
     """``GET /health``: up, and what it has served."""
     service: Service = request.app["service"]
     st = service.stats
-    return web.json_response({"status": "ok", "model": service.name, "requests": st.requests,
-                              "errors": st.errors, "queued": service.batcher.queue.qsize(),
+    return web.json_response({"status": "stopping" if service.drain.stopping else "ok",
+                              "model": service.name, "requests": st.requests,
+                              "errors": st.errors, "in_flight": service.drain.in_flight,
+                              "queued": service.batcher.queue.qsize(),
                               "batches": {str(k): v for k, v in sorted(st.batches.items())},
                               "uptime_s": round(time.time() - st.started, 1)})
 
@@ -305,41 +565,91 @@ async def model_handler(request: web.Request) -> web.Response:
     return web.json_response(request.app["service"].model_info())
 
 
+async def page_handler(request: web.Request) -> web.Response:
+    """``GET /``: the page for people (:data:`PAGE`), allowed to load nothing from
+    elsewhere (:data:`PAGE_POLICY`)."""
+    return web.Response(body=request.app["page"], content_type="text/html", charset="utf-8",
+                        headers={"Content-Security-Policy": PAGE_POLICY,
+                                 "Cache-Control": "no-cache"})
+
+
 @web.middleware
 async def json_errors(request: web.Request, handler):
     """Every refusal as a JSON ``{"error"}`` with its 4xx (aiohttp's own, e.g. an unknown
-    path or a body over the size limit, included); a failure of the model as a 500."""
-    stats: Stats = request.app["service"].stats
-    stats.requests += 1
+    path or a body over the size limit, included); a failure of the model as a 500; each
+    request's handling under the :class:`Drain` (503 once the service is stopping)."""
+    service: Service = request.app["service"]
+    service.stats.requests += 1
     try:
-        return await handler(request)
+        response = await service.drain.run(handler(request))
     except RequestError as err:
-        stats.errors += 1
-        return _error(err.status, err.message)
+        response = _error(err.status, err.message)
     except web.HTTPException as err:
         if err.status < 400:
             raise
-        stats.errors += 1
-        return _error(err.status, err.reason if err.status != 413 else
-                      f"the body is over this service's limit of "
-                      f"{request.app['max_body_bytes']:,} bytes")
+        response = _error(err.status, err.reason if err.status != 413 else
+                          f"the body is over this service's limit of "
+                          f"{request.app['max_body_bytes']:,} bytes")
     except Exception as err:  # a bug or a model failure: said, and the service stays up
-        stats.errors += 1
-        return _error(500, f"internal error: {type(err).__name__}: {err}")
+        response = _error(500, f"internal error: {type(err).__name__}: {err}")
+    if response.status >= 400:
+        service.stats.errors += 1
+    if service.drain.stopping:
+        response.force_close()  # no keep-alive: the connection closes after this answer
+    return response
 
 
 def make_app(service: Service, max_body_bytes: int = MAX_BODY_BYTES) -> web.Application:
     """The aiohttp application; the batcher runs while the app does."""
     app = web.Application(middlewares=[json_errors], client_max_size=max_body_bytes)
     app["service"], app["max_body_bytes"] = service, max_body_bytes
-    app.add_routes([web.post("/predict", predict_handler), web.get("/health", health_handler),
-                    web.get("/model", model_handler)])
+    app["page"] = PAGE.read_bytes()
+    app.add_routes([web.get("/", page_handler), web.post("/predict", predict_handler),
+                    web.get("/health", health_handler), web.get("/model", model_handler)])
 
     async def batching(app):
         task = asyncio.create_task(service.batcher.run())
         yield
         task.cancel()
-        service.batcher.device.shutdown(wait=True)
+        service.batcher.close()
 
     app.cleanup_ctx.append(batching)
     return app
+
+
+# ----------------------------------------------------------------------------- running
+
+#: Seconds a stopped service's connections get to finish writing their answers (and to
+#: read the rest of a body still arriving after its 503, so the client sees the answer).
+LINGER_S = 0.5
+
+
+async def serve_until_stopped(app: web.Application, host: str, port: int) -> None:
+    """Listen on ``host:port``, print ``ready: URL``, serve until SIGTERM or SIGINT, then
+    drain (:class:`Drain`; a second signal ends the grace at once) and return."""
+    runner = web.AppRunner(app, handle_signals=False, access_log=None,
+                           shutdown_timeout=LINGER_S)
+    await runner.setup()
+    site = web.TCPSite(runner, host, port)
+    await site.start()
+    bound = runner.addresses[0][1]  # the port given, or the free one picked for 0
+    drain: Drain = app["service"].drain
+    stop = asyncio.Event()
+
+    def on_signal() -> None:
+        if stop.is_set():
+            drain.expire()
+        stop.set()
+
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, on_signal)
+    print(f"ready: http://{host}:{bound}", flush=True)
+    await stop.wait()
+    print(f"stopping: {drain.in_flight} requests in flight, {drain.grace_s:g} s to answer "
+          "them (a second signal: at once)", flush=True)
+    await site.stop()  # listen no more
+    await drain.stop()
+    await runner.cleanup()
+    print(f"drained: {drain.received - drain.refused} of {drain.received} answered, "
+          f"{drain.refused} refused (503) at the deadline", flush=True)
