@@ -23,6 +23,8 @@ import pytest
 
 aiohttp = pytest.importorskip("aiohttp")  # the optional extra 'serve' (in 'dev')
 
+import browser  # noqa: E402  (tests/browser.py)
+
 from graspformer_jax import configs as config_lib  # noqa: E402
 from graspformer_jax import inference  # noqa: E402
 from graspformer_jax.data import transforms  # noqa: E402
@@ -356,10 +358,6 @@ def test_a_shipped_models_banner_and_model_info_say_its_limits():
     assert svc.model_info()["limits"] == limits
 
 
-CHROMIUM = Path("/usr/bin/chromium")  # Debian's package (.ci/run installs it)
-BROWSER_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync"]
 DROP = """([name, b64]) => {
   const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
   const dt = new DataTransfer();
@@ -369,27 +367,17 @@ DROP = """([name, b64]) => {
 }"""
 
 
-def browser(pw, profile: Path):
-    """Headless Chromium from the system's packages in a fresh profile (never a browser that
-    playwright downloads); skipped where it is not installed, except in CI."""
-    if not CHROMIUM.exists():
-        if os.environ.get("CI"):
-            pytest.fail(f"{CHROMIUM} is missing: .ci/run installs Debian's chromium")
-        pytest.skip(f"no {CHROMIUM} (apt-get install chromium)")
-    return pw.chromium.launch_persistent_context(profile, executable_path=str(CHROMIUM),
-                                                 headless=True, args=BROWSER_FLAGS)
-
-
 def test_the_page_shows_an_images_grasps_in_a_real_browser(server, tmp_path):
     """GET / in headless Chromium: the model's name, accuracy and limits; a picked image's
     drawing, its grasps' table and JSON (the service's own answer); a dropped grayscale
     image; a text file's error; nothing asked of any other address, no script error."""
     sync_api = pytest.importorskip("playwright.sync_api")  # in the extra 'dev'
+    browser.skip_or_fail_without_chromium(pytest)
     _, url, _ = server
     want = request("POST", f"{url}/predict?max_grasps=5", data=IMAGE.read_bytes())[1]
     gray = encoded(cv2.imread(str(IMAGE), cv2.IMREAD_GRAYSCALE))
     with sync_api.sync_playwright() as pw:
-        context = browser(pw, tmp_path / "profile")
+        context = browser.open_browser(pw, tmp_path / "profile")
         try:
             page = context.new_page()
             asked, problems = [], []

@@ -41,6 +41,7 @@ import base64
 import concurrent.futures
 import dataclasses
 import functools
+import os
 import signal
 import struct
 import time
@@ -360,7 +361,8 @@ class Batcher:
 
     def warm_up(self) -> float:
         """Compile every batch size (before the service listens); returns the seconds."""
-        return self.single.warm_up(self.buckets)  # TTA views run at the same shapes
+        # on the model thread, whose malloc arena then holds the calls' buffers already
+        return self.device.submit(self.single.warm_up, self.buckets).result()
 
     def close(self) -> None:
         """Wait for the model call and the post-processing in progress, if any."""
@@ -461,6 +463,11 @@ class Drain:
 
 # ----------------------------------------------------------------------------- the app
 
+#: Threads that decode, crop and draw images (:attr:`Service.readers`): one per core. More
+#: would not decode faster, and hold more decoded images at once (asyncio's default pool has
+#: cores + 4 threads: six 50-megapixel images, 900 MB, on 2 cores).
+READ_THREADS = os.cpu_count() or 2
+
 #: The page ``GET /`` serves: one file, its style and script inline.
 PAGE = Path(__file__).resolve().parents[1] / "assets" / "serve_page.html"
 #: What the page may load: only this service (the drawing comes back as a data: URL).
@@ -471,8 +478,8 @@ PAGE_POLICY = ("default-src 'none'; connect-src 'self'; img-src 'self' data:; "
 
 @dataclasses.dataclass
 class Service:
-    """What the handlers share: the predictor, its name, the batcher, the stop, the limits
-    and the default ``min_score``."""
+    """What the handlers share: the predictor, its name, the batcher, the stop, the limits,
+    the default ``min_score`` and the threads that read images (:data:`READ_THREADS`)."""
 
     predictor: object
     name: str
@@ -481,6 +488,9 @@ class Service:
     max_pixels: int = MAX_PIXELS
     min_score: float = 0.0
     drain: Drain = dataclasses.field(default_factory=Drain)
+    readers: concurrent.futures.ThreadPoolExecutor = dataclasses.field(
+        default_factory=lambda: concurrent.futures.ThreadPoolExecutor(
+            READ_THREADS, thread_name_prefix="read"))
 
     def read_image(self, body: bytes) -> tuple[np.ndarray, dict, np.ndarray, tuple]:
         """An encoded image -> (RGB image, ``image`` info, model input, crop box)."""
@@ -536,7 +546,8 @@ async def predict_handler(request: web.Request) -> web.Response:
     query = read_query(request.query, service.min_score)
     body = await request.read()
     loop = asyncio.get_running_loop()
-    rgb, info, model_input, box = await loop.run_in_executor(None, service.read_image, body)
+    rgb, info, model_input, box = await loop.run_in_executor(service.readers,
+                                                             service.read_image, body)
     del body
     t0 = time.perf_counter()
     rows, records = await service.batcher.submit(model_input, box, info["width"],
@@ -544,7 +555,8 @@ async def predict_handler(request: web.Request) -> web.Response:
     reply = {"model": service.name, "image": info, "grasps": records,
              "model_ms": round(1000 * (time.perf_counter() - t0), 1)}
     if query.draw:
-        reply["drawing_png_base64"] = await loop.run_in_executor(None, drawing_png, rgb, rows)
+        reply["drawing_png_base64"] = await loop.run_in_executor(service.readers, drawing_png,
+                                                                 rgb, rows)
     return web.json_response(reply)
 
 
@@ -612,6 +624,7 @@ def make_app(service: Service, max_body_bytes: int = MAX_BODY_BYTES) -> web.Appl
         yield
         task.cancel()
         service.batcher.close()
+        service.readers.shutdown(wait=True)
 
     app.cleanup_ctx.append(batching)
     return app
