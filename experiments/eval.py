@@ -49,8 +49,12 @@ from graspformer_jax.evaluation import report as report_lib
 from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.evaluation.validation import MAPG_RANK_DECAY
 from graspformer_jax.fileio import atomic_write_text
-from graspformer_jax.inference.live import model_line, open_cli_model
-from graspformer_jax.inference.options import add_filter_arguments, add_model_arguments
+from graspformer_jax.inference.options import (
+    add_filter_arguments,
+    add_model_arguments,
+    model_line,
+    open_cli_model,
+)
 from graspformer_jax.inference.tta import SPEC_HELP
 
 
@@ -186,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     quiet_libraries()
     source = report_lib.open_source(args.data, split=args.split, crop=args.crop)
     predictor, where = open_cli_model(args.checkpoint, args.model, which=args.which,
-                                      top_k=args.candidates, tta=args.tta)
+                                      runtime=args.runtime, top_k=args.candidates, tta=args.tta)
     print(model_line(predictor, where), file=sys.stderr)
     source, overlap = check_overlap(source, predictor, args, where)
     settings = predictor.settings = decode_settings(args, source, predictor)

@@ -43,11 +43,12 @@ from graspformer_jax.data.readers.sample import read_rgb
 from graspformer_jax.errors import ConfigError
 from graspformer_jax.evaluation.pictures import detection_figure
 from graspformer_jax.inference.frames import expand_images, iter_frames
-from graspformer_jax.inference.live import model_line, open_cli_model
 from graspformer_jax.inference.options import (
     add_decode_arguments,
     add_model_arguments,
     decode_overrides,
+    model_line,
+    open_cli_model,
 )
 from graspformer_jax.inference.predictor import FOREIGN_CROP_POLICIES
 from graspformer_jax.inference.tta import SPEC_HELP
@@ -86,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     paths = expand_images(args.images)
     images = [read_rgb(p) for p in paths]
     predictor, where = open_cli_model(args.checkpoint, args.model, which=args.which,
-                                      foreign_crop=args.foreign_crop, tta=args.tta)
+                                      runtime=args.runtime, foreign_crop=args.foreign_crop,
+                                      tta=args.tta)
     print(model_line(predictor, where), file=sys.stderr)
     predictor.settings = dataclasses.replace(predictor.settings, **decode_overrides(args))
     if args.frames is not None:

@@ -29,11 +29,12 @@ import sys
 
 from graspformer_jax.cli import command, quiet_libraries
 from graspformer_jax.errors import ConfigError
-from graspformer_jax.inference.live import model_line, open_cli_model
 from graspformer_jax.inference.options import (
     add_decode_arguments,
     add_model_arguments,
     decode_overrides,
+    model_line,
+    open_cli_model,
 )
 from graspformer_jax.inference.tta import SPEC_HELP
 
@@ -83,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     service = service_module()
     quiet_libraries()
     predictor, where = open_cli_model(args.checkpoint, args.model, which=args.which,
-                                      tta=args.tta, precompile=False)
+                                      runtime=args.runtime, tta=args.tta, precompile=False)
     predictor.settings = dataclasses.replace(predictor.settings, **decode_overrides(args))
     print(model_line(predictor, where), flush=True)
     record = getattr(predictor, "record", None) or {}

@@ -99,7 +99,7 @@ def test_export_name_writes_a_shipped_bundle_with_its_record(tmp_path, random_pa
     out = tmp_path / "demo"
     argv = ["--checkpoint", str(work), "--name", "demo", "--out", str(out), "--accuracy",
             "3/4 top-1", "--accuracy-source", "docs/x.md", "--fixed-batch",
-            "--train-commit", "1234abc"]
+            "--train-commit", "1234abc", "--format", "jax"]  # the graph: tests/test_onnx.py
     assert export_cli.main(argv) == 0
     assert not (out / predictor.ORBAX_DIR).exists()
     meta = json.loads((out / predictor.BUNDLE_JSON).read_text())

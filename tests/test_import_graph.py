@@ -17,11 +17,12 @@ import pytest
 PACKAGE_ROOT = Path(__file__).resolve().parents[1] / "graspformer_jax"
 #: Top-level modules that a function may import without a comment: optional dependencies
 #: (torch: experiments.import_swin's .pth reader; tensorboard: the event viewer; aiohttp: the
-#: HTTP service, pyproject's ``serve`` extra; timm: the benchmarks' reference model) and one
-#: measured start-up cost: matplotlib (``import matplotlib.pyplot`` took 1.2-3.4 s on the
-#: project's 2-core CI machine, and picks a backend), imported only by the functions that plot.
+#: HTTP service, pyproject's ``serve`` extra; timm: the benchmarks' reference model;
+#: onnxruntime, onnx, jax2onnx: the ``onnx`` and ``onnx-export`` extras) and one measured
+#: start-up cost: matplotlib (``import matplotlib.pyplot`` took 1.2-3.4 s on the project's
+#: 2-core CI machine, and picks a backend), imported only by the functions that plot.
 OPTIONAL_MODULES = frozenset({"torch", "tensorboard", "tensorboardX", "aiohttp", "timm",
-                              "matplotlib"})
+                              "matplotlib", "onnxruntime", "onnx", "jax2onnx"})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -42,7 +42,11 @@ def refine_angle_soft_argmax(angle_logits: jax.Array) -> jax.Array:
     best = jnp.argmax(angle_logits, axis=-1)
     if n < 3:
         return centres[best]
-    neighbours = (best[..., None] + jnp.arange(-1, 2)) % n
+    # Bins k - 1, k, k + 1 modulo n, by a select rather than a remainder (jax2onnx cannot
+    # convert the remainder of a symbolic-batch array).
+    neighbours = best[..., None] + jnp.arange(-1, 2)
+    neighbours = jnp.where(neighbours < 0, neighbours + n,
+                           jnp.where(neighbours >= n, neighbours - n, neighbours))
     local = jnp.take_along_axis(angle_logits, neighbours, axis=-1).astype(jnp.float32)
     p = jax.nn.softmax(local, axis=-1)
     offset = p[..., 2] - p[..., 0]  # sum_j p_j * j for j in (-1, 0, 1)

@@ -1,8 +1,12 @@
-"""Export a checkpoint's model as a self-contained inference bundle (``predictor.load`` opens
-it): a serialized ``jax.export`` of ``f(params, images) -> device outputs``, the parameters
-(msgpack, and orbax unless left out), the training config and ``bundle.json`` (layout in
-``predictor.py``); a shipped model also gets its ``record.json`` (:func:`shipped_record`,
-layout in ``inference/shipped.py``)."""
+"""Export a checkpoint's model (or re-export a bundle's) as a self-contained inference bundle
+(``predictor.load`` opens it): a serialized ``jax.export`` of ``f(params, images) -> device
+outputs``, with ``formats`` containing ``"onnx"`` also that function as an ONNX graph
+(``model.onnx``, ``export_onnx``), the parameters (msgpack, and orbax unless left out), the
+training config and ``bundle.json`` (layout in ``predictor.py``); a shipped model also gets its
+``record.json`` (:func:`shipped_record`, layout in ``inference/shipped.py``). What is exported
+comes from an :class:`ExportSource`: a training checkpoint (:func:`checkpoint_source`) or an
+existing bundle (:func:`bundle_source`: the same parameters and settings, e.g. to add the ONNX
+graph to a shipped model)."""
 
 from __future__ import annotations
 
@@ -27,26 +31,34 @@ from graspformer_jax.configs import (
     apply_overrides,
     build_config,
     config_diff,
+    load_config,
     save_config,
     to_dict,
 )
 from graspformer_jax.evaluation.decode import DecodeSettings
+from graspformer_jax.inference import shipped
 from graspformer_jax.inference import tta as tta_lib
-from graspformer_jax.inference.live import (
-    class_names_for,
-    jitted_device_function,
-    training_manifest,
-)
-from graspformer_jax.inference.predictor import (
+from graspformer_jax.inference.bundle import (
     BUNDLE_FORMAT,
     BUNDLE_JSON,
     BUNDLE_VERSION,
     EXPORTED_FILE,
+    ONNX_FILE,
     ORBAX_DIR,
     PARAMS_FILE,
     InferenceError,
+    bundle_file,
+    read_bundle_json,
+    stored_settings,
+)
+from graspformer_jax.inference.live import (
+    class_names_for,
+    jitted_device_function,
+    training_crop,
+    training_manifest,
 )
 from graspformer_jax.inference.shipped import RECORD_FILE
+from graspformer_jax.training.checkpoints import CheckpointError, open_for_inference
 from graspformer_jax.training.rundir import CONFIG_FILE
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -101,10 +113,18 @@ def _verify(exported, info, model_cfg, params, size, top_k, refine) -> dict:
     return {"images": n, "max_abs_diff": _max_abs_diff(got, want)}
 
 
-def _write_files(folder: Path, exported, params, train_cfg, orbax: bool, record) -> None:
-    """The bundle's files but bundle.json: the function, the parameters, the config, the
+#: What a bundle can hold besides its parameters: ``jax`` (``inference.jaxexport``, always) and
+#: ``onnx`` (also ``model.onnx``, for onnxruntime and TensorRT; the extra ``onnx-export``).
+FORMATS = ("jax", "onnx")
+
+
+def _write_files(folder: Path, exported, params, train_cfg, orbax: bool, record,
+                 onnx_bytes: bytes | None) -> None:
+    """The bundle's files but bundle.json: the function(s), the parameters, the config, the
     record."""
     (folder / EXPORTED_FILE).write_bytes(exported.serialize())
+    if onnx_bytes is not None:
+        (folder / ONNX_FILE).write_bytes(onnx_bytes)
     (folder / PARAMS_FILE).write_bytes(serialization.msgpack_serialize(params))
     if orbax:
         ckpt = ocp.StandardCheckpointer()
@@ -116,13 +136,49 @@ def _write_files(folder: Path, exported, params, train_cfg, orbax: bool, record)
     save_config(train_cfg, folder / CONFIG_FILE)
 
 
+def _replace_folder(out_dir: Path, write) -> None:
+    """Assemble a folder under a temporary name beside ``out_dir`` with ``write(tmp)``, then
+    rename it to ``out_dir`` (an existing one replaced); nothing is left behind on failure."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    os.chmod(tmp, 0o755)  # mkdtemp makes it private
+    try:
+        write(tmp)
+        if out_dir.exists():
+            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
+            os.replace(out_dir, old)
+            os.replace(tmp, out_dir)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _onnx_part(formats, model_cfg, params, size, top_k, refine, symbolic_batch, verify):
+    """``(model.onnx bytes, its record)`` when ``formats`` asks for it, else ``(None, None)``."""
+    unknown = sorted(set(formats) - set(FORMATS))
+    if unknown or "jax" not in formats:
+        raise InferenceError(f"formats must be 'jax' and optionally 'onnx', got {list(formats)}")
+    if "onnx" not in formats:
+        return None, None
+    # here, not at the top: the converter (jax2onnx, an optional extra) is needed only for onnx
+    from graspformer_jax.inference import export_onnx
+
+    data, record = export_onnx.export_onnx(model_cfg, params, size, top_k=top_k, refine=refine,
+                                           symbolic_batch=symbolic_batch, verify=verify)
+    return data, {"file": ONNX_FILE, **record}
+
+
 def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre",
                   settings: DecodeSettings = DecodeSettings(), refine: bool = True,
                   symbolic_batch: bool = True, source: str = "", step: int | None = None,
                   origin: dict | None = None, train_data: dict | None = None,
                   tta: str | None = None, verify: bool = True,
                   overwrite: bool = False, orbax: bool = True,
-                  record: dict | None = None) -> dict:
+                  record: dict | None = None, formats=("jax",),
+                  class_names: list[str] | None = None) -> dict:
     """Write an inference bundle for ``train_cfg.model`` at ``train_cfg.data.image_size``.
 
     ``origin`` (``step``, ``which``, ``params``: ema / raw) and ``train_data`` (the training
@@ -131,12 +187,14 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
     (``training.checkpoints.open_for_inference`` gives both); ``step`` alone is the older
     form of ``origin``. ``orbax=False`` leaves out the orbax copy of the parameters (a
     shipped model: half the size); ``record`` (:func:`shipped_record`) is written as
-    ``record.json``.
+    ``record.json``. ``formats``: :data:`FORMATS`, ``("jax", "onnx")`` adds ``model.onnx``.
+    ``class_names``: the categories' names (None: from the training data's manifest).
 
     The folder is assembled under a temporary name beside ``out_dir`` and renamed at the end
     (an existing ``out_dir`` is replaced only with ``overwrite``). With ``verify`` the
-    deserialized function is run on random images and compared with the live model (the
-    differences go into ``bundle.json``). Returns the bundle.json contents.
+    deserialized function (and the ONNX graph, through onnxruntime) is run on random images
+    and compared with the live model (the differences go into ``bundle.json``). Returns the
+    bundle.json contents.
     """
     out_dir = Path(out_dir).absolute()
     if out_dir.exists() and not overwrite:
@@ -150,42 +208,103 @@ def export_bundle(train_cfg, params, out_dir, *, top_k: int = 100, crop="centre"
     export_s = time.perf_counter() - t0
     verification = _verify(exported, info, model_cfg, params, size, top_k, refine) \
         if verify else None
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    os.chmod(tmp, 0o755)  # mkdtemp makes it private
-    try:
-        _write_files(tmp, exported, params, train_cfg, orbax, record)
-        meta = {
-            "format": BUNDLE_FORMAT, "format_version": BUNDLE_VERSION,
-            "image_size": size, "crop": crop if isinstance(crop, str) else list(crop),
-            "n_classes": int(model_cfg.n_classes), "n_angle_bins": int(model_cfg.n_angle_bins),
-            "anchor_scale": float(model_cfg.anchor_scale), "top_k": int(top_k),
-            "refine_angle": bool(refine), "decode": dataclasses.asdict(settings), "tta": tta,
-            "exported": EXPORTED_FILE, "params": PARAMS_FILE,
-            "params_orbax": ORBAX_DIR if orbax else None,
-            "class_names": class_names_for(
-                model_cfg, training_manifest(train_cfg, source or None)),
-            "config": CONFIG_FILE, "inputs": "params (pytree), images (B, S, S, 3) uint8 RGB",
-            "outputs": {"grasps": "(B, K, 5) x, y, w, h (input px), theta (rad, may be +pi/2)",
-                        "classes": "(B, K) int32", "scores": "(B, K) float32, descending",
-                        "heatmap": "(B, S/8, S/8) graspable score in [0, 1]"},
-            **info, "export_seconds": round(export_s, 2), "verification": verification,
-            "model": to_dict(model_cfg), "source": str(source),
-            "step": step if origin is None else origin["step"], "origin": origin or {},
-            "train_data": train_data or {}, "jax_version": jax.__version__,
-        }
-        (tmp / BUNDLE_JSON).write_text(json.dumps(meta, indent=2) + "\n")
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    onnx_bytes, onnx_record = _onnx_part(formats, model_cfg, params, size, top_k, refine,
+                                         info["symbolic_batch"], verify)
+    if class_names is None:
+        class_names = class_names_for(model_cfg, training_manifest(train_cfg, source or None))
+    meta = {
+        "format": BUNDLE_FORMAT, "format_version": BUNDLE_VERSION,
+        "image_size": size, "crop": crop if isinstance(crop, str) else list(crop),
+        "n_classes": int(model_cfg.n_classes), "n_angle_bins": int(model_cfg.n_angle_bins),
+        "anchor_scale": float(model_cfg.anchor_scale), "top_k": int(top_k),
+        "refine_angle": bool(refine), "decode": dataclasses.asdict(settings), "tta": tta,
+        "exported": EXPORTED_FILE, "params": PARAMS_FILE,
+        "params_orbax": ORBAX_DIR if orbax else None, "class_names": class_names,
+        "config": CONFIG_FILE, "inputs": "params (pytree), images (B, S, S, 3) uint8 RGB",
+        "outputs": {"grasps": "(B, K, 5) x, y, w, h (input px), theta (rad, may be +pi/2)",
+                    "classes": "(B, K) int32", "scores": "(B, K) float32, descending",
+                    "heatmap": "(B, S/8, S/8) graspable score in [0, 1]"},
+        **info, "export_seconds": round(export_s, 2), "verification": verification,
+        "formats": ["jax", "onnx"] if onnx_bytes is not None else ["jax"], "onnx": onnx_record,
+        "model": to_dict(model_cfg), "source": str(source),
+        "step": step if origin is None else origin["step"], "origin": origin or {},
+        "train_data": train_data or {}, "jax_version": jax.__version__,
+    }
+
+    def write(folder: Path) -> None:
+        _write_files(folder, exported, params, train_cfg, orbax, record, onnx_bytes)
+        (folder / BUNDLE_JSON).write_text(json.dumps(meta, indent=2) + "\n")
+
+    _replace_folder(out_dir, write)
     return meta
+
+
+# ----------------------------------------------------------------------------- sources
+
+
+@dataclasses.dataclass
+class ExportSource:
+    """What an export reads: the run's ``cfg`` and ``params``, their ``origin`` and the training
+    images (``train_data``), and the defaults the export's flags override: ``crop``,
+    ``settings``, ``top_k``, ``refine``, ``tta``; ``class_names`` (None: from the training
+    data's manifest), ``record`` (a shipped model's record.json, or None)."""
+
+    cfg: object
+    params: object
+    origin: dict
+    train_data: dict
+    crop: object = "centre"
+    settings: DecodeSettings = DecodeSettings()
+    top_k: int = 100
+    refine: bool = True
+    tta: str | None = None
+    class_names: list[str] | None = None
+    record: dict | None = None
+
+
+def checkpoint_source(path, which: str = "latest") -> ExportSource:
+    """A training workdir, its ``checkpoints/`` or a step folder (``which`` step of a
+    workdir): its parameters (EMA when kept) and the crop its data was prepared with."""
+    found = open_for_inference(path, which=which)
+    cfg = found.cfg
+    return ExportSource(cfg, found.params, found.origin, found.train_data,
+                        crop=training_crop(cfg, path) or "centre",
+                        class_names=class_names_for(cfg.model, training_manifest(cfg, path)))
+
+
+def bundle_source(path) -> ExportSource:
+    """An exported bundle (or a shipped model by name) as it stands: its config, parameters,
+    origin, training images, crop, decoding, candidates, angle refinement, TTA, category
+    names and record, so that exporting it again (say ``--format onnx``) changes only what
+    the flags say."""
+    directory = shipped.bundle_dir(path)
+    meta = read_bundle_json(directory, asked=path)
+    config_path = bundle_file(directory, meta, "config", CONFIG_FILE)
+    try:
+        cfg = load_config(config_path)
+    except ConfigError as err:
+        raise InferenceError(f"{config_path}: {err}") from err
+    params_path = bundle_file(directory, meta, "params", PARAMS_FILE)
+    params = serialization.msgpack_restore(params_path.read_bytes())
+    crop = meta.get("crop", "centre")
+    return ExportSource(cfg, params, dict(meta.get("origin") or {}),
+                        dict(meta.get("train_data") or {}),
+                        crop=crop if isinstance(crop, str) else tuple(crop),
+                        settings=stored_settings(meta), top_k=int(meta.get("top_k", 100)),
+                        refine=bool(meta.get("refine_angle", True)), tta=meta.get("tta"),
+                        class_names=meta.get("class_names"),
+                        record=shipped.read_record(directory) or None)
+
+
+def open_source(path, which: str = "latest") -> ExportSource:
+    """:func:`bundle_source` for a bundle or a shipped model's name, else
+    :func:`checkpoint_source` (CheckpointError becomes InferenceError)."""
+    if (shipped.bundle_dir(path) / BUNDLE_JSON).is_file():
+        return bundle_source(path)
+    try:
+        return checkpoint_source(path, which)
+    except CheckpointError as err:
+        raise InferenceError(str(err)) from err
 
 
 # ----------------------------------------------------------------------------- shipped models
@@ -264,10 +383,12 @@ def shipped_record(name: str, train_cfg, train_data: dict, categories, *, accura
                    accuracy_source: str = "", training_description: str = "",
                    workdir: str = "", origin: dict | None = None,
                    export_command: str = "", train_command: str = "",
-                   train_commit: str = "") -> dict:
+                   train_commit: str = "", previous_export: dict | None = None) -> dict:
     """The ``record.json`` of a shipped model (layout in ``inference/shipped.py``):
     ``reproduce.commit`` is the tree that trained it (``train_commit``, default the exporting
-    tree's), ``reproduce.export_commit`` the exporting tree's."""
+    tree's), ``reproduce.export_commit`` the exporting tree's; ``previous_export`` (the
+    ``export`` and ``export_commit`` of the bundle this one was exported again from) is kept
+    as ``reproduce.previous_export``."""
     ids = list(train_data.get("source_ids") or ())
     return {
         "name": name, "recipe": train_cfg.recipe,
@@ -278,7 +399,8 @@ def shipped_record(name: str, train_cfg, train_data: dict, categories, *, accura
         "reproduce": {"train": train_command or training_command(train_cfg, workdir),
                       "export": export_command, "commit": train_commit or repo_commit(),
                       "export_commit": repo_commit(),
-                      "checkpoint": dict(origin or {})},
+                      "checkpoint": dict(origin or {}),
+                      **({"previous_export": previous_export} if previous_export else {})},
         "accuracy": {"text": accuracy or "not measured", "source": accuracy_source or None},
         "categories": list(categories) if categories else None,
         "image_size": int(train_cfg.data.image_size),

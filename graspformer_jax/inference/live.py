@@ -1,8 +1,9 @@
 """A :class:`~graspformer_jax.inference.predictor.Predictor` over the live model: from
 parameters, or from a training checkpoint (workdir, ``checkpoints/`` or one step's folder).
 
-``open_predictor(path)`` opens either an exported bundle (``predictor.load``) or a checkpoint.
-Unlike the bundle loader this needs the model definition, the configs and the checkpoint code.
+``open_predictor(path)`` opens either an exported bundle (``predictor.load``) or a checkpoint
+(the CLIs reach it through ``options.open_cli_model``). Unlike the bundle loader this needs the
+model definition, the configs and the checkpoint code.
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ from graspformer_jax.inference import shipped
 from graspformer_jax.inference.predictor import (
     InferenceError,
     Predictor,
-    describe_origin,
     is_bundle,
     load,
     with_tta_spec,
@@ -199,21 +199,3 @@ def open_predictor(path, *, crop=None, settings: DecodeSettings | None = None,
     pred, _ = from_checkpoint(path, which=which, top_k=top_k, crop=crop,
                               settings=settings or DecodeSettings(), foreign_crop=foreign_crop)
     return with_tta_spec(pred, tta)
-
-
-def open_cli_model(checkpoint=None, model=None, **kwargs) -> tuple[Predictor, str]:
-    """``(Predictor, what to call it)`` for the CLIs' ``--checkpoint PATH`` / ``--model NAME``
-    (neither: the default shipped model, ``shipped.DEFAULT_MODEL``); ``kwargs`` go to
-    :func:`open_predictor`."""
-    if checkpoint is not None and model is not None:
-        raise InferenceError(f"--checkpoint {checkpoint} and --model {model}: give one of them")
-    where = checkpoint if checkpoint is not None else (model or shipped.DEFAULT_MODEL)
-    return open_predictor(where, **kwargs), str(where)
-
-
-def model_line(predictor, where) -> str:
-    """One line naming the model: a shipped model's name, training data and accuracy
-    (``shipped.describe``), else the step it holds and where it came from."""
-    if getattr(predictor, "record", None):
-        return shipped.describe(predictor.record, str(where))
-    return f"model: {describe_origin(predictor.origin)} of {where}"

@@ -1,13 +1,19 @@
 """The command-line options of the CLIs over a predictor (``experiments.predict``, ``eval``,
-``serve``): which model (``--checkpoint`` / ``--model`` / ``--which``) and the decoding flags,
-each of which defaults to the model's own setting (a bundle stores its ``DecodeSettings``)."""
+``serve``): which model (``--checkpoint`` / ``--model`` / ``--which``) and what runs it
+(``--runtime``), the decoding flags, each of which defaults to the model's own setting (a
+bundle stores its ``DecodeSettings``), and the predictor they open (:func:`open_cli_model`).
+Importing this module imports no JAX: ``--runtime onnx`` never does."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from graspformer_jax.cli import add_vote_iou_argument, rank_decay_arg
 from graspformer_jax.evaluation.decode import DecodeSettings
+from graspformer_jax.inference import predictor as predictor_lib
+from graspformer_jax.inference import shipped
+from graspformer_jax.inference.bundle import ONNX_FILE, RUNTIMES, InferenceError, is_bundle
 from graspformer_jax.inference.shipped import DEFAULT_MODEL, SHIPPED
 
 
@@ -21,6 +27,11 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                         "when no --checkpoint is given)")
     p.add_argument("--which", default="latest", choices=("best", "latest"),
                    help="checkpoint step of a workdir (default: latest, the final parameters)")
+    p.add_argument("--runtime", default="jax", choices=RUNTIMES,
+                   help="what runs the network: jax (XLA; a bundle's jax.export, or a "
+                        "checkpoint's live model) or onnx (onnxruntime on a bundle's "
+                        f"{ONNX_FILE}, without importing JAX; the extra onnx) "
+                        "(default: %(default)s)")
 
 
 def add_decode_arguments(p: argparse.ArgumentParser) -> None:
@@ -51,3 +62,39 @@ def decode_overrides(args) -> dict:
              "rank_decay": args.rank_decay, "score_threshold": args.score_threshold,
              "nms_iou": args.nms_iou, "vote_iou": args.vote_iou}
     return {k: v for k, v in given.items() if v is not None}
+
+
+def open_cli_model(checkpoint=None, model=None, *, runtime: str = "jax",
+                   **kwargs) -> tuple[predictor_lib.Predictor, str]:
+    """``(Predictor, what to call it)`` for the CLIs' ``--checkpoint PATH`` / ``--model NAME``
+    (neither: the default shipped model, ``shipped.DEFAULT_MODEL``) on ``--runtime``;
+    ``kwargs`` go to ``live.open_predictor`` (jax) or ``predictor.load`` (onnx: a bundle only;
+    ``which`` and ``top_k`` are a checkpoint's, so they are not used)."""
+    if checkpoint is not None and model is not None:
+        raise InferenceError(f"--checkpoint {checkpoint} and --model {model}: give one of them")
+    where = checkpoint if checkpoint is not None else (model or DEFAULT_MODEL)
+    if runtime == "onnx":
+        kwargs.pop("which", None)
+        kwargs.pop("top_k", None)
+        if not is_bundle(shipped.bundle_dir(where)) and Path(where).exists():
+            raise InferenceError(f"{where}: not an exported bundle; --runtime onnx runs a "
+                                 f"bundle's {ONNX_FILE}: export one with python -m "
+                                 f"experiments.export --checkpoint {where} --out BUNDLE "
+                                 "--format onnx")
+        return predictor_lib.load(where, runtime="onnx", **kwargs), str(where)
+    # here, not at the top: live imports jax and the model code, which --runtime onnx never needs
+    from graspformer_jax.inference import live
+
+    return live.open_predictor(where, **kwargs), str(where)
+
+
+def model_line(predictor, where) -> str:
+    """One line naming the model: a shipped model's name, training data and accuracy
+    (``shipped.describe``), else the step it holds and where it came from; then the runtime
+    when it is not jax."""
+    if getattr(predictor, "record", None):
+        line = shipped.describe(predictor.record, str(where))
+    else:
+        line = f"model: {predictor_lib.describe_origin(predictor.origin)} of {where}"
+    runtime = getattr(predictor, "runtime", "jax")
+    return line if runtime == "jax" else f"{line} [runtime: {runtime}]"

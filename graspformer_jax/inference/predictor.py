@@ -1,7 +1,8 @@
 """What a robot loads: an exported bundle -> grasps in the source image's pixels.
 
     from graspformer_jax.inference import predictor
-    bundle = predictor.load("bundle/")
+    bundle = predictor.load("bundle/")                   # XLA, through jax.export
+    bundle = predictor.load("bundle/", runtime="onnx")   # onnxruntime on model.onnx, no JAX
     grasps = bundle.predict("scene.png")        # a file path: read as RGB (read_rgb)
     grasps = bundle.predict(image_rgb)          # or an (H, W, 3) uint8 array in RGB order
 
@@ -10,64 +11,65 @@ BGR: pass the file path instead (read by ``data.readers.sample.read_rgb``, the o
 reader of the CLIs and this API), or convert with ``cv2.cvtColor(im, cv2.COLOR_BGR2RGB)``. A
 BGR array runs without an error and gives worse grasps.
 
-A **bundle** (written by ``inference.export.export_bundle``, CLI ``python -m experiments.export``)
-is a folder::
+A **bundle** (written by ``inference.export.export_bundle``, CLI ``python -m experiments.export``;
+its format: ``inference.bundle``) is a folder::
 
     bundle.json            format, image size, crop policy, decode settings, I/O description,
                            the checkpoint it holds (``origin``: step, best/latest, EMA or raw)
-                           and the training images (``train_data``: source ids and sizes)
+                           and the training images (``train_data``: source ids and sizes);
+                           ``onnx``: the ONNX graph's record, when there is one
     config.json            the training run's TrainConfig (for reference)
     inference.jaxexport    serialized ``jax.export`` of ``f(params, images) -> device outputs``
     params.msgpack         the parameters, one portable file (``flax.serialization``)
-    params_orbax/          the same parameters as an orbax checkpoint
+    params_orbax/          the same parameters as an orbax checkpoint (not in shipped models)
+    model.onnx             (``export --format onnx``) the same function as an ONNX graph with
+                           the parameters inside: input ``images``, outputs by name
 
 The exported function takes ``params`` and ``images`` (B, S, S, 3) uint8 RGB (B symbolic when the
 export allowed it) and returns ``candidates.device_outputs``: the top-K candidate grasps per image
 (``grasps`` (B, K, 5), ``classes``, ``scores``) and the graspable-score ``heatmap``
-(B, S/8, S/8). The host then applies the score threshold and rotated NMS
-(``decode.select_grasps``) and maps the grasps back to the source image through the label-free
-crop (``transforms.to_original``).
+(B, S/8, S/8); ``model.onnx`` returns the same four. The host then applies the score threshold
+and rotated NMS (``decode.select_grasps``) and maps the grasps back to the source image through
+the label-free crop (``transforms.to_original``): one implementation for both runtimes.
 
-This module needs only jax, flax.serialization, NumPy, OpenCV and shapely: no orbax, no configs,
-no model definition, no training code. A :class:`Predictor` over a training checkpoint's live
-model is built by ``inference.live``.
+This module needs only NumPy, OpenCV and the host decoding; the runtime brings its own
+(``runtime_jax``: jax and flax.serialization; ``runtime_onnx``: onnxruntime): no orbax, no
+configs, no model definition, no training code. A :class:`Predictor` over a training
+checkpoint's live model is built by ``inference.live``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
-from flax import serialization
-from jax import export
 
-from graspformer_jax import compile_cache
 from graspformer_jax.data import transforms
 from graspformer_jax.data.readers.sample import read_rgb
-from graspformer_jax.errors import GraspformerError
 from graspformer_jax.evaluation import decode
 from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.inference import shipped
 from graspformer_jax.inference import tta as tta_lib
-
-BUNDLE_FORMAT = "graspformer-bundle"
-BUNDLE_VERSION = 1
-BUNDLE_JSON = "bundle.json"
-EXPORTED_FILE = "inference.jaxexport"
-PARAMS_FILE = "params.msgpack"
-ORBAX_DIR = "params_orbax"
-
-
-class InferenceError(GraspformerError, RuntimeError):
-    """A bundle or checkpoint that cannot be used, or an input that does not fit it."""
-
+from graspformer_jax.inference.bundle import (  # noqa: F401  (re-exported: the bundle's names)
+    BUNDLE_FORMAT,
+    BUNDLE_JSON,
+    BUNDLE_VERSION,
+    EXPORTED_FILE,
+    ONNX_FILE,
+    ORBAX_DIR,
+    PARAMS_FILE,
+    RUNTIMES,
+    BundleFunction,
+    InferenceError,
+    is_bundle,
+    read_bundle_json,
+    stored_settings,
+)
 
 #: What ``Predictor.prepare`` does with a fixed crop box that does not suit an image (see
 #: :func:`foreign_crop_reason`): ``"centre"`` falls back to the centre crop and says so on
@@ -140,9 +142,11 @@ class Predictor:
     ``source_sizes`` ``{"WxH": count}``; empty when unknown). ``foreign_crop`` (one of
     ``FOREIGN_CROP_POLICIES``) is what a fixed crop that does not suit an image gives.
     ``tta``: the test-time augmentation spec applied (None: one pass; ``inference.tta``).
+    ``runtime``: what runs the network, one of ``RUNTIMES`` (``load`` sets it).
     """
 
     tta: str | None = None
+    runtime: str = "jax"
 
     def __init__(self, run: Callable, params: Any, *, image_size: int, crop="centre",
                  settings: DecodeSettings = DecodeSettings(), batch: int | None = None,
@@ -250,58 +254,52 @@ class Predictor:
 # ----------------------------------------------------------------------------- bundles
 
 
-def _read_bundle_json(directory: Path, asked=None) -> dict:
-    path = directory / BUNDLE_JSON
-    if not directory.is_dir():
-        raise InferenceError(f"{asked or directory}: "
-                             f"{shipped.missing_text(asked or directory)}")
-    if not path.is_file():
-        raise InferenceError(f"{directory}: not an inference bundle (no {BUNDLE_JSON}; write one "
-                             "with python -m experiments.export)")
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise InferenceError(f"{path}: not valid JSON ({err})") from err
-    if meta.get("format") != BUNDLE_FORMAT or meta.get("format_version") != BUNDLE_VERSION:
-        raise InferenceError(f"{path}: format {meta.get('format')!r} version "
-                             f"{meta.get('format_version')!r}, expected {BUNDLE_FORMAT!r} "
-                             f"version {BUNDLE_VERSION}")
-    return meta
+def open_function(directory: Path, meta: dict, runtime: str, cache: bool | str) -> BundleFunction:
+    """The bundle's device function on ``runtime`` (one of ``RUNTIMES``)."""
+    if runtime == "jax":
+        # here, not at the top: jax is the XLA runtime's, and the onnx one must not import it
+        from graspformer_jax.inference import runtime_jax
 
-
-def _check_params_fit(params, exported, where: str) -> None:
-    flat, tree = jax.tree_util.tree_flatten(params)
-    expected_tree = exported.in_tree.children()[0].children()[0]
-    if tree != expected_tree:
-        raise InferenceError(f"{where}: the parameter tree does not fit the exported function")
-    avals = exported.in_avals[: len(flat)]
-    for i, (a, b) in enumerate(zip(flat, avals, strict=True)):
-        if tuple(np.shape(a)) != tuple(b.shape):
-            raise InferenceError(f"{where}: parameter {i} has shape {np.shape(a)}, the exported "
-                                 f"function expects {tuple(b.shape)}")
+        return runtime_jax.open_function(directory, meta, cache)
+    if runtime == "onnx":
+        try:
+            # onnxruntime, the optional extra 'onnx': only this runtime imports it
+            from graspformer_jax.inference import runtime_onnx
+        except ImportError as err:
+            raise InferenceError(f"runtime 'onnx' needs onnxruntime ({err}); install it with "
+                                 "pip install -e '.[onnx]'") from err
+        return runtime_onnx.open_function(directory, meta)
+    raise InferenceError(f"runtime must be one of {list(RUNTIMES)}, got {runtime!r}")
 
 
 def load(directory, *, crop=None, settings: DecodeSettings | None = None,
          foreign_crop: str = "centre", tta: str | None = None, precompile: bool = True,
-         cache: bool | str = True) -> Predictor:
+         cache: bool | str = True, runtime: str = "jax") -> Predictor:
     """Open an exported bundle, or a shipped model by name (``"cornell"``, ``"scenes"``:
-    ``inference.shipped``), as a :class:`Predictor` (needs only jax, flax.serialization,
-    NumPy, OpenCV and shapely). ``crop`` / ``settings`` override the bundle's defaults;
-    ``foreign_crop`` is the Predictor's policy for a fixed crop that does not suit an image.
-    ``tta``: a test-time augmentation spec (``inference.tta``), ``"none"`` for one pass, or
-    None for the bundle's own (``bundle.json`` ``"tta"``, recorded by ``export --tta``).
+    ``inference.shipped``), as a :class:`Predictor`. ``runtime``: ``"jax"`` (XLA through the
+    bundle's ``jax.export``) or ``"onnx"`` (onnxruntime on its ``model.onnx``; JAX is never
+    imported). ``crop`` / ``settings`` override the bundle's defaults; ``foreign_crop`` is the
+    Predictor's policy for a fixed crop that does not suit an image. ``tta``: a test-time
+    augmentation spec (``inference.tta``), ``"none"`` for one pass, or None for the bundle's
+    own (``bundle.json`` ``"tta"``, recorded by ``export --tta``).
 
     ``precompile`` (default): compile the model for one image now (``Predictor.warm_up``), so
-    the first ``predict`` is as fast as the rest. ``cache``: JAX's persistent compilation
-    cache (``compile_cache``): True uses the folder already set, else the per-user one; a
-    path uses that folder; False leaves jax's settings alone. With the cache, a second process
-    loads the compiled program instead of compiling it again."""
+    the first ``predict`` is as fast as the rest. ``cache`` (jax runtime): JAX's persistent
+    compilation cache (``compile_cache``): True uses the folder already set, else the
+    per-user one; a path uses that folder; False leaves jax's settings alone. With the cache,
+    a second process loads the compiled program instead of compiling it again."""
     asked = directory
     directory = shipped.bundle_dir(directory)
-    meta = _read_bundle_json(directory, asked=asked)
-    if cache:
-        compile_cache.ensure_compilation_cache(None if cache is True else str(cache))
-    single = _load_single(directory, meta, crop, settings, foreign_crop)
+    meta = read_bundle_json(directory, asked=asked)
+    function = open_function(directory, meta, runtime, cache)
+    single = Predictor(function.run, function.params, image_size=int(meta["image_size"]),
+                       crop=meta.get("crop", "centre") if crop is None else crop,
+                       settings=settings or stored_settings(meta), batch=function.batch,
+                       n_classes=int(meta.get("n_classes", 1)),
+                       class_names=meta.get("class_names"),
+                       description=f"bundle {directory} ({runtime})", origin=meta.get("origin"),
+                       train_data=meta.get("train_data"), foreign_crop=foreign_crop)
+    single.runtime = runtime
     if precompile:
         single.warm_up()
     predictor = with_tta_spec(single, meta.get("tta") if tta is None else tta)
@@ -318,46 +316,3 @@ def with_tta_spec(predictor: Predictor, spec: str | None):
         return tta_lib.with_tta(predictor, spec)
     except ValueError as err:
         raise InferenceError(str(err)) from err
-
-
-def _load_single(directory: Path, meta: dict, crop, settings, foreign_crop) -> Predictor:
-    """The bundle's single-pass Predictor."""
-    exported_path = directory / meta.get("exported", EXPORTED_FILE)
-    params_path = directory / meta.get("params", PARAMS_FILE)
-    for p in (exported_path, params_path):
-        if not p.is_file():
-            raise InferenceError(f"{p}: missing from the bundle")
-    try:
-        exported = export.deserialize(bytearray(exported_path.read_bytes()))
-    except Exception as err:  # flatbuffers / version errors come in several types
-        raise InferenceError(f"{exported_path}: cannot deserialize the exported function "
-                             f"({type(err).__name__}: {err})") from err
-    try:
-        params = serialization.msgpack_restore(params_path.read_bytes())
-    except Exception as err:
-        raise InferenceError(f"{params_path}: cannot read the parameters ({err})") from err
-    _check_params_fit(params, exported, str(params_path))
-    image_aval = exported.in_avals[-1]
-    s = int(meta["image_size"])
-    if tuple(image_aval.shape[1:]) != (s, s, 3):
-        raise InferenceError(f"{directory}: bundle.json says image size {s}, the exported "
-                             f"function takes {image_aval.shape}")
-    batch = image_aval.shape[0]
-    fixed = None if not isinstance(batch, int) else int(batch)
-    d = meta.get("decode", {})
-    default = DecodeSettings(**{k: d[k] for k in
-                                ("score_threshold", "nms_iou", "max_grasps", "class_aware",
-                                 "max_per_class", "rank_decay", "vote_iou")
-                                if k in d})
-    # The parameters go to the device once and the call is jitted: a host pytree passed on
-    # every call is copied again each time (batch 1 on this CPU: 99.5 ms against 43 ms).
-    return Predictor(jax.jit(exported.call), jax.device_put(params), image_size=s,
-                     crop=meta.get("crop", "centre") if crop is None else crop,
-                     settings=settings or default, batch=fixed,
-                     n_classes=int(meta.get("n_classes", 1)), class_names=meta.get("class_names"),
-                     description=f"bundle {directory}", origin=meta.get("origin"),
-                     train_data=meta.get("train_data"), foreign_crop=foreign_crop)
-
-
-def is_bundle(directory) -> bool:
-    return (Path(directory) / BUNDLE_JSON).is_file()

@@ -6,7 +6,9 @@ A shipped model is an exported bundle (``predictor.py`` describes its files) in
     name            "cornell"
     recipe          the training recipe ("cornell_jacquard_cpu")
     training_data   {"description", "n_images", "source_ids"}: the images that trained it
-    reproduce       {"command", "commit", "checkpoint"}: how to train and export it again
+    reproduce       {"train", "export", "commit", "export_commit", "checkpoint"}: how to
+                    train and export it again ("previous_export": the export of the bundle
+                    it was exported again from, when it was)
     accuracy        {"text", "source"}: its measured accuracy and the report that measured it
     categories      the category names (None: one class)
     image_size      the model's input side in pixels

@@ -168,7 +168,7 @@ class TTAPredictor:
         # what the base holds and was trained on (eval and predict print and record them)
         self.origin = dict(getattr(base, "origin", None) or {})
         self.train_data = dict(getattr(base, "train_data", None) or {})
-        self.tta = self.spec.text
+        self.tta, self.runtime = self.spec.text, getattr(base, "runtime", "jax")
         self.description = f"{base.description} with TTA {self.spec.text} " \
                            f"({len(self.spec.views)} views)"
 
