@@ -1,11 +1,12 @@
 """The shipped models (graspformer_jax/assets/models/<name>): each loads by name, predicts
-finite grasps inside a real image, and matches its record. A missing bundle fails here, loudly:
-the package promises these models."""
+finite grasps inside a real image, and matches its record; its ONNX graph gives the same grasps
+through onnxruntime. A missing bundle fails here, loudly: the package promises these models."""
 
 import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from graspformer_jax import inference
@@ -19,7 +20,8 @@ IMAGES = {"cornell": ROOT / "graspformer_jax" / "assets" / "cornell_mini" / "01"
           "pcd0105r.png",
           # a test scene (not one it trained on) for the multi-object model
           "scenes": SCENES / "10299.jpg"}
-MAX_MEGABYTES = 15
+# The weights twice: params.msgpack (the XLA runtime) and inside model.onnx, about 11 MB each.
+MAX_MEGABYTES = 25
 
 
 @pytest.mark.parametrize("name", shipped.SHIPPED)
@@ -57,3 +59,20 @@ def test_a_shipped_model_loads_predicts_and_matches_its_record(name):
         assert -90 <= g["theta_deg"] < 90 and 0 <= g["score"] <= 1
         if record["categories"]:
             assert g["class_name"] in record["categories"]
+
+
+@pytest.mark.parametrize("name", shipped.SHIPPED)
+def test_a_shipped_model_carries_its_onnx_graph_with_the_same_grasps(name):
+    """The graph was checked against the live model at export (recorded), and onnxruntime's
+    grasps on the model's real image are the XLA runtime's: same count, order and classes,
+    boxes within 1e-3 px (float rounding, in the image's pixels)."""
+    pytest.importorskip("onnxruntime")  # the extra 'onnx' (in 'dev')
+    bundle = json.loads((shipped.MODELS_DIR / name / "bundle.json").read_text())
+    assert bundle["formats"] == ["jax", "onnx"] and bundle["onnx"]["symbolic_batch"]
+    assert max(bundle["onnx"]["verification"]["max_abs_diff"].values()) <= 1e-4
+    rgb = read_rgb(IMAGES[name])
+    xla = inference.load(name).predict_arrays([rgb])[0].grasps
+    onnx = inference.load(name, runtime="onnx").predict_arrays([rgb])[0].grasps
+    assert len(xla) == len(onnx) > 0
+    np.testing.assert_array_equal(onnx[:, 5], xla[:, 5])
+    np.testing.assert_allclose(onnx, xla, rtol=0, atol=1e-3)
