@@ -40,7 +40,10 @@ from pathlib import Path
 
 from graspformer_jax.cli import (
     command,
+    count_arg,
     crop_arg,
+    decode_value,
+    positive_count_arg,
     quiet_libraries,
     rank_decay_arg,
 )
@@ -51,6 +54,7 @@ from graspformer_jax.evaluation.validation import MAPG_RANK_DECAY
 from graspformer_jax.fileio import atomic_write_text
 from graspformer_jax.inference.options import (
     add_filter_arguments,
+    add_keep_arguments,
     add_model_arguments,
     model_line,
     open_cli_model,
@@ -69,26 +73,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, metavar="DIR",
                    help="report folder (default: <checkpoint>/eval-<data folder name>; for a "
                         "shipped model eval/<model>-<data folder name>)")
-    p.add_argument("--batch-size", type=int, default=8,
+    p.add_argument("--batch-size", type=positive_count_arg, default=8,
                    help="images per model call (default: %(default)s)")
-    p.add_argument("--top-k-accuracy", "--k", dest="top_k_accuracy", type=int, default=5,
-                   metavar="K",
+    p.add_argument("--top-k-accuracy", "--k", dest="top_k_accuracy", type=positive_count_arg,
+                   default=5, metavar="K",
                    help="top-K accuracy: correct when any of the K best grasps is (default: "
                         "%(default)s; --k is the old spelling)")
-    p.add_argument("--candidates", "--top-k", dest="candidates", type=int, default=100,
-                   metavar="N", help="candidate grasps per image before NMS, for a checkpoint "
-                                     "(a bundle's is fixed at export) (default: %(default)s; "
-                                     "--top-k is the old spelling)")
+    p.add_argument("--candidates", "--top-k", dest="candidates", type=positive_count_arg,
+                   default=100, metavar="N",
+                   help="candidate grasps per image before NMS, for a checkpoint (a bundle's "
+                        "is fixed at export) (default: %(default)s; --top-k is the old "
+                        "spelling)")
     add_filter_arguments(p)
-    p.add_argument("--max-grasps", type=_optional_int, default=None,
-                   help="grasps kept per image after NMS: N or 'all' (default: the model's: a "
-                        f"bundle's stored value, else {DecodeSettings.max_grasps})")
-    p.add_argument("--max-per-class", type=_optional_int, default=None,
-                   help="grasps kept per predicted category per image: N or 'all' (default: "
-                        "the model's; all)")
-    p.add_argument("--rank-decay", type=_decay, default="auto",
+    add_keep_arguments(p)
+    p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
                    help="score each predicted category's r-th grasp x DECAY**r: a number in "
-                        "(0, 1], 'none', or 'auto' (default: the model's, else "
+                        "(0, 1] or 'none' (default: the model's, else "
                         f"{MAPG_RANK_DECAY} when the data and the model have categories)")
     p.add_argument("--nms", choices=("per-category", "class-agnostic"), default=None,
                    help="NMS among grasps of one predicted category, or among all (default: "
@@ -103,40 +103,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exclude-train", action="store_true",
                    help="drop the images that trained the model (by source id, as recorded in "
                         "the checkpoint or bundle) (default: keep them, with a warning)")
-    p.add_argument("--limit", type=int, default=None,
+    p.add_argument("--limit", type=positive_count_arg, default=None,
                    help="evaluate only the first N images (default: all)")
-    p.add_argument("--pictures", type=int, default=3,
+    p.add_argument("--pictures", type=count_arg, default=3,
                    help="best and worst PNGs each (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress line (default: shown)")
     return p
 
 
-_ALL = "all"  # --max-grasps / --max-per-class 'all': no cap (None is "not given")
-
-
-def _optional_int(text: str):
-    if text.lower() in ("all", "none"):
-        return _ALL
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer or 'all', got {text!r}")
-    return value
-
-
-def _decay(text: str):
-    """``--rank-decay``: ``"auto"``, None for ``none``, else a number in (0, 1]."""
-    if text.lower() == "auto":
-        return "auto"
-    return None if text.lower() == "none" else rank_decay_arg(text)
-
-
 def decode_settings(args, source, predictor) -> DecodeSettings:
-    """The model's decoding settings with the command line's changes; ``--rank-decay auto``:
-    the model's when it stores one, else ``MAPG_RANK_DECAY`` when both the data and the
-    model have categories, else none."""
+    """The model's decoding settings with the command line's changes; without
+    ``--rank-decay``: the model's when it stores one, else ``MAPG_RANK_DECAY`` when both the
+    data and the model have categories, else none."""
     base = predictor.settings
-    decay = args.rank_decay
-    if decay == "auto":
+    decay = decode_value(args.rank_decay)
+    if args.rank_decay is None:
         decay = base.rank_decay
         if decay is None and source.has_categories and predictor.n_classes > 1:
             decay = MAPG_RANK_DECAY
@@ -144,7 +125,7 @@ def decode_settings(args, source, predictor) -> DecodeSettings:
              "vote_iou": args.vote_iou, "max_grasps": args.max_grasps,
              "max_per_class": args.max_per_class,
              "class_aware": None if args.nms is None else args.nms == "per-category"}
-    changes = {k: (None if v == _ALL else v) for k, v in given.items() if v is not None}
+    changes = {k: decode_value(v) for k, v in given.items() if v is not None}
     return dataclasses.replace(base, rank_decay=decay, **changes)
 
 

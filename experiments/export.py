@@ -9,15 +9,19 @@
 ``--name NAME`` writes a shipped model into the package (``graspformer_jax/assets/models/NAME``,
 opened by ``inference.load("NAME")`` and ``predict --model NAME``): the bundle with its ONNX
 graph, without the orbax copy of the parameters, plus ``record.json`` with the recipe, the
-training images' ids, the commands and commit that reproduce it and the accuracy given with
-``--accuracy``.
+training images' ids,
+the commands and commit that reproduce it, the accuracy given with ``--accuracy`` and the
+limits given with ``--limits`` (what the model saw, said where a user meets it). A shipped
+model's files hold no path of this machine: the run folder is named as the training command
+names it (``--workdir``, else ``runs/<folder name>``).
 
 ``--checkpoint`` may also name a bundle or a shipped model: it is exported again with the same
-parameters and stored settings (its record's accuracy, training command and commit kept unless
-a flag gives them), e.g. to add ``model.onnx``. Exports the latest (final) parameters of a
-workdir unless ``--which best``; prints and records in ``bundle.json`` which step it holds
-(``origin``: step, best/latest, EMA or raw) and the training images (``train_data``: source
-ids and sizes, for ``experiments.eval``'s overlap check and ``predict``'s crop check).
+parameters and stored settings (its record's accuracy, limits, training command and commit
+kept unless a flag gives them), e.g. to add ``model.onnx``. Exports the latest (final)
+parameters of a workdir unless ``--which best``; prints and records in ``bundle.json`` which
+step it holds (``origin``: step, best/latest, EMA or raw) and the training images
+(``train_data``: source ids and sizes, for ``experiments.eval``'s overlap check and
+``predict``'s crop check).
 Writes ``OUT/bundle.json`` (image size, crop, decode defaults, I/O), ``config.json``,
 ``params.msgpack`` (one portable file), ``params_orbax/`` and ``inference.jaxexport``: a
 serialized ``jax.export`` of ``f(params, images (B, S, S, 3) uint8) -> top-K candidate grasps and
@@ -43,9 +47,13 @@ from pathlib import Path
 from graspformer_jax.cli import (
     add_vote_iou_argument,
     command,
+    count_or_all_arg,
     crop_arg,
+    decode_value,
+    positive_count_arg,
     quiet_libraries,
     rank_decay_arg,
+    unit_interval_arg,
 )
 from graspformer_jax.errors import EXIT_NOT_REPRODUCED, ConfigError
 from graspformer_jax.evaluation.decode import DecodeSettings
@@ -54,6 +62,7 @@ from graspformer_jax.inference.export import (
     REPO_ROOT,
     export_bundle,
     open_source,
+    run_folder,
     shipped_record,
 )
 from graspformer_jax.inference.predictor import describe_origin
@@ -89,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--accuracy-source", default="", metavar="PATH",
                    help="with --name: the report that measured --accuracy (default: a "
                         "source bundle's record, else none)")
+    p.add_argument("--limits", default="", metavar="TEXT",
+                   help="with --name: what a user must know of where the model works, e.g. "
+                        "'its categories do not carry over to real photos'; printed in "
+                        "predict's and serve's model line (default: a source bundle's record, "
+                        "else 'saw only <its training data>; other cameras, objects, "
+                        "backgrounds and clutter are untested')")
     p.add_argument("--training-data", default="", metavar="TEXT",
                    help="with --name: how to describe the training images (default: a "
                         "source bundle's record, else their count and folder, from the "
@@ -103,28 +118,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--which", default="latest", choices=("best", "latest"),
                    help="checkpoint step of a workdir (default: latest, the final parameters; "
                         "'best' was chosen on the validation split)")
-    p.add_argument("--candidates", "--top-k", dest="candidates", type=int, default=None,
-                   metavar="N", help="candidate grasps per image the device function returns, "
-                                     "before NMS (default: a source bundle's, else 100; "
-                                     "--top-k is the old spelling)")
+    p.add_argument("--candidates", "--top-k", dest="candidates", type=positive_count_arg,
+                   default=None, metavar="N",
+                   help="candidate grasps per image the device function returns, before NMS "
+                        "(default: a source bundle's, else 100; --top-k is the old spelling)")
     p.add_argument("--crop", type=crop_arg, default=None,
                    help="crop policy stored in the bundle (default: a source bundle's, else "
                         "the training data's, else centre)")
-    p.add_argument("--max-grasps", type=int, default=None,
-                   help="grasps kept per image after NMS, stored as the bundle's default "
-                        f"(default: a source bundle's, else {DecodeSettings.max_grasps})")
-    p.add_argument("--max-per-class", type=int, default=None,
-                   help="grasps kept per predicted category, stored (default: a source "
-                        "bundle's, else no cap)")
+    p.add_argument("--max-grasps", type=count_or_all_arg, default=None, metavar="N",
+                   help="grasps kept per image after NMS, stored as the bundle's default: N or "
+                        f"'all' (default: a source bundle's, else {DecodeSettings.max_grasps})")
+    p.add_argument("--max-per-class", type=count_or_all_arg, default=None, metavar="N",
+                   help="grasps kept per predicted category, stored: N or 'all' (default: a "
+                        "source bundle's, else all)")
     p.add_argument("--rank-decay", type=rank_decay_arg, default=None, metavar="DECAY",
-                   help="each predicted category's r-th grasp scored x DECAY**r, stored "
-                        "(default: a source bundle's, else off; 1 is off)")
-    p.add_argument("--score-threshold", type=float, default=None,
-                   help="drop grasps scoring below this, stored (default: a source bundle's, "
-                        f"else {DecodeSettings.score_threshold})")
-    p.add_argument("--nms-iou", type=float, default=None,
-                   help="rotated NMS overlap, stored (default: a source bundle's, else "
-                        f"{DecodeSettings.nms_iou})")
+                   help="each predicted category's r-th grasp scored x DECAY**r, stored: a "
+                        "number in (0, 1] or 'none' (default: a source bundle's, else none)")
+    p.add_argument("--score-threshold", type=unit_interval_arg, default=None, metavar="S",
+                   help="drop grasps scoring below this, in [0, 1], stored (default: a source "
+                        f"bundle's, else {DecodeSettings.score_threshold})")
+    p.add_argument("--nms-iou", type=unit_interval_arg, default=None, metavar="IOU",
+                   help="rotated NMS overlap in [0, 1], stored (default: a source bundle's, "
+                        f"else {DecodeSettings.nms_iou})")
     add_vote_iou_argument(p, "; stored (a source bundle's unless given)")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP}; recorded in bundle.json and applied when the bundle is "
@@ -137,15 +152,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def record_for(args, src, argv) -> dict | None:
-    """The shipped model's record (``--name``), or None for a plain bundle; a source bundle's
-    record gives what the flags leave out, and its export command is kept as
+    """The shipped model's record (``--name``), or None for a plain bundle. Its export
+    command is this one without ``--out`` and ``--force`` (a shipped model's home is the
+    package) and with the run folder named as the training command names it. A source
+    bundle's record gives what the flags leave out, and its export command is kept as
     ``previous_export``."""
     if not args.name:
         return None
     old = src.record or {}
     reproduce, accuracy = old.get("reproduce", {}), old.get("accuracy", {})
-    checkpoint = src.origin.get("checkpoint")
-    workdir = Path(checkpoint).parents[1] if checkpoint else Path(args.checkpoint)
+    kept = without_out(list(sys.argv[1:] if argv is None else argv))
     previous = {k: reproduce[k] for k in ("export", "export_commit") if k in reproduce} or None
     return shipped_record(
         args.name, src.cfg, src.train_data, src.class_names,
@@ -153,18 +169,31 @@ def record_for(args, src, argv) -> dict | None:
         accuracy_source=args.accuracy_source or accuracy.get("source") or "",
         training_description=args.training_data or old.get("training_data", {}).get(
             "description", ""),
-        workdir=str(workdir), origin=src.origin,
+        workdir=str(run_folder(src.origin, args.checkpoint)), origin=src.origin,
         train_command=args.train_command or reproduce.get("train", ""),
         train_commit=args.train_commit or reproduce.get("commit", ""),
-        export_command=shlex.join(["python", "-m", "experiments.export",
-                                   *(sys.argv[1:] if argv is None else argv)]),
-        previous_export=previous)
+        limits=args.limits or old.get("limits", ""), previous_export=previous,
+        export_command=shlex.join(["python", "-m", "experiments.export", *kept]))
+
+
+def without_out(words: list[str]) -> list[str]:
+    """Command-line words without ``--out DIR`` (or ``--out=DIR``) and ``--force``."""
+    kept, skip = [], False
+    for word in words:
+        if skip or word == "--force" or word.startswith("--out="):
+            skip = False
+        elif word == "--out":
+            skip = True
+        else:
+            kept.append(word)
+    return kept
 
 
 def export_options(args, src) -> dict:
-    """``export_bundle``'s settings: each flag given, else the source's."""
+    """``export_bundle``'s settings: each flag given, else the source's (``all`` / ``none``
+    switch a stored cap or decay off)."""
     def given(flag, default):
-        return default if flag is None else flag
+        return default if flag is None else decode_value(flag)
 
     st = src.settings
     settings = DecodeSettings(
@@ -196,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     diffs = {"jax": meta["verification"]["max_abs_diff"]}
     if meta["onnx"]:
         diffs["onnx"] = meta["onnx"]["verification"]["max_abs_diff"]
-    print(json.dumps({"out": str(out), "step": meta["step"], "origin": src.origin,
+    print(json.dumps({"out": str(out), "step": meta["step"], "origin": meta["origin"],
                       "image_size": meta["image_size"], "tta": meta["tta"],
                       "crop": meta["crop"], "formats": meta["formats"],
                       "symbolic_batch": meta["symbolic_batch"], "platforms": meta["platforms"],

@@ -192,6 +192,9 @@ def test_service_answers_what_the_predictor_gives(server, bundle):
     png = cv2.imdecode(np.frombuffer(base64.b64decode(body["drawing_png_base64"]), np.uint8),
                        cv2.IMREAD_COLOR)
     assert png.shape == (480, 640, 3)
+    # max_grasps=all: no cap beyond the model's own, as --max-grasps all means on the CLIs
+    status, body = request("POST", f"{url}/predict?max_grasps=all", data=IMAGE.read_bytes())
+    assert status == 200 and len(body["grasps"]) == 6
     status, info = request("GET", f"{url}/model")
     assert status == 200 and info["input_size"] == SIZE and info["batch_sizes"] == [1, 2, 4]
     assert info["categories"] is None and info["decode"]["max_grasps"] == 6
@@ -224,6 +227,8 @@ BAD = [
     ("20,000 x 20,000 px", png_of_size(20_000, 20_000), {}, 413, "20000x20000"),
     ("truncated PNG", None, {}, 422, "cannot be decoded"),
     ("bad max_grasps", None, {"query": "?max_grasps=lots"}, 400, "max_grasps"),
+    ("max_grasps=0", None, {"query": "?max_grasps=0"}, 400, "positive integer or 'all'"),
+    ("max_grasps=-1", None, {"query": "?max_grasps=-1"}, 400, "positive integer or 'all'"),
 ]
 
 
@@ -272,6 +277,20 @@ def test_concurrent_clients_are_all_answered(server, bundle):
                                                                  abs=0.02)
     status, health = request("GET", f"{url}/health")
     assert sum(health["batches"].values()) >= 3  # every predict request ran in some call
+
+
+def test_a_shipped_models_banner_and_model_info_say_its_limits():
+    """``serve --model scenes`` prints the model line and answers ``GET /model`` with the
+    limits its record carries (the same line predict prints)."""
+    from graspformer_jax.inference.live import model_line
+
+    pred = inference.load("scenes", precompile=False)
+    limits = pred.record["limits"]
+    assert "do not carry over to real photos" in limits
+    assert f"limits: {limits}" in model_line(pred, "scenes")
+    stats = service.Stats()
+    svc = service.Service(pred, "scenes", service.Batcher(pred, 1, stats), stats)
+    assert svc.model_info()["limits"] == limits
 
 
 def test_sigterm_stops_it_cleanly(server):
