@@ -38,6 +38,10 @@ def onnx_path(directory: Path, meta: dict) -> Path:
 def _session(path: Path) -> ort.InferenceSession:
     options = ort.SessionOptions()
     options.log_severity_level = 3  # errors only: not the optimiser's notes on every load
+    # Idle worker threads sleep instead of spinning: on a CPU shared with other work (a robot's
+    # other processes; here the 2-core machine under load) spinning doubled the batch-1
+    # latency of the shipped cornell model (27-35 ms against 17.5 ms; benchmarks/README.md).
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     available = ort.get_available_providers()
     providers = [p for p in PROVIDERS if p in available] or available
     try:
