@@ -219,14 +219,16 @@ def test_exporting_a_bundle_again_as_a_shipped_model_keeps_it(exported, tmp_path
     assert export_cli.main([*argv, "--format", "jax"]) == 0
     new = json.loads((again / bundle_lib.BUNDLE_JSON).read_text())
     assert new["formats"] == ["jax"] and not (again / bundle_lib.ONNX_FILE).exists()
-    for key in ("decode", "crop", "top_k", "refine_angle", "tta", "origin", "train_data",
+    for key in ("decode", "crop", "top_k", "refine_angle", "tta", "train_data",
                 "class_names", "image_size"):
         assert new[key] == meta[key], key
-    assert new["decode"]["max_grasps"] == 5 and new["origin"]["step"] == 4
+    assert new["decode"]["max_grasps"] == 5
+    # a shipped model names its run folder as its training command does, not this machine's
+    assert new["origin"] == {**meta["origin"], "checkpoint": "runs/run/checkpoints/4"}
     assert (again / bundle_lib.PARAMS_FILE).read_bytes() == \
         (out / bundle_lib.PARAMS_FILE).read_bytes()
     record = json.loads((again / "record.json").read_text())
-    assert record["reproduce"]["checkpoint"] == meta["origin"]
+    assert record["reproduce"]["checkpoint"] == new["origin"]
     assert "previous_export" not in record["reproduce"]  # the source bundle had no record
     batch = images(2, seed=5)
     np.testing.assert_array_equal(inference.load(again).run_batch(batch)["grasps"],
