@@ -50,9 +50,12 @@ def convert(model_cfg, params, image_size: int, *, top_k: int, refine: bool,
     for log in loggers:
         log.setLevel(logging.ERROR)
     try:
+        # prefer_native: LayerNorm as the one LayerNormalization op (opset 17) rather than its
+        # mean/variance arithmetic: the shipped cornell model's batch-1 call 14.4 ms against
+        # 16.2 ms through onnxruntime, the same outputs to 1e-6 (benchmarks/README.md)
         return to_onnx(lambda images: run(host, images), inputs=[spec], opset=ONNX_OPSET,
                        model_name="graspformer", input_names=[ONNX_INPUT],
-                       output_names=list(OUTPUT_NAMES))
+                       output_names=list(OUTPUT_NAMES), normalization_mode="prefer_native")
     except Exception as err:  # the converter's failures come in many types
         hint = "; try --fixed-batch" if symbolic_batch else ""
         raise InferenceError(f"jax2onnx could not convert the model (batch {batch}): "
