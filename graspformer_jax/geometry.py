@@ -21,6 +21,8 @@ pairs at once (:func:`intersection_area`; tests check it against shapely to 1e-9
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 #: The rectangle metric's thresholds: a grasp is correct when its angle is within this many
@@ -212,6 +214,14 @@ def iou_upper_bound(grasps_a, grasps_b) -> np.ndarray:
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 
 
+@functools.lru_cache(maxsize=8)
+def _strictly_upper(n: int) -> np.ndarray:
+    """(n, n) bool, True above the diagonal (read-only: shared between calls)."""
+    mask = np.triu(np.ones((n, n), bool), 1)
+    mask.flags.writeable = False
+    return mask
+
+
 def pairs_may_exceed(grasps, threshold: float, groups=None) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs ``(first, later)``, ``first < later``, of the (N, 5) grasps whose IoU may
     exceed ``threshold``; every other pair's IoU provably does not. ``groups``: an optional
@@ -220,16 +230,17 @@ def pairs_may_exceed(grasps, threshold: float, groups=None) -> tuple[np.ndarray,
     the larger) and then :func:`iou_upper_bound`. Returns two (P,) int64 arrays."""
     g = np.asarray(grasps, np.float64).reshape(-1, 5)
     x, y, w, h = g[:, 0], g[:, 1], np.abs(g[:, 2]), np.abs(g[:, 3])
-    reach, area = np.hypot(w, h) / 2, w * h
-    mask = np.triu(np.ones((len(g), len(g)), bool), 1)  # (N, N): first < later
+    mask = _strictly_upper(len(g))  # (N, N): first < later
     if groups is not None:
         labels = np.asarray(groups).reshape(-1)
-        mask &= labels[:, None] == labels[None, :]
+        mask = mask & (labels[:, None] == labels[None, :])
     if threshold < 0:  # every IoU (>= 0) exceeds it
         return np.nonzero(mask)
-    mask &= np.hypot(x[:, None] - x, y[:, None] - y) <= reach[:, None] + reach
-    mask &= np.minimum(area[:, None], area) > threshold * np.maximum(area[:, None], area)
-    first, later = np.nonzero(mask)
+    reach, area = np.hypot(w, h) / 2, w * h
+    dx, dy, both = x[:, None] - x, y[:, None] - y, reach[:, None] + reach
+    mask = mask & (dx * dx + dy * dy <= both * both)  # the circumscribed circles meet
+    small, large = np.minimum(area[:, None], area), np.maximum(area[:, None], area)
+    first, later = np.nonzero(mask & (small > threshold * large))
     maybe = iou_upper_bound(g[first], g[later]) > threshold
     return first[maybe], later[maybe]
 
