@@ -22,6 +22,7 @@ from collections.abc import Callable
 
 from graspformer_jax.data.transforms import parse_crop
 from graspformer_jax.errors import EXIT_BAD_INPUT, ConfigError, GraspformerError
+from graspformer_jax.evaluation.decode import check_vote_iou
 from graspformer_jax.library_logs import drop_library_noise
 
 
@@ -155,9 +156,6 @@ def decode_value(value):
 
 def _vote_iou_arg(text: str) -> float:
     """``--vote-iou`` values: ``decode.check_vote_iou``'s rule, as an argparse error."""
-    # here, not at the top: evaluation.decode imports jax (seconds), which data_prep never needs
-    from graspformer_jax.evaluation.decode import check_vote_iou
-
     try:
         return check_vote_iou(text)
     except ValueError as err:

@@ -282,7 +282,7 @@ def test_concurrent_clients_are_all_answered(server, bundle):
 def test_a_shipped_models_banner_and_model_info_say_its_limits():
     """``serve --model scenes`` prints the model line and answers ``GET /model`` with the
     limits its record carries (the same line predict prints)."""
-    from graspformer_jax.inference.live import model_line
+    from graspformer_jax.inference.options import model_line
 
     pred = inference.load("scenes", precompile=False)
     limits = pred.record["limits"]
