@@ -53,7 +53,8 @@ from graspformer_jax.training.checkpoints import abstract_params  # noqa: E402
 # and the short modules fill in at the end, so both workers finish together.
 LONGEST_FIRST = (
     "test_end_to_end.py", "test_loop.py", "test_loop_sharded.py", "test_device_check.py",
-    "test_cv.py", "test_inference.py", "test_train_cli.py", "test_readme.py", "test_step.py",
+    "test_cv.py", "test_inference.py", "test_onnx.py", "test_train_cli.py", "test_readme.py",
+    "test_step.py",
     "test_sweep.py", "test_cv_ensemble.py", "test_distributed.py", "test_vmrd_training.py",
     "test_swin.py", "test_detector.py",
 )
