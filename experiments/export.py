@@ -229,8 +229,9 @@ def main(argv: list[str] | None = None) -> int:
                       "image_size": meta["image_size"], "tta": meta["tta"],
                       "crop": meta["crop"], "formats": meta["formats"],
                       "symbolic_batch": meta["symbolic_batch"], "platforms": meta["platforms"],
-                      "megabytes": bundle_megabytes(out), "max_abs_diff_vs_live": diffs},
-                     indent=1))
+                      "megabytes": bundle_megabytes(out), "max_abs_diff_vs_live": diffs["jax"],
+                      **({"onnx_max_abs_diff_vs_live": diffs["onnx"]} if "onnx" in diffs
+                         else {})}, indent=1))
     bad = [fmt for fmt, diff in diffs.items() if max(diff.values()) > MAX_EXPORT_DIFF]
     if bad:
         print(f"error: the exported {' and '.join(bad)} function does not reproduce the live "
