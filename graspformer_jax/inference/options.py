@@ -24,7 +24,8 @@ from graspformer_jax.inference.shipped import DEFAULT_MODEL, SHIPPED
 
 
 def add_model_arguments(p: argparse.ArgumentParser) -> None:
-    """``--checkpoint`` / ``--model`` / ``--which``, as predict, eval and serve read them."""
+    """``--checkpoint`` / ``--model`` / ``--which`` / ``--runtime``, as predict, eval and serve
+    read them (:func:`open_cli_model`)."""
     p.add_argument("--checkpoint", default=None, metavar="DIR",
                    help="training workdir, its checkpoints/ or a step folder, or an export "
                         "bundle (default: the shipped model --model names)")
