@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -188,7 +189,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"warning: {overlap['n_images']} of {overlap['n_eval_images']} images in "
               f"{args.data} trained this model (e.g. {overlap['ids'][0]}): an accuracy on them "
               "is not a held-out result; --exclude-train drops them", file=sys.stderr)
-    result = {"checkpoint": str(where), "which": args.which,
+    result = {"checkpoint": str(where), "which": args.which, "data": str(args.data),
+              "command": shlex.join(["python", "-m", "experiments.eval",
+                                     *(sys.argv[1:] if argv is None else argv)]),
               "origin": predictor.origin, "train_overlap": overlap,
               "model": predictor.description,
               "record": getattr(predictor, "record", None) or None,  # a checkpoint's TTA: none

@@ -61,6 +61,7 @@ from graspformer_jax.inference.export import (
     FORMATS,
     REPO_ROOT,
     export_bundle,
+    held_out_entry,
     open_source,
     run_folder,
     shipped_record,
@@ -98,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--accuracy-source", default="", metavar="PATH",
                    help="with --name: the report that measured --accuracy (default: a "
                         "source bundle's record, else none)")
+    p.add_argument("--held-out", action="append", default=[], type=Path, metavar="REPORT",
+                   help="an experiments.eval report.json of this model on images that neither "
+                        "trained nor picked it, recorded with its command in record.json "
+                        "(repeatable; default: none)")
     p.add_argument("--limits", default="", metavar="TEXT",
                    help="with --name: what a user must know of where the model works, e.g. "
                         "'its categories do not carry over to real photos'; printed in "
@@ -151,12 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def record_for(args, src, argv) -> dict | None:
+def record_for(args, src, argv, held_out=()) -> dict | None:
     """The shipped model's record (``--name``), or None for a plain bundle. Its export
     command is this one without ``--out`` and ``--force`` (a shipped model's home is the
     package) and with the run folder named as the training command names it. A source
     bundle's record gives what the flags leave out, and its export command is kept as
-    ``previous_export``."""
+    ``previous_export``; ``held_out``: the ``--held-out`` reports (:func:`read_held_out`), else
+    the source bundle's."""
     if not args.name:
         return None
     old = src.record or {}
@@ -173,7 +179,18 @@ def record_for(args, src, argv) -> dict | None:
         train_command=args.train_command or reproduce.get("train", ""),
         train_commit=args.train_commit or reproduce.get("commit", ""),
         limits=args.limits or old.get("limits", ""), previous_export=previous,
+        held_out=list(held_out) or accuracy.get("held_out"),
         export_command=shlex.join(["python", "-m", "experiments.export", *kept]))
+
+
+def read_held_out(path: Path) -> dict:
+    """One ``--held-out`` report as the record keeps it; ConfigError naming the file when it
+    cannot be read or is not an eval report."""
+    try:
+        report = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ConfigError(f"{path}: cannot read an eval report ({err})") from err
+    return held_out_entry(report, str(path))
 
 
 def without_out(words: list[str]) -> list[str]:
@@ -215,13 +232,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is None and args.name is None:
         raise ConfigError("--out DIR is required (or --name NAME for a shipped model)")
     out = Path(args.out) if args.out else MODELS_DIR / args.name
+    held_out = [read_held_out(path) for path in args.held_out]  # bad files: before any work
     quiet_libraries()
     src = open_source(args.checkpoint, which=args.which)
     print(f"exporting {describe_origin(src.origin)} of {args.checkpoint}", file=sys.stderr)
     meta = export_bundle(src.cfg, src.params, out, symbolic_batch=not args.fixed_batch,
                          source=str(args.checkpoint), origin=src.origin,
                          train_data=src.train_data, overwrite=args.force, orbax=not args.name,
-                         record=record_for(args, src, argv), **export_options(args, src))
+                         record=record_for(args, src, argv, held_out),
+                         **export_options(args, src))
     diffs = {"jax": meta["verification"]["max_abs_diff"]}
     if meta["onnx"]:
         diffs["onnx"] = meta["onnx"]["verification"]["max_abs_diff"]

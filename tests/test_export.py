@@ -76,14 +76,10 @@ def test_existing_output_is_not_replaced_silently(run):
         export_bundle(cfg, params, out)
 
 
-def test_export_name_writes_a_shipped_bundle_with_its_record(tmp_path, random_params):
-    """--name: the bundle without the orbax copy, and record.json with the recipe, the
-    checkpoint's training ids, a training command that rebuilds its config, the export
-    command, the accuracy given and the input size; inference.load attaches the record."""
+def fake_run(tmp_path, random_params):
+    """``(config, run folder)``: a step-3 checkpoint of random tiny parameters."""
     import optax
 
-    from experiments import export as export_cli
-    from graspformer_jax.inference import shipped
     from graspformer_jax.training import checkpoints as ck
     from graspformer_jax.training.state import TrainState
 
@@ -97,6 +93,17 @@ def test_export_name_writes_a_shipped_bundle_with_its_record(tmp_path, random_pa
     ckpt.save(3, state, iterator_state={}, val_accuracy=None,
               meta={"config": config_lib.to_dict(cfg), "train_data": TRAIN_DATA})
     ckpt.close()
+    return cfg, work
+
+
+def test_export_name_writes_a_shipped_bundle_with_its_record(tmp_path, random_params):
+    """--name: the bundle without the orbax copy, and record.json with the recipe, the
+    checkpoint's training ids, a training command that rebuilds its config, the export
+    command, the accuracy given and the input size; inference.load attaches the record."""
+    from experiments import export as export_cli
+    from graspformer_jax.inference import shipped
+
+    cfg, work = fake_run(tmp_path, random_params)
     out = tmp_path / "demo"
     argv = ["--checkpoint", str(work), "--name", "demo", "--out", str(out), "--accuracy",
             "3/4 top-1", "--accuracy-source", "docs/x.md", "--fixed-batch",
@@ -126,6 +133,34 @@ def test_export_name_writes_a_shipped_bundle_with_its_record(tmp_path, random_pa
     assert config_lib.build_config("cornell_sample_cpu", sets) == cfg  # it rebuilds the run
     loaded = inference.load(out, precompile=False)
     assert loaded.record == record and loaded.settings.max_grasps == 20
+
+
+def test_held_out_reports_go_into_the_record_and_bad_ones_are_refused(tmp_path, random_params,
+                                                                       capsys):
+    from experiments import export as export_cli
+    from graspformer_jax.inference import shipped
+
+    _, work = fake_run(tmp_path, random_params)
+    report = {"data": "../shared/data/cornell_crops", "n_images": 160, "accuracy": 0.9,
+              "top_k_accuracy": 1.0, "k": 5, "per_image": [],
+              "command": "python -m experiments.eval --data x --exclude-train",
+              "train_overlap": {"n_images": 3, "excluded": True}}
+    good, leaky, other = tmp_path / "good.json", tmp_path / "leaky.json", tmp_path / "x.json"
+    good.write_text(json.dumps(report))
+    leaky.write_text(json.dumps({**report, "train_overlap": {"n_images": 3, "excluded": False}}))
+    other.write_text("{}")
+    base = ["--checkpoint", str(work), "--name", "demo", "--format", "jax", "--fixed-batch"]
+    assert export_cli.main([*base, "--out", str(tmp_path / "a"), "--held-out", str(good)]) == 0
+    (entry,) = shipped.read_record(tmp_path / "a")["accuracy"]["held_out"]
+    assert entry == {k: report[k] for k in ("data", "command", "n_images", "accuracy",
+                                            "top_k_accuracy", "k")}
+    for bad, why in ((leaky, "3 of its images trained the model"), (other, "not an "),
+                     (tmp_path / "none.json", "cannot read")):
+        capsys.readouterr()
+        assert export_cli.main([*base, "--out", str(tmp_path / "b"), "--held-out",
+                                str(bad)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and str(bad) in err[0] and why in err[0]
 
 
 # ----------------------------------------------------------------------------- portable records

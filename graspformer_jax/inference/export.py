@@ -348,6 +348,22 @@ def run_name(folder, train_command: str = "") -> str:
         return f"runs/{folder.name}"
 
 
+def held_out_entry(report: dict, where: str = "report") -> dict:
+    """What a shipped model's record keeps of one ``experiments.eval`` report on held-out
+    images: the data, image count, top-1 / top-k accuracy and the command that gave them.
+    ConfigError naming ``where`` when ``report`` is not such a report."""
+    keys = ("data", "command", "n_images", "accuracy", "top_k_accuracy", "k")
+    missing = [k for k in keys if k not in report]
+    if missing:
+        raise ConfigError(f"{where}: not an experiments.eval report.json (no "
+                          f"{', '.join(missing)})")
+    overlap = report.get("train_overlap") or {}
+    if overlap.get("n_images") and not overlap.get("excluded"):
+        raise ConfigError(f"{where}: {overlap['n_images']} of its images trained the model; "
+                          "a held-out figure needs eval --exclude-train or other images")
+    return {k: report[k] for k in keys}
+
+
 def portable(value, folder, name: str):
     """``value`` (a JSON value: nested dicts, lists, strings) with every path of this
     machine taken out: the run ``folder`` (absolute) written as ``name``, any other absolute
@@ -445,7 +461,8 @@ def shipped_record(name: str, train_cfg, train_data: dict, categories, *, accura
                    workdir: str = "", origin: dict | None = None,
                    export_command: str = "", train_command: str = "",
                    train_commit: str = "", limits: str = "",
-                   previous_export: dict | None = None) -> dict:
+                   previous_export: dict | None = None,
+                   held_out: list[dict] | None = None) -> dict:
     """The ``record.json`` of a shipped model (layout in ``inference/shipped.py``):
     ``reproduce.commit`` is the tree that trained it (``train_commit``, default the exporting
     tree's), ``reproduce.export_commit`` the exporting tree's; ``limits`` what a user must
@@ -453,7 +470,9 @@ def shipped_record(name: str, train_cfg, train_data: dict, categories, *, accura
     model line. The run ``workdir`` is named as the training command names it
     (``reproduce.run``, :func:`run_name`), and no path of this machine is kept
     (:func:`portable`). ``previous_export`` (the ``export`` and ``export_commit`` of the
-    bundle this one was exported again from) is kept as ``reproduce.previous_export``."""
+    bundle this one was exported again from) is kept as ``reproduce.previous_export``;
+    ``held_out`` (:func:`held_out_entry` of each evaluation on images that neither trained
+    nor picked the model) as ``accuracy.held_out``."""
     ids = list(train_data.get("source_ids") or ())
     folder = Path(workdir or ".").absolute()
     run = run_name(workdir or ".", train_command)
@@ -469,7 +488,8 @@ def shipped_record(name: str, train_cfg, train_data: dict, categories, *, accura
                       "export_commit": repo_commit(),
                       "checkpoint": dict(origin or {}),
                       **({"previous_export": previous_export} if previous_export else {})},
-        "accuracy": {"text": accuracy or "not measured", "source": accuracy_source or None},
+        "accuracy": {"text": accuracy or "not measured", "source": accuracy_source or None,
+                     **({"held_out": list(held_out)} if held_out else {})},
         "categories": list(categories) if categories else None,
         "image_size": int(train_cfg.data.image_size),
     }
