@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -52,11 +53,12 @@ from graspformer_jax.evaluation import report as report_lib
 from graspformer_jax.evaluation.decode import DecodeSettings
 from graspformer_jax.evaluation.validation import MAPG_RANK_DECAY
 from graspformer_jax.fileio import atomic_write_text
-from graspformer_jax.inference.live import model_line, open_cli_model
 from graspformer_jax.inference.options import (
     add_filter_arguments,
     add_keep_arguments,
     add_model_arguments,
+    model_line,
+    open_cli_model,
 )
 from graspformer_jax.inference.tta import SPEC_HELP
 
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     quiet_libraries()
     source = report_lib.open_source(args.data, split=args.split, crop=args.crop)
     predictor, where = open_cli_model(args.checkpoint, args.model, which=args.which,
-                                      top_k=args.candidates, tta=args.tta)
+                                      runtime=args.runtime, top_k=args.candidates, tta=args.tta)
     print(model_line(predictor, where), file=sys.stderr)
     source, overlap = check_overlap(source, predictor, args, where)
     settings = predictor.settings = decode_settings(args, source, predictor)
@@ -187,7 +189,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"warning: {overlap['n_images']} of {overlap['n_eval_images']} images in "
               f"{args.data} trained this model (e.g. {overlap['ids'][0]}): an accuracy on them "
               "is not a held-out result; --exclude-train drops them", file=sys.stderr)
-    result = {"checkpoint": str(where), "which": args.which,
+    result = {"checkpoint": str(where), "which": args.which, "data": str(args.data),
+              "command": shlex.join(["python", "-m", "experiments.eval",
+                                     *(sys.argv[1:] if argv is None else argv)]),
               "origin": predictor.origin, "train_overlap": overlap,
               "model": predictor.description,
               "record": getattr(predictor, "record", None) or None,  # a checkpoint's TTA: none

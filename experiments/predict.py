@@ -54,11 +54,12 @@ from graspformer_jax.inference.frames import (
     iter_frames,
     read_images,
 )
-from graspformer_jax.inference.live import model_line, open_cli_model
 from graspformer_jax.inference.options import (
     add_decode_arguments,
     add_model_arguments,
     decode_overrides,
+    model_line,
+    open_cli_model,
 )
 from graspformer_jax.inference.predictor import FOREIGN_CROP_POLICIES
 from graspformer_jax.inference.tta import SPEC_HELP
@@ -113,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         if not images:
             raise ConfigError(f"none of the {len(failed)} images could be read (named above)")
     predictor, where = open_cli_model(args.checkpoint, args.model, which=args.which,
-                                      foreign_crop=args.foreign_crop, tta=args.tta)
+                                      runtime=args.runtime, foreign_crop=args.foreign_crop,
+                                      tta=args.tta)
     print(model_line(predictor, where), file=sys.stderr)
     predictor.settings = dataclasses.replace(predictor.settings, **decode_overrides(args))
     if args.frames is not None:

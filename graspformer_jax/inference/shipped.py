@@ -11,6 +11,7 @@ A shipped model is an exported bundle (``predictor.py`` describes its files) in
     reproduce       {"run", "train", "export", "commit", "export_commit", "checkpoint"}: how
                     to train and export it again; paths are relative (the run folder is
                     ``run``, as the training command writes it), none of the exporting machine
+                    ("previous_export": the export of the bundle it was exported again from)
     accuracy        {"text", "source"}: its measured accuracy and the report that measured it
     categories      the category names (None: one class)
     image_size      the model's input side in pixels
