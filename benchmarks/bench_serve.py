@@ -26,9 +26,9 @@ Starts the service as a subprocess on 127.0.0.1 (a free port); each client sends
 * ``alloc``: what the first batches allocate, in a fresh process doing what the service's
   threads do: the RSS after loading, after the warm-up on the model thread, after each 10
   batch-8 calls there, and after each 50 decodes + crops on the read threads.
-* ``stop``: SIGTERM to a fresh service (``--grace-s``) while 16 clients send ordinary
-  requests and four large JPEGs (``--big-mb``) are being uploaded: every request sent before
-  the signal must be answered (200 or 503); the seconds to exit.
+* ``stop``: SIGTERM to a fresh service (once per ``--grace-s`` value) while 16 clients send
+  ordinary requests and four large JPEGs (``--big-mb``) are being uploaded: every request
+  sent before the signal must be answered (200 or 503); the seconds to exit.
 * ``sweep``: with ``--max-batch-sweep``, the 16-client level on a service of each
   ``--max-batch``.
 * ``first``: a new process's first grasps (``inference.load`` + ``predict``) with an empty
@@ -114,8 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the service's --max-batch (default: the service's own)")
     p.add_argument("--max-batch-sweep", default="2,4,8,16",
                    help="--max-batch values the sweep part serves (default: %(default)s)")
-    p.add_argument("--grace-s", type=float, default=10.0,
-                   help="the stop part's --grace-s (default: %(default)s)")
+    p.add_argument("--grace-s", default="10,1",
+                   help="the stop part's --grace-s values, one stop each, comma-separated "
+                        "(default: %(default)s: the default, and one the large uploads outlast)")
     p.add_argument("--big-mb", type=float, default=56.0,
                    help="size of each of the stop part's four large JPEGs (default: "
                         "%(default)s)")
@@ -436,7 +437,7 @@ def alloc_part(args) -> list:
 def big_jpeg(megabytes: float) -> bytes:
     """A noise JPEG of about ``megabytes`` MB (quality 100), the size of a camera's raw-ish
     frame; decodable, under the service's pixel limit."""
-    side = int((megabytes * 1e6 / 2.3) ** 0.5)  # ~2.3 bytes per noise pixel at quality 100
+    side = int((megabytes * 1e6 / 1.98) ** 0.5)  # ~1.98 bytes per noise pixel at quality 100
     rgb = np.random.default_rng(0).integers(0, 256, (side, side, 3), np.uint8)
     ok, data = cv2.imencode(".jpg", rgb, [cv2.IMWRITE_JPEG_QUALITY, 100])
     return data.tobytes()
@@ -472,21 +473,27 @@ async def stop_load(url: str, proc: subprocess.Popen, data: bytes, big: bytes,
             "outcomes": outcomes}
 
 
-def stop_part(args) -> dict:
+def stop_once(args, grace_s: float, data: bytes, big: bytes) -> dict:
     """SIGTERM under load, with four large uploads in flight (the issue's failure)."""
-    data = Path(args.image).read_bytes()
-    big = big_jpeg(args.big_mb)
-    proc, url, _ = start_service(args, extra=["--grace-s", str(args.grace_s)])
+    proc, url, _ = start_service(args, extra=["--grace-s", str(grace_s)])
     run = asyncio.run(stop_load(url, proc, data, big, after_s=1.0))
     out = proc.stdout.read().splitlines()
     before = [o for o in run.pop("outcomes") if o["sent_before_stop"]]
     answered = [o for o in before if o["outcome"] in (200, 503)]
-    return {**run, "grace_s": args.grace_s, "big_upload_mb": round(len(big) / 1e6, 1),
+    print(f"stop, --grace-s {grace_s:g}: {len(answered)} of {len(before)} answered, exit "
+          f"{run['exit_code']} after {run['exit_s']} s", flush=True)
+    return {**run, "grace_s": grace_s, "big_upload_mb": round(len(big) / 1e6, 1),
             "sent_before_stop": len(before), "answered_200_or_503": len(answered),
             "answered_503": sum(o["outcome"] == 503 for o in before),
             "big_answered": sum(o["big"] and o["outcome"] == 200 for o in before),
             "unanswered_samples": [o["outcome"] for o in before if o not in answered][:3],
             "service_lines": out}
+
+
+def stop_part(args) -> list[dict]:
+    """:func:`stop_once` for each ``--grace-s`` value."""
+    data, big = Path(args.image).read_bytes(), big_jpeg(args.big_mb)
+    return [stop_once(args, float(g), data, big) for g in args.grace_s.split(",")]
 
 
 # ----------------------------------------------------------------------------- sweep
@@ -582,10 +589,11 @@ def goals(payload: dict) -> dict:
         out["rss_slope_mib_per_1000"] = {str(lv["clients"]): lv["rss_slope_mib_per_1000"]
                                          for lv in payload["soak"]["levels"]}
     if "stop" in payload:
-        s = payload["stop"]
-        out["stop"] = {"answered": f"{s['answered_200_or_503']}/{s['sent_before_stop']}",
-                       "exit_s": s["exit_s"], "exit_code": s["exit_code"],
-                       "within_grace_plus_2": s["exit_s"] <= s["grace_s"] + 2}
+        out["stop"] = [{"grace_s": s["grace_s"],
+                        "answered": f"{s['answered_200_or_503']}/{s['sent_before_stop']}",
+                        "exit_s": s["exit_s"], "exit_code": s["exit_code"],
+                        "within_grace_plus_2": s["exit_s"] <= s["grace_s"] + 2}
+                       for s in payload["stop"]]
     if "first_call" in payload:
         out["second_process_first_grasps_s"] = payload["first_call"]["filled_cache"][
             "process_s"]
@@ -642,12 +650,14 @@ def markdown(payload: dict) -> str:
         text += "## What the first batches allocate\n\n" + markdown_table(
             [{"step": a, "RSS MiB": b} for a, b in payload["alloc"]], ["step", "RSS MiB"]) + "\n"
     if "stop" in payload:
-        s = payload["stop"]
-        text += (f"## SIGTERM under load\n\n16 clients and four {s['big_upload_mb']} MB JPEG "
-                 f"uploads, SIGTERM after 1 s, --grace-s {s['grace_s']:g}: "
-                 f"{s['answered_200_or_503']} of {s['sent_before_stop']} requests sent "
-                 f"before it answered ({s['answered_503']} with 503; {s['big_answered']} of "
-                 f"the 4 large ones 200), exit {s['exit_code']} after {s['exit_s']} s.\n\n")
+        text += "## SIGTERM under load\n\n"
+        for s in payload["stop"]:
+            text += (f"- 16 clients and four {s['big_upload_mb']} MB JPEG uploads, SIGTERM "
+                     f"after 1 s, --grace-s {s['grace_s']:g}: {s['answered_200_or_503']} of "
+                     f"{s['sent_before_stop']} requests sent before it answered "
+                     f"({s['answered_503']} with 503; {s['big_answered']} of the 4 large "
+                     f"ones 200), exit {s['exit_code']} after {s['exit_s']} s.\n")
+        text += "\n"
     if "sweep" in payload:
         rows = [{"--max-batch": lv["max_batch"], "req/s": lv["req_per_s"],
                  "p50 ms": lv["p50_ms"], "p99 ms": lv["p99_ms"],

@@ -183,13 +183,11 @@ def bundle(tmp_path_factory, random_params):
     return out
 
 
-@pytest.fixture(scope="module")
-def server(bundle):
+def start_server(bundle, *extra) -> tuple[subprocess.Popen, str, list[str]]:
     """``(process, base URL, lines printed)``: the service started as a user would."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "experiments.serve", "--checkpoint", str(bundle), "--port", "0",
-         "--max-batch", "4", "--max-pixels", "10000000", "--grace-s", str(GRACE_S)],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+         *extra], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)})
     lines, url, deadline = [], None, time.time() + 600
     while url is None and time.time() < deadline:
@@ -200,6 +198,14 @@ def server(bundle):
         if line.startswith("ready: "):
             url = line.split()[1]
     assert url, "the service did not start:\n" + "\n".join(lines)
+    return proc, url, lines
+
+
+@pytest.fixture(scope="module")
+def server(bundle):
+    """``(process, base URL, lines printed)`` of the module's service."""
+    proc, url, lines = start_server(bundle, "--max-batch", "4", "--max-pixels", "10000000",
+                                    "--grace-s", str(GRACE_S))
     yield proc, url, lines
     if proc.poll() is None:
         proc.kill()
@@ -466,6 +472,28 @@ def wait_in_flight(url: str, n: int) -> None:
     while request("GET", f"{url}/health")[1]["in_flight"] < n + 1:
         assert time.monotonic() < deadline, "the uploads never reached the service"
         time.sleep(0.05)
+
+
+def test_a_second_ctrl_c_ends_the_grace_at_once(bundle):
+    """SIGINT (Ctrl-C) starts the same stop; a second one answers what is left with a 503 at
+    once instead of at the end of --grace-s (30 s here), and the service exits 0."""
+    proc, url, _ = start_server(bundle, "--grace-s", "30")
+    try:
+        slow = Upload(int(url.rsplit(":", 1)[1]), IMAGE.read_bytes(), seconds=60)
+        slow.start()
+        wait_in_flight(url, 1)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.5)
+        second_at = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+        slow.join(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and time.monotonic() - second_at < 5, out
+    assert slow.status == 503 and slow.answered - second_at < 2
+    assert "drained: 0 of 1 answered, 1 refused (503)" in out and "Traceback" not in out
 
 
 def test_sigterm_answers_what_it_received_then_exits(server):
