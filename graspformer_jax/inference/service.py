@@ -271,7 +271,8 @@ class Batcher:
     ``max_batch``), on a thread of its own ("model"), and each batch's post-processing
     (:meth:`answer`: NMS, source pixels, filters, records) on another ("post") while the next
     batch runs, so that the event loop only reads requests and writes answers; at most
-    :data:`POST_BACKLOG` batches wait for "post"."""
+    :data:`POST_BACKLOG` batches wait for "post". A batch with nothing queued behind it is
+    post-processed on the model thread in the same call (one thread hop fewer)."""
 
     def __init__(self, predictor, max_batch: int, stats: Stats):
         self.predictor, self.stats = predictor, stats
@@ -331,6 +332,10 @@ class Batcher:
                 answers.append(err)
         return answers
 
+    def answer_batch(self, jobs: list[Job], inputs: np.ndarray) -> list:
+        """:meth:`network` then :meth:`finish`, in one call (on the model thread)."""
+        return self.finish(jobs, self.network(inputs))
+
     async def _next_batch(self) -> list[Job]:
         """The jobs waiting now, at least one and at most the largest batch; those whose
         request is gone (answered 503 at a stop) are left out."""
@@ -350,7 +355,12 @@ class Batcher:
             jobs = await self._next_batch()
             self.stats.batches[len(jobs)] = self.stats.batches.get(len(jobs), 0) + 1
             inputs = np.stack([j.model_input for j in jobs])
+            alone = self.queue.empty()  # no batch behind this one to overlap with
             try:
+                if alone:  # network and post-processing in one call: one thread hop fewer
+                    settle(jobs, await loop.run_in_executor(self.device, self.answer_batch,
+                                                            jobs, inputs))
+                    continue
                 outputs = await loop.run_in_executor(self.device, self.network, inputs)
             except Exception as err:  # a model failure answers its requests with a 500
                 settle(jobs, [err] * len(jobs))
