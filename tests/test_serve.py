@@ -131,33 +131,6 @@ def test_concurrent_requests_are_batched_in_one_model_call():
     assert service.batch_buckets(8) == (1, 2, 4, 8) and service.batch_buckets(6) == (1, 2, 4, 6)
 
 
-def test_a_queue_behind_a_batch_is_post_processed_while_the_next_batch_runs():
-    """Five requests at once, two a call: the first two batches (others queued behind them)
-    are post-processed on the "post" thread, the last (nothing behind it) on the model thread;
-    every answer is its own image's."""
-    fake, threads = SlowPredictor(), []
-
-    class Watched(service.Batcher):
-        def answer(self, job, output):
-            threads.append(threading.current_thread().name.split("_")[0])
-            return super().answer(job, output)
-
-    async def go():
-        batcher = Watched(fake, 2, service.Stats())
-        images = [np.full((8, 8, 3), v, np.uint8) for v in (10, 20, 30, 40, 50)]
-        pending = [asyncio.create_task(batcher.submit(im, (0, 0, 8), 8, 8)) for im in images]
-        await asyncio.sleep(0)  # all five queued before the loop takes the first batch
-        task = asyncio.create_task(batcher.run())
-        answers = await asyncio.gather(*pending)
-        task.cancel()
-        batcher.close()
-        return answers
-
-    answers = asyncio.run(go())
-    assert fake.calls == [2, 2, 1] and threads == ["post"] * 4 + ["model"]
-    assert [records[0]["x"] for _, records in answers] == [1, 2, 3, 4, 5]
-
-
 def test_query_parameters_are_read_as_the_clis_read_their_flags():
     q = service.read_query({"max_grasps": "3", "min_score": "0.25", "draw": "1"})
     assert q == service.Query(max_grasps=3, min_score=0.25, draw=True)

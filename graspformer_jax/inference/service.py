@@ -18,9 +18,10 @@ model) and ``score``; a grasp whose centre lies outside the image (a crop that p
 never returned. Concurrent requests are batched (:class:`Batcher`): while the model runs, the
 requests that arrive wait in a queue, and the next model call takes all of them (up to
 ``max_batch``, padded to a power of two so that only a few batch shapes are ever compiled;
-all are compiled before the service listens); the post-processing of a batch (NMS, the map
-back to source pixels, the records) runs on a thread of its own while the next batch is in
-the network.
+all are compiled before the service listens); the post-processing of the whole batch (NMS,
+the map back to source pixels, the filters, the records) runs with it on the model's thread,
+and the images are decoded on threads of their own, so the event loop only reads requests
+and writes answers.
 
 Stopping (:class:`Drain`): on SIGTERM or SIGINT the service stops listening, answers every
 request already received (a body still arriving included) within the grace period, answers
@@ -40,7 +41,6 @@ import asyncio
 import base64
 import concurrent.futures
 import dataclasses
-import functools
 import os
 import signal
 import struct
@@ -201,11 +201,6 @@ def read_query(query, min_score: float = 0.0) -> Query:
 
 # ----------------------------------------------------------------------------- batching
 
-#: Batches whose post-processing may wait for its thread (the model runs ahead at most this
-#: far; the post-processing is much faster than the network, so it rarely waits at all).
-POST_BACKLOG = 2
-
-
 def batch_buckets(max_batch: int) -> tuple[int, ...]:
     """The batch sizes the model is run at: powers of two below ``max_batch``, and it."""
     sizes, b = [], 1
@@ -268,11 +263,11 @@ class Job:
 
 class Batcher:
     """Runs the model on the queued jobs, as many per call as are waiting (at most
-    ``max_batch``), on a thread of its own ("model"), and each batch's post-processing
-    (:meth:`answer`: NMS, source pixels, filters, records) on another ("post") while the next
-    batch runs, so that the event loop only reads requests and writes answers; at most
-    :data:`POST_BACKLOG` batches wait for "post". A batch with nothing queued behind it is
-    post-processed on the model thread in the same call (one thread hop fewer)."""
+    ``max_batch``), and each batch's post-processing (:meth:`answer`: NMS, source pixels,
+    filters, records) in the same call, on a thread of its own ("model"), so that the event
+    loop only reads requests and writes answers. (A second thread that post-processed one
+    batch while the next was in the network served the same requests/s on 2 CPU cores:
+    benchmarks/results/serve.md.)"""
 
     def __init__(self, predictor, max_batch: int, stats: Stats):
         self.predictor, self.stats = predictor, stats
@@ -282,7 +277,6 @@ class Batcher:
         self.device_candidates = getattr(predictor, "device_candidates", True)  # not TTA
         self.queue: asyncio.Queue = asyncio.Queue()
         self.device = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="model")
-        self.post = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="post")
 
     async def submit(self, model_input: np.ndarray, box, width: int, height: int,
                      query: Query = Query()) -> tuple[np.ndarray, list[dict]]:
@@ -323,7 +317,7 @@ class Batcher:
         return rows, grasp_records(rows, p.class_names)
 
     def finish(self, jobs: list[Job], outputs: list) -> list:
-        """Each job's answer, or the exception it raised (on the "post" thread)."""
+        """Each job's answer, or the exception it raised."""
         answers = []
         for job, output in zip(jobs, outputs, strict=True):
             try:
@@ -333,7 +327,7 @@ class Batcher:
         return answers
 
     def answer_batch(self, jobs: list[Job], inputs: np.ndarray) -> list:
-        """:meth:`network` then :meth:`finish`, in one call (on the model thread)."""
+        """:meth:`network` then :meth:`finish` (on the model thread)."""
         return self.finish(jobs, self.network(inputs))
 
     async def _next_batch(self) -> list[Job]:
@@ -350,24 +344,16 @@ class Batcher:
     async def run(self) -> None:
         """The batching loop (a task; cancelled when the service stops)."""
         loop = asyncio.get_running_loop()
-        backlog = asyncio.Semaphore(POST_BACKLOG)
         while True:
             jobs = await self._next_batch()
             self.stats.batches[len(jobs)] = self.stats.batches.get(len(jobs), 0) + 1
             inputs = np.stack([j.model_input for j in jobs])
-            alone = self.queue.empty()  # no batch behind this one to overlap with
             try:
-                if alone:  # network and post-processing in one call: one thread hop fewer
-                    settle(jobs, await loop.run_in_executor(self.device, self.answer_batch,
-                                                            jobs, inputs))
-                    continue
-                outputs = await loop.run_in_executor(self.device, self.network, inputs)
+                answers = await loop.run_in_executor(self.device, self.answer_batch, jobs,
+                                                     inputs)
             except Exception as err:  # a model failure answers its requests with a 500
-                settle(jobs, [err] * len(jobs))
-                continue
-            await backlog.acquire()
-            done = loop.run_in_executor(self.post, self.finish, jobs, outputs)
-            done.add_done_callback(functools.partial(_settled, jobs, backlog))
+                answers = [err] * len(jobs)
+            settle(jobs, answers)
 
     def warm_up(self) -> float:
         """Compile every batch size (before the service listens); returns the seconds."""
@@ -375,9 +361,8 @@ class Batcher:
         return self.device.submit(self.single.warm_up, self.buckets).result()
 
     def close(self) -> None:
-        """Wait for the model call and the post-processing in progress, if any."""
+        """Wait for the model call in progress, if any."""
         self.device.shutdown(wait=True)
-        self.post.shutdown(wait=True)
 
 
 def settle(jobs: list[Job], answers: list) -> None:
@@ -390,12 +375,6 @@ def settle(jobs: list[Job], answers: list) -> None:
             job.future.set_exception(answer)
         else:
             job.future.set_result(answer)
-
-
-def _settled(jobs: list[Job], backlog: asyncio.Semaphore, done: asyncio.Future) -> None:
-    backlog.release()
-    error = done.exception()
-    settle(jobs, [error] * len(jobs) if error else done.result())
 
 
 # ----------------------------------------------------------------------------- stopping
