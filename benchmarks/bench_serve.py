@@ -14,10 +14,10 @@ Starts the service as a subprocess on 127.0.0.1 (a free port); each client sends
   (anything but a 200 with grasps), the service's resident memory (RSS) before and after, and
   the model calls' batch sizes (``/health``). With ``--baseline DIR`` (a source tree of
   another version, e.g. ``git archive`` of main) its service runs beside this one and each
-  level runs on it, then on this one, ``--rounds`` times, alternately. Before the load, with
-  the services idle, the in-process predictor (``inference.load`` of the same bundle) is
-  timed on the decoded image (``predict``) and on the file's bytes (decode + ``predict``:
-  what the 1-client overhead is measured against).
+  level runs on this one, then on it, ``--rounds`` times, alternately. At the start of each
+  round, with the services idle, the in-process predictor (``inference.load`` of the same
+  bundle) is timed on the decoded image (``predict``) and on the file's bytes (decode +
+  ``predict``: what the 1-client overhead is measured against), pooled over the rounds.
 * ``soak``: ``--soak`` requests at 1 client, then at 16, with the RSS sampled every 0.25 s
   against the requests answered: its slope after the first 500 requests (MiB per 1,000, a
   least-squares line) and the RSS after the first 1, 10, 100 and 500 requests.
@@ -190,24 +190,34 @@ def percentiles(ms: list[float]) -> dict:
 # ----------------------------------------------------------------------------- in process
 
 
-def in_process(target: str, image: Path, calls: int) -> dict:
-    """Latency of the in-process predictor on the decoded image and on the file's bytes."""
-    predictor = inference.load(target)
+def in_process_times(predictor, image: Path, calls: int) -> dict[str, list[float]]:
+    """Milliseconds and CPU milliseconds of ``calls`` in-process predictor calls on the
+    decoded image (``predict``) and on the file's bytes (``decode_and_predict``)."""
     data = image.read_bytes()
     rgb = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
     predictor.predict(rgb)
     out = {}
     for name, fn in (("predict", lambda: predictor.predict(rgb)),
                      ("decode_and_predict", lambda: predictor.predict(decode_body(data)[0]))):
-        ms, cpu_before = [], time.process_time()
+        ms, cpu = [], []
         for _ in range(calls):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
             ms.append(1000 * (time.perf_counter() - t0))
-        out[name] = {"calls": calls, **percentiles(ms),
-                     "mean_ms": round(statistics.fmean(ms), 1),
-                     "cpu_ms_per_call": round(1000 * (time.process_time() - cpu_before)
-                                              / calls, 1)}
+            cpu.append(1000 * (time.process_time() - c0))
+        out[name], out[f"{name}_cpu"] = ms, cpu
+    return out
+
+
+def in_process_summary(rounds: list[dict]) -> dict:
+    """The rounds' in-process calls pooled: per kind the calls, p50 / p95 / p99, mean and
+    CPU ms per call."""
+    out = {}
+    for name in ("predict", "decode_and_predict"):
+        ms = [t for r in rounds for t in r[name]]
+        cpu = [t for r in rounds for t in r[f"{name}_cpu"]]
+        out[name] = {"calls": len(ms), **percentiles(ms), "mean_ms": round(statistics.fmean(ms), 1),
+                     "cpu_ms_per_call": round(statistics.fmean(cpu), 1)}
     return out
 
 
@@ -316,11 +326,13 @@ def table_part(args, data: bytes) -> dict:
         services["baseline"] = start_service(args, Path(args.baseline))
     try:
         rss_start = {k: rss_mb(proc.pid) for k, (proc, _, _) in services.items()}
-        local = in_process(args.checkpoint or args.model, Path(args.image), args.in_process)
-        levels = {k: [] for k in services}
+        predictor = inference.load(args.checkpoint or args.model)
+        levels, local_rounds = {k: [] for k in services}, []
         for round_ in range(args.rounds):
+            # in process, then each level on each service: the same load for all, alternately
+            local_rounds.append(in_process_times(predictor, Path(args.image), args.in_process))
             for clients in (int(c) for c in args.clients.split(",")):
-                for name in sorted(services, reverse=True):  # baseline first, then this
+                for name in sorted(services, reverse=True):  # this, then the baseline
                     proc, url, _ = services[name]
                     level = measured_level(url, proc.pid, data, clients, args.seconds,
                                            args.requests)
@@ -328,6 +340,7 @@ def table_part(args, data: bytes) -> dict:
                     print(f"{name} {clients} clients: {level['req_per_s']} req/s, p50 "
                           f"{level['p50_ms']} ms, errors {level['errors']}", flush=True)
         model = asyncio.run(get_json(f"{services['this'][1]}/model"))
+        local = in_process_summary(local_rounds)
     finally:
         stopped = {k: stop_service(proc) for k, (proc, _, _) in services.items()}
     return {"in_process": local, "levels": levels, "model": model, "rss_start_mb": rss_start,
