@@ -98,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the mAPg-against-decoding-settings table (default: written)")
     p.add_argument("--crop", type=crop_arg, default=None,
                    help="label-free crop for raw folders: centre, pad, full or x0,y0,side "
-                        "(default: the dataset's: Cornell 140,60,360, VMRD pad, Jacquard full)")
+                        "(default: the dataset's: Cornell the model's own box, else "
+                        "140,60,360; VMRD pad; Jacquard and crop folders full)")
     p.add_argument("--tta", default=None, metavar="SPEC",
                    help=f"{SPEC_HELP} (default: a bundle's own, else a single pass)")
     p.add_argument("--exclude-train", action="store_true",
@@ -128,6 +129,18 @@ def decode_settings(args, source, predictor) -> DecodeSettings:
              "class_aware": None if args.nms is None else args.nms == "per-category"}
     changes = {k: decode_value(v) for k, v in given.items() if v is not None}
     return dataclasses.replace(base, rank_decay=decay, **changes)
+
+
+def model_crop(source, predictor, args) -> None:
+    """Without ``--crop``, a raw Cornell folder is cropped as the model's training frames
+    were (the bundle's or checkpoint's fixed box), not by the layout's default box: a model
+    trained on another crop is scored at the scale it learned."""
+    crop = getattr(predictor, "crop", None)
+    if args.crop is None and getattr(source, "layout", None) == "cornell" and isinstance(
+            crop, (tuple, list)) and tuple(crop) != tuple(source.crop):
+        source.crop = tuple(int(v) for v in crop)
+        print(f"note: cropping the Cornell frames with the model's own box {list(crop)}",
+              file=sys.stderr)
 
 
 def check_overlap(source, predictor, args, where):
@@ -174,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     predictor, where = open_cli_model(args.checkpoint, args.model, which=args.which,
                                       runtime=args.runtime, top_k=args.candidates, tta=args.tta)
     print(model_line(predictor, where), file=sys.stderr)
+    model_crop(source, predictor, args)
     source, overlap = check_overlap(source, predictor, args, where)
     settings = predictor.settings = decode_settings(args, source, predictor)
     out = Path(args.out) if args.out else default_out(args, where)

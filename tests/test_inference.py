@@ -481,3 +481,23 @@ def test_eval_reads_a_folder_of_crops(bundle_dir, tmp_path):
     assert report["n_images"] == 4 and report["settings"]["crop"] == "full"
     assert {r["id"] for r in report["per_image"]} == {
         f"multigrasp/pcd020{n}r_preprocessed_{k}" for n in (1, 2) for k in (1, 2)}
+
+
+def test_eval_crops_cornell_frames_with_the_models_own_box(tmp_path, random_params):
+    """A model trained on another label-free box than Cornell's default is scored on raw
+    Cornell frames through its own box (unless --crop says otherwise)."""
+    from experiments import eval as eval_cli
+    from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
+
+    cfg = config_lib.TrainConfig(data=config_lib.DataConfig(image_size=SIZE))
+    box = (159, 79, 321)
+    bundle = tmp_path / "bundle"
+    export_bundle(cfg, random_params(cfg.model, SIZE), bundle, top_k=20, crop=box,
+                  verify=False, formats=("jax",))
+    args = ["--checkpoint", str(bundle), "--data", str(EMBEDDED_CORNELL), "--limit", "1",
+            "--quiet", "--pictures", "0", "--no-sensitivity"]
+    for extra, want in (([], list(box)), (["--crop", "140,60,360"], [140, 60, 360])):
+        out = tmp_path / f"eval{len(extra)}"
+        assert eval_cli.main([*args, "--out", str(out), *extra]) == 0
+        report = json.loads((out / "report.json").read_text())
+        assert list(report["settings"]["crop"]) == want
