@@ -267,7 +267,7 @@ class Batcher:
     filters, records) in the same call, on a thread of its own ("model"), so that the event
     loop only reads requests and writes answers. (A second thread that post-processed one
     batch while the next was in the network served the same requests/s on 2 CPU cores:
-    benchmarks/results/serve.md.)"""
+    benchmarks/results/serve_post_thread.md.)"""
 
     def __init__(self, predictor, max_batch: int, stats: Stats):
         self.predictor, self.stats = predictor, stats
