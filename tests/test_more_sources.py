@@ -80,5 +80,7 @@ def test_block_cv_of_several_sources_scores_each_apart(tmp_path):
     assert record["parts"]["crops"]["n_images"] == 8 and record["n_images"] == 8
     assert record["parts"]["cornell_mini"]["accuracy"] == record["accuracy"]
     assert summary["parts"]["crops"]["pooled"]["n_images"] == 8
-    assert "| crops | 8 |" in (tmp_path / "cv" / cv.CV_MD).read_text()
+    md = (tmp_path / "cv" / cv.CV_MD).read_text()
+    assert "| crops | 8 |" in md and f"and `{more.src}`" in md  # every source is named
+    assert "| test scenes |" in md  # blocks hold scenes, not objects
     assert cv.load_plan(tmp_path / "cv") == plan

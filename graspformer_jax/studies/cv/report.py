@@ -25,7 +25,8 @@ def summarise(plan: CVPlan, records: Sequence[dict]) -> dict:
     """cv.json's content: per-fold rows, mean +- std over folds, pooled accuracy."""
     records = sorted(records, key=lambda r: r["fold"])
     out = {"recipe": plan.recipe, "overrides": list(plan.overrides), "src": plan.src,
-           "split": plan.split, "n_folds": plan.n_folds, "seed": plan.seed,
+           "more_sources": [m.src for m in plan.more], "split": plan.split,
+           "n_folds": plan.n_folds, "seed": plan.seed,
            "folds_done": len(records), "complete": len(records) == plan.n_folds,
            "eval": config_lib.to_dict(plan.eval), "parameters": "final (latest checkpoint)",
            "folds": [{k: r[k] for k in ("fold", "accuracy", "top_k_accuracy", "n_images",
@@ -128,7 +129,8 @@ def format_markdown(summary: dict) -> str:
     k = summary["eval"]["k"]
     lines = [f"# Cross-validation of `{summary['recipe']}`", "",
              f"{summary['n_folds']}-fold {summary['split']}-wise cross-validation on "
-             f"`{summary['src']}` (seed {summary['seed']}); overrides: "
+             + " and ".join(f"`{s}`" for s in [summary["src"], *summary.get("more_sources", [])])
+             + f" (seed {summary['seed']}); overrides: "
              f"{' '.join(summary['overrides']) or 'none'}. Each fold trained from scratch and "
              "scored on its held-out images with its final parameters (latest checkpoint).",
              f"Folds finished: {summary['folds_done']} of {summary['n_folds']}.", ""]
@@ -170,7 +172,8 @@ def format_markdown(summary: dict) -> str:
                          f"{signed_points(t['diff_mean'])} ± {pct(t['diff_std'])} |")
         lines.append("")
     per_variant = _variant_top1_by_fold(summary)
-    lines += [f"| fold | images | test objects | top-1 | top-{k} | "
+    held_out = "test scenes" if summary["split"] == "block" else "test objects"
+    lines += [f"| fold | images | {held_out} | top-1 | top-{k} | "
               + "".join(f"top-1 {name} | " for name in per_variant) + "step | train min | load |",
               "|---|---|---|---|---|" + "---|" * len(per_variant) + "---|---|---|"]
     for r in summary["folds"]:
