@@ -236,3 +236,14 @@ def test_a_shipped_export_writes_no_path_of_this_machine_and_its_limits(tmp_path
     assert "limits: one object at a time" in shipped.describe(record)
     default = export_lib.shipped_record("demo", cfg, TRAIN_DATA, None)
     assert default["limits"].startswith("saw only 2 images of the embedded Cornell sample")
+
+
+def test_the_training_data_description_names_every_source_of_the_run():
+    """A run over several sources (``data.more_sources``) says so in its record, with the
+    images counted over all of them; a single-source run names its one folder."""
+    one = config_lib.TrainConfig(data=config_lib.DataConfig(source="a/cornell"))
+    assert export_lib.describe_training_data(one, TRAIN_DATA) == "2 images of a/cornell"
+    both = config_lib.TrainConfig(data=config_lib.DataConfig(source="a/cornell",
+                                                             more_sources=("b/crops",)))
+    assert (export_lib.describe_training_data(both, TRAIN_DATA)
+            == "2 images of a/cornell and b/crops")

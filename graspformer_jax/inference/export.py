@@ -442,10 +442,14 @@ def repo_commit(root: Path = REPO_ROOT) -> str | None:
 
 
 def describe_training_data(train_cfg, train_data: dict) -> str:
-    """``"70 images of ../shared/data/cornell_sample (pretrained on ...)"``."""
+    """``"70 images of ../shared/data/cornell_sample (pretrained on ...)"``; a run over
+    several sources names each (``"955 images of A and B"``)."""
     ids = list(train_data.get("source_ids") or ())
     data = train_cfg.data
-    text = f"{len(ids)} images of {data.shards or data.source or 'the embedded Cornell sample'}"
+    sources = [data.shards or data.source or "the embedded Cornell sample"]
+    if not data.shards:
+        sources += [str(s) for s in data.more_sources]
+    text = f"{len(ids)} images of {' and '.join(sources)}"
     if train_cfg.data.extra_train:
         text += f" + {', '.join(map(str, train_cfg.data.extra_train))}"
     pre = train_cfg.pretrain
