@@ -7,7 +7,7 @@
 ``tests/test_readme.py`` runs it and compares its output with the committed picture, so the
 README shows what the code draws now; run it again after the drawing or the shipped model
 changes. The image, ``pcd0119r.png`` of ``graspformer_jax/assets/cornell_mini``, is one of the
-70 images the shipped model trained on.
+59 raw Cornell frames the shipped model trained on.
 """
 
 from __future__ import annotations

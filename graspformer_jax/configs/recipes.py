@@ -68,8 +68,9 @@ def cornell_full_cpu() -> TrainConfig:
     and the 1,056 crops of 528 further scenes in ``../shared/data/cornell_crops``, split by
     blocks of consecutive scene ids with the last 15 % of each source's scenes set apart as a
     test set (``data.test_fraction``); the raw frames visited ``data.repeats`` times as often
-    as the crops; otherwise ``cornell_sample_cpu``. Its cross-validated accuracy, raw frames
-    and crops apart: docs/accuracy.md."""
+    as the crops; 4,000 steps (about 20 minutes on 2 CPU cores; 2,000 scored lower in the
+    block cross-validation); otherwise ``cornell_sample_cpu``. Its cross-validated accuracy,
+    raw frames and crops apart, and the shipped model's on the test block: docs/accuracy.md."""
     base = cornell_sample_cpu()
     return dataclasses.replace(
         base, recipe="cornell_full_cpu",
