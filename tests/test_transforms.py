@@ -142,3 +142,15 @@ def test_to_original_inverts_the_transform(degrees):
 def test_rotation_angles():
     assert transforms.rotation_angles(18)[:3] == [0.0, 20.0, 40.0]
     assert len(transforms.rotation_angles(18)) == 18 and transforms.rotation_angles(1) == [0.0]
+
+
+def test_centres_inside_a_square_and_a_wide_image_by_hand():
+    """Pixel centres at whole numbers: the image spans [-0.5, W - 0.5) x [-0.5, H - 0.5);
+    rows may carry more columns than the five of a grasp (a decoded row's class, score)."""
+    rows = np.array([[-0.5, 0, 10, 5, 0], [-0.51, 0, 10, 5, 0], [99.49, 99.49, 1, 1, 0],
+                     [99.5, 10, 1, 1, 0], [10, 99.5, 1, 1, 0]])
+    assert transforms.centres_inside(rows, 100).tolist() == [True, False, True, False, False]
+    wide = np.array([[600, 470, 9, 9, 0, 1, 0.5], [600, 479.5, 9, 9, 0, 1, 0.5],
+                     [639.4, 0, 9, 9, 0, 1, 0.5]])
+    assert transforms.centres_inside(wide, 640, 480).tolist() == [True, False, True]
+    assert transforms.centres_inside(np.zeros(0), 100).shape == (0,)

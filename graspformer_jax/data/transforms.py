@@ -148,11 +148,14 @@ def rotate_image(image: np.ndarray, degrees: float) -> np.ndarray:
                           flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-def centres_inside(grasps: np.ndarray, size: int) -> np.ndarray:
-    """(N,) bool: grasp centre within the ``size x size`` image ``[-0.5, size - 0.5)``."""
-    g = np.asarray(grasps).reshape(-1, 5)
-    lo, hi = -0.5, size - 0.5
-    return (g[:, 0] >= lo) & (g[:, 0] < hi) & (g[:, 1] >= lo) & (g[:, 1] < hi)
+def centres_inside(grasps: np.ndarray, size: int, height: int | None = None) -> np.ndarray:
+    """(N,) bool: the centre of each (N, 5+) grasp row within the ``size x size`` image
+    (``size x height`` when given), pixel centres at whole numbers: ``[-0.5, size - 0.5) x
+    [-0.5, height - 0.5)``."""
+    g = np.asarray(grasps)
+    g = g.reshape(-1, 5) if g.ndim < 2 else g  # (N, 5+); an empty 1-D array is no grasp
+    height = size if height is None else height
+    return (g[:, 0] >= -0.5) & (g[:, 0] < size - 0.5) & (g[:, 1] >= -0.5) & (g[:, 1] < height - 0.5)
 
 
 def transform_boxes(boxes: np.ndarray, matrix, size: int) -> tuple[np.ndarray, np.ndarray]:

@@ -218,15 +218,6 @@ class Stats:
     started: float = dataclasses.field(default_factory=time.time)
 
 
-def inside_image(rows, width: int, height: int) -> np.ndarray:
-    """(K,) bool: the centre of each (K, 5+) row lies inside a ``width x height`` image, pixel
-    centres at whole numbers: ``[-0.5, width - 0.5) x [-0.5, height - 0.5)`` (the convention
-    of ``transforms.centres_inside``)."""
-    r = np.asarray(rows, np.float64)
-    x, y = r[:, 0], r[:, 1]
-    return (x >= -0.5) & (x < width - 0.5) & (y >= -0.5) & (y < height - 0.5)
-
-
 def box_inside(box, width: int, height: int) -> bool:
     """Whether the crop box ``(x0, y0, side)`` lies within a ``width x height`` image."""
     x0, y0, side = box
@@ -312,7 +303,8 @@ class Batcher:
             rows = decode.select_grasps(output["grasps"], output["classes"], output["scores"],
                                         **kwargs)
         rows = transforms.to_original(rows, job.box, p.image_size)
-        keep = inside_image(rows, job.width, job.height) & (rows[:, 6] >= job.query.min_score)
+        keep = (transforms.centres_inside(rows, job.width, job.height)
+                & (rows[:, 6] >= job.query.min_score))
         rows = rows[keep][:cap]
         return rows, grasp_records(rows, p.class_names)
 
