@@ -84,3 +84,28 @@ def test_block_cv_of_several_sources_scores_each_apart(tmp_path):
     assert "| crops | 8 |" in md and f"and `{more.src}`" in md  # every source is named
     assert "| test scenes |" in md  # blocks hold scenes, not objects
     assert cv.load_plan(tmp_path / "cv") == plan
+
+
+def test_block_cv_variants_score_each_source_apart_too(tmp_path):
+    """A variant added to a finished fold scores every source, and a variant recorded before
+    variants had parts (the main source only) is scored again rather than kept half."""
+    crops = crop_folder(tmp_path / "crops", scenes=range(300, 310))
+    overrides = [*TINY_ONE_ROTATION, FOUR_STEPS, f"data.more_sources={crops}",
+                 "data.test_fraction=0.2", "data.split=block"]
+    plan = cv.make_plan("default", overrides, src=str(EMBEDDED_CORNELL), split="block",
+                        n_folds=2)
+    fold_file = tmp_path / "cv" / "fold0" / cv.FOLD_FILENAME
+    cv.run_cv(plan, tmp_path / "cv", folds=[0], log=lambda text: None)
+    cv.run_cv(plan, tmp_path / "cv", folds=[0], variants=["tta:flip"], log=lambda text: None)
+    variant = json.loads(fold_file.read_text())["variants"]["tta:flip"]
+    assert sorted(variant["parts"]) == ["cornell_mini", "crops"]
+    assert variant["parts"]["crops"]["n_images"] == 8
+    assert variant["parts"]["cornell_mini"]["accuracy"] == variant["accuracy"]
+    record = json.loads(fold_file.read_text())
+    del record["variants"]["tta:flip"]["parts"]
+    fold_file.write_text(json.dumps(record))
+    summary = cv.run_cv(plan, tmp_path / "cv", folds=[0], variants=["tta:flip"],
+                        log=lambda text: None)
+    assert json.loads(fold_file.read_text())["variants"]["tta:flip"]["parts"] == variant["parts"]
+    assert summary["variants"]["tta:flip"]["parts"]["crops"]["pooled"]["n_images"] == 8
+    assert "| tta:flip | crops | 8 |" in (tmp_path / "cv" / cv.CV_MD).read_text()

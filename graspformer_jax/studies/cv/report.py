@@ -114,8 +114,29 @@ def summarise_variants(records: Sequence[dict]) -> dict:
         entry["folds"] = [{"fold": r["fold"], "accuracy": v["accuracy"],
                            "top_k_accuracy": v["top_k_accuracy"]}
                           for v, r in zip(vs, records, strict=True)]
+        entry["parts"] = summarise_parts([{"fold": r["fold"], "parts": v.get("parts")}
+                                          for v, r in zip(vs, records, strict=True)])
         out[name] = entry
     return out
+
+
+def variant_parts_markdown(summary: dict) -> list[str]:
+    """cv.md's lines for each variant's sources scored apart (none when no variant of a
+    plan with further sources has them)."""
+    rows = [(name, source, p) for name, v in summary.get("variants", {}).items()
+            for source, p in (v.get("parts") or {}).items()]
+    if not rows:
+        return []
+    k = summary["eval"]["k"]
+    lines = ["The variants, each source's held-out block apart:", "",
+             f"| variant | source | images | top-1 | top-{k} | pooled top-1 | per fold top-1 |",
+             "|---|---|---|---|---|---|---|"]
+    for name, source, p in rows:
+        per_fold = " ".join(pct(f["accuracy"]) for f in p["folds"])
+        lines.append(f"| {name} | {source} | {p['pooled']['n_images']} | "
+                     f"{pct_pm_of(p['accuracy'])} % | {pct_pm_of(p['top_k_accuracy'])} % | "
+                     f"{pct(p['pooled']['accuracy'])} % | {per_fold} |")
+    return [*lines, ""]
 
 
 def _variant_top1_by_fold(summary: dict) -> dict[str, dict[int, float]]:
@@ -171,6 +192,7 @@ def format_markdown(summary: dict) -> str:
                          f"{signed_points(a['diff_mean'])} ± {pct(a['diff_std'])} | "
                          f"{signed_points(t['diff_mean'])} ± {pct(t['diff_std'])} |")
         lines.append("")
+        lines += variant_parts_markdown(summary)
     per_variant = _variant_top1_by_fold(summary)
     held_out = "test scenes" if summary["split"] == "block" else "test objects"
     lines += [f"| fold | images | {held_out} | top-1 | top-{k} | "

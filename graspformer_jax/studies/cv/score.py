@@ -109,7 +109,7 @@ def evaluate_fold(plan: CVPlan, fold: int, train_dir: Path, out_dir: Path | None
     ema = getattr(cfg.optim, "ema_decay", 0.0) > 0 and not raw
     record = {"evaluated_step": step, "which": "latest", "params": "ema" if ema else "raw",
               "tta": tta, "vote_iou": vote, **result}
-    if plan.more and not variant:  # each source apart; variants score the main one
+    if plan.more:  # each source apart, the headline and every variant
         parts = {plan.source_name: result, **score_more(plan, fold, predictor, out_dir)}
         record["parts"] = {name: {k: r[k] for k in PART_FIELDS} for name, r in parts.items()}
     return record
@@ -147,9 +147,10 @@ def add_variants(record: dict, plan: CVPlan, fold: int, train_dir: Path,
     have = record.setdefault("variants", {})
     added = False
     for v in variants:
-        if v not in have:
+        if v not in have or (plan.more and "parts" not in have[v]):  # older: main source only
             r = evaluate_fold(plan, fold, train_dir, None, v, members)
             have[v] = {k: r[k] for k in ("accuracy", "top_k_accuracy", "grid", "params", "tta",
-                                         "vote_iou", "evaluated_step", "n_images")}
+                                         "vote_iou", "evaluated_step", "n_images", "parts")
+                       if k in r}
             added = True
     return added
