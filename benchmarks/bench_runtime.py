@@ -22,6 +22,9 @@ shipped model (``--check``): the device outputs' largest difference (rows whose 
 within 1e-5 compared with their closest tie) and the decoded grasps (the images whose grasps
 differ by more than 1e-3 px, and whether they are the same set).
 
+Every model here is loaded single-pass (``tta="none"``), a bundle's recorded test-time
+augmentation left off: the stages are one pass's, and the robot's fast path is one pass.
+
 Writes ``benchmarks/results/runtime.json`` and ``runtime.md`` (``--name`` elsewhere).
 Goals (issue 45): post-processing <= 2 ms per frame; predict <= 1.3x the network alone; onnx:
 first grasps <= 1 s after the process starts, peak RSS <= 150 MiB, batch-1 latency within
@@ -120,6 +123,11 @@ def nms_replaced_by(fn):
         decode.rotated_nms = original
 
 
+def single_pass(model: str, runtime: str):
+    """The model on ``runtime``, one pass a frame whatever TTA its bundle records."""
+    return inference.load(model, runtime=runtime, tta="none")
+
+
 def stage_calls(predictor, image_path: str, batch: int) -> dict:
     """``{stage: zero-argument call}`` for one runtime at ``batch`` frames."""
     rgb = read_rgb(image_path)
@@ -154,7 +162,7 @@ def time_ms(fn, calls: int) -> list[float]:
 
 def latency(args) -> dict:
     """Per-frame ms of every stage, runtime and batch: ``{runtime: {batch: {stage: stats}}}``."""
-    models = {rt: inference.load(args.model, runtime=rt) for rt in RUNTIMES}
+    models = {rt: single_pass(args.model, rt) for rt in RUNTIMES}
     calls = {rt: {b: stage_calls(models[rt], args.image, b) for b in (1, 8)} for rt in RUNTIMES}
     samples = {rt: {b: {st: [] for st in STAGES} for b in (1, 8)} for rt in RUNTIMES}
     per_stage = {1: args.calls, 8: max(2, args.calls // 4)}
@@ -180,7 +188,7 @@ def summary(ms: list[float]) -> dict:
 FIRST_GRASPS = """
 import sys
 from graspformer_jax import inference
-grasps = inference.load(sys.argv[1], runtime=sys.argv[2]).predict(sys.argv[3])
+grasps = inference.load(sys.argv[1], runtime=sys.argv[2], tta="none").predict(sys.argv[3])
 print("FIRST", len(grasps), "jax" in sys.modules, flush=True)
 sys.stdin.readline()  # the parent has read the clock
 with open("/proc/self/status") as f:
@@ -223,7 +231,7 @@ def new_process(args) -> dict:
 def agreement(model: str, pattern: str, limit: int | None) -> dict:
     """Both runtimes on every image of ``pattern``: device outputs and decoded grasps."""
     files = sorted(glob.glob(pattern))[:limit]
-    models = {rt: inference.load(model, runtime=rt) for rt in RUNTIMES}
+    models = {rt: single_pass(model, rt) for rt in RUNTIMES}
     outs = {rt: [] for rt in RUNTIMES}
     rows = {rt: [] for rt in RUNTIMES}
     for i in range(0, len(files), 8):

@@ -86,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bundle or checkpoint to serve (default: the shipped --model)")
     p.add_argument("--model", default="cornell",
                    help="shipped model to serve without --checkpoint (default: %(default)s)")
+    p.add_argument("--tta", default="none", metavar="SPEC",
+                   help="the test-time augmentation served and timed in process ('none': one "
+                        "pass, the robot's fast path, whatever the bundle records; a spec, "
+                        "e.g. flip,rot90: that many views a frame; default: %(default)s)")
     p.add_argument("--image", default=str(IMAGE),
                    help="the PNG every request sends (default: a 640x480 Cornell image)")
     p.add_argument("--parts", default="table,soak,alloc,stop,first",
@@ -151,7 +155,7 @@ def start_service(args, root: Path = ROOT, extra=(),
     if args.max_batch and "--max-batch" not in extra:
         extra = ["--max-batch", str(args.max_batch), *extra]
     proc = subprocess.Popen([sys.executable, "-m", "experiments.serve", *which, "--port", "0",
-                             *extra], cwd=root, stdout=subprocess.PIPE,
+                             "--tta", args.tta, *extra], cwd=root, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "PYTHONPATH": str(root), **(env or {})})
     lines = []
@@ -225,21 +229,21 @@ FIRST_CALL = """
 import sys, time
 t0 = time.perf_counter()
 from graspformer_jax import inference
-model = inference.load(sys.argv[1])
+model = inference.load(sys.argv[1], tta=sys.argv[3])
 grasps = model.predict(sys.argv[2])
 print(len(grasps), round(time.perf_counter() - t0, 3))
 """
 
 
-def first_call(target: str, image: Path, cache: Path) -> dict:
-    """Seconds from starting a Python process to its first grasps (``inference.load`` +
-    ``predict``), with an empty compilation cache, then again with the cache it filled."""
+def first_call(target: str, image: Path, cache: Path, tta: str = "none") -> dict:
+    """Seconds from starting a Python process to its first grasps (``inference.load`` with
+    ``tta`` + ``predict``), with an empty compilation cache, then again with the cache it filled."""
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env.update(GRASPFORMER_JAX_CACHE=str(cache), PYTHONPATH=str(ROOT))
     out = {}
     for name in ("empty_cache", "filled_cache"):
         t0 = time.perf_counter()
-        done = subprocess.run([sys.executable, "-c", FIRST_CALL, target, str(image)],
+        done = subprocess.run([sys.executable, "-c", FIRST_CALL, target, str(image), tta],
                               capture_output=True, text=True, env=env, cwd=ROOT, check=True)
         n, inside = done.stdout.split()[-2:]
         out[name] = {"process_s": round(time.perf_counter() - t0, 2),
@@ -326,7 +330,7 @@ def table_part(args, data: bytes) -> dict:
         services["baseline"] = start_service(args, Path(args.baseline))
     try:
         rss_start = {k: rss_mb(proc.pid) for k, (proc, _, _) in services.items()}
-        predictor = inference.load(args.checkpoint or args.model)
+        predictor = inference.load(args.checkpoint or args.model, tta=args.tta)
         levels, local_rounds = {k: [] for k in services}, []
         for round_ in range(args.rounds):
             # in process, then each level on each service: the same load for all, alternately
@@ -415,7 +419,7 @@ def rss():
             return round(int(line.split()[1]) / 1024, 1)
 
 steps = [("loaded", rss())]
-p = inference.load(sys.argv[1], precompile=False)
+p = inference.load(sys.argv[1], precompile=False, tta="none")  # the device path itself
 steps.append(("model loaded", rss()))
 model = cf.ThreadPoolExecutor(1)
 model.submit(p.warm_up, (1, 2, 4, 8)).result()
@@ -551,12 +555,12 @@ def run(args) -> dict:
     if "first" in parts:
         with tempfile.TemporaryDirectory(prefix="bench-serve-cache-") as cache:
             payload["first_call"] = first_call(args.checkpoint or args.model,
-                                               Path(args.image), Path(cache))
+                                               Path(args.image), Path(cache), args.tta)
     payload.update(goals=goals(payload), load_average_after=load_average(),
                    machine=machine_info(),
                    bounds={"seconds": args.seconds, "requests": args.requests,
                            "rounds": args.rounds, "soak": args.soak, "soak_env": args.soak_env,
-                           "baseline": args.baseline})
+                           "baseline": args.baseline, "tta": args.tta})
     return payload
 
 
