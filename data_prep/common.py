@@ -8,8 +8,9 @@ import json
 import sys
 from pathlib import Path
 
-from graspformer_jax.cli import HelpFormatter, crop_arg
+from graspformer_jax.cli import HelpFormatter, crop_arg, positive_count_arg
 from graspformer_jax.data.prepare import format_report
+from graspformer_jax.errors import ConfigError
 from graspformer_jax.fileio import atomic_write_json
 
 
@@ -22,10 +23,11 @@ def base_parser(prog: str, description: str, *, default_crop: str) -> argparse.A
                    help="the raw dataset folder (required; --src is the old spelling)")
     p.add_argument("--out", required=True, type=Path, metavar="DIR",
                    help="output folder: writes DIR/train and DIR/val shard sets (required)")
-    p.add_argument("--size", type=int, default=224, help="model input size S in pixels")
-    p.add_argument("--rotations", type=int, default=18,
+    p.add_argument("--size", type=positive_count_arg, default=224,
+                   help="model input size S in pixels")
+    p.add_argument("--rotations", type=positive_count_arg, default=18,
                    help="training rotations, k*360/R degrees each (18: 20 deg steps)")
-    p.add_argument("--val-rotations", type=int, default=1,
+    p.add_argument("--val-rotations", type=positive_count_arg, default=1,
                    help="validation rotations (1: unrotated)")
     p.add_argument("--val-fraction", type=float, default=0.2,
                    help="fraction of the images (or objects, scenes) held out for validation "
@@ -38,7 +40,8 @@ def base_parser(prog: str, description: str, *, default_crop: str) -> argparse.A
     p.add_argument("--crop", type=crop_arg, default=None,
                    help=f"label-free crop 'x0,y0,side' or centre/pad/full "
                         f"(default: {default_crop})")
-    p.add_argument("--shard-size", type=int, default=256, help="samples per shard file")
+    p.add_argument("--shard-size", type=positive_count_arg, default=256,
+                   help="samples per shard file")
     p.add_argument("--strict", action="store_true",
                    help="turn every skip (NaN rectangle, malformed label file, missing image) "
                         "into an error (default: skip and count)")
@@ -48,7 +51,7 @@ def base_parser(prog: str, description: str, *, default_crop: str) -> argparse.A
                    help="no progress line (default: a progress line with rate and ETA)")
     p.add_argument("--report-json", type=Path, default=None, metavar="FILE",
                    help="also write the closing report as JSON here (default: not written)")
-    p.add_argument("--workers", type=int, default=1,
+    p.add_argument("--workers", type=positive_count_arg, default=1,
                    help="preparation processes (the shards are the same bytes)")
     return p
 
@@ -60,7 +63,19 @@ def add_test_fraction(p: argparse.ArgumentParser) -> None:
                         "to OUT/test and neither trains nor validates")
 
 
+def check_split_args(args) -> None:
+    """The split flags that argparse cannot check alone; ConfigError (one ``error:`` line)."""
+    if args.fold is not None and not (args.folds >= 2 and 0 <= args.fold < args.folds):
+        raise ConfigError(f"--fold {args.fold} of --folds {args.folds}: need --folds >= 2 and "
+                          f"--fold in 0..folds-1")
+    if not 0.0 <= args.val_fraction < 1.0:
+        raise ConfigError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
+    if not 0.0 <= getattr(args, "test_fraction", 0.0) < 1.0:
+        raise ConfigError(f"--test-fraction must be in [0, 1), got {args.test_fraction}")
+
+
 def common_kwargs(args) -> dict:
+    check_split_args(args)
     kwargs = dict(size=args.size, rotations=args.rotations, val_rotations=args.val_rotations,
                   val_fraction=args.val_fraction, seed=args.seed, fold=args.fold,
                   folds=args.folds, shard_size=args.shard_size, strict=args.strict,

@@ -1,9 +1,11 @@
 """The data_prep CLIs as a new user meets them: ``--data`` (``--src`` still accepted), and a
 warning when a split comes out empty (every validation image's labels were garbage) instead of
-a silent "val: 0 samples" and exit 0."""
+a silent "val: 0 samples" and exit 0; a bad count or fraction is one error naming the flag."""
 
 import json
 import shutil
+
+import pytest
 
 from data_prep import cornell as cornell_cli
 from graspformer_jax.data.readers.cornell import EMBEDDED_CORNELL
@@ -46,3 +48,24 @@ def test_garbage_in_the_only_validation_image_warns_naming_the_split(tmp_path, c
                              *ARGS]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and f"{labels}:1" in err
+
+
+@pytest.mark.parametrize("flags,named", [
+    (["--size", "0"], "--size"), (["--rotations", "0"], "--rotations"),
+    (["--val-rotations", "-1"], "--val-rotations"), (["--shard-size", "0"], "--shard-size"),
+    (["--workers", "0"], "--workers"), (["--folds", "1", "--fold", "0"], "--folds"),
+    (["--fold", "5"], "--fold 5"), (["--val-fraction", "1.5"], "--val-fraction"),
+    (["--val-fraction", "nan"], "--val-fraction")])
+def test_a_bad_count_or_fraction_is_one_error_naming_the_flag(tmp_path, capsys, flags, named):
+    """Each once raised a traceback (ValueError, cv2.error) or, --workers 0, ran anyway."""
+    out = tmp_path / "shards"
+    args = ["--data", str(EMBEDDED_CORNELL), "--out", str(out), "--quiet", *flags]
+    try:
+        code = cornell_cli.main(args)
+    except SystemExit as stop:  # argparse's usage error
+        code = stop.code
+    assert code == 2
+    err = capsys.readouterr().err
+    (line,) = [ln for ln in err.splitlines() if "error:" in ln]
+    assert named in line and "Traceback" not in err
+    assert not out.exists()
