@@ -143,8 +143,8 @@ def test_held_out_reports_go_into_the_record_and_bad_ones_are_refused(tmp_path, 
     _, work = fake_run(tmp_path, random_params)
     report = {"data": "../shared/data/cornell_crops", "n_images": 160, "accuracy": 0.9,
               "top_k_accuracy": 1.0, "k": 5, "per_image": [],
-              "command": "python -m experiments.eval --data x --exclude-train",
-              "train_overlap": {"n_images": 3, "excluded": True}}
+              "command": "python -m experiments.eval --data x --exclude-train --tta flip",
+              "tta": "flip", "train_overlap": {"n_images": 3, "excluded": True}}
     good, leaky, other = tmp_path / "good.json", tmp_path / "leaky.json", tmp_path / "x.json"
     good.write_text(json.dumps(report))
     leaky.write_text(json.dumps({**report, "train_overlap": {"n_images": 3, "excluded": False}}))
@@ -153,7 +153,7 @@ def test_held_out_reports_go_into_the_record_and_bad_ones_are_refused(tmp_path, 
     assert export_cli.main([*base, "--out", str(tmp_path / "a"), "--held-out", str(good)]) == 0
     (entry,) = shipped.read_record(tmp_path / "a")["accuracy"]["held_out"]
     assert entry == {k: report[k] for k in ("data", "command", "n_images", "accuracy",
-                                            "top_k_accuracy", "k")}
+                                            "top_k_accuracy", "k", "tta")}
     for bad, why in ((leaky, "3 of its images trained the model"), (other, "not an "),
                      (tmp_path / "none.json", "cannot read")):
         capsys.readouterr()

@@ -350,8 +350,9 @@ def run_name(folder, train_command: str = "") -> str:
 
 def held_out_entry(report: dict, where: str = "report") -> dict:
     """What a shipped model's record keeps of one ``experiments.eval`` report on held-out
-    images: the data, image count, top-1 / top-k accuracy and the command that gave them.
-    ConfigError naming ``where`` when ``report`` is not such a report."""
+    images: the data, image count, top-1 / top-k accuracy, the command that gave them and
+    the test-time augmentation it ran (None: one pass). ConfigError naming ``where`` when
+    ``report`` is not such a report."""
     keys = ("data", "command", "n_images", "accuracy", "top_k_accuracy", "k")
     missing = [k for k in keys if k not in report]
     if missing:
@@ -361,7 +362,7 @@ def held_out_entry(report: dict, where: str = "report") -> dict:
     if overlap.get("n_images") and not overlap.get("excluded"):
         raise ConfigError(f"{where}: {overlap['n_images']} of its images trained the model; "
                           "a held-out figure needs eval --exclude-train or other images")
-    return {k: report[k] for k in keys}
+    return {**{k: report[k] for k in keys}, "tta": report.get("tta")}
 
 
 def portable(value, folder, name: str):
