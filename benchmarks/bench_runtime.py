@@ -8,11 +8,13 @@ frame and for each runtime (``jax``: XLA through the bundle's ``jax.export``; ``
 onnxruntime on its ``model.onnx``), batch 1 and 8: **decode** (``read_rgb`` of the file),
 **crop/resize** (``Predictor.prepare``), **network** (``Predictor.run_batch``: the device
 function, network + top-K candidates), **post-processing** (``decode.select_candidates``,
-``to_original`` and ``grasp_records``: threshold, NMS, ranking, back to the image's pixels) and
+``to_original`` and ``grasp_records``: threshold, NMS, ranking, back to the image's pixels),
 **predict** (``Predictor.predict_arrays`` of the decoded frame: crop, network and
-post-processing), median and p99 in ms per frame (a batch's time / 8 at batch 8). The
-baseline, timed in the same rounds: the post-processing with the NMS it replaced (shapely's
-overlay of every candidate pair, then the greedy pass). Rounds alternate the runtimes' order.
+post-processing) and **predict tta** (the same with the test-time augmentation ``--tta``,
+default ``flip,rot90``: 8 views, the shipped ``cornell``'s default), median and p99 in ms per
+frame (a batch's time / 8 at batch 8). The baseline, timed in the same rounds: the
+post-processing with the NMS it replaced (shapely's overlay of every candidate pair, then the
+greedy pass). Rounds alternate the runtimes' order.
 
 Then a new process's time from its start to its first grasps (``inference.load`` +
 ``predict`` of the file) and its peak RSS (``wait4``), the runtimes alternated, ``--starts``
@@ -22,8 +24,8 @@ shipped model (``--check``): the device outputs' largest difference (rows whose 
 within 1e-5 compared with their closest tie) and the decoded grasps (the images whose grasps
 differ by more than 1e-3 px, and whether they are the same set).
 
-Every model here is loaded single-pass (``tta="none"``), a bundle's recorded test-time
-augmentation left off: the stages are one pass's, and the robot's fast path is one pass.
+Every other stage loads the model single-pass (``tta="none"``), a bundle's recorded test-time
+augmentation left off: they are one pass's, and the robot's fast path is one pass.
 
 Writes ``benchmarks/results/runtime.json`` and ``runtime.md`` (``--name`` elsewhere).
 Goals (issue 45): post-processing <= 2 ms per frame; predict <= 1.3x the network alone; onnx:
@@ -62,7 +64,7 @@ CHECKS = (f"cornell:{SHARED / 'cornell_sample' / '01' / '*r.png'}",
           f"scenes:{SHARED / 'jacquard_scenes' / 'JPEGImages' / '102[4-9]?.jpg'}")
 RUNTIMES = ("jax", "onnx")
 STAGES = ("decode", "crop_resize", "network", "post_processing", "post_processing_shapely",
-          "predict")
+          "predict", "predict_tta")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "%(default)s)")
     p.add_argument("--image", default=str(IMAGE), help="the frame, a 640x480 PNG (default: "
                                                        "a Cornell image of the package)")
+    p.add_argument("--tta", default="flip,rot90", metavar="SPEC",
+                   help="the predict tta stage's test-time augmentation (default: %(default)s)")
     p.add_argument("--rounds", type=int, default=10, help="rounds, runtimes alternated "
                                                           "(default: %(default)s)")
     p.add_argument("--calls", type=int, default=20,
@@ -128,8 +132,9 @@ def single_pass(model: str, runtime: str):
     return inference.load(model, runtime=runtime, tta="none")
 
 
-def stage_calls(predictor, image_path: str, batch: int) -> dict:
-    """``{stage: zero-argument call}`` for one runtime at ``batch`` frames."""
+def stage_calls(predictor, image_path: str, batch: int, with_tta) -> dict:
+    """``{stage: zero-argument call}`` for one runtime at ``batch`` frames (``with_tta``: the
+    same model with the test-time augmentation, for ``predict_tta``)."""
     rgb = read_rgb(image_path)
     model_input, box, _ = predictor.prepare(rgb)
     inputs = np.stack([model_input] * batch)
@@ -148,7 +153,8 @@ def stage_calls(predictor, image_path: str, batch: int) -> dict:
             "crop_resize": lambda: [predictor.prepare(rgb) for _ in range(batch)],
             "network": lambda: predictor.run_batch(inputs), "post_processing": post,
             "post_processing_shapely": post_shapely,
-            "predict": lambda: predictor.predict_arrays([rgb] * batch)}
+            "predict": lambda: predictor.predict_arrays([rgb] * batch),
+            "predict_tta": lambda: with_tta.predict_arrays([rgb] * batch)}
 
 
 def time_ms(fn, calls: int) -> list[float]:
@@ -163,7 +169,9 @@ def time_ms(fn, calls: int) -> list[float]:
 def latency(args) -> dict:
     """Per-frame ms of every stage, runtime and batch: ``{runtime: {batch: {stage: stats}}}``."""
     models = {rt: single_pass(args.model, rt) for rt in RUNTIMES}
-    calls = {rt: {b: stage_calls(models[rt], args.image, b) for b in (1, 8)} for rt in RUNTIMES}
+    tta = {rt: inference.load(args.model, runtime=rt, tta=args.tta) for rt in RUNTIMES}
+    calls = {rt: {b: stage_calls(models[rt], args.image, b, tta[rt]) for b in (1, 8)}
+             for rt in RUNTIMES}
     samples = {rt: {b: {st: [] for st in STAGES} for b in (1, 8)} for rt in RUNTIMES}
     per_stage = {1: args.calls, 8: max(2, args.calls // 4)}
     for r in range(args.rounds):
@@ -267,6 +275,8 @@ def goals(lat: dict, start: dict, checks: list[dict]) -> dict:
         "onnx_over_jax_network_b1": round(o["network"]["median_ms"]
                                           / j["network"]["median_ms"], 3),
         "onnx_within_10pct_b1": o["network"]["median_ms"] <= 1.1 * j["network"]["median_ms"],
+        "predict_tta_over_predict_jax_b1": round(j["predict_tta"]["median_ms"]
+                                                 / j["predict"]["median_ms"], 3),
         "onnx_over_jax_predict_b1": round(o["predict"]["median_ms"]
                                           / j["predict"]["median_ms"], 3),
         "worst_device_diff": worst, "outputs_within_1e-4": worst is not None and worst <= 1e-4,
@@ -278,7 +288,8 @@ def table(payload: dict) -> str:
     lat, start, g = payload["latency"], payload["new_process"], payload["goals"]
     lines = [f"Machine: {payload['machine']['cpu_model']}, {payload['nproc']} cores, load "
              f"{payload['load_before']} before; model `{payload['model']}`, "
-             f"{payload['image_shape'][1]}x{payload['image_shape'][0]} frame.", "",
+             f"{payload['image_shape'][1]}x{payload['image_shape'][0]} frame; predict tta: "
+             f"`{payload['tta']}`.", "",
              "| stage, ms per frame (median / p99) | jax b1 | onnx b1 | jax b8 | onnx b8 |",
              "|---|---|---|---|---|"]
     for st in STAGES:
@@ -308,7 +319,7 @@ def main(argv=None) -> int:
     lat = latency(args)
     start = new_process(args)
     checks = [agreement(*spec.split(":", 1), 8 if args.quick else None) for spec in args.check]
-    payload = {"model": args.model, "image": args.image,
+    payload = {"model": args.model, "image": args.image, "tta": args.tta,
                "image_shape": list(read_rgb(args.image).shape), "nproc": os.cpu_count(),
                "load_before": load_before, "load_after": load_average(),
                "machine": machine_info(), "latency": lat, "new_process": start,
