@@ -89,12 +89,16 @@ def parts_markdown(summary: dict) -> list[str]:
              "pooled over its images):", "",
              f"| source | images | top-1 | top-{k} | pooled top-1 | per fold top-1 |",
              "|---|---|---|---|---|---|"]
-    for name, p in parts.items():
-        per_fold = " ".join(pct(f["accuracy"]) for f in p["folds"])
-        lines.append(f"| {name} | {p['pooled']['n_images']} | {pct_pm_of(p['accuracy'])} % | "
-                     f"{pct_pm_of(p['top_k_accuracy'])} % | {pct(p['pooled']['accuracy'])} % | "
-                     f"{per_fold} |")
+    lines += [f"| {name} | {part_cells(p)}" for name, p in parts.items()]
     return [*lines, ""]
+
+
+def part_cells(p: dict) -> str:
+    """A source's cells of a parts table: images, top-1, top-k, pooled top-1, per fold top-1."""
+    per_fold = " ".join(pct(f["accuracy"]) for f in p["folds"])
+    return (f"{p['pooled']['n_images']} | {pct_pm_of(p['accuracy'])} % | "
+            f"{pct_pm_of(p['top_k_accuracy'])} % | {pct(p['pooled']['accuracy'])} % | "
+            f"{per_fold} |")
 
 
 def summarise_variants(records: Sequence[dict]) -> dict:
@@ -131,11 +135,7 @@ def variant_parts_markdown(summary: dict) -> list[str]:
     lines = ["The variants, each source's held-out block apart:", "",
              f"| variant | source | images | top-1 | top-{k} | pooled top-1 | per fold top-1 |",
              "|---|---|---|---|---|---|---|"]
-    for name, source, p in rows:
-        per_fold = " ".join(pct(f["accuracy"]) for f in p["folds"])
-        lines.append(f"| {name} | {source} | {p['pooled']['n_images']} | "
-                     f"{pct_pm_of(p['accuracy'])} % | {pct_pm_of(p['top_k_accuracy'])} % | "
-                     f"{pct(p['pooled']['accuracy'])} % | {per_fold} |")
+    lines += [f"| {name} | {source} | {part_cells(p)}" for name, source, p in rows]
     return [*lines, ""]
 
 
