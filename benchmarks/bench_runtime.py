@@ -57,6 +57,7 @@ from graspformer_jax.data import transforms  # noqa: E402
 from graspformer_jax.data.readers.sample import read_rgb  # noqa: E402
 from graspformer_jax.evaluation import decode  # noqa: E402
 from graspformer_jax.inference.export_onnx import tie_aware_max_abs_diff  # noqa: E402
+from graspformer_jax.inference.tta import with_tta  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data"
 IMAGE = ROOT / "graspformer_jax" / "assets" / "cornell_mini" / "01" / "pcd0105r.png"
@@ -169,7 +170,7 @@ def time_ms(fn, calls: int) -> list[float]:
 def latency(args) -> dict:
     """Per-frame ms of every stage, runtime and batch: ``{runtime: {batch: {stage: stats}}}``."""
     models = {rt: single_pass(args.model, rt) for rt in RUNTIMES}
-    tta = {rt: inference.load(args.model, runtime=rt, tta=args.tta) for rt in RUNTIMES}
+    tta = {rt: with_tta(models[rt], args.tta) for rt in RUNTIMES}  # the same loaded model
     calls = {rt: {b: stage_calls(models[rt], args.image, b, tta[rt]) for b in (1, 8)}
              for rt in RUNTIMES}
     samples = {rt: {b: {st: [] for st in STAGES} for b in (1, 8)} for rt in RUNTIMES}
